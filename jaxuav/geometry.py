@@ -1,0 +1,126 @@
+"""Quaternion helpers and signed distances to the world's primitives.
+
+Everything here is elementwise `jnp` (no `@`/einsum): on GPUs float32 matmuls run on
+reduced-precision units by default, which moved ray directions by ~1e-3 relative
+(see shared/gpu/README.md), so geometry never goes through a matrix unit.
+
+Quaternions are (w, x, y, z), MuJoCo's order. Geom types are MuJoCo's `mjtGeom` integers.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import mujoco
+
+PLANE = int(mujoco.mjtGeom.mjGEOM_PLANE)
+SPHERE = int(mujoco.mjtGeom.mjGEOM_SPHERE)
+CAPSULE = int(mujoco.mjtGeom.mjGEOM_CAPSULE)
+BOX = int(mujoco.mjtGeom.mjGEOM_BOX)
+
+TYPE_NAMES = {PLANE: "plane", SPHERE: "sphere", CAPSULE: "capsule", BOX: "box"}
+
+
+def quat_mul(a, b):
+    """Hamilton product a * b of (w, x, y, z) quaternions, broadcasting over leading axes."""
+    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    return jnp.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        axis=-1,
+    )
+
+
+def quat_conj(q):
+    return q * jnp.array([1.0, -1.0, -1.0, -1.0], dtype=q.dtype)
+
+
+def quat_rotate(q, v):
+    """Rotate v by unit quaternion q: v + 2w (u x v) + 2 u x (u x v)."""
+    w = q[..., :1]
+    u = q[..., 1:]
+    t = 2.0 * jnp.cross(u, v)
+    return v + w * t + jnp.cross(u, t)
+
+
+def quat_rotate_inv(q, v):
+    return quat_rotate(quat_conj(q), v)
+
+
+def axis_angle_quat(axis, angle):
+    axis = jnp.asarray(axis, dtype=jnp.float32)
+    half = 0.5 * jnp.asarray(angle, dtype=jnp.float32)
+    return jnp.concatenate([jnp.cos(half)[..., None], jnp.sin(half)[..., None] * axis], axis=-1)
+
+
+def euler_xyz_quat(euler):
+    """Quaternion of intrinsic x-y-z Euler angles (radians), MuJoCo's default eulerseq "xyz"."""
+    e = jnp.asarray(euler, dtype=jnp.float32)
+    qx = axis_angle_quat(jnp.array([1.0, 0.0, 0.0]), e[..., 0])
+    qy = axis_angle_quat(jnp.array([0.0, 1.0, 0.0]), e[..., 1])
+    qz = axis_angle_quat(jnp.array([0.0, 0.0, 1.0]), e[..., 2])
+    return quat_mul(quat_mul(qx, qy), qz)
+
+
+def quat_from_z(direction):
+    """Unit quaternion rotating +z onto `direction` (the local axis of a MuJoCo capsule)."""
+    d = direction / jnp.linalg.norm(direction, axis=-1, keepdims=True)
+    z = jnp.array([0.0, 0.0, 1.0], dtype=d.dtype)
+    # Half-way quaternion (1 + z.d, z x d), normalised; the antiparallel case turns about x.
+    w = 1.0 + d[..., 2]
+    xyz = jnp.cross(jnp.broadcast_to(z, d.shape), d)
+    q = jnp.concatenate([w[..., None], xyz], axis=-1)
+    flip = jnp.broadcast_to(jnp.array([0.0, 1.0, 0.0, 0.0], dtype=d.dtype), q.shape)
+    q = jnp.where((w < 1e-6)[..., None], flip, q)
+    return q / jnp.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def quat_to_euler(q):
+    """Roll, pitch, yaw (x, y, z; radians) of a (w, x, y, z) quaternion, as in paper eq. 4."""
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    roll = jnp.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = jnp.arcsin(jnp.clip(2 * (w * y - z * x), -1.0, 1.0))
+    yaw = jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return jnp.stack([roll, pitch, yaw], axis=-1)
+
+
+def geom_sdf(geom_type: int, pos, quat, size, p):
+    """Signed distance from points p [..., 3] to one primitive (negative inside).
+
+    `geom_type` is static. A plane is MuJoCo's: the half-space below its local z = 0 is solid.
+    Exact for planes, spheres, capsules and boxes, which is what lets the environment detect
+    a sphere drone's collision as `sdf < radius` (the test compares it with `mj_collision`).
+    """
+    q = quat_rotate_inv(quat, p - pos)
+    if geom_type == PLANE:
+        return q[..., 2]
+    if geom_type == SPHERE:
+        return jnp.linalg.norm(q, axis=-1) - size[0]
+    if geom_type == CAPSULE:
+        h = size[1]
+        on_axis = jnp.stack(
+            [jnp.zeros_like(q[..., 2]), jnp.zeros_like(q[..., 2]), jnp.clip(q[..., 2], -h, h)],
+            axis=-1,
+        )
+        return jnp.linalg.norm(q - on_axis, axis=-1) - size[0]
+    if geom_type == BOX:
+        d = jnp.abs(q) - size
+        outside = jnp.linalg.norm(jnp.maximum(d, 0.0), axis=-1)
+        inside = jnp.minimum(jnp.max(d, axis=-1), 0.0)
+        return outside + inside
+    raise ValueError(f"geom type {geom_type} has no signed distance here")
+
+
+def sdf_all(geom_types, geom_pos, geom_quat, geom_size, p):
+    """Signed distances [..., G] from p [..., 3] to every static geom (types static)."""
+    return jnp.stack(
+        [
+            geom_sdf(t, geom_pos[i], geom_quat[i], geom_size[i], p)
+            for i, t in enumerate(geom_types)
+        ],
+        axis=-1,
+    )

@@ -1,0 +1,272 @@
+"""Scene loading, validation and compilation into MJX worlds."""
+
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from jaxuav import geometry as G
+from jaxuav import scene
+
+SCENES = sorted((pathlib.Path(__file__).resolve().parent.parent / "scenes").glob("*.toml"))
+
+BASE = """
+[corridor]
+length = 40.0
+width = 4.0
+height = 3.0
+goal_y = 35.0
+start = [0.0, 0.0, 1.0]
+start_jitter = [0.5, 0.5, 0.3]
+"""
+
+
+def one(obstacle: str) -> str:
+    return BASE + "\n[[obstacle]]\n" + obstacle
+
+
+@pytest.fixture(scope="module")
+def worlds():
+    return {p.stem: scene.load_world(p) for p in SCENES}
+
+
+def test_all_paper_scenes_present():
+    assert {"env1", "env2", "env3", "random"} <= {p.stem for p in SCENES}
+
+
+def _step_two(w, model, steps=3):
+    layouts = jax.vmap(w.sample_layout)(jax.random.split(jax.random.PRNGKey(1), 2))
+    d0 = mjx.make_data(model)
+
+    @jax.jit
+    @jax.vmap
+    def run(layout):
+        m = w.model_for(layout, model)
+        d = jax.lax.fori_loop(0, steps, lambda _, d: mjx.step(m, d), d0)
+        return d.qpos
+
+    return np.asarray(run(layouts))
+
+
+@pytest.mark.parametrize("path", SCENES, ids=lambda p: p.stem)
+def test_scene_compiles_and_steps_two_drones(path, worlds):
+    w = worlds[path.stem]
+    assert w.mj_model.ngeom == w.num_geoms + 1
+    assert all(t in (G.PLANE, G.BOX, G.CAPSULE, G.SPHERE) for t in w.geom_types)
+    assert (w.mj_model.geom_matid >= 0).all(), "mjx.ray needs a material on every geom"
+    q = _step_two(w, w.physics_model)
+    assert q.shape == (2, 7) and np.isfinite(q).all()
+    assert np.allclose(q[:, :2], np.asarray(w.corridor.start[:2]), atol=1e-6)
+    assert (q[:, 2] < w.corridor.start[2]).all()  # gravity acts
+
+
+def test_contact_model_steps_and_collides_drone_with_world_only(worlds):
+    w = worlds["random"]
+    m = w.mj_model
+    # Only drone-vs-world pairs pass MuJoCo's contype/conaffinity filter.
+    world_geoms = np.arange(w.num_geoms)
+    assert (m.geom_contype[world_geoms] == 0).all() and (m.geom_conaffinity[world_geoms] == 1).all()
+    assert m.geom_contype[w.drone_geom] == 1 and m.geom_conaffinity[w.drone_geom] == 0
+    q = _step_two(w, w.mjx_model, steps=2)
+    assert np.isfinite(q).all()
+
+
+def test_mj_ray_hits_env1_cylinder(worlds):
+    w = worlds["env1"]
+    d = mujoco.MjData(w.mj_model)
+    mujoco.mj_forward(w.mj_model, d)
+    start = np.array(w.corridor.start, dtype=float)
+    gid = np.zeros(1, np.int32)
+    dist = mujoco.mj_ray(w.mj_model, d, start, np.array([0.0, 1.0, 0.0]), None, 1, w.drone_body, gid)
+    assert dist == pytest.approx(5.0 - 0.5 - start[1], abs=1e-6)
+    assert w.geom_types[gid[0]] == G.CAPSULE  # the compiled cylinder
+
+
+def test_nominal_layout_mirrors_mujoco(worlds):
+    for w in worlds.values():
+        n = w.num_geoms
+        for f in ("geom_pos", "geom_quat", "geom_size", "geom_rbound", "geom_aabb"):
+            np.testing.assert_allclose(np.asarray(getattr(w.nominal, f)), getattr(w.mj_model, f)[:n], atol=1e-6, err_msg=f)
+
+
+def test_obstacle_extents_env1(worlds):
+    oy = np.asarray(worlds["env1"].nominal.obstacle_y)
+    np.testing.assert_allclose(oy, [[4.5, 5.5], [19.8, 20.2], [24.0, 26.0], [30.0, 35.0]], atol=1e-5)
+
+
+def test_geometry_matches_design():
+    """env3's obstacles are where DESIGN.md puts them (signed distances at probe points)."""
+    w = scene.load_world(scene.scene_path("env3"))
+    sdf = lambda p: float(np.min(np.asarray(w.sdf(w.nominal, jnp.asarray(p, jnp.float32)))[scene.NUM_WALLS:]))
+    assert sdf([0.0, 6.0, 1.5]) < 0  # on the inclined bar's axis
+    assert sdf([0.0, 17.0, 1.5]) > 0.5  # in the U trough, above its floor
+    assert sdf([0.0, 17.0, 0.5]) < 0  # the raised floor
+    assert sdf([1.5, 17.0, 2.5]) < 0  # walls beside the trough
+    assert sdf([0.0, 28.0, 1.5]) > 0.2  # inside the arch's half-disc
+    assert sdf([0.6, 28.0, 1.85]) < 0.05  # the spandrel just outside the half-disc
+    assert sdf([-1.0, 36.0, 2.0]) > 0.3  # the window opening
+    assert sdf([1.0, 36.0, 1.0]) < 0
+
+
+def test_family_layouts_differ_per_key_and_repeat_per_key(worlds):
+    w = worlds["random"]
+    k = jax.random.split(jax.random.PRNGKey(0), 3)
+    a = jax.vmap(w.sample_layout)(k)
+    b = jax.vmap(w.sample_layout)(k)
+    np.testing.assert_array_equal(np.asarray(a.geom_pos), np.asarray(b.geom_pos))
+    assert not np.allclose(np.asarray(a.geom_pos[0]), np.asarray(a.geom_pos[1]))
+    assert not np.allclose(np.asarray(a.obstacle_y[0]), np.asarray(a.obstacle_y[2]))
+    # A fixed scene returns the same layout for every key.
+    e = worlds["env1"]
+    l1, l2 = e.sample_layout(k[0]), e.sample_layout(k[1])
+    np.testing.assert_array_equal(np.asarray(l1.geom_pos), np.asarray(l2.geom_pos))
+
+
+def test_family_layout_matches_its_own_compiled_model(worlds):
+    """A sampled layout put into a C model via MJCF gives the same geoms (rays see the same)."""
+    w = worlds["random"]
+    lay = jax.tree.map(lambda a: a[0], jax.vmap(w.sample_layout)(jax.random.split(jax.random.PRNGKey(3), 1)))
+    m = w.mj_model_for(lay)
+    n = w.num_geoms
+    np.testing.assert_allclose(m.geom_pos[:n], np.asarray(lay.geom_pos), atol=1e-6)
+    np.testing.assert_allclose(m.geom_size[:n], np.asarray(lay.geom_size), atol=1e-6)
+
+
+def test_family_batch_rays_see_different_corridors(worlds):
+    w = worlds["random"]
+    layouts = jax.vmap(w.sample_layout)(jax.random.split(jax.random.PRNGKey(0), 4))
+    d0 = mjx.make_data(w.mjx_model)
+
+    @jax.jit
+    @jax.vmap
+    def cast(layout):
+        m = w.model_for(layout, w.mjx_model)
+        d = mjx.kinematics(m, d0)
+        # Straight ahead from the start: the first obstacle hit differs per corridor.
+        return mjx.ray(m, d, jnp.array(w.corridor.start), jnp.array([0.0, 1.0, 0.0]), bodyexclude=w.drone_body)[0]
+
+    dist = np.asarray(cast(layouts))
+    assert np.isfinite(dist).all() and len(np.unique(np.round(dist, 4))) > 1
+    # Cross-check against MuJoCo's C caster on each world's own model.
+    for i in range(4):
+        lay = jax.tree.map(lambda a: a[i], layouts)
+        m = w.mj_model_for(lay)
+        d = mujoco.MjData(m)
+        mujoco.mj_forward(m, d)
+        ref = mujoco.mj_ray(m, d, np.array(w.corridor.start, float), np.array([0.0, 1.0, 0.0]), None, 1, w.drone_body, np.zeros(1, np.int32))
+        assert dist[i] == pytest.approx(ref, abs=1e-4)
+
+
+def test_mjcf_round_trip(tmp_path, worlds):
+    path = tmp_path / "e1.xml"
+    path.write_text(worlds["env1"].mjcf())
+    m = mujoco.MjModel.from_xml_path(str(path))
+    assert m.ngeom == worlds["env1"].mj_model.ngeom
+
+
+def test_cli_summary_mjcf_png(tmp_path, capsys):
+    xml, png = tmp_path / "e3.xml", tmp_path / "e3.png"
+    assert scene.main(["scenes/env3.toml", "--mjcf", str(xml), "--png", str(png)]) == 0
+    out = capsys.readouterr().out
+    assert "arch" in out and "goal y = 42" in out and "static geoms" in out
+    assert xml.stat().st_size > 0 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_cli_reports_scene_error(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(one('kind = "cylinder"\ny = 5.0\nx = 0.0\nradius = -1.0\n'))
+    assert scene.main([str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "radius" in err and "bad.toml" in err and "Traceback" not in err
+
+
+BAD = {
+    "unknown kind": (one('kind = "pyramid"\ny = 5.0\n'), ["obstacle[0]", "kind", "pyramid"]),
+    "missing field": (one('kind = "cylinder"\ny = 5.0\nx = 0.0\n'), ["obstacle[0] (cylinder)", "radius", "missing"]),
+    "extra field": (one('kind = "cylinder"\ny = 5.0\nx = 0.0\nradius = 0.5\ncolour = 1\n'), ["colour", "unknown field"]),
+    "wrong type": (one('kind = "cylinder"\ny = "five"\nx = 0.0\nradius = 0.5\n'), ["'y'", "number", "five"]),
+    "negative size": (one('kind = "cylinder"\ny = 5.0\nx = 0.0\nradius = -0.5\n'), ["radius", "> 0"]),
+    "outside the corridor": (one('kind = "cylinder"\ny = 5.0\nx = 3.0\nradius = 0.5\n'), ["(cylinder)", "'x'", "outside"]),
+    "beyond the length": (one('kind = "sphere"\npos = [0.0, 50.0, 1.0]\nradius = 0.5\n'), ["(sphere)", "outside the corridor"]),
+    "opening larger than the section": (
+        one('kind = "window"\ny = 25.0\ncenter = [0.0, 1.5]\nsize = [4.5, 1.0]\ndepth = 1.0\n'), ["(window)", "'size'", "section"]),
+    "opening leaves the section": (
+        one('kind = "window"\ny = 25.0\ncenter = [1.8, 1.5]\nsize = [1.0, 1.0]\ndepth = 1.0\n'), ["(window)", "'center'"]),
+    "start inside an obstacle": (one('kind = "sphere"\npos = [0.0, 0.5, 1.0]\nradius = 0.4\n'), ["(sphere)", "start"]),
+    "lo > hi": (one('kind = "cylinder"\ny = { uniform = [8.0, 5.0] }\nx = 0.0\nradius = 0.5\n'), ["'y'", "lo > hi"]),
+    "range end invalid": (
+        one('kind = "cylinder"\ny = 5.0\nx = { uniform = [-1.0, 3.0] }\nradius = 0.5\n'), ["'x'", "high end"]),
+    "bad vector": (one('kind = "sphere"\npos = [0.0, 5.0]\nradius = 0.5\n'), ["'pos'", "3 numbers"]),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_input_raises_scene_error(case):
+    text, needles = BAD[case]
+    with pytest.raises(scene.SceneError) as e:
+        scene.loads(text, "bad.toml")
+    msg = str(e.value)
+    assert msg.startswith("bad.toml")
+    for n in needles:
+        assert n in msg, (n, msg)
+
+
+@pytest.mark.parametrize(
+    "old, new, needle",
+    [
+        ("goal_y = 35.0", "goal_y = 45.0", "'goal_y'"),
+        ("start = [0.0, 0.0, 1.0]", "start = [0.0, 0.0, 5.0]", "'start'"),
+        ("start = [0.0, 0.0, 1.0]", "start = [2.1, 0.0, 1.0]", "'start'"),
+        ("width = 4.0", "width = -4.0", "'width'"),
+        ("width = 4.0", "width = { uniform = [3.0, 4.0] }", "'width'"),
+    ],
+)
+def test_bad_corridor(old, new, needle):
+    with pytest.raises(scene.SceneError) as e:
+        scene.loads(BASE.replace(old, new), "c.toml")
+    assert str(e.value).startswith("c.toml") and needle in str(e.value)
+
+
+def test_toml_syntax_error_names_line_and_column():
+    with pytest.raises(scene.SceneError) as e:
+        scene.loads(BASE + "\n[[obstacle]]\nkind = \n", "syn.toml")
+    msg = str(e.value)
+    assert "syn.toml" in msg and "line 11" in msg and "column" in msg
+
+
+def test_missing_file_and_missing_corridor(tmp_path):
+    with pytest.raises(scene.SceneError, match="cannot read"):
+        scene.load(tmp_path / "nope.toml")
+    with pytest.raises(scene.SceneError, match=r"missing \[corridor\]"):
+        scene.loads('name = "x"\n', "x.toml")
+
+
+@pytest.mark.parametrize(
+    "obstacle",
+    [
+        'kind = "inclined_cylinder"\ny = 6.0\nx0 = -2.0\nz0 = 0.3\nx1 = 2.0\nz1 = 2.7\nradius = 0.3\n',
+        'kind = "beam"\ny = 20.0\nz = 1.4\nthickness = 0.8\n',
+        'kind = "u_channel"\ny = 14.0\nlength = 6.0\nx = 0.0\nwidth = 1.4\nfloor = 0.8\n',
+        'kind = "arch"\ny = 28.0\nwidth = 1.4\nheight = 1.2\ndepth = 0.5\n',
+        'kind = "box"\npos = [0.5, 10.0, 1.0]\nsize = [0.4, 0.4, 0.8]\neuler = [0.0, 0.0, 0.5]\n',
+        'kind = "capsule"\nfrom = [-1.0, 10.0, 0.5]\nto = [1.0, 11.0, 2.0]\nradius = 0.2\n',
+        'kind = "sphere"\npos = [0.0, 10.0, 1.5]\nradius = 0.5\n',
+    ],
+    ids=lambda s: s.split('"')[1],
+)
+def test_every_kind_compiles(obstacle):
+    w = scene.compile(scene.loads(one(obstacle), "k.toml"))
+    assert w.num_obstacles == 1 and np.isfinite(np.asarray(w.nominal.geom_pos)).all()
+
+
+def test_rotated_box_matches_mujoco_euler():
+    """Our intrinsic-xyz Euler quaternion equals MuJoCo's own for eulerseq 'xyz'."""
+    euler = np.array([0.3, -0.2, 0.7])
+    m = mujoco.MjModel.from_xml_string(
+        f'<mujoco><compiler angle="radian"/><worldbody><geom type="box" size="1 1 1" euler="{euler[0]} {euler[1]} {euler[2]}"/></worldbody></mujoco>'
+    )
+    np.testing.assert_allclose(np.asarray(G.euler_xyz_quat(euler)), m.geom_quat[0], atol=1e-6)
