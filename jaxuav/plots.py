@@ -128,3 +128,51 @@ def corridor_figure(world, layouts=None, trajectories=None, path=None, title=Non
         fig.savefig(path, dpi=120)
         plt.close(fig)
     return fig
+
+
+def _series(rows, key):
+    pts = [(r["env_steps"], r[key]) for r in rows if key in r and r[key] == r[key]]
+    if not pts:
+        return np.zeros(0), np.zeros(0)
+    x, y = zip(*pts)
+    return np.asarray(x, float), np.asarray(y, float)
+
+
+CURVES = (("episode/return", "episode return (train)"), ("episode/success", "success (train episodes)"),
+          ("eval/success_rate", "eval success (deterministic)"))
+
+
+def training_curves(runs, path=None, labels=None, groups=None):
+    """Reward and success curves vs env steps (paper Figs. 12, 15, 16).
+
+    `runs`: list of metric-row lists (metrics.jsonl of each run). Runs sharing a `groups`
+    label are drawn as their mean with a min-max band over seeds.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    labels = labels or [f"run {i}" for i in range(len(runs))]
+    groups = groups or labels
+    fig, axes = plt.subplots(1, len(CURVES), figsize=(5 * len(CURVES), 3.6), constrained_layout=True)
+    for ax, (key, title) in zip(axes, CURVES):
+        for g in dict.fromkeys(groups):
+            members = [r for r, gg in zip(runs, groups) if gg == g]
+            series = [_series(r, key) for r in members]
+            series = [s for s in series if len(s[0])]
+            if not series:
+                continue
+            grid = series[0][0]
+            ys = np.stack([np.interp(grid, x, y) for x, y in series])
+            (line,) = ax.plot(grid, ys.mean(0), label=f"{g}" + (f" ({len(series)} seeds)" if len(series) > 1 else ""))
+            if len(series) > 1:
+                ax.fill_between(grid, ys.min(0), ys.max(0), color=line.get_color(), alpha=0.2)
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("env steps")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    if path is not None:
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+    return fig

@@ -1,0 +1,166 @@
+"""Orbax checkpoints of the whole training state, with the config beside it.
+
+A run directory holds:
+
+    config.json            the TrainConfig (also inside every checkpoint's metadata)
+    checkpoints/last/N/    the last `keep` checkpoints (N = env steps)
+    checkpoints/best/N/    the one with the best evaluation success so far
+
+Each checkpoint has two items: `state` (SAC parameters, targets, alpha, optimiser states,
+the batched environment state, the actor's memory, the RNG key, counters, and the replay if
+asked) and `meta` (JSON: config, chunk, env steps, eval metrics, whether the replay is in).
+Restoring is always against an abstract target built from the saved config, so a structure,
+shape or dtype mismatch fails loudly instead of half-restoring, and any failure reaches the
+user as a `CheckpointError` naming the path.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import jax
+import jax.numpy as jnp
+import orbax.checkpoint as ocp
+
+FORMAT_VERSION = 1
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint is missing, corrupt or does not match the code/config restoring it."""
+
+
+def state_tree(ts, include_replay: bool) -> dict:
+    """The saved pytree of a TrainState."""
+    tree = {"sac": ts.sac, "env": ts.env, "memory": ts.memory, "key": ts.key,
+            "iteration": ts.iteration, "env_steps": ts.env_steps}
+    if include_replay:
+        tree["replay"] = ts.replay
+    return tree
+
+
+def _pack(tree) -> dict:
+    """A flat {key path: array} of the non-empty leaves (orbax cannot store zero-size
+    arrays, which mjx.Data has for absent actuators and contacts)."""
+    flat, _ = jax.tree_util.tree_flatten_with_path(tree)
+    return {jax.tree_util.keystr(p): x for p, x in flat if x.size > 0}
+
+
+def _unpack(abstract, packed: dict):
+    flat, treedef = jax.tree_util.tree_flatten_with_path(abstract)
+    leaves = []
+    for p, x in flat:
+        k = jax.tree_util.keystr(p)
+        leaves.append(packed[k] if x.size > 0 else jnp.zeros(x.shape, x.dtype))
+    return jax.tree_util.tree_unflatten(treedef, leaves)
+
+
+class Checkpointer:
+    """Keeps the last `keep` checkpoints and the best by eval success; saves asynchronously."""
+
+    def __init__(self, run_dir, keep: int = 3):
+        root = pathlib.Path(run_dir).absolute() / "checkpoints"
+        opts = dict(enable_async_checkpointing=True, create=True)
+        self.last = ocp.CheckpointManager(root / "last", options=ocp.CheckpointManagerOptions(max_to_keep=keep, **opts),
+                                          item_names=("state", "meta"))
+        self.best = ocp.CheckpointManager(root / "best", options=ocp.CheckpointManagerOptions(max_to_keep=1, **opts),
+                                          item_names=("state", "meta"))
+        steps = self.best.all_steps()
+        self.best_score = -float("inf")
+        if steps:
+            meta = self.best.restore(steps[-1], args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+            self.best_score = float(meta.get("score", -float("inf")))
+
+    def save(self, step: int, tree: dict, meta: dict, score: float | None = None) -> bool:
+        """Save to `last`; also to `best` when `score` beats the best so far. Returns is-best."""
+        meta = {**meta, "format_version": FORMAT_VERSION, "score": score}
+        tree = _pack(tree)
+        args = ocp.args.Composite(state=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta))
+        self.last.save(step, args=args, force=True)
+        is_best = score is not None and score > self.best_score
+        if is_best:
+            self.best_score = score
+            self.best.wait_until_finished()
+            self.best.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta)), force=True)
+        return is_best
+
+    def wait(self):
+        self.last.wait_until_finished()
+        self.best.wait_until_finished()
+
+    def close(self):
+        self.wait()
+        self.last.close()
+        self.best.close()
+
+
+def resolve(path, which: str = "best") -> tuple[pathlib.Path, int]:
+    """(manager directory, step) for a run dir, a `checkpoints/last|best` dir, or a step dir."""
+    p = pathlib.Path(path).absolute()
+    if not p.exists():
+        raise CheckpointError(f"{path}: no such checkpoint or run directory")
+    if (p / "checkpoints").is_dir():
+        p = p / "checkpoints"
+    if (p / "last").is_dir() or (p / "best").is_dir():
+        order = [which, "last"] if which != "last" else ["last"]
+        for name in order:
+            d = p / name
+            steps = _steps(d)
+            if steps:
+                return d, steps[-1]
+        raise CheckpointError(f"{path}: the run directory holds no finished checkpoint")
+    if p.name.isdigit() and (p / "meta").exists():
+        return p.parent, int(p.name)
+    steps = _steps(p)
+    if steps:
+        return p, steps[-1]
+    raise CheckpointError(f"{path}: not a jaxuav checkpoint (expected a run dir, checkpoints/last|best, or a step dir)")
+
+
+def has_checkpoint(run_dir) -> bool:
+    """Whether `run_dir` holds at least one finished checkpoint."""
+    root = pathlib.Path(run_dir) / "checkpoints"
+    return bool(_steps(root / "last") or _steps(root / "best"))
+
+
+def _steps(d: pathlib.Path) -> list[int]:
+    if not d.is_dir():
+        return []
+    return sorted(int(c.name) for c in d.iterdir() if c.name.isdigit() and (c / "meta").exists() and (c / "state").exists())
+
+
+def read_meta(path, which: str = "best") -> dict:
+    d, step = resolve(path, which)
+    try:
+        return json.loads((d / str(step) / "meta" / "metadata").read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"{d / str(step)}: unreadable checkpoint metadata ({e})") from None
+
+
+def restore(path, abstract_tree: dict, which: str = "best") -> tuple[dict, dict]:
+    """Restore `(state tree, meta)` against `abstract_tree` (e.g. from `jax.eval_shape`)."""
+    d, step = resolve(path, which)
+    meta = read_meta(d / str(step))
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(f"{d / str(step)}: checkpoint format {meta.get('format_version')} is not {FORMAT_VERSION}")
+    target = jax.tree.map(ocp.utils.to_shape_dtype_struct, _pack(abstract_tree))
+    mgr = ocp.CheckpointManager(d, item_names=("state", "meta"), options=ocp.CheckpointManagerOptions(read_only=True))
+    try:
+        out = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target)))
+    except Exception as e:  # orbax raises many types; all of them mean "this checkpoint cannot be used"
+        raise CheckpointError(
+            f"{d / str(step)}: checkpoint is corrupt or does not match this config/code: {type(e).__name__}: {e}"
+        ) from None
+    finally:
+        mgr.close()
+    _check_same(target, out["state"], d / str(step))
+    return _unpack(abstract_tree, out["state"]), meta
+
+
+def _check_same(target: dict, restored: dict, where) -> None:
+    if set(target) != set(restored):
+        missing = sorted(set(target) - set(restored))[:3]
+        raise CheckpointError(f"{where}: checkpoint lacks {missing} (or holds extra entries): another config or code")
+    for k, x in target.items():
+        y = restored[k]
+        if tuple(x.shape) != tuple(y.shape) or x.dtype != y.dtype:
+            raise CheckpointError(f"{where}: {k} is {y.shape} {y.dtype} in the checkpoint, {x.shape} {x.dtype} expected")

@@ -1,0 +1,188 @@
+"""Training configuration: frozen dataclasses, named presets, overrides, JSON round trip.
+
+Sizes (drone count, window, batch, image size) are static: they shape arrays and jitted
+programs. Rates and coefficients are plain numbers that the update reads as constants; a
+config is never mutated, `override` returns a new one.
+
+Presets:
+    cpu     the default of `python train.py`: sensor-only GTrXL-SAC on env1, sized to finish
+            in minutes on a 2-core CPU
+    gpu     the same task with 256 drones and the paper's batch and window
+    paper   Table 4 as written (lr 6e-4, replay 100,000, batch 256, 1,000 random steps)
+    paper_images  multimodal 144 x 256; lr 1e-4 with exponential decay (paper 5.2)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+
+@dataclass(frozen=True)
+class SACConfig:
+    """SAC (paper 3.3, eqs. 12-16; Table 4)."""
+
+    gamma: float = 0.99
+    tau: float = 0.005  # soft target update every gradient step (Table 4: frequency 1)
+    init_alpha: float = 0.2
+    target_entropy: float | None = None  # None: -|A|
+    learning_rate: float = 6e-4
+    lr_schedule: str = "constant"  # or "exponential"
+    lr_decay_rate: float = 0.5  # per lr_decay_steps updates, for "exponential"
+    lr_decay_steps: int = 100_000
+    batch_size: int = 256
+    window: int = 16  # eta: steps of history recomputed per sampled window
+    grad_updates_per_step: int = 1  # per vectorised env step (all drones)
+    max_grad_norm: float = 10.0
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    scene: str = "scenes/env1.toml"
+    agent: str = "gtrxl"  # or "mlp"
+    obs: str = "sensor"  # or "multimodal"
+    image_hw: tuple = (144, 256)
+    num_drones: int = 16
+    total_steps: int = 40_000  # environment steps, all drones together
+    random_steps: int = 1_000  # uniform random actions before learning (Table 4)
+    replay_size: int = 100_000  # transitions, all drones together (Table 4)
+    max_episode_steps: int = 200  # Table 3
+    iters_per_chunk: int = 50  # vectorised steps per jitted call (logging granularity)
+    eval_every: int = 5  # chunks
+    eval_episodes: int = 16
+    keep_checkpoints: int = 3
+    checkpoint_replay: bool = False
+    seed: int = 0
+    d_model: int = 48
+    num_layers: int = 4
+    num_heads: int = 4
+    mlp_hidden: int = 256
+    dtype: str = "float32"
+    sac: SACConfig = field(default_factory=SACConfig)
+
+    def __post_init__(self):
+        problems = []
+        if self.agent not in ("gtrxl", "mlp"):
+            problems.append(f"agent = {self.agent!r}: expected 'gtrxl' or 'mlp'")
+        if self.obs not in ("sensor", "multimodal"):
+            problems.append(f"obs = {self.obs!r}: expected 'sensor' or 'multimodal'")
+        for name in ("num_drones", "total_steps", "iters_per_chunk", "eval_episodes", "max_episode_steps"):
+            if getattr(self, name) < 1:
+                problems.append(f"{name} = {getattr(self, name)}: expected >= 1")
+        if self.replay_size // max(self.num_drones, 1) < self.window + 2:
+            problems.append(
+                f"replay_size = {self.replay_size}: holds {self.replay_size // max(self.num_drones, 1)} steps per "
+                f"drone, fewer than a window of {self.window + 1} plus one"
+            )
+        if self.sac.lr_schedule not in ("constant", "exponential"):
+            problems.append(f"sac.lr_schedule = {self.sac.lr_schedule!r}: expected 'constant' or 'exponential'")
+        if self.sac.batch_size < 1 or self.sac.window < 1 or self.sac.grad_updates_per_step < 0:
+            problems.append("sac.batch_size and sac.window must be >= 1, sac.grad_updates_per_step >= 0")
+        if problems:
+            raise ValueError("bad training config: " + "; ".join(problems))
+
+    @property
+    def window(self) -> int:
+        """Steps per learning window: eta for GTrXL, 1 for the memoryless MLP baseline."""
+        return self.sac.window if self.agent == "gtrxl" else 1
+
+    @property
+    def replay_capacity(self) -> int:
+        """Rows per drone of the time-major replay."""
+        return max(self.replay_size // self.num_drones, self.window + 2)
+
+    @property
+    def iterations(self) -> int:
+        """Vectorised env steps, rounded up to whole chunks."""
+        per_chunk = self.iters_per_chunk * self.num_drones
+        return -(-self.total_steps // per_chunk) * self.iters_per_chunk
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "cpu": dict(
+        num_drones=16, total_steps=40_000, random_steps=1_000, replay_size=40_000,
+        iters_per_chunk=50, eval_every=5, eval_episodes=16,
+        sac=dict(batch_size=64, window=8, grad_updates_per_step=1, learning_rate=1e-3),
+    ),
+    "gpu": dict(
+        num_drones=256, total_steps=2_000_000, random_steps=10_000, replay_size=1_000_000,
+        iters_per_chunk=100, eval_every=5, eval_episodes=64,
+        sac=dict(batch_size=256, window=16, grad_updates_per_step=4),
+    ),
+    "paper": dict(
+        num_drones=1, total_steps=200_000, random_steps=1_000, replay_size=100_000,
+        iters_per_chunk=200, eval_every=10, eval_episodes=8,
+        sac=dict(batch_size=256, window=16, grad_updates_per_step=1, learning_rate=6e-4),
+    ),
+    "paper_images": dict(
+        obs="multimodal", num_drones=1, total_steps=200_000, random_steps=1_000, replay_size=100_000,
+        iters_per_chunk=200, eval_every=10, eval_episodes=8,
+        sac=dict(batch_size=256, window=16, learning_rate=1e-4, lr_schedule="exponential"),
+    ),
+}
+
+
+def _build(cls, values: dict, where: str = ""):
+    known = {f.name: f for f in fields(cls)}
+    kw = {}
+    for k, v in values.items():
+        if k not in known:
+            raise ValueError(f"unknown config field {where}{k!r} (known: {', '.join(known)})")
+        if k == "sac" and isinstance(v, dict):
+            v = _build(SACConfig, v, "sac.")
+        elif k == "image_hw":
+            v = tuple(int(x) for x in v)
+        kw[k] = v
+    return cls(**kw)
+
+
+def preset(name: str = "cpu", **overrides) -> TrainConfig:
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r} (known: {', '.join(PRESETS)})")
+    base = to_dict(TrainConfig())
+    merged = _merge(base, PRESETS[name])
+    return _build(TrainConfig, _merge(merged, overrides))
+
+
+def _merge(a: dict, b: dict) -> dict:
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def to_dict(cfg) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def from_dict(d: dict) -> TrainConfig:
+    return _build(TrainConfig, d)
+
+
+def to_json(cfg) -> str:
+    return json.dumps(to_dict(cfg), indent=1, sort_keys=True)
+
+
+def override(cfg: TrainConfig, assignments: list[str]) -> TrainConfig:
+    """Apply `field=value` / `sac.field=value` strings (values parsed as JSON when they can be)."""
+    d = to_dict(cfg)
+    for a in assignments:
+        if "=" not in a:
+            raise ValueError(f"override {a!r}: expected FIELD=VALUE")
+        key, raw = a.split("=", 1)
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        node = d
+        parts = key.split(".")
+        for p in parts[:-1]:
+            if p not in node or not isinstance(node[p], dict):
+                raise ValueError(f"override {a!r}: {p!r} is not a config section")
+            node = node[p]
+        if parts[-1] not in node:
+            raise ValueError(f"override {a!r}: unknown field {key!r}")
+        node[parts[-1]] = value
+    return from_dict(d)

@@ -1,0 +1,356 @@
+"""CorridorEnv: the paper's POMDP (section 4.1) as a brax `Env`, one drone per call.
+
+    env = CorridorEnv("scenes/env1.toml", EnvConfig(obs="multimodal"))
+    env = AutoReset(env)                       # fresh start/layout after every episode end
+    state = jax.vmap(env.reset)(keys)          # N drones, each in its own world
+    state = jax.jit(jax.vmap(env.step))(state, actions)
+
+Observation (paper eq. 22-23): `{'state': f32[10]}` = [p (3), v (3), q (4, w first)] (S1);
+multimodal adds `'image': uint8[H, W]`, the forward depth camera in grayscale (S2). Sensor
+mode renders nothing. With `EnvConfig.normalize_state` (default on) p and v are scaled to
+about [-1, 1] by the corridor size and v_max: the paper feeds raw values, but a 48-unit tanh
+layer saturates at p_y = 40 m; set it off to be literal.
+
+Action (paper eq. 24): the velocity command [vx, vy, vz] in m/s; values beyond
+[-v_max, v_max] are clipped per axis by the PID (`control`). The agents' tanh-squashed
+Gaussian already emits m/s (networks scale by v_max).
+
+Reward (paper eqs. 25-30), each term in `metrics['reward/r1'..'reward/r5']`:
+    r1 = 2 (1 + n_p / N_b) when obstacle n_p (1-based, counted in the order their far edges
+         are crossed) is passed, i.e. the drone crosses its far y edge for the first time
+    r2 = ||p_t - p_{t-1}|| / ||d||, d = (0, goal_y, start_z), the goal point as the paper
+         writes it
+    r3 = 0.03 v_y if v_y > 0 else -0.1
+    r4 = -0.1 if ||v|| < v_min else 0
+    r5 = -2 on collision
+plus an optional safety penalty (off by default) when the clearance falls below d_safe
+(paper eq. 31's safety margin; the clearance itself is always reported).
+
+Episode (paper eq. 31, Table 3): collision with any world geom (floor, ceiling and walls
+included), leaving the corridor along y or the altitude band [z_min, z_max], or a tilt
+beyond `attitude_limit` terminates (no bootstrap); crossing goal_y without collision is
+success and terminates; `max_steps` decisions truncate (bootstrap). Collision and limits are
+checked at every physics substep, so a 0.2 s decision cannot tunnel through a 0.2 m wall.
+`done` is termination or truncation; `info['truncation']` says which, as in brax.
+
+Collision is exact, not MJX contacts: the drone is a sphere, and every static geom is a
+plane, box, capsule or sphere with an exact signed distance, so "touching" is
+`min_g sdf_g(p) < radius`; tests check it against MuJoCo's `mj_collision`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from brax.envs.base import Env, State, Wrapper
+from flax import struct
+
+from jaxuav import camera as cam
+from jaxuav import flight
+from jaxuav import scene as sc
+from jaxuav.geometry import quat_to_euler
+
+REWARD_TERMS = ("r1", "r2", "r3", "r4", "r5")
+
+
+@struct.dataclass
+class RewardParams:
+    """Coefficients of paper eqs. 25-30 (dynamic leaves)."""
+
+    pass_base: float = 2.0  # r1 = pass_base (1 + n_p / N_b)
+    forward_gain: float = 0.03  # r3 for v_y > 0
+    backward_penalty: float = -0.1  # r3 otherwise
+    slow_penalty: float = -0.1  # r4
+    v_min: float = 0.1  # r4 threshold (m/s)
+    collision_penalty: float = -2.0  # r5
+    safety_penalty: float = 0.0  # per step with clearance < d_safe; 0 = off
+    d_safe: float = 0.3  # m, the safety margin of eq. 31
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Static environment configuration.
+
+    obs            'sensor' (state only, no rendering) or 'multimodal' (state + image)
+    camera         depth camera (default 144 x 256, 90 deg, 20 m; paper 5.1.2)
+    max_steps      decisions per episode before truncation (paper Table 3: 200)
+    z_band         (z_min, z_max) altitude band; None = the corridor's floor to ceiling
+    attitude_limit tilt (rad) beyond which the episode terminates (the PID caps its
+                   command at 35 deg; this catches loss of control)
+    """
+
+    obs: str = "sensor"
+    camera: Any = None
+    max_steps: int = 200
+    z_band: tuple | None = None
+    attitude_limit: float = float(np.deg2rad(60.0))
+    normalize_state: bool = True
+    rewards: RewardParams = dataclasses.field(default_factory=RewardParams)
+    flight: Any = None
+
+    def __post_init__(self):
+        if self.obs not in ("sensor", "multimodal"):
+            raise ValueError(f"EnvConfig.obs = {self.obs!r}: expected 'sensor' or 'multimodal'")
+        if self.max_steps < 1:
+            raise ValueError(f"EnvConfig.max_steps = {self.max_steps}: expected >= 1")
+
+
+@struct.dataclass
+class EpisodeStats:
+    """Running statistics of the current episode (final at the step where done is set)."""
+
+    steps: jax.Array
+    ret: jax.Array
+    path_length: jax.Array
+    min_clearance: jax.Array
+    passed: jax.Array
+    success: jax.Array
+    collision: jax.Array
+
+    @classmethod
+    def zeros(cls):
+        f = jnp.float32(0.0)
+        # A finite "no geom seen yet" clearance keeps metrics JSON-safe and NaN checks quiet.
+        return cls(steps=jnp.int32(0), ret=f, path_length=f, min_clearance=jnp.float32(1e3),
+                   passed=jnp.int32(0), success=f, collision=f)
+
+
+def reward_terms(rp: RewardParams, obstacle_y, passed_before, p_prev, p, v, collision, goal_norm):
+    """[r1, r2, r3, r4, r5] of paper eqs. 25-30 for one decision, and the new pass count.
+
+    `obstacle_y` [N_b, 2] near/far y edges; `passed_before` obstacles already rewarded. An
+    obstacle counts as passed when its far edge lies behind p without a collision this step;
+    each is rewarded once, the k-th passed one with 2 (1 + k / N_b).
+    """
+    n_b = obstacle_y.shape[0]
+    behind = jnp.sum(obstacle_y[:, 1] < p[1]).astype(jnp.int32)
+    passed = jnp.maximum(passed_before, jnp.where(collision, passed_before, behind))
+    k = jnp.arange(1, n_b + 1)
+    newly = (k > passed_before) & (k <= passed)
+    r1 = jnp.sum(jnp.where(newly, rp.pass_base * (1.0 + k / max(n_b, 1)), 0.0))
+    r2 = jnp.linalg.norm(p - p_prev) / goal_norm
+    r3 = jnp.where(v[1] > 0, rp.forward_gain * v[1], rp.backward_penalty)
+    r4 = jnp.where(jnp.linalg.norm(v) < rp.v_min, rp.slow_penalty, 0.0)
+    r5 = jnp.where(collision, rp.collision_penalty, 0.0)
+    return jnp.stack([r1, r2, r3, r4, r5]).astype(jnp.float32), passed
+
+
+def _where(c, a, b):
+    return jax.tree.map(lambda x, y: jnp.where(c, x, y), a, b)
+
+
+class CorridorEnv(Env):
+    """The corridor POMDP for one drone; vmap `reset`/`step` over drones.
+
+    `scene_or_world` is a path, a `scene.Scene` or a compiled `scene.World`.
+    """
+
+    def __init__(self, scene_or_world, config: EnvConfig | None = None):
+        if isinstance(scene_or_world, sc.World):
+            world = scene_or_world
+        elif isinstance(scene_or_world, sc.Scene):
+            world = sc.compile(scene_or_world)
+        else:
+            world = sc.load_world(sc.scene_path(scene_or_world))
+        self.world = world
+        config = EnvConfig() if config is None else config
+        if config.camera is None:
+            config = dataclasses.replace(config, camera=cam.Camera())
+        if config.flight is None:
+            config = dataclasses.replace(config, flight=flight.flight_params(world))
+        self.config = config
+        c = world.corridor
+        self.z_band = config.z_band if config.z_band is not None else (0.0, c.height)
+        self.goal_norm = float(np.linalg.norm([0.0, c.goal_y, c.start[2]]))
+        self.decision_dt = float(config.flight.decision_dt)
+
+    # ------------------------------------------------------------------ brax Env API
+
+    @property
+    def observation_size(self):
+        size = {"state": (10,)}
+        if self.config.obs == "multimodal":
+            size["image"] = (self.config.camera.height, self.config.camera.width)
+        return size
+
+    @property
+    def action_size(self) -> int:
+        return 3
+
+    @property
+    def backend(self) -> str:
+        return "mjx"
+
+    @property
+    def v_max(self) -> float:
+        return float(self.config.flight.v_max)
+
+    def reset(self, rng) -> State:
+        return self.observe(self.reset_physics(rng))
+
+    def step(self, state: State, action) -> State:
+        return self.observe(self.step_physics(state, action))
+
+    # ------------------------------------------------------------------ pieces
+
+    def reset_physics(self, rng) -> State:
+        """A fresh episode without its observation (see `observe`): new layout and start."""
+        k_layout, k_start = jax.random.split(rng)
+        world, c = self.world, self.world.corridor
+        layout = world.sample_layout(k_layout)
+        jitter = jnp.asarray(c.start_jitter, jnp.float32)
+        start = jnp.asarray(c.start, jnp.float32) + jitter * jax.random.uniform(k_start, (3,), minval=-1.0, maxval=1.0)
+        drone = flight.init_drone_state(world, layout, start, params=self.config.flight)
+        zero = jnp.float32(0.0)
+        info = {
+            "layout": layout,
+            "first": jnp.float32(1.0),
+            "truncation": zero,
+            "command": jnp.zeros(3, jnp.float32),
+            "clearance": self.clearance(layout, start),
+            "episode": EpisodeStats.zeros(),
+        }
+        return State(pipeline_state=drone, obs={}, reward=zero, done=zero,
+                     metrics=self._metrics(jnp.zeros(5), EpisodeStats.zeros(), zero), info=info)
+
+    def clearance(self, layout, p):
+        """Distance [...] from the drone's surface to the nearest static geom (< 0: touching)."""
+        return jnp.min(self.world.sdf(layout, p), axis=-1) - self.world.drone_radius
+
+    def step_physics(self, state: State, action) -> State:
+        """Advance one decision (K substeps) and score it; `obs` is left for `observe`."""
+        cfg, world, rp = self.config, self.world, self.config.rewards
+        info = state.info
+        layout = info["layout"]
+        command = jnp.asarray(action, jnp.float32)
+        drone, trace = flight.fly_substeps(world, layout, state.pipeline_state, command, cfg.flight)
+
+        p_prev = flight.position(state.pipeline_state)
+        p = flight.position(drone)
+        v = flight.velocity(drone)
+        clear = jnp.min(self.clearance(layout, trace.pos))
+        collision = clear < 0.0
+        tilt = jnp.max(flight.tilt_of(trace.quat))
+        z = trace.pos[:, 2]
+        lo, hi = world.bounds
+        out = (jnp.min(z) < self.z_band[0]) | (jnp.max(z) > self.z_band[1])
+        out |= (p[1] > hi[1]) | (p[1] < lo[1])
+        upset = tilt > cfg.attitude_limit
+        success = (p[1] >= world.goal_y) & ~collision
+
+        ep = info["episode"]
+        terms, passed = reward_terms(rp, layout.obstacle_y, ep.passed, p_prev, p, v, collision, self.goal_norm)
+        safety = jnp.where(clear < rp.d_safe, rp.safety_penalty, 0.0)
+        reward = jnp.sum(terms) + safety
+
+        terminated = collision | out | upset | success
+        steps = ep.steps + 1
+        truncated = (steps >= cfg.max_steps) & ~terminated
+        done = terminated | truncated
+        ep = EpisodeStats(
+            steps=steps,
+            ret=ep.ret + reward,
+            path_length=ep.path_length + jnp.linalg.norm(p - p_prev),
+            min_clearance=jnp.minimum(ep.min_clearance, clear),
+            passed=passed,
+            success=success.astype(jnp.float32),
+            collision=collision.astype(jnp.float32),
+        )
+        info = {
+            **info,
+            "first": jnp.float32(0.0),
+            "truncation": truncated.astype(jnp.float32),
+            "command": command,
+            "clearance": clear,
+            "episode": ep,
+        }
+        return state.replace(
+            pipeline_state=drone,
+            obs={},
+            reward=reward.astype(jnp.float32),
+            done=done.astype(jnp.float32),
+            metrics=self._metrics(terms, ep, truncated.astype(jnp.float32)),
+            info=info,
+        )
+
+    def _metrics(self, terms, ep: EpisodeStats, truncated):
+        m = {f"reward/{n}": terms[i] for i, n in enumerate(REWARD_TERMS)}
+        m.update({
+            "episode/return": ep.ret,
+            "episode/success": ep.success,
+            "episode/collision": ep.collision,
+            "episode/timeout": truncated,
+            "episode/steps": ep.steps.astype(jnp.float32),
+            "episode/time_to_goal": jnp.where(ep.success > 0, ep.steps * self.decision_dt, 0.0).astype(jnp.float32),
+            "episode/path_length": ep.path_length,
+            "episode/min_clearance": ep.min_clearance,
+            "episode/obstacles_passed": ep.passed.astype(jnp.float32),
+        })
+        return m
+
+    def state_obs(self, drone):
+        """S1 = [p, v, q] (paper eq. 22), scaled when `normalize_state`."""
+        p = flight.position(drone)
+        v = flight.velocity(drone)
+        q = flight.quaternion(drone)
+        if self.config.normalize_state:
+            c = self.world.corridor
+            half = 0.5 * c.goal_y
+            p = (p - jnp.array([0.0, half, 0.5 * c.height])) / jnp.array([0.5 * c.width, half, 0.5 * c.height])
+            v = v / self.v_max
+        return jnp.concatenate([p, v, q]).astype(jnp.float32)
+
+    def observe(self, state: State) -> State:
+        """Fill `obs` from the drone state: S1, and in multimodal mode the camera image."""
+        drone = state.pipeline_state
+        obs = {"state": self.state_obs(drone)}
+        if self.config.obs == "multimodal":
+            spec = self.config.camera
+            depth = cam.render_depth(self.world, state.info["layout"], flight.position(drone),
+                                     flight.quaternion(drone), spec)
+            obs["image"] = cam.to_grayscale(depth, spec.max_range)
+        return state.replace(obs=obs)
+
+    def euler(self, state: State):
+        return quat_to_euler(flight.quaternion(state.pipeline_state))
+
+
+class AutoReset(Wrapper):
+    """Starts a fresh episode on the step after one ends; works for any brax `Env`.
+
+    The state where `done` is set still holds the episode's last observation (so a
+    truncated transition can bootstrap from it, and a replay stores it); the next `step`
+    ignores its action and returns the reset state of a new episode (`info['first'] = 1`,
+    reward 0, done 0), drawn from a key carried in `info['reset_key']` — never a cached
+    first state, so a family draws a fresh layout and every reset a fresh start. For a
+    CorridorEnv, physics and reset are selected before rendering, so the camera runs once a
+    step. Adds `info['first']` and, where the env lacks it, `info['truncation']`.
+    """
+
+    def _mark(self, state: State, first, key) -> State:
+        info = dict(state.info)
+        info["first"] = jnp.float32(first)
+        info.setdefault("truncation", jnp.zeros_like(state.done))
+        info["reset_key"] = key
+        return state.replace(info=info)
+
+    def reset(self, rng) -> State:
+        k_env, k_next = jax.random.split(rng)
+        return self._mark(self.env.reset(k_env), 1.0, k_next)
+
+    def step(self, state: State, action) -> State:
+        env = self.env
+        k_env, k_next = jax.random.split(state.info["reset_key"])
+        inner = state.replace(info={k: v for k, v in state.info.items() if k not in ("reset_key",)})
+        split = hasattr(env, "step_physics")
+        stepped = env.step_physics(inner, action) if split else env.step(inner, action)
+        fresh = env.reset_physics(k_env) if split else env.reset(k_env)
+        stepped = self._mark(stepped, 0.0, state.info["reset_key"])
+        fresh = self._mark(fresh, 1.0, k_next)
+        new = _where(state.done > 0, fresh, stepped)
+        return env.observe(new) if split else new

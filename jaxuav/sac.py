@@ -1,0 +1,163 @@
+"""Soft Actor-Critic on replayed windows: losses and one update step, pure functions.
+
+Paper section 3.3 and Table 4. Over a window of L = eta + 1 consecutive records (replay.py)
+with positions t = 0..L-1:
+
+    critic (eq. 12-13): J_Q(phi_i) = 1/2 E[(Q_phi_i(s_t, a_t) - y_t)^2] over t < L-1 with
+        y_t = r_t + gamma (1 - terminated_t) [min_j Qbar_j(s_{t+1}, a'_{t+1})
+                                              - alpha log pi(a'_{t+1} | s_{t+1})],
+        a' ~ pi(.|s_{<=t+1}); truncation does NOT cut the bootstrap.
+    actor (eq. 14):    J_pi(theta) = E[alpha log pi(a_t|s_t) - min_j Q_phi_j(s_t, a_t)],
+        a_t ~ pi, at every position t.
+    alpha (eq. 16):    J(alpha) = E[-log alpha (log pi(a_t|s_t) + H_0)], H_0 = -|A| by
+        default; alpha is learned as log alpha from log(0.2).
+
+Positions whose record is an episode's `last` observation carry no transition (their action
+is void) and are masked out of every loss. Q of a policy action at position t uses the
+critic's two-stream call: history < t from the replayed (s, a), token t with the new action.
+Targets are updated softly with tau after every gradient step (Table 4: frequency 1).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from jaxuav.config import SACConfig
+from jaxuav.networks import Networks
+
+
+@struct.dataclass
+class SACState:
+    actor: Any
+    critic: Any
+    target: Any
+    log_alpha: jax.Array
+    actor_opt: Any
+    critic_opt: Any
+    alpha_opt: Any
+    updates: jax.Array
+
+
+def learning_rate(cfg: SACConfig):
+    """Adam's step size (Table 4: 6e-4); the paper's image runs decay it (5.2)."""
+    if cfg.lr_schedule == "exponential":
+        return optax.exponential_decay(cfg.learning_rate, cfg.lr_decay_steps, cfg.lr_decay_rate)
+    return cfg.learning_rate
+
+
+def optimizer(cfg: SACConfig):
+    adam = optax.adam(learning_rate(cfg))
+    if cfg.max_grad_norm:
+        return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), adam)
+    return adam
+
+
+def _masked_mean(x, mask):
+    return jnp.sum(x * mask) / jnp.maximum(jnp.sum(mask), 1.0)
+
+
+def critic_loss(nets: Networks, cfg: SACConfig, v_max, critic, target, actor, log_alpha, window, key):
+    """Eq. 12-13 on one window; returns (loss, aux)."""
+    obs, act, first = window["obs"], window["action"], window["first"]
+    mean, log_std = nets.actor_window(actor, obs, first)
+    a_next, logp_next = nets.sample_action(key, mean, log_std, v_max)
+    q_next = nets.critic_two_stream(target, obs, act, a_next, first)  # [2, L]
+    alpha = jnp.exp(log_alpha)
+    v_next = jnp.min(q_next, axis=0) - alpha * logp_next
+    y = window["reward"][:-1] + cfg.gamma * (1.0 - window["terminated"][:-1]) * v_next[1:]
+    y = jax.lax.stop_gradient(y)
+    q = nets.critic_window(critic, obs, act, first)  # [2, L]
+    mask = 1.0 - window["last"][:-1].astype(jnp.float32)
+    err = q[:, :-1] - y[None]
+    loss = 0.5 * jnp.sum(jax.vmap(lambda e: _masked_mean(e * e, mask))(err))
+    return loss, {"q": _masked_mean(jnp.mean(q[:, :-1], axis=0), mask), "target_q": _masked_mean(y, mask)}
+
+
+def actor_loss(nets: Networks, v_max, actor, critic, log_alpha, window, key):
+    """Eq. 14 on one window; returns (loss, mean log-prob for the alpha loss)."""
+    obs, act, first = window["obs"], window["action"], window["first"]
+    mean, log_std = nets.actor_window(actor, obs, first)
+    a, logp = nets.sample_action(key, mean, log_std, v_max)
+    q = jnp.min(nets.critic_two_stream(critic, obs, act, a, first), axis=0)
+    mask = 1.0 - window["last"].astype(jnp.float32)
+    alpha = jax.lax.stop_gradient(jnp.exp(log_alpha))
+    return _masked_mean(alpha * logp - q, mask), _masked_mean(logp, mask)
+
+
+def alpha_loss(log_alpha, mean_logp, target_entropy):
+    """Eq. 16: raise alpha when the entropy -log pi is below H_0, lower it when above."""
+    return -log_alpha * jax.lax.stop_gradient(mean_logp + target_entropy)
+
+
+def make_sac(nets: Networks, cfg: SACConfig, action_dim: int, v_max):
+    """-> (init(key, example_window) -> SACState, update(state, batch, key) -> (state, metrics)).
+
+    `batch` leaves are `[B, L, ...]` windows from `replay.sample`.
+    """
+    target_entropy = -float(action_dim) if cfg.target_entropy is None else float(cfg.target_entropy)
+    opt = optimizer(cfg)
+    alpha_opt = optax.adam(learning_rate(cfg))
+
+    def init(key, example_window) -> SACState:
+        k_actor, k_critic = jax.random.split(key)
+        actor = nets.actor_init(k_actor, example_window["obs"])
+        critic = nets.critic_init(k_critic, example_window["obs"], example_window["action"])
+        log_alpha = jnp.log(jnp.float32(cfg.init_alpha))
+        return SACState(
+            actor=actor, critic=critic, target=critic, log_alpha=log_alpha,
+            actor_opt=opt.init(actor), critic_opt=opt.init(critic), alpha_opt=alpha_opt.init(log_alpha),
+            updates=jnp.int32(0),
+        )
+
+    def batched_critic_loss(critic, target, actor, log_alpha, batch, keys):
+        losses, aux = jax.vmap(
+            lambda w, k: critic_loss(nets, cfg, v_max, critic, target, actor, log_alpha, w, k)
+        )(batch, keys)
+        return jnp.mean(losses), jax.tree.map(jnp.mean, aux)
+
+    def batched_actor_loss(actor, critic, log_alpha, batch, keys):
+        losses, logp = jax.vmap(lambda w, k: actor_loss(nets, v_max, actor, critic, log_alpha, w, k))(batch, keys)
+        return jnp.mean(losses), jnp.mean(logp)
+
+    def update(state: SACState, batch, key):
+        b = jax.tree.leaves(batch)[0].shape[0]
+        k_critic, k_actor = jax.random.split(key)
+        ck = jax.random.split(k_critic, b)
+        ak = jax.random.split(k_actor, b)
+
+        (c_loss, c_aux), c_grad = jax.value_and_grad(batched_critic_loss, has_aux=True)(
+            state.critic, state.target, state.actor, state.log_alpha, batch, ck)
+        c_upd, critic_opt = opt.update(c_grad, state.critic_opt, state.critic)
+        critic = optax.apply_updates(state.critic, c_upd)
+
+        (a_loss, mean_logp), a_grad = jax.value_and_grad(batched_actor_loss, has_aux=True)(
+            state.actor, critic, state.log_alpha, batch, ak)
+        a_upd, actor_opt = opt.update(a_grad, state.actor_opt, state.actor)
+        actor = optax.apply_updates(state.actor, a_upd)
+
+        al_loss, al_grad = jax.value_and_grad(alpha_loss)(state.log_alpha, mean_logp, target_entropy)
+        al_upd, alpha_opt_state = alpha_opt.update(al_grad, state.alpha_opt, state.log_alpha)
+        log_alpha = optax.apply_updates(state.log_alpha, al_upd)
+
+        target = optax.incremental_update(critic, state.target, cfg.tau)
+        new = SACState(actor=actor, critic=critic, target=target, log_alpha=log_alpha, actor_opt=actor_opt,
+                       critic_opt=critic_opt, alpha_opt=alpha_opt_state, updates=state.updates + 1)
+        metrics = {
+            "train/critic_loss": c_loss,
+            "train/actor_loss": a_loss,
+            "train/alpha_loss": al_loss,
+            "train/alpha": jnp.exp(log_alpha),
+            "train/entropy": -mean_logp,
+            "train/q": c_aux["q"],
+            "train/target_q": c_aux["target_q"],
+            "train/critic_grad_norm": optax.global_norm(c_grad),
+            "train/actor_grad_norm": optax.global_norm(a_grad),
+        }
+        return new, metrics
+
+    return init, update

@@ -1,0 +1,361 @@
+"""GTrXL-SAC / MLP-SAC training loop, entirely under jit (paper Algorithm 1, Table 4).
+
+    trainer = make_train(config)            # builds env, networks, SAC; nothing compiled yet
+    state = trainer.init(key)               # TrainState: SAC + env + actor memory + replay
+    state, metrics = trainer.run_chunk(state)
+    eval_metrics = trainer.evaluate(state.sac.actor, key)
+
+Jit nesting (the one place it is written down):
+
+    run_chunk = jit(scan over `iters_per_chunk` iterations, donate the TrainState) of
+        iteration = { act:    vmap over drones of actor_step (one GTrXL step with carried
+                              memory) -> tanh-Gaussian sample, or uniform random actions
+                              while env_steps < random_steps;
+                      env:    vmap over drones of AutoReset(env).step (K physics substeps
+                              under lax.scan inside `flight.fly`);
+                      store:  replay.add of the record for all drones;
+                      learn:  lax.cond(ready, scan over G gradient updates of
+                              { replay.sample -> vmap over windows of the SAC losses
+                                -> optax steps -> soft target update }) }
+    evaluate  = jit(vmap over episodes of reset, scan over max_episode_steps of the
+                deterministic policy)
+    Python: a loop over chunks only, for logging, evaluation, NaN checks and checkpoints
+    (`train`); nothing inside a chunk returns to Python.
+
+The trainer accepts any brax `Env` whose observation is an array (taken as 'state') or a
+dict of arrays; `AutoReset` adds the deferred reset that keeps each episode's last
+observation for the replay, so termination (no bootstrap) and truncation (bootstrap) stay
+apart from the env through the replay to the critic target.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from brax.envs.base import Env, State, Wrapper
+from flax import struct
+
+from jaxuav import replay as R
+from jaxuav import sac as S
+from jaxuav.config import TrainConfig
+from jaxuav.networks import NetworkConfig, make_networks
+
+EPISODE_KEYS = ("return", "success", "collision", "steps", "obstacles_passed", "path_length", "min_clearance")
+
+
+class DictObs(Wrapper):
+    """Presents an array observation as {'state': obs} (the agents read dicts)."""
+
+    def reset(self, rng):
+        s = self.env.reset(rng)
+        return s.replace(obs=self._wrap(s.obs))
+
+    def step(self, state, action):
+        inner = state.replace(obs=state.obs["state"])
+        s = self.env.step(inner, action)
+        return s.replace(obs=self._wrap(s.obs))
+
+    @staticmethod
+    def _wrap(obs):
+        return obs if isinstance(obs, dict) else {"state": obs}
+
+
+@struct.dataclass
+class TrainState:
+    sac: S.SACState
+    env: State  # batched over drones
+    memory: Any  # actor memory, batched over drones
+    replay: R.Replay
+    key: jax.Array
+    iteration: jax.Array
+    env_steps: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class Trainer:
+    config: TrainConfig
+    env: Env  # AutoReset-wrapped, per drone
+    eval_env: Env  # per episode, no auto reset
+    nets: Any
+    v_max: float
+    init: Callable
+    run_chunk: Callable
+    evaluate: Callable
+    act: Callable  # (actor params, obs, first, memory, key, deterministic) per drone
+
+
+def network_config(cfg: TrainConfig, env: Env) -> NetworkConfig:
+    size = env.observation_size
+    hw = tuple(size["image"]) if isinstance(size, dict) and "image" in size else tuple(cfg.image_hw)
+    return NetworkConfig(
+        agent=cfg.agent, obs=cfg.obs, image_hw=hw, d_model=cfg.d_model, num_heads=cfg.num_heads,
+        num_layers=cfg.num_layers, mem_len=cfg.window, action_dim=env.action_size,
+        mlp_hidden=cfg.mlp_hidden, dtype=cfg.dtype,
+    )
+
+
+def make_env(cfg: TrainConfig):
+    """The corridor environment of a config (scene file, observation mode, episode length)."""
+    from jaxuav import camera
+    from jaxuav import env as E
+    from jaxuav import scene
+
+    cam = camera.Camera(height=cfg.image_hw[0], width=cfg.image_hw[1])
+    return E.CorridorEnv(scene.scene_path(cfg.scene), E.EnvConfig(obs=cfg.obs, camera=cam, max_steps=cfg.max_episode_steps))
+
+
+def make_train(config: TrainConfig, env: Env | None = None) -> Trainer:
+    """Build the pure functions of training; `env` defaults to the config's corridor."""
+    from jaxuav.env import AutoReset
+
+    cfg = config
+    base = make_env(cfg) if env is None else env
+    v_max = float(getattr(base, "v_max", 1.0))
+    eval_env = base if isinstance(base.observation_size, dict) else DictObs(base)
+    train_env = AutoReset(eval_env)
+    nets = make_networks(network_config(cfg, base))
+    init_sac, update = S.make_sac(nets, cfg.sac, base.action_size, v_max)
+    n = cfg.num_drones
+    length = cfg.window + 1
+    vstep = jax.vmap(train_env.step)
+    vreset = jax.vmap(train_env.reset)
+
+    def batch_memory(m, count):
+        return jax.tree.map(lambda x: jnp.broadcast_to(x, (count,) + x.shape), m)
+
+    def record_of(s: State, action, nxt: State):
+        trunc = nxt.info["truncation"].astype(jnp.float32)
+        return {
+            "obs": s.obs,
+            "first": s.info["first"] > 0,
+            "last": s.done > 0,
+            "action": action,
+            "reward": nxt.reward.astype(jnp.float32),
+            "terminated": nxt.done.astype(jnp.float32) * (1.0 - trunc),
+            "truncated": trunc,
+        }
+
+    def act(actor, obs, first, memory, key, deterministic: bool):
+        (mean, log_std), memory = nets.actor_step(actor, obs, first, memory)
+        if deterministic:
+            return nets.deterministic_action(mean, v_max), memory
+        a, _ = nets.sample_action(key, mean, log_std, v_max)
+        return a, memory
+
+    def init(key) -> TrainState:
+        k_env, k_sac, k_run = jax.random.split(key, 3)
+        env_state = vreset(jax.random.split(k_env, n))
+        one = jax.tree.map(lambda x: x[0], env_state)
+        example = record_of(one, jnp.zeros(base.action_size, jnp.float32), one)
+        window = jax.tree.map(lambda x: jnp.broadcast_to(x, (length,) + jnp.shape(x)), example)
+        return TrainState(
+            sac=init_sac(k_sac, window),
+            env=env_state,
+            memory=batch_memory(nets.actor_init_memory(), n),
+            replay=R.init(example, cfg.replay_capacity, n),
+            key=k_run,
+            iteration=jnp.int32(0),
+            env_steps=jnp.int32(0),
+        )
+
+    def learn(sac_state, buf, key):
+        def one(c, k):
+            ks, ku = jax.random.split(k)
+            batch = R.sample(buf, ks, cfg.sac.batch_size, length)
+            c, m = update(c, batch, ku)
+            return c, m
+
+        sac_state, ms = jax.lax.scan(one, sac_state, jax.random.split(key, cfg.sac.grad_updates_per_step))
+        return sac_state, jax.tree.map(lambda x: x[-1], ms)
+
+    def iteration(ts: TrainState, _):
+        key, k_act, k_rand, k_learn = jax.random.split(ts.key, 4)
+        s = ts.env
+        first = s.info["first"] > 0
+        a_pi, memory = jax.vmap(lambda o, f, m, k: act(ts.sac.actor, o, f, m, k, False))(
+            s.obs, first, ts.memory, jax.random.split(k_act, n))
+        a_rand = jax.random.uniform(k_rand, a_pi.shape, minval=-v_max, maxval=v_max)
+        exploring = ts.env_steps < cfg.random_steps
+        action = jnp.where(exploring, a_rand, a_pi)
+        nxt = vstep(s, action)
+        buf = R.add(ts.replay, record_of(s, action, nxt))
+        ready = (~exploring) & R.can_sample(buf, length) & (cfg.sac.grad_updates_per_step > 0)
+        if cfg.sac.grad_updates_per_step > 0:
+            shapes = jax.eval_shape(learn, ts.sac, buf, k_learn)[1]
+            skip = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+            sac_state, losses = jax.lax.cond(ready, lambda: learn(ts.sac, buf, k_learn), lambda: (ts.sac, skip))
+        else:
+            sac_state, losses = ts.sac, {}
+        ended = nxt.done > 0
+        ep = {f"episode/{k}": jnp.sum(jnp.where(ended, nxt.metrics.get(f"episode/{k}", jnp.zeros_like(nxt.reward)), 0.0))
+              for k in EPISODE_KEYS}
+        out = {
+            "episodes": jnp.sum(ended.astype(jnp.float32)),
+            "reward": jnp.mean(nxt.reward),
+            "learning": ready.astype(jnp.float32),
+            **ep,
+            **losses,
+        }
+        ts = ts.replace(sac=sac_state, env=nxt, memory=memory, replay=buf, key=key,
+                        iteration=ts.iteration + 1, env_steps=ts.env_steps + n)
+        return ts, out
+
+    def run_chunk(ts: TrainState):
+        ts, outs = jax.lax.scan(iteration, ts, None, length=cfg.iters_per_chunk)
+        episodes = jnp.sum(outs["episodes"])
+        m = {
+            "chunk/episodes": episodes,
+            "chunk/reward_per_step": jnp.mean(outs["reward"]),
+            "chunk/learning_fraction": jnp.mean(outs["learning"]),
+        }
+        for k in EPISODE_KEYS:
+            m[f"episode/{k}"] = jnp.sum(outs[f"episode/{k}"]) / jnp.maximum(episodes, 1.0)
+        learned = jnp.maximum(jnp.sum(outs["learning"]), 1.0)
+        for k, v in outs.items():
+            if k.startswith("train/"):
+                m[k] = jnp.sum(v * outs["learning"]) / learned
+        return ts, m
+
+    def evaluate(actor, key):
+        """Deterministic policy, `eval_episodes` episodes in parallel, metrics at first done."""
+        e = cfg.eval_episodes
+        s0 = jax.vmap(eval_env.reset)(jax.random.split(key, e))
+        mem0 = batch_memory(nets.actor_init_memory(), e)
+        first0 = jnp.ones(e, bool)
+
+        def body(c, _):
+            s, mem, first, ended, final = c
+            a, mem = jax.vmap(lambda o, f, m: act(actor, o, f, m, None, True))(s.obs, first, mem)
+            s2 = jax.vmap(eval_env.step)(s, a)
+            new = (s2.done > 0) & ~ended
+            final = jax.tree.map(lambda f, v: jnp.where(new, v, f), final, s2.metrics)
+            return (s2, mem, jnp.zeros(e, bool), ended | new, final), None
+
+        init_final = jax.tree.map(jnp.zeros_like, s0.metrics)
+        (s, _, _, ended, final), _ = jax.lax.scan(body, (s0, mem0, first0, jnp.zeros(e, bool), init_final), None,
+                                                   length=cfg.max_episode_steps)
+        final = jax.tree.map(lambda f, v: jnp.where(ended, f, v), final, s.metrics)
+        out = {f"eval/{k.split('/', 1)[1]}": jnp.mean(v) for k, v in final.items() if k.startswith("episode/")}
+        if "episode/success" in final:
+            out["eval/success_rate"] = jnp.mean(final["episode/success"])
+        if "episode/obstacles_passed" in final:
+            out["eval/first_obstacle_rate"] = jnp.mean((final["episode/obstacles_passed"] >= 1).astype(jnp.float32))
+        out["eval/ended_fraction"] = jnp.mean(ended.astype(jnp.float32))
+        return out
+
+    return Trainer(
+        config=cfg, env=train_env, eval_env=eval_env, nets=nets, v_max=v_max,
+        init=jax.jit(init),
+        run_chunk=jax.jit(run_chunk, donate_argnums=0),
+        evaluate=jax.jit(evaluate),
+        act=act,
+    )
+
+
+class TrainingDiverged(RuntimeError):
+    """A loss became NaN or infinite; the last good checkpoint is kept."""
+
+
+def check_finite(metrics: dict, where: str) -> None:
+    bad = [k for k, v in metrics.items() if k.startswith("train/") and not math.isfinite(float(v))]
+    if bad:
+        raise TrainingDiverged(
+            f"non-finite {', '.join(bad)} at {where}; training stopped, the last good checkpoint is kept"
+        )
+
+
+def _eval_key(cfg: TrainConfig, chunk: int):
+    # Evaluation draws are a function of seed and chunk alone, so a resumed run evaluates
+    # on the same episodes as an uninterrupted one.
+    return jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 1_000_003), chunk)
+
+
+def score_of(row: dict) -> float:
+    """Best-checkpoint score: eval success rate, ties broken by obstacles passed."""
+    return float(row.get("eval/success_rate", 0.0)) * 10.0 + float(row.get("eval/obstacles_passed", 0.0))
+
+
+def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None = None, env: Env | None = None):
+    """Train `cfg` into run directory `out` (config.json, metrics.jsonl, checkpoints, curves.png).
+
+    With `resume`, the config and state come from the run's last checkpoint and training
+    continues where it stopped; the same seed then gives the same metrics as a run that was
+    never interrupted (the replay is part of the checkpoint when `checkpoint_replay`).
+    Raises TrainingDiverged on a non-finite loss, before that state is saved.
+    """
+    import json
+    import pathlib
+
+    from jaxuav import checkpoint as ckpt
+    from jaxuav import config as C
+
+    out = pathlib.Path(out)
+    start_chunk = 0
+    if resume:
+        meta = ckpt.read_meta(out, "last")
+        cfg = C.from_dict(meta["config"])
+        start_chunk = int(meta["chunk"]) + 1
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(C.to_json(cfg))
+    trainer = make_train(cfg, env)
+    key = jax.random.PRNGKey(cfg.seed)
+    ts = trainer.init(key)
+    if resume:
+        abstract = jax.eval_shape(lambda k: ckpt.state_tree(trainer.init(k), cfg.checkpoint_replay), key)
+        tree, _ = ckpt.restore(out, abstract, "last")
+        ts = ts.replace(**tree)
+    saver = ckpt.Checkpointer(out, cfg.keep_checkpoints)
+    n_chunks = cfg.iterations // cfg.iters_per_chunk
+    metrics_path = out / "metrics.jsonl"
+    if resume and metrics_path.exists():
+        rows = [json.loads(line) for line in metrics_path.read_text().splitlines() if line.strip()]
+        rows = [r for r in rows if r["chunk"] < start_chunk]
+    else:
+        rows = []
+    metrics_path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    writer = _tensorboard(out)
+    t0 = time.perf_counter()
+    steps0 = int(ts.env_steps)
+    try:
+        for c in range(start_chunk, n_chunks):
+            ts, m = trainer.run_chunk(ts)
+            m = {k: float(v) for k, v in jax.device_get(m).items()}
+            check_finite(m, f"chunk {c} (env step {int(ts.env_steps)})")
+            env_steps = int(ts.env_steps)
+            wall = time.perf_counter() - t0
+            row = {"chunk": c, "env_steps": env_steps, "wall_s": round(wall, 3),
+                   "env_steps_per_s": (env_steps - steps0) / max(wall, 1e-9), **m}
+            if (c + 1) % cfg.eval_every == 0 or c == n_chunks - 1:
+                e = {k: float(v) for k, v in jax.device_get(trainer.evaluate(ts.sac.actor, _eval_key(cfg, c))).items()}
+                row.update(e)
+                meta = {"config": C.to_dict(cfg), "chunk": c, "env_steps": env_steps, "eval": e,
+                        "replay": cfg.checkpoint_replay}
+                row["best"] = saver.save(env_steps, ckpt.state_tree(ts, cfg.checkpoint_replay), meta, score_of(row))
+            rows.append(row)
+            with metrics_path.open("a") as f:
+                f.write(json.dumps(row) + "\n")
+            if writer is not None:
+                for k, v in row.items():
+                    if isinstance(v, float) and "/" in k:
+                        writer.add_scalar(k, v, env_steps)
+            if progress is not None:
+                progress(row, n_chunks)
+    finally:
+        saver.close()
+        if writer is not None:
+            writer.close()
+    return ts, rows
+
+
+def _tensorboard(out):
+    try:
+        from tensorboardX import SummaryWriter
+    except ImportError:
+        return None
+    return SummaryWriter(str(out / "tb"))

@@ -1,0 +1,211 @@
+"""CorridorEnv: hand-computed rewards, collision vs MuJoCo, episode rules, no retracing, expert."""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from jaxuav import env as E
+from jaxuav import expert as X
+from jaxuav import flight
+from jaxuav import scene
+
+RP = E.RewardParams()
+# env1's four obstacles: far edges at 5.5, 20.2, 26.0, 35.0 (tests/test_scene.py).
+OY = jnp.array([[4.5, 5.5], [19.8, 20.2], [24.0, 26.0], [30.0, 35.0]])
+GOAL_NORM = float(np.hypot(35.0, 1.0))  # ||(0, goal_y, start_z)||
+
+
+def terms(passed_before, p_prev, p, v, collision=False):
+    t, passed = E.reward_terms(RP, OY, jnp.int32(passed_before), jnp.array(p_prev), jnp.array(p),
+                               jnp.array(v), jnp.bool_(collision), GOAL_NORM)
+    return np.asarray(t), int(passed)
+
+
+def test_reward_passing_obstacle_2_of_4():
+    # From y = 20.0 to 20.4 at 2 m/s forward: crosses the beam's far edge (20.2).
+    t, passed = terms(1, [0.0, 20.0, 0.5], [0.0, 20.4, 0.5], [0.0, 2.0, 0.0])
+    assert passed == 2
+    np.testing.assert_allclose(t, [2 * (1 + 2 / 4), 0.4 / GOAL_NORM, 0.03 * 2.0, 0.0, 0.0], rtol=1e-6)
+    assert t[0] == pytest.approx(3.0)
+    # Staying beyond it gives no second r1.
+    t, passed = terms(2, [0.0, 20.4, 0.5], [0.0, 20.8, 0.5], [0.0, 2.0, 0.0])
+    assert passed == 2 and t[0] == 0.0
+
+
+def test_reward_collision():
+    # Flying into the cylinder: no pass reward even if the far edge would be behind.
+    t, passed = terms(0, [0.0, 4.0, 1.0], [0.0, 5.6, 1.0], [0.3, 0.5, 0.0], collision=True)
+    assert passed == 0
+    np.testing.assert_allclose(t, [0.0, 1.6 / GOAL_NORM, 0.03 * 0.5, 0.0, -2.0], rtol=1e-6)
+
+
+def test_reward_moving_backwards():
+    t, _ = terms(0, [0.0, 3.0, 1.0], [0.0, 2.8, 1.0], [0.0, -1.0, 0.0])
+    np.testing.assert_allclose(t, [0.0, 0.2 / GOAL_NORM, -0.1, 0.0, 0.0], rtol=1e-6)
+
+
+def test_reward_hovering_below_v_min():
+    t, _ = terms(0, [0.0, 3.0, 1.0], [0.0, 3.0, 1.0], [0.05, 0.0, 0.05])
+    # v_y = 0 is not > 0, so r3 = -0.1; ||v|| = 0.07 < 0.1, so r4 = -0.1.
+    np.testing.assert_allclose(t, [0.0, 0.0, -0.1, -0.1, 0.0], atol=1e-7)
+
+
+def test_reward_two_obstacles_in_one_step_sum():
+    t, passed = terms(0, [0.0, 5.0, 1.0], [0.0, 21.0, 1.0], [0.0, 1.0, 0.0])
+    assert passed == 2 and t[0] == pytest.approx(2 * (1 + 1 / 4) + 2 * (1 + 2 / 4))
+
+
+@pytest.fixture(scope="module")
+def env1():
+    return E.CorridorEnv("scenes/env1.toml")
+
+
+def test_spaces_and_shapes(env1):
+    assert env1.action_size == 3 and env1.backend == "mjx"
+    assert env1.observation_size == {"state": (10,)}
+    s = jax.eval_shape(env1.reset, jax.random.PRNGKey(0))
+    assert set(s.obs) == {"state"} and s.obs["state"].shape == (10,) and s.obs["state"].dtype == jnp.float32
+    mm = E.CorridorEnv(env1.world, E.EnvConfig(obs="multimodal"))
+    assert mm.observation_size == {"state": (10,), "image": (144, 256)}
+    s = jax.eval_shape(lambda k: mm.step(mm.reset(k), jnp.zeros(3)), jax.random.PRNGKey(0))
+    assert s.obs["image"].shape == (144, 256) and s.obs["image"].dtype == jnp.uint8
+    for n in E.REWARD_TERMS:
+        assert f"reward/{n}" in s.metrics
+
+
+def test_bad_config():
+    with pytest.raises(ValueError, match="obs"):
+        E.EnvConfig(obs="rgb")
+
+
+def test_collision_matches_mujoco(env1):
+    """Our sdf-based touch test against MuJoCo's C collision on 200+ states near obstacles."""
+    w = scene.load_world("scenes/env3.toml")  # all obstacle primitive types but spheres
+    fam = scene.load_world("scenes/random.toml")  # spheres too
+    rng = np.random.default_rng(0)
+    checked = {"inside": 0, "apart": 0}
+    for world in (w, fam, env1.world):
+        m = world.mj_model
+        d = mujoco.MjData(m)
+        lo, hi = world.bounds
+        pts = rng.uniform(lo + [0.0, 2.0, 0.0], hi - [0.0, 0.0, 0.0], size=(20000, 3)).astype(np.float32)
+        clear = np.asarray(jnp.min(world.sdf(world.nominal, jnp.asarray(pts)), -1)) - world.drone_radius
+        near = pts[(np.abs(clear) < 0.1) & (np.abs(clear) > 1e-4)][:120]
+        assert len(near) >= 100
+        for p in near:
+            d.qpos[:3] = p
+            d.qpos[3:7] = [1, 0, 0, 0]
+            mujoco.mj_forward(m, d)
+            ours = float(jnp.min(world.sdf(world.nominal, jnp.asarray(p)))) - world.drone_radius < 0
+            theirs = any(
+                (c.geom[0] == world.drone_geom or c.geom[1] == world.drone_geom) and c.dist < 0
+                for c in d.contact[: d.ncon]
+            )
+            assert ours == theirs, (p, ours, theirs)
+            checked["inside" if ours else "apart"] += 1
+    assert checked["inside"] >= 60 and checked["apart"] >= 60 and sum(checked.values()) >= 300
+
+
+def _hover_rollout(env, n, steps, keys, action):
+    def body(s, _):
+        s = jax.vmap(env.step)(s, action(s))
+        return s, (s.done, s.info["truncation"], s.info["first"], s.metrics["episode/collision"],
+                   s.metrics["episode/success"], s.reward)
+
+    return jax.jit(lambda s: jax.lax.scan(body, s, None, length=steps))(jax.vmap(env.reset)(keys))
+
+
+def test_truncation_separate_from_termination(env1):
+    import dataclasses
+
+    env = E.CorridorEnv(env1.world, dataclasses.replace(env1.config, max_steps=3))
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    _, (done, trunc, first, coll, succ, _) = _hover_rollout(env, 2, 4, keys, lambda s: jnp.zeros((2, 3)))
+    done, trunc = np.asarray(done), np.asarray(trunc)
+    np.testing.assert_array_equal(done[:3], [[0, 0], [0, 0], [1, 1]])
+    np.testing.assert_array_equal(trunc[:3], [[0, 0], [0, 0], [1, 1]])
+    assert np.asarray(coll).sum() == 0 and np.asarray(succ).sum() == 0
+
+
+def test_collision_terminates_without_truncation(env1):
+    keys = jax.random.split(jax.random.PRNGKey(1), 2)
+    # Full speed at the left wall: collision within a few decisions.
+    _, (done, trunc, _, coll, succ, rew) = _hover_rollout(env1, 2, 12, keys, lambda s: jnp.tile(jnp.array([-2.0, 0.0, 0.0]), (2, 1)))
+    done, trunc, coll = np.asarray(done), np.asarray(trunc), np.asarray(coll)
+    t = np.argmax(done > 0, axis=0)
+    assert (done[t, [0, 1]] == 1).all() and (coll[t, [0, 1]] == 1).all() and (trunc[t, [0, 1]] == 0).all()
+    assert (np.asarray(rew)[t, [0, 1]] <= -2.0 + 0.2).all()
+
+
+def test_autoreset_fresh_start_and_layout():
+    env = E.AutoReset(E.CorridorEnv("scenes/random.toml", E.EnvConfig(max_steps=2)))
+    s0 = env.reset(jax.random.PRNGKey(0))
+    step = jax.jit(env.step)
+    s1 = step(s0, jnp.zeros(3))
+    s2 = step(s1, jnp.zeros(3))  # truncated: done, still the last observation of episode 1
+    assert float(s2.done) == 1 and float(s2.info["truncation"]) == 1 and float(s2.info["first"]) == 0
+    s3 = step(s2, jnp.zeros(3))  # the reset state of episode 2
+    assert float(s3.done) == 0 and float(s3.info["first"]) == 1 and float(s3.reward) == 0
+    assert int(s3.info["episode"].steps) == 0
+    p0 = np.asarray(flight.position(s0.pipeline_state))
+    p3 = np.asarray(flight.position(s3.pipeline_state))
+    assert not np.allclose(p0, p3), "a reset must draw a fresh start, never a cached one"
+    assert not np.allclose(np.asarray(s0.info["layout"].geom_pos), np.asarray(s3.info["layout"].geom_pos))
+    s4 = step(s3, jnp.zeros(3))
+    s5 = step(s4, jnp.zeros(3))
+    s6 = step(s5, jnp.zeros(3))
+    p6 = np.asarray(flight.position(s6.pipeline_state))
+    assert not np.allclose(p6, p3)
+
+
+def test_step_does_not_retrace_across_events():
+    env = E.AutoReset(E.CorridorEnv("scenes/env1.toml", E.EnvConfig(max_steps=4)))
+    traces = []
+
+    def counted(s, a):
+        traces.append(1)
+        return jax.vmap(env.step)(s, a)
+
+    step = jax.jit(counted)
+    s = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 3))
+    acts = [jnp.array([[-2.0, 0, 0], [0, 0, 0], [0, 2.0, 0]])] * 10
+    seen_done = 0.0
+    for a in acts:  # collisions, truncations and resets all happen in these 10 steps
+        s = step(s, a)
+        seen_done += float(jnp.sum(s.done))
+    assert seen_done >= 3 and len(traces) == 1
+
+
+def test_reset_is_deterministic(env1):
+    a = env1.reset(jax.random.PRNGKey(7))
+    b = env1.reset(jax.random.PRNGKey(7))
+    np.testing.assert_array_equal(np.asarray(a.obs["state"]), np.asarray(b.obs["state"]))
+
+
+def _expert_success(path, n, seed=0):
+    env = E.CorridorEnv(path)
+    w = env.world
+    s = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(seed), n))
+    plans = jax.vmap(lambda l: X.plan(w, l))(s.info["layout"])
+
+    def cond(c):
+        return (c[1] < env.config.max_steps) & ~jnp.all(c[2])
+
+    def body(c):
+        s, t, ended, succ = c
+        a = jax.vmap(lambda p, q: X.act(p, q, env.v_max))(plans, flight.position(s.pipeline_state))
+        s = jax.vmap(env.step)(s, a)
+        new = (s.done > 0) & ~ended
+        return s, t + 1, ended | new, jnp.where(new, s.metrics["episode/success"], succ)
+
+    run = jax.jit(lambda s: jax.lax.while_loop(cond, body, (s, 0, jnp.zeros(n, bool), jnp.zeros(n))))
+    return np.asarray(run(s)[3])
+
+
+@pytest.mark.parametrize("name", ["env1", "env2", "env3", "random"])
+def test_expert_flies_every_corridor(name):
+    succ = _expert_success(f"scenes/{name}.toml", 64)
+    print(f"expert success on {name}: {succ.mean():.3f}")
+    assert succ.mean() >= 0.95

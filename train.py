@@ -1,0 +1,104 @@
+"""Train a GTrXL-SAC (or MLP-SAC) quadrotor policy on a corridor scene.
+
+    python train.py                                  # CPU default: env1, sensor-only, minutes
+    python train.py --preset gpu --num-drones 1024   # GPU-sized
+    python train.py --obs multimodal --set image_hw=[72,128] --set sac.learning_rate=1e-4
+    python train.py --out runs/a --resume            # continue from the last checkpoint
+
+Writes into --out: config.json, metrics.jsonl, checkpoints/{last,best}/, curves.png (and
+TensorBoard logs under tb/ when tensorboardX is installed). Any config field can be set with
+--set FIELD=VALUE (sac.FIELD for SAC fields); see jaxuav/config.py for all of them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import sys
+
+
+def parse(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", default=None, help="cpu | gpu | paper | paper_images (default: by backend)")
+    ap.add_argument("--scene", help="scene TOML file or name in scenes/ (default scenes/env1.toml)")
+    ap.add_argument("--agent", choices=["gtrxl", "mlp"])
+    ap.add_argument("--obs", choices=["sensor", "multimodal"])
+    ap.add_argument("--num-drones", type=int)
+    ap.add_argument("--steps", type=int, help="total environment steps (all drones)")
+    ap.add_argument("--seed", type=int)
+    ap.add_argument("--out", default=None, help="run directory (default runs/<scene>-<agent>-<obs>-s<seed>)")
+    ap.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override any config field")
+    ap.add_argument("--no-progress", action="store_true", help="print one line per chunk instead of a progress bar")
+    return ap.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse(argv)
+    import jax
+
+    from jaxuav import config as C
+    from jaxuav.checkpoint import CheckpointError, has_checkpoint
+    from jaxuav.scene import SceneError, scene_path
+    from jaxuav.train import TrainingDiverged, fit
+
+    try:
+        name = args.preset or ("gpu" if jax.default_backend() == "gpu" else "cpu")
+        fields = {k: v for k, v in dict(scene=args.scene, agent=args.agent, obs=args.obs, num_drones=args.num_drones,
+                                         total_steps=args.steps, seed=args.seed).items() if v is not None}
+        if "scene" in fields:
+            fields["scene"] = str(scene_path(fields["scene"]))
+        cfg = C.override(C.preset(name, **fields), args.set)
+        out = pathlib.Path(args.out or f"runs/{pathlib.Path(cfg.scene).stem}-{cfg.agent}-{cfg.obs}-s{cfg.seed}")
+        if not args.resume and has_checkpoint(out):
+            print(f"error: {out} already holds a run; pass --resume to continue it or --out for a new one", file=sys.stderr)
+            return 2
+        print(f"jaxuav: {name} preset on {jax.default_backend()} ({jax.devices()[0].device_kind}); "
+              f"{cfg.agent}-SAC, {cfg.obs}, {cfg.num_drones} drones, {cfg.total_steps} env steps -> {out}")
+        _, rows = fit(cfg, out, resume=args.resume, progress=_progress(cfg, args.no_progress))
+    except (SceneError, ValueError, CheckpointError, TrainingDiverged) as e:
+        print(f"\nerror: {e}", file=sys.stderr)
+        return 2
+    from jaxuav import plots
+
+    plots.training_curves([rows], out / "curves.png", labels=[out.name])
+    last_eval = next((r for r in reversed(rows) if "eval/success_rate" in r), {})
+    print(f"\ndone: {rows[-1]['env_steps'] if rows else 0} env steps; eval success {last_eval.get('eval/success_rate', float('nan')):.2f}, "
+          f"first obstacle passed in {last_eval.get('eval/first_obstacle_rate', float('nan')):.0%} of eval episodes; "
+          f"checkpoints in {out / 'checkpoints'}, curves in {out / 'curves.png'}")
+    return 0
+
+
+def _progress(cfg, plain: bool):
+    if plain:
+        def line(row, n):
+            print(_describe(row), flush=True)
+        return line
+    from tqdm import tqdm
+
+    bar = tqdm(total=cfg.iterations * cfg.num_drones, unit="step", dynamic_ncols=True)
+
+    def update(row, n):
+        bar.n = row["env_steps"]
+        bar.set_postfix_str(_describe(row, short=True))
+        bar.refresh()
+        if "eval/success_rate" in row:
+            bar.write(_describe(row))
+
+    return update
+
+
+def _describe(row, short=False) -> str:
+    s = (f"{row['env_steps_per_s']:.0f} sps, {row['chunk/episodes']:.0f} ep, "
+         f"success {row['episode/success']:.2f}, return {row['episode/return']:.2f}, "
+         f"critic {row.get('train/critic_loss', 0.0):.3f}, alpha {row.get('train/alpha', 0.0):.3f}")
+    if short:
+        return s
+    if "eval/success_rate" in row:
+        s += (f" | eval success {row['eval/success_rate']:.2f}, obstacles {row['eval/obstacles_passed']:.2f}, "
+              f"first obstacle {row['eval/first_obstacle_rate']:.2f}")
+    return f"step {row['env_steps']}: " + s
+
+
+if __name__ == "__main__":
+    sys.exit(main())
