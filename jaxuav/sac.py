@@ -155,8 +155,8 @@ def make_sac(nets: Networks, cfg: SACConfig, action_dim: int, v_max):
             "train/entropy": -mean_logp,
             "train/q": c_aux["q"],
             "train/target_q": c_aux["target_q"],
-            "train/critic_grad_norm": optax.global_norm(c_grad),
-            "train/actor_grad_norm": optax.global_norm(a_grad),
+            "train/critic_grad_norm": optax.tree.norm(c_grad),
+            "train/actor_grad_norm": optax.tree.norm(a_grad),
         }
         return new, metrics
 

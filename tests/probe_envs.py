@@ -1,0 +1,61 @@
+"""Tiny brax environments with known answers, for testing the learner."""
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import Env, State
+
+
+class OneStep(Env):
+    """Every episode is one step; the context c = +-1 is observed.
+
+    reward = 1 - sum_i (a_i - 0.5 c)^2, then termination. So Q(s, a) = r(s, a) exactly
+    (no bootstrap), Q(s, 0.5 c) = 1, and the best deterministic action is 0.5 c.
+    With `nan_after`, rewards turn NaN after that many steps (for divergence tests).
+    """
+
+    def __init__(self, nan_after: int | None = None, action_size: int = 1):
+        self.nan_after = nan_after
+        self._action_size = action_size
+
+    def reset(self, rng):
+        c = jnp.where(jax.random.bernoulli(rng), 1.0, -1.0)
+        obs = {"state": jnp.stack([c, jnp.float32(1.0)]).astype(jnp.float32)}
+        return State(pipeline_state=None, obs=obs, reward=jnp.float32(0.0), done=jnp.float32(0.0),
+                     metrics={"episode/return": jnp.float32(0.0)}, info={"t": jnp.int32(0)})
+
+    def step(self, state, action):
+        c = state.obs["state"][0]
+        r = 1.0 - jnp.sum((action - 0.5 * c) ** 2)
+        t = state.info["t"] + 1
+        if self.nan_after is not None:
+            r = jnp.where(t > self.nan_after, jnp.nan, r)
+        return state.replace(reward=r.astype(jnp.float32), done=jnp.float32(1.0),
+                             metrics={"episode/return": r.astype(jnp.float32)}, info={**state.info, "t": t})
+
+    @property
+    def observation_size(self):
+        return {"state": (2,)}
+
+    @property
+    def action_size(self):
+        return self._action_size
+
+    @property
+    def backend(self):
+        return "probe"
+
+
+class ArrayObs(OneStep):
+    """The same problem with a plain array observation (brax's usual form)."""
+
+    def reset(self, rng):
+        s = super().reset(rng)
+        return s.replace(obs=s.obs["state"])
+
+    def step(self, state, action):
+        s = super().step(state.replace(obs={"state": state.obs}), action)
+        return s.replace(obs=s.obs["state"])
+
+    @property
+    def observation_size(self):
+        return 2

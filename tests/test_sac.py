@@ -1,0 +1,144 @@
+"""SAC losses against hand-computed values, and learning on problems with known answers."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxuav import config as C
+from jaxuav import sac as S
+from jaxuav import train as T
+from jaxuav.networks import Networks
+
+from probe_envs import ArrayObs, OneStep
+
+
+def fake_nets():
+    """Networks whose outputs are simple closed forms, so losses can be computed by hand.
+
+    actor: mean = obs.state[:, :A], log_std = 0; "sampling" returns the mean with
+    log-prob = sum(mean); critic twin i: Q = w_i * sum(action) (two-stream: of the policy
+    action).
+    """
+    def actor_window(p, obs, first):
+        m = obs["state"][:, :2] * p["scale"]
+        return m, jnp.zeros_like(m)
+
+    def critic_window(p, obs, act, first):
+        return p["w"][:, None] * jnp.sum(act, -1)[None]
+
+    def critic_two_stream(p, obs, act, pol, first):
+        return p["w"][:, None] * jnp.sum(pol, -1)[None]
+
+    def sample(key, mean, log_std, v_max):
+        return mean, jnp.sum(mean, -1)
+
+    return Networks(config=None, actor_init=None, actor_window=actor_window, actor_step=None,
+                    actor_init_memory=None, critic_init=None, critic_window=critic_window,
+                    critic_two_stream=critic_two_stream, sample_action=sample, deterministic_action=None)
+
+
+WINDOW = {
+    # 3 records: t=0 normal, t=1 terminated after its action, t=2 the last obs of that episode.
+    "obs": {"state": jnp.array([[0.1, 0.2], [0.3, -0.1], [0.5, 0.5]])},
+    "action": jnp.array([[1.0, 0.0], [0.5, 0.5], [0.0, 0.0]]),
+    "reward": jnp.array([1.0, 2.0, 0.0]),
+    "terminated": jnp.array([0.0, 1.0, 0.0]),
+    "last": jnp.array([False, False, True]),
+    "first": jnp.array([True, False, False]),
+}
+
+
+def test_critic_loss_by_hand():
+    cfg = C.SACConfig(gamma=0.9)
+    critic = {"w": jnp.array([1.0, 2.0])}
+    target = {"w": jnp.array([0.5, 0.25])}
+    log_alpha = jnp.log(0.5)
+    loss, aux = S.critic_loss(fake_nets(), cfg, 1.0, critic, target, {"scale": 1.0}, log_alpha, WINDOW, None)
+    # Policy at t=1: a' = (0.3, -0.1), logp = 0.2; target twins: 0.5*0.2, 0.25*0.2 -> min 0.05.
+    v1 = 0.05 - 0.5 * 0.2
+    y0 = 1.0 + 0.9 * v1
+    y1 = 2.0  # terminated: no bootstrap
+    q0 = np.array([1.0, 2.0]) * 1.0  # sum(a_0) = 1
+    q1 = np.array([1.0, 2.0]) * 1.0  # sum(a_1) = 1
+    expected = 0.5 * np.sum(((q0 - y0) ** 2 + (q1 - y1) ** 2) / 2.0)
+    assert float(loss) == pytest.approx(expected, rel=1e-6)
+    assert float(aux["target_q"]) == pytest.approx((y0 + y1) / 2, rel=1e-6)
+
+
+def test_truncation_bootstraps_and_last_is_masked():
+    cfg = C.SACConfig(gamma=0.9)
+    w = dict(WINDOW, terminated=jnp.array([0.0, 0.0, 0.0]))  # t=1 truncated, not terminated
+    critic, target = {"w": jnp.array([1.0, 1.0])}, {"w": jnp.array([1.0, 1.0])}
+    loss, aux = S.critic_loss(fake_nets(), cfg, 1.0, critic, target, {"scale": 1.0}, jnp.log(1.0), w, None)
+    v1 = 0.2 - 0.2  # Q_target(s1, a') - alpha logp at t = 1
+    v2 = 1.0 - 1.0  # the final observation s2 = (0.5, 0.5): a' = s2, Q = 1, logp = 1
+    y0, y1 = 1.0 + 0.9 * v1, 2.0 + 0.9 * v2
+    assert float(aux["target_q"]) == pytest.approx((y0 + y1) / 2, rel=1e-6)
+    # Changing the void action of the last record changes nothing.
+    w2 = dict(w, action=w["action"].at[2].set(jnp.array([9.0, 9.0])))
+    loss2, _ = S.critic_loss(fake_nets(), cfg, 1.0, critic, target, {"scale": 1.0}, jnp.log(1.0), w2, None)
+    assert float(loss2) == pytest.approx(float(loss), rel=1e-6)
+
+
+def test_actor_and_alpha_loss_by_hand():
+    critic = {"w": jnp.array([1.0, 3.0])}
+    loss, mean_logp = S.actor_loss(fake_nets(), 1.0, {"scale": 1.0}, critic, jnp.log(0.5), WINDOW, None)
+    # t = 0, 1 (t = 2 is a last record): a = state, logp = sum(a), Q = min(1, 3) * sum(a).
+    s = np.array([0.3, 0.2])
+    assert float(mean_logp) == pytest.approx(s.mean())
+    assert float(loss) == pytest.approx(np.mean(0.5 * s - s), rel=1e-6)
+    al = S.alpha_loss(jnp.log(0.5), mean_logp, -3.0)
+    assert float(al) == pytest.approx(-np.log(0.5) * (s.mean() - 3.0), rel=1e-6)
+    # The entropy -logp = -0.25 exceeds H0 = -3, so descent lowers alpha: d loss / d log alpha > 0.
+    g = jax.grad(S.alpha_loss)(jnp.log(0.5), mean_logp, -3.0)
+    assert float(g) > 0
+
+
+def _probe_config(agent, **kw):
+    base = dict(agent=agent, num_drones=16, total_steps=16 * 300, random_steps=16 * 20, replay_size=16 * 64,
+                iters_per_chunk=100, eval_every=1, eval_episodes=16, max_episode_steps=2,
+                mlp_hidden=64, d_model=16, num_layers=1, num_heads=2, checkpoint_replay=True,
+                sac=dict(batch_size=64, window=2, grad_updates_per_step=1, learning_rate=3e-3, init_alpha=0.05))
+    base.update(kw)
+    return C.preset("cpu", **base)
+
+
+@pytest.mark.parametrize("agent", ["mlp", "gtrxl"])
+def test_learns_one_step_problem(agent):
+    """Q -> r (known) and the deterministic policy -> 0.5 c on the OneStep probe."""
+    cfg = _probe_config(agent)
+    tr = T.make_train(cfg, OneStep())
+    ts = tr.init(jax.random.PRNGKey(0))
+    for _ in range(3):
+        ts, m = tr.run_chunk(ts)
+    # Q at the optimal action for both contexts: 1.
+    for c in (1.0, -1.0):
+        o = {"state": jnp.array([[c, 1.0]] * 2)}
+        a = jnp.full((2, 1), 0.5 * c)
+        q = tr.nets.critic_window(ts.sac.critic, o, a, jnp.array([True, True]))
+        np.testing.assert_allclose(np.asarray(q)[:, 0], 1.0, atol=0.1)
+        (mean, _), _ = tr.nets.actor_step(ts.sac.actor, {"state": jnp.array([c, 1.0])}, True, tr.nets.actor_init_memory())
+        a_det = float(tr.nets.deterministic_action(mean, tr.v_max)[0])
+        assert a_det == pytest.approx(0.5 * c, abs=0.15), (agent, c, a_det)
+    e = jax.device_get(tr.evaluate(ts.sac.actor, jax.random.PRNGKey(3)))
+    assert float(e["eval/return"]) > 0.95
+
+
+def test_trains_array_observation_env():
+    cfg = _probe_config("mlp", total_steps=16 * 100)
+    tr = T.make_train(cfg, ArrayObs())
+    ts = tr.init(jax.random.PRNGKey(0))
+    ts, m = tr.run_chunk(ts)
+    assert np.isfinite(float(m["train/critic_loss"]))
+
+
+def test_run_chunk_compiles_once():
+    cfg = _probe_config("mlp", total_steps=16 * 300)
+    tr = T.make_train(cfg, OneStep())
+    ts = tr.init(jax.random.PRNGKey(0))
+    for _ in range(3):  # exploring, then learning: same program
+        ts, _ = tr.run_chunk(ts)
+    assert tr.run_chunk._cache_size() == 1

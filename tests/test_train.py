@@ -1,0 +1,125 @@
+"""The training loop end to end: checkpoints, exact resume, refused checkpoints, NaN stop, CLI."""
+
+import json
+import pathlib
+
+import jax
+import numpy as np
+import pytest
+
+from jaxuav import checkpoint as ckpt
+from jaxuav import config as C
+from jaxuav import train as T
+
+from probe_envs import OneStep
+
+
+def probe_cfg(**kw):
+    base = dict(agent="mlp", num_drones=8, total_steps=8 * 40 * 4, random_steps=8 * 10, replay_size=8 * 64,
+                iters_per_chunk=40, eval_every=2, eval_episodes=8, max_episode_steps=2, mlp_hidden=32,
+                checkpoint_replay=True, sac=dict(batch_size=32, window=2, grad_updates_per_step=1))
+    base.update(kw)
+    return C.preset("cpu", **base)
+
+
+class Stop(Exception):
+    pass
+
+
+def _strip(rows):
+    return [{k: v for k, v in r.items() if k not in ("wall_s", "env_steps_per_s")} for r in rows]
+
+
+def test_resume_reproduces_uninterrupted_run(tmp_path):
+    cfg = probe_cfg()
+    _, full = T.fit(cfg, tmp_path / "full", env=OneStep())
+    assert len(full) == 4 and ckpt.has_checkpoint(tmp_path / "full")
+
+    def stop_after_checkpoint(row, n):
+        if row["chunk"] == 1:  # eval + checkpoint happen at chunk 1 (eval_every = 2)
+            raise Stop
+
+    with pytest.raises(Stop):
+        T.fit(cfg, tmp_path / "cut", env=OneStep(), progress=stop_after_checkpoint)
+    _, resumed = T.fit(cfg, tmp_path / "cut", resume=True, env=OneStep())
+    assert [r["chunk"] for r in resumed] == [0, 1, 2, 3]
+    assert _strip(resumed) == _strip(full)
+    lines = (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(l)["chunk"] for l in lines] == [0, 1, 2, 3]
+
+
+def _abstract(cfg):
+    tr = T.make_train(cfg, OneStep())
+    return jax.eval_shape(lambda k: ckpt.state_tree(tr.init(k), cfg.checkpoint_replay), jax.random.PRNGKey(0))
+
+
+def test_checkpoint_keeps_last_and_best_and_config(tmp_path):
+    cfg = probe_cfg(total_steps=8 * 40 * 8, keep_checkpoints=2)
+    _, rows = T.fit(cfg, tmp_path / "r", env=OneStep())
+    last = sorted(int(p.name) for p in (tmp_path / "r/checkpoints/last").iterdir() if p.name.isdigit())
+    assert last == [8 * 40 * 6, 8 * 40 * 8]
+    meta = ckpt.read_meta(tmp_path / "r", "last")
+    assert C.from_dict(meta["config"]) == cfg and meta["env_steps"] == last[-1]
+    assert C.from_dict(json.loads((tmp_path / "r/config.json").read_text())) == cfg
+    tree, _ = ckpt.restore(tmp_path / "r", _abstract(cfg), "best")
+    assert int(tree["env_steps"]) in [r["env_steps"] for r in rows if r.get("best")]
+
+
+def test_mismatched_checkpoint_is_refused(tmp_path):
+    cfg = probe_cfg(total_steps=8 * 40 * 2)
+    T.fit(cfg, tmp_path / "r", env=OneStep())
+    other = probe_cfg(total_steps=8 * 40 * 2, mlp_hidden=48)
+    with pytest.raises(ckpt.CheckpointError, match="does not match|expected"):
+        ckpt.restore(tmp_path / "r", _abstract(other), "last")
+
+
+def test_corrupt_checkpoint_is_refused(tmp_path):
+    cfg = probe_cfg(total_steps=8 * 40 * 2)
+    T.fit(cfg, tmp_path / "r", env=OneStep())
+    d, step = ckpt.resolve(tmp_path / "r", "last")
+    files = [p for p in (d / str(step) / "state").rglob("*") if p.is_file() and p.stat().st_size > 64]
+    assert files
+    for p in files:
+        p.write_bytes(b"\0garbage" * 8)
+    with pytest.raises(ckpt.CheckpointError, match=str(step)):
+        ckpt.restore(tmp_path / "r", _abstract(cfg), "last")
+    with pytest.raises(ckpt.CheckpointError, match="no such"):
+        ckpt.resolve(tmp_path / "nothing")
+
+
+def test_nan_stops_training_and_keeps_last_good_checkpoint(tmp_path):
+    # Learning starts at chunk 1; an absurd step size then drives the losses to inf/NaN.
+    cfg = probe_cfg(total_steps=8 * 40 * 4, eval_every=1, random_steps=8 * 40,
+                    sac=dict(batch_size=32, window=2, learning_rate=1e30, max_grad_norm=0.0))
+    with pytest.raises(T.TrainingDiverged, match="train/critic_loss") as e:
+        T.fit(cfg, tmp_path / "r", env=OneStep())
+    assert "last good checkpoint" in str(e.value)
+    meta = ckpt.read_meta(tmp_path / "r", "last")
+    assert meta["chunk"] == 0
+    tree, _ = ckpt.restore(tmp_path / "r", _abstract(cfg), "last")
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(tree["sac"]))
+
+
+def test_config_overrides_and_errors():
+    cfg = C.override(C.preset("cpu"), ["sac.learning_rate=1e-4", "num_drones=4", "image_hw=[72, 128]"])
+    assert cfg.sac.learning_rate == 1e-4 and cfg.num_drones == 4 and cfg.image_hw == (72, 128)
+    assert C.from_dict(json.loads(C.to_json(cfg))) == cfg
+    with pytest.raises(ValueError, match="unknown field"):
+        C.override(cfg, ["sac.lr=1"])
+    with pytest.raises(ValueError, match="agent"):
+        C.preset("cpu", agent="ppo")
+    with pytest.raises(ValueError, match="preset"):
+        C.preset("tpu")
+
+
+def test_cli_refuses_bad_scene(tmp_path, capsys):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("train_cli", pathlib.Path(__file__).parent.parent / "train.py")
+    cli = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(cli)
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[corridor]\nlength = 10.0\n")
+    assert cli.main(["--scene", str(bad), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "bad.toml" in err and "missing required field" in err and "Traceback" not in err
