@@ -176,3 +176,70 @@ def training_curves(runs, path=None, labels=None, groups=None):
         fig.savefig(path, dpi=110)
         plt.close(fig)
     return fig
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def time_series(series: dict, ylabels, title, path=None, episodes=None):
+    """Per-axis curves vs decision step (paper Figs. 14 and 18); `series`: label -> [E, T, 3]."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 3, figsize=(14, 3.4), constrained_layout=True)
+    for j, ax in enumerate(axes):
+        for i, (label, arr) in enumerate(series.items()):
+            arr = np.asarray(arr)
+            sel = range(arr.shape[0]) if episodes is None else episodes
+            for n, e in enumerate(sel):
+                ax.plot(arr[e, :, j], color=f"C{i}", lw=0.8, alpha=0.7, label=label if n == 0 else None)
+        ax.set_xlabel("decision step")
+        ax.set_ylabel(ylabels[j])
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    if path is not None:
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+    return fig
+
+
+POSITION_LABELS = ("x [m]", "y [m]", "z [m]")
+VELOCITY_LABELS = ("vx [m/s]", "vy [m/s]", "vz [m/s]")
+EULER_LABELS = ("roll [deg]", "pitch [deg]", "yaw [deg]")
+
+
+def episode_gif(world, layout, pos, frames, path, every: int = 2, fps: int = 10):
+    """Animated GIF: grayscale camera frames beside the moving top view of one episode.
+
+    pos [T, 3] (NaN after the end), frames uint8 [T, H, W].
+    """
+    from PIL import Image
+
+    plt = _plt()
+    valid = np.isfinite(pos[:, 0])
+    n = int(valid.sum())
+    images = []
+    fig, (ax_cam, ax_top) = plt.subplots(1, 2, figsize=(10, 2.8), gridspec_kw=dict(width_ratios=[1, 2.2]),
+                                         constrained_layout=True)
+    draw_corridor(ax_top, world, layout, "top")
+    (trail,) = ax_top.plot([], [], color="tab:blue", lw=1)
+    (dot,) = ax_top.plot([], [], "o", color="tab:blue", ms=5)
+    im = ax_cam.imshow(frames[0], cmap="gray", vmin=0, vmax=255)
+    ax_cam.set_axis_off()
+    title = ax_cam.set_title("", fontsize=9)
+    for t in list(range(0, n, every)) + [n - 1]:
+        im.set_data(frames[t])
+        trail.set_data(pos[: t + 1, 1], pos[: t + 1, 0])
+        dot.set_data([pos[t, 1]], [pos[t, 0]])
+        title.set_text(f"camera, step {t}")
+        fig.canvas.draw()
+        rgba = np.asarray(fig.canvas.buffer_rgba())
+        images.append(Image.fromarray(rgba[..., :3]).convert("P", palette=Image.ADAPTIVE, colors=64))
+    plt.close(fig)
+    images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
+    return len(images)

@@ -1,0 +1,193 @@
+"""Evaluate a trained policy (or the scripted expert) with the paper's test protocol (6.2).
+
+    python eval.py runs/env1-gtrxl-sensor-s0                     # its training scene
+    python eval.py runs/env1-gtrxl-sensor-s0 --all-scenes --episodes 64
+    python eval.py --policy expert --scene scenes/env3.toml --out eval/expert-env3
+
+Restores the checkpoint (best, or --which last) with its saved config, runs N deterministic
+episodes per scene in parallel (start jitter, fresh layouts for families) and writes into
+--out: summary.json, trajectories.npz, and per scene <scene>_views.png (top and side with
+every trajectory), <scene>_position.png, <scene>_velocity.png, <scene>_attitude.png and
+<scene>_episode.gif (camera frames beside the moving top view).
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import sys
+
+SUMMARY_COLUMNS = (("success_rate", "success", "{:.2f}"), ("collision_rate", "collide", "{:.2f}"),
+                   ("timeout_rate", "timeout", "{:.2f}"), ("time_to_goal_mean_s", "t_goal s", "{:.1f}"),
+                   ("path_length_mean_m", "path m", "{:.1f}"), ("mean_speed_mps", "speed", "{:.2f}"),
+                   ("min_clearance_m", "min clr m", "{:.2f}"), ("mean_jerk_mps3", "jerk", "{:.1f}"),
+                   ("obstacles_passed_mean", "passed", "{:.2f}"))
+
+
+def parse(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("checkpoint", nargs="?", help="run dir, checkpoints/{best,last} dir or a step dir")
+    ap.add_argument("--policy", choices=["agent", "expert"], default="agent")
+    ap.add_argument("--which", choices=["best", "last"], default="best")
+    ap.add_argument("--scene", action="append", default=[], help="scene file or name (repeatable)")
+    ap.add_argument("--all-scenes", action="store_true", help="every scene in scenes/")
+    ap.add_argument("--episodes", type=int, default=32)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=None, help="output dir (default <checkpoint>/eval or eval/expert)")
+    ap.add_argument("--no-gif", action="store_true")
+    return ap.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse(argv)
+    from jaxuav.checkpoint import CheckpointError
+    from jaxuav.evaluate import EvalError
+    from jaxuav.scene import SceneError
+
+    try:
+        return run(args)
+    except (CheckpointError, EvalError, SceneError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+def _load_agent(args):
+    import jax
+
+    from jaxuav import checkpoint as ckpt
+    from jaxuav import config as C
+    from jaxuav.checkpoint import CheckpointError
+    from jaxuav.train import make_train
+
+    if not args.checkpoint:
+        raise ValueError("a CHECKPOINT is needed unless --policy expert")
+    meta = ckpt.read_meta(args.checkpoint, args.which)
+    try:
+        cfg = C.from_dict(meta["config"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{args.checkpoint}: checkpoint metadata holds no usable config ({e})") from None
+    trainer = make_train(cfg)
+    key = jax.random.PRNGKey(0)
+    abstract = jax.eval_shape(lambda k: ckpt.state_tree(trainer.init(k), cfg.checkpoint_replay), key)
+    tree, meta = ckpt.restore(args.checkpoint, abstract, args.which)
+    return cfg, trainer, tree["sac"].actor, meta
+
+
+def run(args) -> int:
+    import jax
+    import numpy as np
+
+    from jaxuav import camera, evaluate, plots
+    from jaxuav import env as E
+    from jaxuav import scene as sc
+    from jaxuav.evaluate import EvalError
+
+    if args.episodes < 1:
+        raise ValueError(f"--episodes {args.episodes}: expected >= 1")
+    if args.policy == "agent":
+        cfg, trainer, actor, meta = _load_agent(args)
+        scenes = [cfg.scene]
+        env_cfg = dict(obs=cfg.obs, camera=camera.Camera(height=cfg.image_hw[0], width=cfg.image_hw[1]),
+                       max_steps=cfg.max_episode_steps)
+        info = {"checkpoint": str(pathlib.Path(args.checkpoint).absolute()), "which": args.which,
+                "env_steps": meta.get("env_steps"), "config": meta.get("config"), "policy": f"{cfg.agent}_sac"}
+        default_out = pathlib.Path(args.checkpoint) / "eval"
+    else:
+        cfg = trainer = actor = None
+        scenes = ["scenes/env1.toml"]
+        env_cfg = dict(obs="sensor")
+        info = {"policy": "expert"}
+        default_out = pathlib.Path("eval") / "expert"
+    if args.all_scenes:
+        scenes = [str(p) for p in sorted(sc.SCENES_DIR.glob("*.toml"))]
+    elif args.scene:
+        scenes = [str(sc.scene_path(s)) for s in args.scene]
+    out = pathlib.Path(args.out) if args.out else default_out
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write-test"
+        probe.write_text("ok")
+        probe.unlink()
+    except OSError as e:
+        raise EvalError(f"cannot write to output dir {out}: {e.strerror}") from None
+
+    summary = {"meta": info, "scenes": {}}
+    arrays = {}
+    key = jax.random.PRNGKey(args.seed)
+    for path in scenes:
+        env = E.CorridorEnv(sc.scene_path(path), E.EnvConfig(**env_cfg))
+        name = env.world.scene.name
+        if args.policy == "agent":
+            _check_compatible(trainer, actor, env, path)
+            policy = evaluate.agent_policy(trainer.nets, actor, env.v_max)
+        else:
+            policy = evaluate.expert_policy(env)
+        rec = evaluate.rollout(env, policy, jax.random.fold_in(key, len(arrays)), args.episodes)
+        summary["scenes"][name] = {"scene": str(path), **evaluate.summarize(rec, env.decision_dt)}
+        arrays.update(evaluate.npz_arrays(name, rec))
+        _figures(env, rec, name, out, gif=not args.no_gif)
+    np.savez_compressed(out / "trajectories.npz", **arrays)
+    evaluate.write_summary(out / "summary.json", summary)
+    _table(summary, info.get("policy", ""))
+    print(f"wrote {out}/summary.json, trajectories.npz and figures")
+    return 0
+
+
+def _check_compatible(trainer, actor, env, path):
+    """Refuse a scene whose observations the checkpoint's networks cannot read."""
+    import jax
+
+    from jaxuav.evaluate import EvalError
+
+    obs = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs
+    want = trainer.eval_env.observation_size
+    have = {k: tuple(v.shape) for k, v in obs.items()}
+    want = {k: tuple(v) for k, v in want.items()} if isinstance(want, dict) else {"state": (want,)}
+    if have != want:
+        raise EvalError(f"scene {path}: observations {have} do not match the checkpoint's networks {want}")
+    try:
+        jax.eval_shape(trainer.nets.actor_step, actor, obs, True, trainer.nets.actor_init_memory())
+    except Exception as e:  # a shape error deep in flax: report what and where
+        raise EvalError(f"scene {path}: the checkpoint's actor cannot read its observations: {e}") from None
+
+
+def _figures(env, rec, name, out, gif: bool):
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from jaxuav import camera, evaluate, plots
+
+    tr = evaluate.trajectories(rec)
+    world = env.world
+    layouts = rec["layouts"]
+    lay0 = jax.tree.map(lambda a: a[0], layouts)
+    fam = world.scene.is_family
+    plots.corridor_figure(world, layouts=layouts if fam else None, trajectories=list(tr["pos"]),
+                          path=out / f"{name}_views.png", title=f"{name}: {rec['pos'].shape[0]} episodes")
+    plots.time_series({"position": tr["pos"]}, plots.POSITION_LABELS, f"{name}: position", out / f"{name}_position.png")
+    plots.time_series({"velocity": tr["vel"]}, plots.VELOCITY_LABELS, f"{name}: velocity", out / f"{name}_velocity.png")
+    plots.time_series({"attitude": np.rad2deg(tr["euler"])}, plots.EULER_LABELS, f"{name}: attitude",
+                      out / f"{name}_attitude.png")
+    if gif:
+        pos = tr["pos"][0]
+        n = int(np.isfinite(pos[:, 0]).sum())
+        quat = np.concatenate([rec["quat0"][:1], rec["quat"][0]], 0)[:n]
+        spec = env.config.camera if env.config.obs == "multimodal" else camera.Camera(height=72, width=128)
+        frames = jax.jit(jax.vmap(lambda p, q: camera.render_gray(world, lay0, p, q, spec)))(
+            jnp.asarray(pos[:n]), jnp.asarray(quat))
+        plots.episode_gif(world, lay0, pos[:n], np.asarray(frames), out / f"{name}_episode.gif")
+
+
+def _table(summary, policy):
+    cols = SUMMARY_COLUMNS
+    head = f"{'scene':<10}" + "".join(f"{c[1]:>10}" for c in cols)
+    print(f"\n{policy} — {next(iter(summary['scenes'].values()))['episodes']} episodes per scene")
+    print(head)
+    for name, s in summary["scenes"].items():
+        cells = "".join(f"{(c[2].format(s[c[0]]) if s[c[0]] is not None else '-'):>10}" for c in cols)
+        print(f"{name:<10}{cells}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,167 @@
+"""Deterministic evaluation (paper 6.2): parallel episodes, per-step records, summaries.
+
+A policy is a pair of pure per-drone functions over the env `State`:
+
+    init(state) -> carry                  at the episode's reset
+    act(carry, state) -> (action, carry)  every decision
+
+`agent_policy` wraps a trained actor (deterministic tanh(mean) action, GTrXL memory in the
+carry); `expert_policy` plans the layout's path at reset and tracks it. `rollout` runs
+`episodes` of them in parallel (each its own start and, for a family, its own layout)
+for `max_steps` decisions under one jit and returns numpy records, frozen after each
+episode's end.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxuav import expert as X
+from jaxuav import flight
+from jaxuav.env import REWARD_TERMS, CorridorEnv
+from jaxuav.geometry import body_euler
+
+
+class EvalError(RuntimeError):
+    """Evaluation cannot run as asked (checkpoint/scene mismatch, unwritable output)."""
+
+
+def agent_policy(nets, actor, v_max):
+    def init(state):
+        return nets.actor_init_memory()
+
+    def act(memory, state):
+        first = state.info["first"] > 0
+        (mean, _), memory = nets.actor_step(actor, state.obs, first, memory)
+        return nets.deterministic_action(mean, v_max), memory
+
+    return init, act
+
+
+def expert_policy(env: CorridorEnv, config: X.ExpertConfig = X.ExpertConfig()):
+    def init(state):
+        return X.plan(env.world, state.info["layout"], config)
+
+    def act(plan, state):
+        return X.act(plan, flight.position(state.pipeline_state), env.v_max, config), plan
+
+    return init, act
+
+
+def rollout(env: CorridorEnv, policy, key, episodes: int):
+    """-> dict of numpy arrays; per-step arrays [E, T] / [E, T, k], T = max_steps."""
+    init, act = policy
+    steps = env.config.max_steps
+
+    def one(k):
+        s0 = env.reset(k)
+        carry0 = init(s0)
+
+        def body(c, _):
+            s, carry, alive = c
+            a, carry = act(carry, s)
+            s2 = env.step(s, a)
+            d = s2.pipeline_state
+            rec = {
+                "pos": flight.position(d), "vel": flight.velocity(d),
+                "quat": flight.quaternion(d), "command": a,
+                "reward": s2.reward, "reward_terms": jnp.stack([s2.metrics[f"reward/{n}"] for n in REWARD_TERMS]),
+                "done": s2.done, "truncation": s2.info["truncation"], "clearance": s2.info["clearance"],
+                "valid": alive,
+            }
+            # After an episode ends the drone stays frozen at its final state.
+            s_next = jax.tree.map(lambda x, y: jnp.where(alive & (s2.done == 0), x, y), s2, s)
+            s_next = s_next.replace(info={**s_next.info, "first": jnp.float32(0.0)})
+            return (s_next, carry, alive & (s2.done == 0)), (rec, s2.metrics)
+
+        (s, _, _), (recs, metrics) = jax.lax.scan(body, (s0, carry0, jnp.bool_(True)), None, length=steps)
+        ended = recs["done"] > 0
+        first_end = jnp.where(jnp.any(ended), jnp.argmax(ended), steps - 1)
+        final = jax.tree.map(lambda m: m[first_end], metrics)
+        start = {"pos0": flight.position(s0.pipeline_state), "vel0": flight.velocity(s0.pipeline_state),
+                 "quat0": flight.quaternion(s0.pipeline_state)}
+        return recs, final, start, s0.info["layout"]
+
+    recs, final, start, layouts = jax.jit(jax.vmap(one))(jax.random.split(key, episodes))
+    out = {k: np.asarray(v) for k, v in recs.items()}
+    out.update({k: np.asarray(v) for k, v in start.items()})
+    out["final"] = {k: np.asarray(v) for k, v in final.items()}
+    out["layouts"] = jax.tree.map(np.asarray, layouts)
+    return out
+
+
+def trajectories(rec) -> dict:
+    """Per-episode arrays with the start prepended: pos/vel/euler [E, T+1, 3], NaN after the end."""
+    valid = rec["valid"]
+    def full(x0, x):
+        a = np.concatenate([x0[:, None], x], axis=1).astype(np.float32)
+        mask = np.concatenate([np.ones_like(valid[:, :1]), valid], axis=1)
+        a[~mask.astype(bool)] = np.nan
+        return a
+    euler = np.asarray(body_euler(jnp.asarray(rec["quat"])))
+    euler0 = np.asarray(body_euler(jnp.asarray(rec["quat0"])))
+    return {"pos": full(rec["pos0"], rec["pos"]), "vel": full(rec["vel0"], rec["vel"]),
+            "euler": full(euler0, euler)}
+
+
+def summarize(rec, decision_dt: float) -> dict:
+    """The paper's test statistics over the episodes of one scene."""
+    f = rec["final"]
+    success = f["episode/success"] > 0
+    collision = f["episode/collision"] > 0
+    timeout = f["episode/timeout"] > 0
+    tr = trajectories(rec)
+    vel = tr["vel"]
+    speed = np.linalg.norm(vel, axis=-1)
+    acc = np.diff(vel, axis=1) / decision_dt
+    jerk = np.linalg.norm(np.diff(acc, axis=1) / decision_dt, axis=-1)
+    euler = tr["euler"]
+    ttg = f["episode/time_to_goal"][success]
+
+    def stat(x):
+        x = np.asarray(x, float)
+        x = x[np.isfinite(x)]
+        return float(x.mean()) if x.size else None
+
+    return {
+        "episodes": int(success.size),
+        "success_rate": float(success.mean()),
+        "collision_rate": float(collision.mean()),
+        "timeout_rate": float(timeout.mean()),
+        "other_termination_rate": float((~success & ~collision & ~timeout).mean()),
+        "time_to_goal_mean_s": float(ttg.mean()) if ttg.size else None,
+        "time_to_goal_p95_s": float(np.percentile(ttg, 95)) if ttg.size else None,
+        "path_length_mean_m": float(f["episode/path_length"].mean()),
+        "mean_speed_mps": stat(speed),
+        "min_clearance_m": float(f["episode/min_clearance"].min()),
+        "min_clearance_mean_m": float(f["episode/min_clearance"].mean()),
+        "mean_jerk_mps3": stat(jerk),
+        "roll_std_deg": stat(np.nanstd(np.rad2deg(euler[..., 0]), axis=1)),
+        "pitch_std_deg": stat(np.nanstd(np.rad2deg(euler[..., 1]), axis=1)),
+        "obstacles_passed_mean": float(f["episode/obstacles_passed"].mean()),
+        "return_mean": float(f["episode/return"].mean()),
+    }
+
+
+def npz_arrays(name: str, rec) -> dict:
+    """trajectories.npz entries of one scene, keys '<scene>.<field>'."""
+    tr = trajectories(rec)
+    d = {
+        "pos": tr["pos"], "vel": tr["vel"], "euler": tr["euler"],
+        "command": rec["command"].astype(np.float32), "reward": rec["reward"].astype(np.float32),
+        "reward_terms": rec["reward_terms"].astype(np.float32), "done": rec["done"].astype(np.float32),
+        "truncation": rec["truncation"].astype(np.float32), "valid": rec["valid"].astype(bool),
+        "clearance": rec["clearance"].astype(np.float32),
+        "success": rec["final"]["episode/success"].astype(np.float32),
+        "collision": rec["final"]["episode/collision"].astype(np.float32),
+    }
+    return {f"{name}.{k}": v for k, v in d.items()}
+
+
+def write_summary(path, summary: dict):
+    pathlib.Path(path).write_text(json.dumps(summary, indent=1, sort_keys=True))
