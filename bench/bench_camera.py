@@ -115,8 +115,9 @@ def compile_stats(jitted, args, n):
         txt = comp.as_text()
         entry = txt[txt.index("ENTRY"):]
         entry = entry[: entry.index("\n}")]
-        st["kernels"] = sum(1 for ln in entry.splitlines()
-                            if " fusion(" in ln or "custom-call(" in ln or " fusion." in ln.split("=")[0])
+        free = ("parameter(", "constant(", "bitcast(", "get-tuple-element(", "tuple(", "opt-barrier(")
+        st["kernels"] = sum(1 for ln in entry.splitlines()[1:]
+                            if "=" in ln and not any(f in ln.split("=", 1)[1][:160] for f in free))
     except Exception:  # noqa: BLE001
         pass
     try:

@@ -28,11 +28,12 @@ The fast path (`render_depth`)
 ------------------------------
 Two stages. Per drone, once: the camera rotation Rc = R(quat) R_mount and origin o, then for
 every static geom g the camera -> geom-local rotation M_g = R_g^T Rc and local origin
-R_g^T (o - p_g), folded into a few scalars per geom (slab bounds, quadratic constants, ...),
-packed in one float32 vector of K scalars (15 per box, 4 per plane, 17 per capsule, 5 per
-sphere; K = 142 for env1, 307 for env3), vectorised over geoms. An `optimization_barrier`
-keeps this per-drone work out of the per-pixel kernel (XLA would otherwise be free to fuse it
-into the pixel loop and redo it for every pixel).
+R_g^T (o - p_g), folded into a few scalars per geom (12 per box, 4 per plane, 17 per capsule,
+5 per sphere: scaled slab rows, quadratic constants, ...; 121 used for env1, 253 for env3),
+in one float32 vector with STRIDE = 20 slots per geom (16-byte aligned rows). It is one
+elementwise expression over geoms ending in one stack. An `optimization_barrier` keeps this
+per-drone work out of the per-pixel kernel (XLA would otherwise be free to fuse it into the
+pixel loop and redo it for every pixel).
 
 Per pixel: one elementwise expression on (drones, H, W) arrays, static geoms unrolled in
 Python (grouped by type), no per-geom intermediates. The local ray direction for geom g is
@@ -49,9 +50,10 @@ jnp ops, instr = ops minus the mul+add pairs a GPU compiler contracts to FMAs):
   plane       6     4    1    0     den = -(M c)_z; s = h'/den; umin. h' = height of the origin
                                     above the plane, +inf behind it (one-sided), so moving
                                     away or from behind never yields s >= 0 below +inf
-  box        36    30    3    0     l = M c; r_k = 1/l_k; slabs min/max(lo_k r_k, hi_k r_k);
-                                    entry = max, exit = min over axes; entry, or exit from
-                                    inside; reject entry > exit; umin
+  box        33    27    3    0     slab k: t_lo = 1/((M c)_k / lo_k) (row k pre-scaled by
+                                    1/lo_k per drone), t_hi = (hi_k/lo_k) t_lo; near/far =
+                                    min/max; entry = max, exit = min over axes; entry, or the
+                                    exit from inside; reject entry > exit; umin
   capsule    68    48    1    2     nearest (from inside: farthest) root of the infinite
                                     cylinder; past an end, that end sphere's root (MuJoCo
                                     tries cylinder and both caps: 3 sqrt, 3 div). Quadratics in
@@ -61,29 +63,35 @@ jnp ops, instr = ops minus the mul+add pairs a GPU compiler contracts to FMAs):
   (+2 per ray: range = min(s |c|, max_range))
 
   scene           geoms                          ops   instr  flops  div  sqrt
-  env1, env2      5 planes, 7 boxes, 1 capsule   352    280    424   27    2
-  env3            5 planes, 18 boxes, 1 capsule  748    610    886   60    2
-  random          5 planes, 7 boxes, 1 capsule,  380    299    461   27    3
+  env1, env2      5 planes, 7 boxes, 1 capsule   331    259    403   27    2
+  env3            5 planes, 18 boxes, 1 capsule  694    556    832   60    2
+  random          5 planes, 7 boxes, 1 capsule,  359    278    440   27    3
                   1 sphere
 
 Rotated boxes cost exactly what axis-aligned ones cost: the rotation lives in M_g, per drone.
 Knowing that boxes are axis-aligned would let all of them share one world-frame direction and
-its 3 reciprocals (21 instead of 30 ops + 3 div per box, ~1.4x for env1, ~1.65x for env3), but
+its 3 reciprocals (21 instead of 27 instructions + 3 div per box: ~1.4x for env1, ~1.6x for
+env3), but
 alignment is layout data, and the kernel branches statically only on geom type, so there is no
 such special case.
 
 Floor. A float32 division or square root is one MUFU op (16/clk/SM, its own pipe) plus a few
-FMA-pipe instructions (assumed 4 per div, 6 per sqrt). env1: ~400 FMA-pipe instructions and 29
-MUFU ops per ray; env3: ~862 and 62. An H100 SXM issues 132 SMs x 128 lanes x 1.98 GHz =
-3.3e13 lane-instructions/s (4.2e12 MUFU/s), so the compute floor is ~8.4e10 rays/s for env1
-(2.3e6 frames/s at 144 x 256) and ~3.9e10 rays/s for env3 (1.05e6 frames/s); counting FLOPs
-(FMA = 2) instead, 424 and 886 flops/ray against 67 TFLOP/s give 1.6e11 and 7.5e10 rays/s.
+FMA-pipe instructions (assumed 4 per div, 6 per sqrt). env1: ~379 FMA-pipe instructions and 29
+MUFU ops per ray; env3: ~808 and 62. An H100 SXM issues 132 SMs x 128 lanes x 1.98 GHz =
+3.3e13 lane-instructions/s (4.2e12 MUFU/s), so the compute floor is ~8.8e10 rays/s for env1
+(2.4e6 frames/s at 144 x 256) and ~4.1e10 rays/s for env3 (1.1e6 frames/s); counting FLOPs
+(FMA = 2) instead, 403 and 832 flops/ray against 67 TFLOP/s give 1.7e11 and 8.0e10 rays/s.
+Each pixel also loads its drone's scalars (121 for env1, 253 for env3: broadcast loads, L1
+hits, shared by the pixels one thread computes when XLA unrolls the loop): if XLA does not
+amortise them, the load/store pipe (a quarter of the FMA rate) rather than arithmetic can be
+the limit.
 Memory: the only per-pixel traffic is the output, 4 B/pixel = 147,456 B per 144 x 256 frame
-(36,864 B when `to_grayscale` fuses into the same kernel), plus per-pixel tables shared by all
-drones (x, z, |c|, 1/|c|, max_range/|c|: L2-resident) and K scalars per drone; at 3.35 TB/s the
-depth output alone allows 2.3e7 frames/s, so the kernel is compute bound by an order of
-magnitude, provided it is one fusion (no (geoms, pixels) intermediates; the bench prints the
-kernel count). `bench/bench_camera.py` prints these numbers and the fraction achieved.
+(36,864 B when `to_grayscale` fuses into the same kernel), plus per-pixel tables that all
+drones share (x, z, |c|, 1/|c|, max_range/|c|: L2-resident) and the per-drone scalars. At
+3.35 TB/s the depth output alone allows 2.3e7 frames/s, so the kernel is compute bound by an
+order of magnitude, provided it is one fusion (no (geoms, pixels) intermediates; the bench
+prints the kernel count). `bench/bench_camera.py` prints these numbers and the fraction
+achieved.
 """
 
 from __future__ import annotations
@@ -114,8 +122,10 @@ __all__ = [
     "kernel_op_counts",
 ]
 
-PARAMS = {G.PLANE: 4, G.BOX: 15, G.CAPSULE: 17, G.SPHERE: 5}
+PARAMS = {G.PLANE: 4, G.BOX: 12, G.CAPSULE: 17, G.SPHERE: 5}
 _TINY = 1e-30  # keeps divisions finite where MuJoCo's tests are on exact zeros
+_LO_MIN = 1e-20  # smallest |slab bound| a box row is scaled by
+STRIDE = 20  # per-drone scalars per geom slot (max(PARAMS) = 17, padded for 16-byte rows)
 
 
 def params_per_geom(geom_type: int) -> int:
@@ -252,16 +262,11 @@ def _quat_mat(q, normalise=True):
     ]
 
 
-def _groups(geom_types):
-    """Static geom slots grouped by type, in a fixed type order: ((type, slots), ...)."""
-    out = []
-    for t in (G.PLANE, G.BOX, G.CAPSULE, G.SPHERE):
-        idx = tuple(g for g, tt in enumerate(geom_types) if int(tt) == t)
-        if idx:
-            out.append((t, idx))
-    for tt in geom_types:
-        params_per_geom(int(tt))  # unsupported types fail loudly
-    return tuple(out)
+def _check_types(geom_types):
+    types = tuple(int(t) for t in geom_types)
+    for t in types:
+        params_per_geom(t)  # unsupported types fail loudly
+    return types
 
 
 def _lin(vals, coeffs):
@@ -271,20 +276,19 @@ def _lin(vals, coeffs):
 
 
 def _drone_params(geom_types, layout, pos, quat, camera: Camera):
-    """Per-drone scalars for every static geom, float32 [K], grouped by type (see `_groups`).
+    """Per-drone scalars, float32 [G * STRIDE]: geom g's at g * STRIDE (its first PARAMS[type]).
 
-    Vectorised over geoms (arrays [G]), elementwise (no matmuls): this runs once per drone.
+    Elementwise (no matmuls) on arrays over geoms: every row is computed for every geom and the
+    geom's type picks it (static masks), so the whole stage is one elementwise expression
+    ending in one stack, which XLA compiles as one small kernel per call.
     """
+    types = _check_types(geom_types)
     pos = jnp.asarray(pos, jnp.float32)
     quat = jnp.asarray(quat, jnp.float32)
     Rb = _quat_mat(quat)
     Rm = _quat_mat_np(camera.mount_quat)
     Rc = [[_lin([Rb[a][n] for n in range(3)], Rm[:, b]) for b in range(3)] for a in range(3)]
     o = [pos[a] + _lin(Rb[a], camera.mount_pos) for a in range(3)]
-    groups = _groups(geom_types)
-    perm = np.concatenate([np.asarray(idx) for _, idx in groups])
-    if not np.array_equal(perm, np.arange(len(perm))):  # one gather per array, then slices
-        layout = jax.tree.map(lambda v: v[perm] if v.shape[:1] == (len(geom_types),) else v, layout)
     gp = jnp.asarray(layout.geom_pos, jnp.float32)
     gs = jnp.asarray(layout.geom_size, jnp.float32)
     gq = jnp.asarray(layout.geom_quat, jnp.float32)
@@ -293,41 +297,47 @@ def _drone_params(geom_types, layout, pos, quat, camera: Camera):
     dif = [o[a] - gp[:, a] for a in range(3)]
     ol = [sum(Rg[n][k] * dif[n] for n in range(3)) for k in range(3)]  # local origin [G]
     M = [[sum(Rg[n][k] * Rc[n][m] for n in range(3)) for m in range(3)] for k in range(3)]
+    rows = {}
+    present = set(types)
+    if G.PLANE in present:
+        h = ol[2]
+        h_eff = jnp.where(h >= 0, jnp.maximum(h, _TINY), jnp.inf)  # one-sided
+        rows[G.PLANE] = [-M[2][0], -M[2][1], -M[2][2], h_eff]
+    if G.BOX in present:
+        # Slab k: t = lo/l_k .. hi/l_k with lo, hi = -+s_k - o_k. Scaling row k by 1/lo gives
+        # t_lo = 1/(l_k/lo) directly and t_hi = (hi/lo) t_lo: one mul less per axis. |lo| is
+        # kept >= _LO_MIN (the origin on a face plane) so that nothing overflows.
+        r = []
+        for k in range(3):
+            lo, hi = -gs[:, k] - ol[k], gs[:, k] - ol[k]
+            lo = jnp.where(jnp.abs(lo) < _LO_MIN, -_LO_MIN, lo)
+            il = 1.0 / lo
+            r += [M[k][0] * il, M[k][1] * il, M[k][2] * il, hi * il]
+        rows[G.BOX] = r
+    if G.CAPSULE in present:
+        rad, h = gs[:, 0], gs[:, 1]
+        ox, oy, oz = ol
+        rad2 = ox * ox + oy * oy
+        past = jnp.maximum(jnp.abs(oz) - h, 0.0)
+        sigma = jnp.where(rad2 + past * past < rad * rad, 1.0, -1.0)  # inside: see the exit
+        rows[G.CAPSULE] = [M[k][m] for k in range(3) for m in range(3)] + [
+            ox, oy, oz, h, rad * rad, sigma, oz - h, oz + h]
+    if G.SPHERE in present:  # b = (o - p) . (Rc c) = (Rc^T (o - p)) . c
+        rad = gs[:, 0]
+        inside = dif[0] * dif[0] + dif[1] * dif[1] + dif[2] * dif[2] < rad * rad
+        rows[G.SPHERE] = [sum(Rc[n][k] * dif[n] for n in range(3)) for k in range(3)] + [
+            rad * rad, jnp.where(inside, 1.0, -1.0)]
+    tarr = np.asarray(types)
+    zero = jnp.zeros_like(ol[0])
     cols = []
-    start = 0
-    for t, idx in groups:
-        a0, a1 = start, start + len(idx)
-        start = a1
-        sel = lambda v: v[a0:a1]  # noqa: E731
-        if t == G.PLANE:
-            h = sel(ol[2])
-            h_eff = jnp.where(h >= 0, jnp.maximum(h, _TINY), jnp.inf)  # one-sided
-            rows = [-sel(M[2][0]), -sel(M[2][1]), -sel(M[2][2]), h_eff]
-        elif t == G.BOX:
-            rows = []
-            for k in range(3):
-                s, olk = sel(gs[:, k]), sel(ol[k])
-                rows += [sel(M[k][0]), sel(M[k][1]), sel(M[k][2]), -s - olk, s - olk]
-        elif t == G.CAPSULE:
-            r, h = sel(gs[:, 0]), sel(gs[:, 1])
-            ox, oy, oz = sel(ol[0]), sel(ol[1]), sel(ol[2])
-            rad2 = ox * ox + oy * oy
-            dzt, dzb = oz - h, oz + h
-            past = jnp.maximum(jnp.abs(oz) - h, 0.0)
-            sigma = jnp.where(rad2 + past * past < r * r, 1.0, -1.0)  # inside: see the exit
-            rows = [sel(M[k][m]) for k in range(3) for m in range(3)]
-            rows += [ox, oy, oz, h, r * r, sigma, dzt, dzb]
-        else:  # SPHERE: b = (o - p) . (Rc c) = (Rc^T (o - p)) . c
-            d = [sel(dif[a]) for a in range(3)]
-            r = sel(gs[:, 0])
-            inside = d[0] * d[0] + d[1] * d[1] + d[2] * d[2] < r * r
-            rows = [sum(Rc[n][k] * d[n] for n in range(3)) for k in range(3)]
-            rows += [r * r, jnp.where(inside, 1.0, -1.0)]
-        assert len(rows) == PARAMS[t]
-        cols.append(jnp.stack([jnp.broadcast_to(v, (len(idx),)).astype(jnp.float32) for v in rows], -1).reshape(-1))
-    p = jnp.concatenate(cols)
-    pad = (-p.shape[0]) % 4  # 16-byte rows: lets the compiler use vector loads
-    return jnp.pad(p, (0, pad))
+    for j in range(STRIDE):
+        v = zero
+        for t, rs in rows.items():
+            assert len(rs) == PARAMS[t]
+            if j < len(rs):
+                v = jnp.where(tarr == t, rs[j], v) if len(rows) > 1 else rs[j]
+        cols.append(v.astype(jnp.float32))
+    return jnp.stack(cols, -1).reshape(-1)
 
 
 # ----------------------------------------------------------------------------- per pixel
@@ -343,12 +353,12 @@ def _cast_pixels(geom_types, p, x, z, nrm, inv, smax, max_range):
     Elementwise only; every intermediate has the pixel shape. See the module docstring.
     """
     best = _bits(smax)
-    i = 0
 
     def aff(a, b, c):  # (a, b, c) . (x, 1, z): two FMAs
         return a * x + b + c * z
 
-    for t in (t for t, idx in _groups(geom_types) for _ in idx):  # the order of _drone_params
+    for g, t in enumerate(_check_types(geom_types)):
+        i = g * STRIDE
         if t == G.PLANE:
             a, b, c, h = (p[i + k] for k in range(4))
             s = h / aff(a, b, c)
@@ -356,9 +366,9 @@ def _cast_pixels(geom_types, p, x, z, nrm, inv, smax, max_range):
         elif t == G.BOX:
             tn = tf = None
             for k in range(3):
-                a, b, c, lo, hi = (p[i + 5 * k + m] for m in range(5))
-                r = 1.0 / aff(a, b, c)
-                t0, t1 = lo * r, hi * r
+                a, b, c, ratio = (p[i + 4 * k + m] for m in range(4))
+                t0 = 1.0 / aff(a, b, c)  # lo / l_k
+                t1 = ratio * t0  # hi / l_k
                 n, f = jnp.minimum(t0, t1), jnp.maximum(t0, t1)
                 tn = n if tn is None else jnp.maximum(tn, n)
                 tf = f if tf is None else jnp.minimum(tf, f)
@@ -398,7 +408,6 @@ def _cast_pixels(geom_types, p, x, z, nrm, inv, smax, max_range):
             s = (sigma * jnp.sqrt(jnp.maximum(disc, 0.0)) * nrm - b) * i2
             s = jnp.where(disc >= 0, s, -1.0)
             best = jnp.minimum(best, _bits(s))
-        i += params_per_geom(t)
     s = lax.bitcast_convert_type(best, jnp.float32)
     return jnp.minimum(s * nrm, jnp.float32(max_range))
 
@@ -416,8 +425,8 @@ def kernel_op_counts(geom_types) -> dict:
     one MUFU op plus a few FMA-pipe instructions on NVIDIA GPUs); flops = ops + fma (an FMA
     is 2 flops).
     """
-    types = tuple(int(t) for t in geom_types)
-    K = sum(params_per_geom(t) for t in types)
+    types = _check_types(geom_types)
+    K = STRIDE * len(types)
     f32 = jax.ShapeDtypeStruct((), jnp.float32)
     jaxpr = jax.make_jaxpr(lambda p, *t: _cast_pixels(types, p, *t, 1.0))(
         jax.ShapeDtypeStruct((K,), jnp.float32), *[f32] * 5)

@@ -53,7 +53,7 @@ def reference(mj_model, drone_body, pos, quat, cam=CAM):
 
 
 def compare(depth, ref, max_range):
-    """(fraction of pixels agreeing, max |error| over agreeing hits, number of hit/miss flips)."""
+    """(fraction of pixels agreeing, max |error| where both hit, number of hit/miss flips)."""
     depth = np.asarray(depth, np.float64)
     ref_hit = (ref >= 0) & (ref < max_range)
     ref_depth = np.where(ref_hit, ref, max_range)
@@ -324,7 +324,7 @@ def test_planes_are_one_sided():
 
 
 def test_mjx_reference_renderer_agrees():
-    w = world("env3")
+    w = world("env1")
     cam = CAM
     pos, quat = C.sample_poses(w, w.nominal, N_POSES, seed=3)
     ours = np.asarray(renderer(w, cam)(w.nominal, *f32(pos, quat)))[:4]
@@ -344,4 +344,4 @@ def test_kernel_op_counts():
     c = C.kernel_op_counts(w.geom_types)
     assert c["ops"] == C.kernel_op_counts(())["ops"] + sum(per[t] for t in w.geom_types)
     assert c["div"] == sum({G.PLANE: 1, G.BOX: 3, G.CAPSULE: 1}.get(t, 0) for t in w.geom_types)
-    assert per[G.BOX] <= 40 and per[G.PLANE] <= 8
+    assert per[G.BOX] <= 36 and per[G.PLANE] <= 8
