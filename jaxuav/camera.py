@@ -8,6 +8,7 @@
     render_depth_mjx(world, layout, pos, quat, camera)  -> the same depth through `mjx.ray`
                                                            (the speed baseline)
     sample_poses(world, layout, n, seed, ...)           -> collision-free test/bench poses
+    kernel_op_counts(geom_types)                        -> per-ray cost of the pixel kernel
 
 All of them take one drone (pos [3], quat [4] w first, world frame) and one layout; `vmap`
 over drones, and over layouts for a family (`World.sample_layout`), under `jit`. `world` and
