@@ -34,6 +34,7 @@ def parse(argv=None):
     ap.add_argument("--episodes", type=int, default=32)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="output dir (default <checkpoint>/eval or eval/expert)")
+    ap.add_argument("--max-steps", type=int, default=None, help="decisions per episode (default: the checkpoint's, or 200)")
     ap.add_argument("--no-gif", action="store_true")
     return ap.parse_args(argv)
 
@@ -98,6 +99,10 @@ def run(args) -> int:
         env_cfg = dict(obs="sensor")
         info = {"policy": "expert"}
         default_out = pathlib.Path("eval") / "expert"
+    if args.max_steps is not None:
+        if args.max_steps < 1:
+            raise ValueError(f"--max-steps {args.max_steps}: expected >= 1")
+        env_cfg["max_steps"] = args.max_steps
     if args.all_scenes:
         scenes = [str(p) for p in sorted(sc.SCENES_DIR.glob("*.toml"))]
     elif args.scene:

@@ -102,9 +102,6 @@ def corridor_figure(world, layouts=None, trajectories=None, path=None, title=Non
     `layouts`: a batched Layout (leading axis) drawn translucent; `trajectories`: positions
     [E, T, 3] (NaN-padded after an episode's end) or a list of [T_i, 3] arrays.
     """
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
     lo, hi = world.bounds
@@ -148,9 +145,6 @@ def training_curves(runs, path=None, labels=None, groups=None):
     `runs`: list of metric-row lists (metrics.jsonl of each run). Runs sharing a `groups`
     label are drawn as their mean with a min-max band over seeds.
     """
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
     labels = labels or [f"run {i}" for i in range(len(runs))]
@@ -179,9 +173,7 @@ def training_curves(runs, path=None, labels=None, groups=None):
 
 
 def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
+    # The backend is the caller's: headless runs fall back to Agg, notebooks draw inline.
     import matplotlib.pyplot as plt
 
     return plt
@@ -243,3 +235,79 @@ def episode_gif(world, layout, pos, frames, path, every: int = 2, fps: int = 10)
     plt.close(fig)
     images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
     return len(images)
+
+
+# ----------------------------------------------------------------------------- notebooks
+
+
+def load_eval(eval_dir) -> dict:
+    """An eval.py output dir -> {'summary': dict, 'arrays': {scene: {field: array}}}."""
+    import json
+    import pathlib
+
+    d = pathlib.Path(eval_dir)
+    summary = json.loads((d / "summary.json").read_text())
+    arrays = {}
+    with np.load(d / "trajectories.npz") as z:
+        for k in z.files:
+            scene, field = k.split(".", 1)
+            arrays.setdefault(scene, {})[field] = z[k]
+    return {"summary": summary, "arrays": arrays}
+
+
+def load_metrics(path) -> list[dict]:
+    """A train metrics.jsonl (or its run dir) -> list of rows."""
+    import json
+    import pathlib
+
+    p = pathlib.Path(path)
+    p = p / "metrics.jsonl" if p.is_dir() else p
+    return [json.loads(line) for line in p.read_text().splitlines() if line.strip()]
+
+
+def compare_trajectories(evals: dict, scene: str, world=None, path=None):
+    """Top/side views with every policy's trajectories in its own colour (paper Figs. 13, 17).
+
+    `evals`: label -> load_eval(...) result.
+    """
+    from jaxuav import scene as sc
+
+    plt = _plt()
+    if world is None:
+        first = next(iter(evals.values()))
+        world = sc.load_world(first["summary"]["scenes"][scene]["scene"])
+    lo, hi = world.bounds
+    fig, axes = plt.subplots(2, 1, figsize=(min(16, 2 + (hi[1] - lo[1]) * 0.35), 5.5), constrained_layout=True)
+    for ax, view in zip(axes, ("top", "side")):
+        draw_corridor(ax, world, None, view)
+        h, v = _VIEWS[view][:2]
+        for i, (label, ev) in enumerate(evals.items()):
+            pos = ev["arrays"][scene]["pos"]
+            for e in range(pos.shape[0]):
+                ax.plot(pos[e, :, h], pos[e, :, v], color=f"C{i}", lw=0.8, alpha=0.6, label=label if e == 0 else None)
+        ax.set_title(f"{scene}: {view} view", fontsize=10)
+    axes[0].legend(fontsize=8, loc="upper right")
+    if path is not None:
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+    return fig
+
+
+def compare_series(evals: dict, scene: str, field: str, path=None, episode: int = 0):
+    """One episode per policy: position, velocity or attitude vs step (Figs. 14, 18)."""
+    labels = {"pos": POSITION_LABELS, "vel": VELOCITY_LABELS, "euler": EULER_LABELS}[field]
+    series = {}
+    for label, ev in evals.items():
+        a = ev["arrays"][scene][field]
+        series[label] = np.rad2deg(a) if field == "euler" else a
+    return time_series(series, labels, f"{scene}: {field} (episode {episode})", path, episodes=[episode])
+
+
+def convergence(rows: list[dict], key: str = "eval/success_rate", threshold: float = 0.9):
+    """(env steps, wall seconds, episodes) when `key` first reaches `threshold`, else None."""
+    episodes = 0.0
+    for r in rows:
+        episodes += r.get("chunk/episodes", 0.0)
+        if r.get(key, -np.inf) >= threshold:
+            return {"env_steps": r["env_steps"], "wall_s": r["wall_s"], "episodes": episodes}
+    return None

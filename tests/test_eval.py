@@ -1,0 +1,120 @@
+"""eval.py end to end (expert and a tiny trained checkpoint), its errors, and the notebooks."""
+
+import importlib.util
+import json
+import os
+import pathlib
+
+import numpy as np
+import pytest
+
+from jaxuav import config as C
+from jaxuav import train as T
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+
+SHORT = """
+name = "short"
+[corridor]
+length = 10.0
+width = 4.0
+height = 3.0
+goal_y = 7.0
+start = [0.0, 0.0, 1.0]
+start_jitter = [0.3, 0.3, 0.2]
+
+[[obstacle]]
+kind = "cylinder"
+y = 3.5
+x = 0.3
+radius = 0.4
+"""
+
+
+def _cli(name):
+    spec = importlib.util.spec_from_file_location(f"{name}_cli", ROOT / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def outputs(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("eval")
+    scene = tmp / "short.toml"
+    scene.write_text(SHORT)
+    cfg = C.preset("cpu", scene=str(scene), agent="gtrxl", num_drones=4, total_steps=4 * 20 * 2, random_steps=40,
+                   replay_size=4 * 64, iters_per_chunk=20, eval_every=1, eval_episodes=4, max_episode_steps=40,
+                   d_model=16, num_layers=1, num_heads=2, sac=dict(batch_size=8, window=4))
+    T.fit(cfg, tmp / "run")
+    ev = _cli("eval")
+    assert ev.main([str(tmp / "run"), "--episodes", "3", "--out", str(tmp / "agent")]) == 0
+    assert ev.main(["--policy", "expert", "--scene", str(scene), "--episodes", "3", "--max-steps", "60",
+                    "--out", str(tmp / "expert")]) == 0
+    return tmp
+
+
+@pytest.mark.parametrize("which", ["agent", "expert"])
+def test_eval_writes_every_file(outputs, which):
+    d = outputs / which
+    for f in ("summary.json", "trajectories.npz", "short_views.png", "short_position.png", "short_velocity.png",
+              "short_attitude.png", "short_episode.gif"):
+        assert (d / f).stat().st_size > 0, f
+    s = json.loads((d / "summary.json").read_text())
+    row = s["scenes"]["short"]
+    for k in ("success_rate", "collision_rate", "timeout_rate", "time_to_goal_mean_s", "time_to_goal_p95_s",
+              "path_length_mean_m", "mean_speed_mps", "min_clearance_m", "mean_jerk_mps3", "roll_std_deg",
+              "pitch_std_deg", "obstacles_passed_mean"):
+        assert k in row, k
+    assert row["episodes"] == 3
+    assert abs(row["success_rate"] + row["collision_rate"] + row["timeout_rate"] + row["other_termination_rate"] - 1) < 1e-6
+    z = np.load(d / "trajectories.npz")
+    steps = 40 if which == "agent" else 60
+    assert z["short.pos"].shape == (3, steps + 1, 3) and z["short.euler"].shape == (3, steps + 1, 3)
+    assert z["short.command"].shape == (3, steps, 3) and z["short.reward_terms"].shape == (3, steps, 5)
+    assert z["short.done"].shape == (3, steps)
+    if which == "agent":
+        from jaxuav import checkpoint as ckpt
+
+        assert s["meta"]["env_steps"] == ckpt.read_meta(outputs / "run", "best")["env_steps"]
+        assert s["meta"]["config"]["agent"] == "gtrxl" and s["meta"]["which"] == "best"
+    else:
+        assert row["success_rate"] == 1.0
+
+
+def test_notebooks_execute(outputs, monkeypatch):
+    import nbformat
+    from nbclient import NotebookClient
+
+    monkeypatch.setenv("JAXUAV_EVAL_DIRS", f"gtrxl={outputs / 'agent'},expert={outputs / 'expert'}")
+    monkeypatch.setenv("JAXUAV_RUNS", f"gtrxl={outputs / 'run'},gtrxl={outputs / 'run'}")
+    for name in ("trajectories", "training_curves"):
+        nb = nbformat.read(ROOT / "notebooks" / f"{name}.ipynb", as_version=4)
+        NotebookClient(nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(ROOT)}}).execute()
+        outputs_seen = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
+        assert any(o.get("output_type") == "display_data" for o in outputs_seen), name
+        assert not any(o.get("output_type") == "error" for o in outputs_seen), name
+
+
+def test_eval_errors(tmp_path, outputs, capsys):
+    ev = _cli("eval")
+    assert ev.main([str(tmp_path / "missing")]) == 2
+    assert "no such checkpoint" in capsys.readouterr().err
+    assert ev.main([]) == 2
+    assert "CHECKPOINT is needed" in capsys.readouterr().err
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    assert ev.main(["--policy", "expert", "--out", str(blocker / "sub")]) == 2
+    assert "cannot write" in capsys.readouterr().err
+    # A scene whose observations the networks cannot read: multimodal-trained vs the sensor run.
+    import shutil
+
+    bad = tmp_path / "run"
+    shutil.copytree(outputs / "run", bad)
+    for p in (bad / "checkpoints").rglob("state"):
+        for f in p.rglob("*"):
+            if f.is_file() and f.stat().st_size > 64:
+                f.write_bytes(b"corrupt!" * 16)
+    assert ev.main([str(bad), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "corrupt" in err and "Traceback" not in err
