@@ -230,18 +230,21 @@ def make_train(config: TrainConfig, env: Env | None = None) -> Trainer:
         first0 = jnp.ones(e, bool)
 
         def body(c, _):
-            s, mem, first, ended, final = c
+            s, mem, first, ended, final, ret = c
             a, mem = jax.vmap(lambda o, f, m: act(actor, o, f, m, None, True))(s.obs, first, mem)
             s2 = jax.vmap(eval_env.step)(s, a)
+            ret = ret + jnp.where(ended, 0.0, s2.reward)
             new = (s2.done > 0) & ~ended
             final = jax.tree.map(lambda f, v: jnp.where(new, v, f), final, s2.metrics)
-            return (s2, mem, jnp.zeros(e, bool), ended | new, final), None
+            return (s2, mem, jnp.zeros(e, bool), ended | new, final, ret), None
 
         init_final = jax.tree.map(jnp.zeros_like, s0.metrics)
-        (s, _, _, ended, final), _ = jax.lax.scan(body, (s0, mem0, first0, jnp.zeros(e, bool), init_final), None,
-                                                   length=cfg.max_episode_steps)
+        carry = (s0, mem0, first0, jnp.zeros(e, bool), init_final, jnp.zeros(e))
+        (s, _, _, ended, final, ret), _ = jax.lax.scan(body, carry, None, length=cfg.max_episode_steps)
         final = jax.tree.map(lambda f, v: jnp.where(ended, f, v), final, s.metrics)
         out = {f"eval/{k.split('/', 1)[1]}": jnp.mean(v) for k, v in final.items() if k.startswith("episode/")}
+        # The return of the first episode, whatever metrics the env reports (brax envs too).
+        out["eval/return"] = jnp.mean(ret)
         if "episode/success" in final:
             out["eval/success_rate"] = jnp.mean(final["episode/success"])
         if "episode/obstacles_passed" in final:

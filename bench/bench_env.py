@@ -1,0 +1,134 @@
+"""CorridorEnv throughput: decision steps/s, sensor and multimodal, with baselines in the same run.
+
+    python bench/bench_env.py                  # GPU: env1, 256 / 4096 / 16384 / 65536 drones
+    python bench/bench_env.py --quick          # CPU smoke run
+
+One env step = K = 20 physics substeps (PID + motors + mjx.step), the substep-wise collision
+and limit checks, rewards, and in multimodal mode a 144 x 256 depth render + grayscale.
+Baselines, same scene, same drones, same card:
+  * bare `mjx.step` x K on the World's contact-free physics model with the same integrator
+    (the physics floor of an env step), and with contacts on (MJX's own collision pipeline,
+    the design baseline of shared/gpu/README.md);
+  * vmapped `mjx.ray` at 144 x 256 (the rendering baseline), at the drone counts it fits.
+Batches that do not fit are reported as such; the largest batch tried that fits is listed.
+Writes $OUT/bench_env.json when $OUT is set.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import sys
+import time
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+from mujoco import mjx  # noqa: E402
+
+from jaxuav import camera as C  # noqa: E402
+from jaxuav import env as E  # noqa: E402
+from jaxuav import flight  # noqa: E402
+
+
+def timeit(f, x, reps):
+    out = f(x)
+    jax.block_until_ready(out)
+    t = time.perf_counter()
+    for _ in range(reps):
+        out = f(x)
+    jax.block_until_ready(out)
+    return (time.perf_counter() - t) / reps
+
+
+def env_rate(env, n, steps, reps):
+    """Decision steps/s of jit(scan(vmap(AutoReset(env).step))) for n drones."""
+    wrapped = E.AutoReset(env)
+    s = jax.jit(jax.vmap(wrapped.reset))(jax.random.split(jax.random.PRNGKey(0), n))
+    action = jnp.tile(jnp.array([0.0, 1.0, 0.0]), (n, 1))
+
+    @jax.jit
+    def run(s):
+        def body(s, _):
+            return jax.vmap(wrapped.step)(s, action), None
+        return jax.lax.scan(body, s, None, length=steps)[0].reward
+
+    return n * steps / timeit(run, s, reps)
+
+
+def bare_step_rate(world, model, n, substeps, steps, reps, integrator):
+    m = model.replace(opt=model.opt.replace(integrator=flight.INTEGRATORS[integrator]))
+    d0 = mjx.make_data(m)
+    d0 = d0.replace(qpos=d0.qpos.at[2].set(1.0))
+    ds = jax.vmap(lambda _: d0)(jnp.arange(n))
+
+    @jax.jit
+    def run(ds):
+        def body(ds, _):
+            return jax.vmap(mjx.step, in_axes=(None, 0))(m, ds), None
+        return jax.lax.scan(body, ds, None, length=steps * substeps)[0].qpos
+
+    return n * steps / timeit(run, ds, reps)
+
+
+def mjx_ray_rate(world, cam, n, reps):
+    layout = world.nominal
+    pos = jnp.tile(jnp.asarray(world.corridor.start, jnp.float32), (n, 1))
+    quat = jnp.tile(jnp.array([1.0, 0, 0, 0], jnp.float32), (n, 1))
+    f = jax.jit(jax.vmap(lambda p, q: C.render_depth_mjx(world, layout, p, q, cam)))
+    return n / timeit(lambda x: f(*x), (pos, quat), reps)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--scene", default="scenes/env1.toml")
+    args = ap.parse_args(argv)
+    dev = jax.devices()[0]
+    name = f"{dev.platform}:{dev.device_kind}"
+    if args.quick:
+        counts, mm_counts, ray_counts, steps, reps, cam = [16], [8], [8], 2, 1, C.Camera(height=36, width=64)
+    else:
+        counts, mm_counts, ray_counts, steps, reps, cam = [256, 4096, 16384, 65536], [256, 1024, 4096], [256, 1024], 10, 3, C.Camera()
+    sensor = E.CorridorEnv(args.scene, E.EnvConfig(obs="sensor"))
+    multi = E.CorridorEnv(sensor.world, E.EnvConfig(obs="multimodal", camera=cam))
+    world = sensor.world
+    fp = sensor.config.flight
+    k = fp.substeps
+    rows = []
+
+    def attempt(label, fn, n, frames=False):
+        try:
+            r = fn()
+            rows.append({"what": label, "drones": n, "frames_per_s" if frames else "steps_per_s": r})
+            unit = "frames/s" if frames else f"decision steps/s  ({r * k:.3e} physics steps/s)"
+            print(f"{label:<40} {n:>6} drones  {r:10.3e} {unit}", flush=True)
+            return r
+        except Exception as e:  # out of memory at the largest sizes: record and go on
+            rows.append({"what": label, "drones": n, "error": f"{type(e).__name__}: {str(e)[:200]}"})
+            print(f"{label:<40} {n:>6} drones  failed: {type(e).__name__}", flush=True)
+            return None
+
+    print(f"device {name}; scene {args.scene}; K = {k} substeps of {fp.sim_dt} s; integrator {fp.integrator}")
+    for n in counts:
+        attempt("env sensor", lambda: env_rate(sensor, n, steps, reps), n)
+        attempt(f"bare mjx.step x{k} (contacts off, {fp.integrator})",
+                lambda: bare_step_rate(world, world.physics_model, n, k, steps, reps, fp.integrator), n)
+        attempt(f"bare mjx.step x{k} (contacts on, Euler)",
+                lambda: bare_step_rate(world, world.mjx_model, n, k, steps, reps, "Euler"), n)
+    for n in mm_counts:
+        attempt(f"env multimodal {cam.height}x{cam.width}", lambda: env_rate(multi, n, steps, reps), n)
+    for n in ray_counts:
+        attempt(f"vmapped mjx.ray {cam.height}x{cam.width}", lambda: mjx_ray_rate(world, cam, n, reps), n, frames=True)
+    out = os.environ.get("OUT")
+    if out:
+        pathlib.Path(out, "bench_env.json").write_text(json.dumps({"device": name, "substeps": k, "rows": rows}, indent=1))
+
+
+if __name__ == "__main__":
+    main()

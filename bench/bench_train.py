@@ -1,0 +1,166 @@
+"""Training throughput and learning speed, with brax's SAC as the baseline in the same run.
+
+    python bench/bench_train.py pendulum           # ours vs brax SAC on brax inverted_pendulum
+    python bench/bench_train.py corridor --agent gtrxl --obs sensor --minutes 4 --seeds 0
+    python bench/bench_train.py pendulum --quick   # CPU smoke run
+
+pendulum: brax 0.14.2 `sac.train` and our trainer on the same brax env (backend mjx,
+episode length 1000), 256 envs, batch 256, 8 gradient updates per env step, replay 1M,
+8192 random steps, lr 6e-4, gamma 0.99, MLP 256 x 2 for both. brax calls
+`jax.device_put_replicated`, removed in jax 0.10; a shim restores it for the baseline.
+Throughput is env steps/s after the first evaluation (compile excluded) for both; returns
+are deterministic-policy eval returns at the same env steps.
+
+corridor: our trainer on a corridor scene until `--minutes` of wall-clock or 90% eval
+success; reports wall-clock and env steps to 90% (compile included, as a user waits it).
+Writes $OUT/bench_train_<mode>.json when $OUT is set.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import sys
+import time
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from jaxuav import config as C  # noqa: E402
+from jaxuav import train as T  # noqa: E402
+
+
+def _shim():
+    try:
+        jax.device_put_replicated  # noqa: B018
+    except AttributeError:
+        def dpr(x, devices):
+            return jax.tree.map(lambda a: jax.pmap(lambda _: a, devices=devices)(np.arange(len(devices))), x)
+        jax.device_put_replicated = dpr
+
+
+def brax_pendulum(steps, envs, grad, quick):
+    _shim()
+    from brax import envs as benvs
+    from brax.training.agents.sac import train as sac
+
+    env = benvs.get_environment("inverted_pendulum", backend="mjx")
+    times, marks, returns = [time.perf_counter()], [], []
+
+    def progress(n, metrics):
+        times.append(time.perf_counter())
+        marks.append(int(n))
+        returns.append(float(metrics.get("eval/episode_reward", np.nan)))
+        print(f"  brax  {n:>8} steps  {times[-1] - times[0]:7.1f}s  eval return {returns[-1]:.1f}", flush=True)
+
+    sac.train(environment=env, num_timesteps=steps, num_evals=4, episode_length=1000, num_envs=envs,
+              batch_size=256 if not quick else 32, grad_updates_per_step=grad, max_replay_size=1_000_000,
+              min_replay_size=8192 if not quick else 256, learning_rate=6e-4, discounting=0.99, seed=0,
+              progress_fn=progress)
+    sps = (marks[-1] - marks[0]) / (times[-1] - times[1]) if len(marks) >= 2 else float("nan")
+    return {"env_steps_per_s": sps, "evals": list(zip(marks, returns)), "total_s": times[-1] - times[0]}
+
+
+def ours_pendulum(steps, envs, grad, quick):
+    from brax import envs as benvs
+    from brax.envs.wrappers.training import EpisodeWrapper
+
+    env = EpisodeWrapper(benvs.get_environment("inverted_pendulum", backend="mjx"), episode_length=1000, action_repeat=1)
+    chunk = 50 if not quick else 5
+    cfg = C.preset("gpu", agent="mlp", num_drones=envs, total_steps=steps, random_steps=8192 if not quick else 256,
+                   replay_size=1_000_000 if not quick else 10_000, iters_per_chunk=chunk, eval_every=10**9,
+                   eval_episodes=16, max_episode_steps=1000, mlp_hidden=256,
+                   sac=dict(batch_size=256 if not quick else 32, grad_updates_per_step=grad, learning_rate=6e-4,
+                            gamma=0.99, max_grad_norm=0.0))
+    tr = T.make_train(cfg, env)
+    t0 = time.perf_counter()
+    ts = tr.init(jax.random.PRNGKey(0))
+    n_chunks = cfg.iterations // cfg.iters_per_chunk
+    evals, marks, times = [], [], []
+    eval_at = {max(1, n_chunks * (i + 1) // 4) - 1 for i in range(4)}
+    for c in range(n_chunks):
+        ts, m = tr.run_chunk(ts)
+        if c in eval_at:
+            # As for brax: wall clock between evaluations, evaluation included.
+            e = jax.device_get(tr.evaluate(ts.sac.actor, jax.random.PRNGKey(c)))
+            times.append(time.perf_counter())
+            marks.append(int(ts.env_steps))
+            evals.append(float(e["eval/return"]))
+            print(f"  ours  {marks[-1]:>8} steps  {times[-1] - t0:7.1f}s  eval return {evals[-1]:.1f}"
+                  f"  critic {float(m['train/critic_loss']):.3f}", flush=True)
+    sps = (marks[-1] - marks[0]) / (times[-1] - times[0]) if len(marks) >= 2 else float("nan")
+    return {"env_steps_per_s": sps, "evals": list(zip(marks, evals)), "total_s": time.perf_counter() - t0}
+
+
+def corridor(agent, obs, minutes, seed, scene, drones, image_hw):
+    cfg = C.preset("gpu", agent=agent, obs=obs, seed=seed, scene=scene, num_drones=drones, total_steps=50_000_000,
+                   iters_per_chunk=50, eval_every=2, eval_episodes=64, image_hw=tuple(image_hw))
+    tr = T.make_train(cfg)
+    t0 = time.perf_counter()
+    ts = tr.init(jax.random.PRNGKey(seed))
+    history = []
+    reached = None
+    c = 0
+    while time.perf_counter() - t0 < minutes * 60:
+        ts, m = tr.run_chunk(ts)
+        c += 1
+        if c % cfg.eval_every == 0:
+            e = jax.device_get(tr.evaluate(ts.sac.actor, jax.random.PRNGKey(10_000 + c)))
+            row = {"wall_s": time.perf_counter() - t0, "env_steps": int(ts.env_steps),
+                   "eval_success": float(e["eval/success_rate"]), "eval_obstacles": float(e["eval/obstacles_passed"]),
+                   "train_success": float(m["episode/success"]), "critic_loss": float(m["train/critic_loss"])}
+            history.append(row)
+            print(f"  {agent}/{obs} seed {seed}: {row}", flush=True)
+            if reached is None and row["eval_success"] >= 0.9:
+                reached = row
+                break
+    return {"agent": agent, "obs": obs, "seed": seed, "drones": drones, "reached_90": reached, "history": history,
+            "final": history[-1] if history else None}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("mode", choices=["pendulum", "corridor"])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--steps", type=int, default=300_000)
+    ap.add_argument("--envs", type=int, default=256)
+    ap.add_argument("--grad", type=int, default=8)
+    ap.add_argument("--agent", default="gtrxl")
+    ap.add_argument("--obs", default="sensor")
+    ap.add_argument("--minutes", type=float, default=4.0)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0])
+    ap.add_argument("--scene", default="scenes/env1.toml")
+    ap.add_argument("--drones", type=int, default=256)
+    ap.add_argument("--image-hw", type=int, nargs=2, default=[144, 256])
+    ap.add_argument("--skip-brax", action="store_true")
+    args = ap.parse_args(argv)
+    dev = jax.devices()[0]
+    res = {"device": f"{dev.platform}:{dev.device_kind}"}
+    print("device", res["device"], flush=True)
+    if args.mode == "pendulum":
+        steps = args.steps if not args.quick else 2_000
+        envs = args.envs if not args.quick else 16
+        grad = args.grad if not args.quick else 1
+        res["ours"] = ours_pendulum(steps, envs, grad, args.quick)
+        if not args.skip_brax:
+            res["brax"] = brax_pendulum(steps, envs, grad, args.quick)
+            res["speedup"] = res["ours"]["env_steps_per_s"] / res["brax"]["env_steps_per_s"]
+        print(json.dumps({k: v for k, v in res.items()}, indent=1))
+    else:
+        res["runs"] = [corridor(args.agent, args.obs, args.minutes, s, args.scene, args.drones, args.image_hw)
+                       for s in args.seeds]
+        print(json.dumps(res, indent=1))
+    out = os.environ.get("OUT")
+    if out:
+        tag = args.mode if args.mode == "pendulum" else f"corridor_{args.agent}_{args.obs}"
+        pathlib.Path(out, f"bench_train_{tag}.json").write_text(json.dumps(res, indent=1))
+
+
+if __name__ == "__main__":
+    main()
