@@ -1,0 +1,142 @@
+"""PID cascade unit tests: clipping, attitude construction, hover, mixer priorities, anti-windup.
+
+Closed-loop numbers (hover, step responses, tilt limit over 1,000 random sequences) are in
+tests/test_flight.py, which flies the cascade through MJX.
+"""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxuav import control as C
+from jaxuav import geometry as G
+from jaxuav import quadrotor as Q
+
+AF, RO, GA, LI = Q.Airframe(), Q.Rotor(), C.Gains(), C.Limits()
+ID = jnp.array([1.0, 0.0, 0.0, 0.0])
+Z3 = jnp.zeros(3)
+
+
+def _pid(command, vel, quat, rates, state, gains, limits):
+    return C.pid(gains, limits, AF, RO, state, command, vel, quat, rates, 0.01)
+
+
+_pid_jit = jax.jit(_pid)
+
+
+def run_pid(command, vel=Z3, quat=ID, rates=Z3, state=None, gains=GA, limits=LI, jit=True):
+    state = C.PIDState.zeros() if state is None else state
+    f = _pid_jit if jit else _pid
+    return f(jnp.asarray(command, jnp.float32), jnp.asarray(vel, jnp.float32), quat, rates, state, gains, limits)
+
+
+def test_command_clipped_per_axis():
+    np.testing.assert_allclose(np.asarray(C.clip_command(jnp.array([2.0, 2.0, 2.0]), 2.0)), [2, 2, 2])
+    np.testing.assert_allclose(np.asarray(C.clip_command(jnp.array([3.0, -5.0, 0.5]), 2.0)), [2, -2, 0.5])
+    _, _, info = run_pid([3.0, 3.0, -3.0])
+    np.testing.assert_allclose(np.asarray(info.command), [2, 2, -2])
+
+
+def test_attitude_from_z_has_zero_yaw():
+    @jax.jit
+    def f(key):
+        b3 = jax.random.normal(key, (256, 3)) * jnp.array([0.6, 0.6, 0.2]) + jnp.array([0, 0, 1.0])
+        b3 = b3 / jnp.linalg.norm(b3, axis=-1, keepdims=True)
+        q = C.attitude_from_z(b3)
+        axes = [G.quat_rotate(q, jnp.broadcast_to(e, b3.shape)) for e in jnp.eye(3)]
+        return b3, q, G.quat_to_euler(q), axes
+
+    b3, q, eul, (body_x, nose, z) = f(jax.random.PRNGKey(0))
+    np.testing.assert_allclose(np.asarray(jnp.linalg.norm(q, axis=-1)), 1.0, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(z), np.asarray(b3), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(eul[:, 2]), 0.0, atol=1e-5)
+    # the nose (body +y) stays in the vertical plane through world +y, pointing forward
+    np.testing.assert_allclose(np.asarray(body_x[:, 1]), 0.0, atol=1e-5)
+    assert float(jnp.min(nose[:, 1])) > 0
+
+
+def test_hover_command_at_rest():
+    u, st, info = run_pid([0.0, 0.0, 0.0])
+    np.testing.assert_allclose(np.asarray(u), Q.hover_command(AF, RO), rtol=1e-6)
+    assert float(info.thrust) == pytest.approx(9.81, rel=1e-6)
+    np.testing.assert_allclose(np.asarray(st.vel_int), 0.0)
+
+
+def test_responses_have_the_right_sign():
+    # +y command: tilt the nose down (negative rotation about x) -> rear rotors up
+    u, _, info = run_pid([0.0, 1.0, 0.0])
+    assert float(u[1] + u[3]) > float(u[0] + u[2])
+    assert 0 < float(info.tilt_des) < LI.tilt_max
+    # +x command: roll right (rotation about +y) -> left rotors (1, 2) up
+    u, _, _ = run_pid([1.0, 0.0, 0.0])
+    assert float(u[1] + u[2]) > float(u[0] + u[3])
+    # climb: all four up, equally
+    u, _, _ = run_pid([0.0, 0.0, 1.0])
+    assert float(u[0]) > Q.hover_command(AF, RO) and float(jnp.ptp(u)) < 1e-6
+
+
+def test_tilt_limit_on_desired_attitude():
+    for lim in (math.radians(35.0), math.radians(20.0)):
+        _, _, info = run_pid([2.0, -2.0, 0.0], vel=jnp.array([-2.0, 2.0, 0.0]), limits=LI.replace(tilt_max=lim))
+        assert float(info.tilt_des) == pytest.approx(lim, abs=1e-5)
+
+
+def test_mixer_priorities():
+    t_hover = 9.81
+    mixp = jax.jit(lambda t, tq: C.mix_prioritized(t, tq, AF, RO))
+    mix = jax.jit(lambda t, tq: Q.mix(t, tq, AF, RO))
+    wrench = jax.jit(lambda u: Q.wrench(u, AF, RO))
+    # unsaturated: the prioritized mixer is the plain inverse
+    tq = jnp.array([0.02, -0.03, 0.004])
+    np.testing.assert_allclose(np.asarray(mixp(jnp.float32(t_hover), tq)),
+                               np.asarray(mix(jnp.float32(t_hover), tq)), atol=1e-6)
+    # a huge yaw demand with a roll demand: roll kept, yaw trimmed to what fits, u in [0, 1]
+    tq = jnp.array([0.3, 0.0, 1.0])
+    u = mixp(jnp.float32(t_hover), tq)
+    assert float(u.min()) >= 0 and float(u.max()) <= 1
+    f, t = wrench(u)
+    assert float(t[0]) == pytest.approx(0.3, rel=1e-4)
+    assert 0 < float(t[2]) < 1.0
+    # roll/pitch beyond authority: scaled, never more than the rotors can give
+    u = mixp(jnp.float32(t_hover), jnp.array([5.0, 5.0, 0.0]))
+    assert float(u.min()) >= 0 and float(u.max()) <= 1
+    _, t = wrench(u)
+    assert float(t[0]) == pytest.approx(float(t[1]), rel=1e-4) and float(t[0]) > 0
+
+
+def test_integrator_anti_windup():
+    @jax.jit
+    def steps(st, v, n):
+        return jax.lax.fori_loop(0, n, lambda i, st: run_pid([0.0, 0.0, 0.0], vel=v, state=st, jit=False)[1], st)
+
+    # a large error (outside the band): the integrator does not move
+    st = steps(C.PIDState.zeros(), jnp.array([1.0, 1.0, 1.0]), 50)
+    np.testing.assert_allclose(np.asarray(st.vel_int), 0.0)
+    # a small steady error inside the band integrates (vel_i e dt a step), then clamps
+    st = steps(C.PIDState.zeros(), jnp.array([0.05, -0.05, 0.05]), 100)
+    np.testing.assert_allclose(np.asarray(st.vel_int), np.array([-1, 1, -1]) * 0.05 * 0.01 * 100 * np.asarray(GA.vel_i), rtol=1e-4)
+    st = steps(st, jnp.array([0.05, -0.05, 0.05]), 10000)
+    np.testing.assert_allclose(np.asarray(st.vel_int), [-GA.vel_i_limit, GA.vel_i_limit, -GA.vel_i_limit], rtol=1e-6)
+    # the tilt limit freezes the horizontal integrator
+    st0 = C.PIDState.zeros().replace(vel_int=jnp.array([0.0, 0.0, 0.0]))
+    g = GA.replace(vel_i_band=10.0)
+    _, st1, _ = run_pid([2.0, 0.0, 0.0], vel=jnp.array([-2.0, 0.0, 0.0]), state=st0, gains=g)
+    assert float(st1.vel_int[0]) == 0.0
+
+
+def test_gains_are_dynamic_leaves():
+    traces = []
+
+    @jax.jit
+    def f(gains, limits):
+        traces.append(1)
+        return run_pid([0.0, 1.0, 0.0], gains=gains, limits=limits, jit=False)[0]
+
+    u1 = f(GA, LI)
+    u2 = f(GA.replace(vel_p=(1.0, 1.0, 1.0), att_p=(4.0, 4.0, 2.0)), LI.replace(tilt_max=0.3, v_max=1.5))
+    assert len(traces) == 1
+    assert not np.allclose(np.asarray(u1), np.asarray(u2))
+    assert len(jax.tree.leaves(GA)) >= 10 and len(jax.tree.leaves(LI)) >= 5
