@@ -1,0 +1,323 @@
+"""Gated Transformer-XL (GTrXL) of paper section 3.4 (Parisotto et al. 2019), in Flax Linen.
+
+One set of parameters, three ways to run it:
+
+- ``GTrXL.__call__(x [T, d], first [T]) -> [T, d]`` -- the *window path*, for learning from
+  replayed windows. ``first[t]`` True means step t starts an episode: nothing before t is
+  attended from t onward.
+- ``GTrXL.step(x [d], first [], memory) -> ([d], memory)`` -- the *step path*, for acting one
+  decision at a time with a carried ``Memory`` (``init_memory`` makes an empty one).
+- ``GTrXL.two_stream(x [T, d], xq [T, d], first [T]) -> ([T, d], [T, d])`` -- context stream
+  (identical to the window path over ``x``) and query stream: query output t is what the window
+  path would give at t if token t were replaced by ``xq[t]`` while tokens < t stay from ``x``
+  (XLNet-style two-stream attention). SAC uses it to evaluate Q(s_t, a ~ pi) at every position
+  of a replayed window in one pass.
+
+Every layer (paper section 3.4, eqs. 17-19: identity-map reordering, relative attention over
+a stop-gradient memory, gating in place of residuals):
+
+    Y'  = RelMHA(LN([SG(M), E]))
+    Y   = g_MHA(E, ReLU(Y'))
+    E'' = f(LN(Y))                        f = Dense(ff) -> ReLU -> Dense(d)
+    E'  = g_MLP(Y, ReLU(E''))
+
+and the GRU gate of eq. 20:
+
+    g(x, y): r = s(W_r y + U_r x), z = s(W_z y + U_z x - b_g),
+             h = tanh(W_g y + U_g (r * x)), g = (1 - z) * x + z * h,
+
+with b_g a learnable per-layer, per-gate vector initialised to ``gate_bias_init`` (2): z starts
+near s(-2) ~ 0.12, so each layer starts close to the identity.
+
+Attention at position t sees at most the previous ``mem_len`` steps plus itself (a sliding
+window) and never crosses an episode start; the window path applies the same window inside a
+replayed segment that the step path gets from its memory, so both paths agree for any
+sequence length. Positions enter only through Transformer-XL relative attention: sinusoid
+R_{t-k} with learned per-head biases u (content) and v (position). The paper's Phase 1-2 also
+multiplies the input by an absolute sinusoid; that is left out on purpose: absolute positions
+would tie a token's features to where a replayed window happens to start, and the step and
+window paths could no longer agree.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import flax
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+_DTYPES = ("float32", "bfloat16")
+# Finite rather than -inf so that a fully masked row (impossible here: a position always sees
+# itself) could never turn into NaN.
+_MASKED_LOGIT = -1e30
+
+
+@dataclasses.dataclass(frozen=True)
+class GTrXLConfig:
+    """Static GTrXL sizes (paper 5.1: d = 48, 4 heads, 4 layers; memory eta = 16).
+
+    ``ff_dim`` (hidden width of the per-layer MLP f of eq. 19) is not given by the paper; 4 d is
+    the usual Transformer ratio. ``dtype`` is the matmul compute dtype; parameters, the
+    residual stream between layers (gate outputs, memory), LayerNorm statistics and the
+    attention softmax stay float32.
+    """
+
+    d_model: int = 48
+    num_heads: int = 4
+    num_layers: int = 4
+    mem_len: int = 16
+    ff_dim: int = 192
+    gate_bias_init: float = 2.0
+    dtype: str = "float32"
+
+    def __post_init__(self):
+        for name in ("d_model", "num_heads", "num_layers", "mem_len", "ff_dim"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"GTrXLConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.d_model % self.num_heads:
+            raise ValueError(
+                f"GTrXLConfig.d_model ({self.d_model}) must be divisible by num_heads "
+                f"({self.num_heads})"
+            )
+        if self.dtype not in _DTYPES:
+            raise ValueError(f"GTrXLConfig.dtype must be one of {_DTYPES}, got {self.dtype!r}")
+
+    @property
+    def head_dim(self) -> int:
+        return self.d_model // self.num_heads
+
+
+@flax.struct.dataclass
+class Memory:
+    """Carried state of the step path.
+
+    tokens: [num_layers, mem_len, d_model] -- each layer's *input* over the previous mem_len
+        steps, oldest first (the M of eq. 17).
+    valid: [mem_len] bool -- slot holds a step of the current episode.
+    """
+
+    tokens: jax.Array
+    valid: jax.Array
+
+
+def init_memory(config: GTrXLConfig) -> Memory:
+    """An empty memory (no valid slots) for ``GTrXL.step``; batch it with ``jax.tree.map``."""
+    return Memory(
+        tokens=jnp.zeros((config.num_layers, config.mem_len, config.d_model), jnp.float32),
+        valid=jnp.zeros((config.mem_len,), bool),
+    )
+
+
+def sinusoid_embedding(num_positions: int, d_model: int) -> np.ndarray:
+    """Transformer-XL relative position table R [num_positions, d_model] for distances 0, 1, ..."""
+    inv_freq = 1.0 / (10000.0 ** (np.arange(0, d_model, 2, dtype=np.float64) / d_model))
+    angles = np.arange(num_positions, dtype=np.float64)[:, None] * inv_freq[None, :]
+    table = np.concatenate([np.sin(angles), np.cos(angles)], axis=-1)
+    return table[:, :d_model].astype(np.float32)
+
+
+def window_mask(first: jax.Array, mem_len: int) -> tuple[jax.Array, np.ndarray]:
+    """Attention pattern of the window path.
+
+    Returns (allowed [T, T] bool, dist [T, T] int): query t may attend key k iff
+    0 <= t - k <= mem_len and no episode starts in (k, t]; dist = t - k clipped to
+    [0, mem_len] (only read where allowed). dist depends on T only, so it stays a constant.
+    """
+    num_steps = first.shape[0]
+    steps = np.arange(num_steps)
+    dist = steps[:, None] - steps[None, :]
+    in_window = (dist >= 0) & (dist <= mem_len)
+    segment = jnp.cumsum(jnp.asarray(first, bool).astype(jnp.int32))
+    same_episode = segment[:, None] == segment[None, :]
+    return jnp.asarray(in_window) & same_episode, np.clip(dist, 0, mem_len)
+
+
+def two_stream_mask(first: jax.Array, mem_len: int) -> tuple[jax.Array, np.ndarray]:
+    """Attention pattern over the concatenated tokens [context (T), query (T)].
+
+    Context queries see context keys as in ``window_mask``. Query t sees context keys k < t of
+    its window and episode, and its own query token (distance 0), exactly what position t
+    would see in the window path with token t substituted. Shapes [2T, 2T].
+    """
+    num_steps = first.shape[0]
+    ctx_allowed, ctx_dist = window_mask(first, mem_len)
+    strictly_before = jnp.asarray(ctx_dist > 0)
+    eye = np.eye(num_steps, dtype=bool)
+    nothing = np.zeros((num_steps, num_steps), bool)
+    allowed = jnp.block(
+        [[ctx_allowed, jnp.asarray(nothing)], [ctx_allowed & strictly_before, jnp.asarray(eye)]]
+    )
+    zeros = np.zeros((num_steps, num_steps), ctx_dist.dtype)
+    dist = np.block([[ctx_dist, zeros], [ctx_dist, zeros]])
+    return allowed, dist
+
+
+class RelMultiHeadAttention(nn.Module):
+    """Transformer-XL relative multi-head attention (RelMHA of paper eq. 17).
+
+    score(t, k) = [(q_t + u) . k_k + (q_t + v) . W_R R_{t-k}] / sqrt(d_head), per head; no
+    biases on the projections because u and v play that role in Transformer-XL.
+    """
+
+    config: GTrXLConfig
+
+    @nn.compact
+    def __call__(self, q_in, kv_in, allowed, dist):
+        """q_in [Tq, d], kv_in [Tk, d] (both already layer-normed), allowed [Tq, Tk] bool,
+        dist [Tq, Tk] int in [0, mem_len] -> [Tq, d]."""
+        cfg = self.config
+        dtype = jnp.dtype(cfg.dtype)
+        heads, head_dim = cfg.num_heads, cfg.head_dim
+        proj = lambda shape, name: nn.DenseGeneral(
+            shape, use_bias=False, dtype=dtype, name=name
+        )
+        query = proj((heads, head_dim), "query")(q_in)
+        key = proj((heads, head_dim), "key")(kv_in)
+        value = proj((heads, head_dim), "value")(kv_in)
+        rel = sinusoid_embedding(cfg.mem_len + 1, cfg.d_model)
+        rel_key = proj((heads, head_dim), "rel_key")(jnp.asarray(rel))
+        u = self.param("u", nn.initializers.zeros, (heads, head_dim))
+        v = self.param("v", nn.initializers.zeros, (heads, head_dim))
+
+        content = jnp.einsum("qhc,khc->hqk", query + u.astype(dtype), key)
+        # One score per (query, distance) then a constant-index gather: cheaper than
+        # projecting R for every (query, key) pair.
+        by_distance = jnp.einsum("qhc,phc->hqp", query + v.astype(dtype), rel_key)
+        position = by_distance[:, np.arange(dist.shape[0])[:, None], dist]
+        logits = (content + position).astype(jnp.float32) / np.sqrt(head_dim)
+        logits = jnp.where(allowed[None], logits, _MASKED_LOGIT)
+        weights = jax.nn.softmax(logits, axis=-1).astype(dtype)
+        attended = jnp.einsum("hqk,khc->qhc", weights, value)
+        return nn.DenseGeneral(
+            cfg.d_model, axis=(-2, -1), use_bias=False, dtype=dtype, name="out"
+        )(attended)
+
+
+class GRUGate(nn.Module):
+    """GRU-type gate g(x, y) of paper eq. 20 (Parisotto et al. 2019)."""
+
+    config: GTrXLConfig
+
+    @nn.compact
+    def __call__(self, x, y):
+        cfg = self.config
+        d = cfg.d_model
+        dtype = jnp.dtype(cfg.dtype)
+        # W_r, W_z, W_g fused into one matmul on y and U_r, U_z into one on x; same parameters
+        # as six separate d x d matrices (U_g must act on r * x, so it stays separate).
+        dense = lambda features, name: nn.Dense(
+            features, use_bias=False, dtype=dtype, name=name
+        )
+        # Matmuls run in the compute dtype; the gate arithmetic and its output (the residual
+        # stream) stay float32 so that bf16 rounding does not pile up across layers and steps.
+        w_rzg = dense(3 * d, "w_rzg")(y).astype(jnp.float32)
+        u_rz = dense(2 * d, "u_rz")(x).astype(jnp.float32)
+        b_g = self.param("b_g", nn.initializers.constant(cfg.gate_bias_init), (d,))
+        wr, wz, wg = jnp.split(w_rzg, 3, axis=-1)
+        ur, uz = jnp.split(u_rz, 2, axis=-1)
+        r = jax.nn.sigmoid(wr + ur)
+        z = jax.nn.sigmoid(wz + uz - b_g)
+        h = jnp.tanh(wg + dense(d, "u_g")(r * x).astype(jnp.float32))
+        return (1.0 - z) * x + z * h
+
+
+class GTrXLLayer(nn.Module):
+    """One GTrXL layer, paper eqs. 17-19 with the gates of eq. 20."""
+
+    config: GTrXLConfig
+
+    @nn.compact
+    def __call__(self, e, kv, allowed, dist):
+        """e [Tq, d] queries' own tokens (the layer input E), kv [Tk, d] raw tokens attended to
+        ([SG(M), E] or the two-stream concatenation) -> E' [Tq, d]."""
+        cfg = self.config
+        dtype = jnp.dtype(cfg.dtype)
+        norm_attn = nn.LayerNorm(dtype=dtype, name="ln_attn")
+        y_bar = RelMultiHeadAttention(cfg, name="attn")(norm_attn(e), norm_attn(kv), allowed, dist)
+        y = GRUGate(cfg, name="gate_attn")(e, nn.relu(y_bar))
+        hidden = nn.relu(nn.Dense(cfg.ff_dim, dtype=dtype, name="mlp_in")(
+            nn.LayerNorm(dtype=dtype, name="ln_mlp")(y)))
+        e_bar = nn.Dense(cfg.d_model, dtype=dtype, name="mlp_out")(hidden)
+        return GRUGate(cfg, name="gate_mlp")(y, nn.relu(e_bar))
+
+
+class GTrXL(nn.Module):
+    """Stack of ``num_layers`` GTrXL layers; see the module docstring for the three paths."""
+
+    config: GTrXLConfig
+
+    def setup(self):
+        self.layers = [GTrXLLayer(self.config) for _ in range(self.config.num_layers)]
+
+    def __call__(self, x, first):
+        """Window path: x [T, d], first [T] bool -> [T, d]."""
+        return self.hidden_states(x, first)[-1]
+
+    def hidden_states(self, x, first):
+        """Window path keeping every layer's input and the final output: [num_layers + 1, T, d]."""
+        allowed, dist = window_mask(first, self.config.mem_len)
+        e = x.astype(jnp.float32)
+        states = [e]
+        for layer in self.layers:
+            e = layer(e, e, allowed, dist)
+            states.append(e)
+        return jnp.stack(states)
+
+    def apply_layer(self, index: int, x, first):
+        """Window path through layer ``index`` alone (a diagnostic: identity at init)."""
+        allowed, dist = window_mask(first, self.config.mem_len)
+        e = x.astype(jnp.float32)
+        return self.layers[index](e, e, allowed, dist)
+
+    def step(self, x, first, memory: Memory):
+        """Step path: x [d], first scalar bool, memory -> (y [d], new memory).
+
+        A step with ``first`` True forgets the whole memory before attending, so acting matches
+        the window path's episode masking.
+        """
+        cfg = self.config
+        valid = memory.valid & ~jnp.asarray(first, bool)
+        allowed = jnp.concatenate([valid, jnp.ones((1,), bool)])[None, :]
+        dist = np.arange(cfg.mem_len, -1, -1)[None, :]
+        e = x.astype(jnp.float32)[None, :]
+        new_tokens = []
+        for index, layer in enumerate(self.layers):
+            past = jax.lax.stop_gradient(memory.tokens[index]).astype(jnp.float32)
+            new_tokens.append(jnp.concatenate([past[1:], e], axis=0))
+            e = layer(e, jnp.concatenate([past, e], axis=0), allowed, dist)
+        new_memory = Memory(
+            tokens=jnp.stack(new_tokens).astype(memory.tokens.dtype),
+            valid=jnp.concatenate([valid[1:], jnp.ones((1,), bool)]),
+        )
+        return e[0], new_memory
+
+    def two_stream(self, x, xq, first):
+        """Two-stream path: context x [T, d], query tokens xq [T, d], first [T] ->
+        (context output [T, d] == window path over x, query output [T, d]).
+
+        Both streams run as one sequence of 2T tokens under ``two_stream_mask``, so every
+        dense layer is batched once (about 2x the window path's cost).
+        """
+        num_steps = x.shape[0]
+        allowed, dist = two_stream_mask(first, self.config.mem_len)
+        e = jnp.concatenate([x, xq], axis=0).astype(jnp.float32)
+        for layer in self.layers:
+            e = layer(e, e, allowed, dist)
+        return e[:num_steps], e[num_steps:]
+
+
+__all__ = [
+    "GTrXL",
+    "GTrXLConfig",
+    "GTrXLLayer",
+    "GRUGate",
+    "Memory",
+    "RelMultiHeadAttention",
+    "init_memory",
+    "sinusoid_embedding",
+    "two_stream_mask",
+    "window_mask",
+]

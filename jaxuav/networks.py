@@ -1,0 +1,486 @@
+"""Actor and twin critics of GTrXL-SAC (paper 5.1, Tables 1-2) and the MLP baselines.
+
+Build everything through one factory::
+
+    nets = make_networks(NetworkConfig(agent="gtrxl", obs="multimodal"))
+
+``nets`` is a frozen ``Networks`` of pure functions (jit them at the top; batch with vmap):
+
+    actor_init(key, obs_window) -> actor_params
+    actor_window(actor_params, obs_window, first) -> (mean [T, A], log_std [T, A])
+    actor_step(actor_params, obs, first, memory) -> ((mean [A], log_std [A]), memory)
+    actor_init_memory() -> memory
+    critic_init(key, obs_window, act_window) -> critic_params        (both twins, leading axis 2)
+    critic_window(critic_params, obs_window, act_window, first) -> q [2, T]
+    critic_two_stream(critic_params, obs_window, act_window, policy_act_window, first) -> q [2, T]
+    sample_action(key, mean, log_std, v_max) -> (action [..., A], log_prob [...])
+    deterministic_action(mean, v_max) -> action [..., A]
+
+Shapes. An observation is a dict ``{'state': f32[10]}`` (``obs='sensor'``) or
+``{'state': f32[10], 'image': uint8[H, W]}`` (``obs='multimodal'``; grayscale, scaled to [0, 1]
+inside). ``*_window`` functions take a leading time axis T on every leaf and ``first`` bool [T]
+(``first[t]`` True: step t starts an episode, so nothing earlier is attended from t on).
+``actor_step`` takes one unbatched step, with scalar ``first``: pass True on an episode's first
+step and the memory is forgotten inside, so acting never needs to reset memory by hand.
+Batches of windows or of drones: ``jax.vmap`` with params unbatched, e.g.
+``jax.vmap(nets.critic_window, in_axes=(None, 0, 0, 0))`` -> q [B, 2, T]; memory batches with
+``jax.tree.map(lambda m: jnp.broadcast_to(m, (N,) + m.shape), nets.actor_init_memory())``.
+
+``critic_two_stream`` gives, at every position t, Q(h_{<t} replayed, s_t, policy_act[t]): the
+history positions hold the replayed (obs, action) tokens while token t carries the policy's
+action (two-stream attention, ``gtrxl.GTrXL.two_stream``); that is what the SAC actor loss and
+the soft target need from a replayed window. ``critic_window`` gives Q of the replayed actions.
+
+Actions: ``sample_action`` draws u ~ N(mean, exp(log_std)) and returns a = v_max tanh(u) in
+[-v_max, v_max] (``v_max`` is dynamic: a scalar or an [A] array) with log-prob including the
+tanh and v_max Jacobian, log pi(a) = log N(u) - sum log(v_max (1 - tanh(u)^2)), i.e. the density
+of the velocity command in m/s units. ``log_std`` is soft-clipped into
+[log_std_min, log_std_max] = [-5, 2] by a rescaled tanh (the CleanRL/SAC convention), so it
+keeps a gradient everywhere rather than being cut off by a hard clip.
+
+The MLP baselines (``agent='mlp'``, the paper's "SAC") have the same signatures: they ignore
+``first``, their memory is the empty pytree ``()``, and ``critic_two_stream`` is simply Q of the
+policy actions. Their hidden layers use ReLU (the SAC reference; the paper does not say), on
+[CNN features ++ raw state (++ action)].
+
+Inputs are used as given: the state is not normalised here (positions of tens of metres would
+saturate the first tanh layer), so the environment or trainer should scale it; actions go to the
+critic in the units the trainer stores (``sample_action`` returns m/s).
+
+Deviations from the paper, on purpose: the actor head is FC 48 -> 2 x 3 (mean, log_std) for a
+tanh-squashed Gaussian instead of Table 1's FC 48 -> 3 softmax (SAC needs a continuous density;
+DESIGN.md "Agent"); the critic head FC 48 -> 1 has no activation, as a Q value must be an
+unbounded real, where Table 2 writes "Softmax" (a softmax over one output would be the constant
+1); Table 2's action FC reads (10, 24), we use (3, 24) since the action is 3-d.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxuav import gtrxl
+
+# Table 1 / Table 2 CNN: (conv 3x3 output channels, max-pool window or None); all VALID,
+# conv stride 1, pool stride 2, ELU after every conv.
+CNN_LAYERS: tuple[tuple[int, int | None], ...] = (
+    (16, 4),
+    (32, 4),
+    (32, 3),
+    (16, 3),
+    (8, None),
+    (4, None),
+)
+_CONV_KERNEL = 3
+_POOL_STRIDE = 2
+
+
+def _cnn_side(n: int) -> int:
+    """Output length of one spatial axis of length n through the CNN, or 0 if it vanishes."""
+    for _, pool in CNN_LAYERS:
+        if n < _CONV_KERNEL:
+            return 0
+        n = n - _CONV_KERNEL + 1
+        if pool is not None:
+            if n < pool:
+                return 0
+            n = (n - pool) // _POOL_STRIDE + 1
+    return n
+
+
+def _min_cnn_side() -> int:
+    n = 1
+    while _cnn_side(n) < 1:
+        n += 1
+    return n
+
+
+CNN_MIN_SIDE: int = _min_cnn_side()
+"""Smallest image height and width the CNN accepts (128, giving 1 x 1 x 4 = 4 features)."""
+
+
+def cnn_output_shape(height: int, width: int) -> tuple[int, int, int]:
+    """(h, w, channels) of the CNN's last feature map for a height x width image.
+
+    Per axis: conv n -> n - 2, max-pool k stride 2 n -> (n - k) // 2 + 1, in the order of
+    ``CNN_LAYERS``: 144 x 256 -> 2 x 9 x 4 (Table 1). Raises ValueError if the image is too
+    small for any layer.
+    """
+    h, w = _cnn_side(int(height)), _cnn_side(int(width))
+    if h < 1 or w < 1:
+        raise ValueError(
+            f"image {height} x {width} is too small for the paper's CNN (Table 1): height and "
+            f"width must both be >= {CNN_MIN_SIDE}"
+        )
+    return h, w, CNN_LAYERS[-1][0]
+
+
+def cnn_feature_count(height: int, width: int) -> int:
+    """Number of CNN features for a height x width image (72 for the paper's 144 x 256)."""
+    h, w, c = cnn_output_shape(height, width)
+    return h * w * c
+
+
+@dataclasses.dataclass(frozen=True)
+class NetworkConfig:
+    """Static network configuration (paper 5.1, Tables 1-2).
+
+    agent: 'gtrxl' (GTrXL-SAC) or 'mlp' (the paper's SAC baseline: actor 5 FC, critic 4 FC).
+    obs: 'sensor' (state only, 5.1.1) or 'multimodal' (state + grayscale image, 5.1.2).
+    image_hw: image height, width for 'multimodal' (paper: 144 x 256).
+    d_model, num_heads, num_layers, mem_len, ff_dim: GTrXL sizes (5.1: 48, 4, 4; eta = 16;
+        ff_dim, the GTrXL MLP width, is not in the paper: 4 d). The multimodal critic's state
+        and action FCs are d_model // 2 = 24 wide (Table 2), so its concat is 72 + 24 + 24.
+    action_dim: 3 (velocity command).
+    mlp_hidden: hidden width of the MLP baselines; the paper does not give it, 256 is the SAC
+        default (Haarnoja et al. 2018).
+    log_std_min, log_std_max: range of the actor's log standard deviation.
+    dtype: compute dtype, 'float32' or 'bfloat16' (parameters and outputs stay float32).
+    """
+
+    agent: str = "gtrxl"
+    obs: str = "sensor"
+    image_hw: tuple[int, int] = (144, 256)
+    d_model: int = 48
+    num_heads: int = 4
+    num_layers: int = 4
+    mem_len: int = 16
+    ff_dim: int = 192
+    action_dim: int = 3
+    mlp_hidden: int = 256
+    log_std_min: float = -5.0
+    log_std_max: float = 2.0
+    dtype: str = "float32"
+
+    def __post_init__(self):
+        if self.agent not in ("gtrxl", "mlp"):
+            raise ValueError(f"NetworkConfig.agent must be 'gtrxl' or 'mlp', got {self.agent!r}")
+        if self.obs not in ("sensor", "multimodal"):
+            raise ValueError(
+                f"NetworkConfig.obs must be 'sensor' or 'multimodal', got {self.obs!r}"
+            )
+        object.__setattr__(self, "image_hw", tuple(int(n) for n in self.image_hw))
+        if len(self.image_hw) != 2:
+            raise ValueError(f"NetworkConfig.image_hw must be (height, width), got {self.image_hw}")
+        if self.obs == "multimodal":
+            cnn_output_shape(*self.image_hw)
+        for name in ("action_dim", "mlp_hidden"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"NetworkConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if not self.log_std_min < self.log_std_max:
+            raise ValueError("NetworkConfig.log_std_min must be < log_std_max")
+        self.gtrxl_config()
+
+    def gtrxl_config(self) -> gtrxl.GTrXLConfig:
+        return gtrxl.GTrXLConfig(
+            d_model=self.d_model,
+            num_heads=self.num_heads,
+            num_layers=self.num_layers,
+            mem_len=self.mem_len,
+            ff_dim=self.ff_dim,
+            dtype=self.dtype,
+        )
+
+    @property
+    def compute_dtype(self):
+        return jnp.dtype(self.dtype)
+
+
+class CNN(nn.Module):
+    """Image encoder of Tables 1-2: uint8 [..., H, W] -> f32-or-compute-dtype [..., F]."""
+
+    config: NetworkConfig
+
+    @nn.compact
+    def __call__(self, image):
+        height, width = image.shape[-2:]
+        if (height, width) != self.config.image_hw:
+            raise ValueError(
+                f"image is {height} x {width} but NetworkConfig.image_hw is {self.config.image_hw}"
+            )
+        dtype = self.config.compute_dtype
+        x = (image.astype(jnp.float32) / 255.0)[..., None]
+        for channels, pool in CNN_LAYERS:
+            x = nn.elu(nn.Conv(channels, (_CONV_KERNEL,) * 2, padding="VALID", dtype=dtype)(x))
+            if pool is not None:
+                x = nn.max_pool(x, (pool, pool), strides=(_POOL_STRIDE,) * 2, padding="VALID")
+        return x.reshape(x.shape[:-3] + (-1,))
+
+
+def _image(obs: dict) -> jax.Array:
+    if "image" not in obs:
+        raise ValueError("obs='multimodal' needs an 'image' entry in the observation dict")
+    return obs["image"]
+
+
+class ActorEncoder(nn.Module):
+    """Observation -> GTrXL token [..., d]: Table 1 (CNN ++ FC 10->48 tanh, FC 120->48 tanh) or
+    5.1.1 (FC 10->48 tanh, FC 48->48 tanh)."""
+
+    config: NetworkConfig
+
+    @nn.compact
+    def __call__(self, obs):
+        cfg = self.config
+        dtype = cfg.compute_dtype
+        state = jnp.tanh(nn.Dense(cfg.d_model, dtype=dtype, name="state_fc")(obs["state"]))
+        if cfg.obs == "multimodal":
+            state = jnp.concatenate([CNN(cfg, name="cnn")(_image(obs)).astype(dtype), state], -1)
+        return jnp.tanh(nn.Dense(cfg.d_model, dtype=dtype, name="joint_fc")(state))
+
+
+class CriticObsEncoder(nn.Module):
+    """Observation features of Table 2: CNN ++ state FC 10->24 tanh (multimodal), or the raw
+    state (sensor; 5.1.1 feeds [state, action] into the first FC)."""
+
+    config: NetworkConfig
+
+    @nn.compact
+    def __call__(self, obs):
+        cfg = self.config
+        dtype = cfg.compute_dtype
+        if cfg.obs == "sensor":
+            return obs["state"].astype(dtype)
+        state = jnp.tanh(nn.Dense(cfg.d_model // 2, dtype=dtype, name="state_fc")(obs["state"]))
+        return jnp.concatenate([CNN(cfg, name="cnn")(_image(obs)).astype(dtype), state], -1)
+
+
+class CriticToken(nn.Module):
+    """(observation features, action) -> GTrXL token [..., d]: Table 2 action FC 3->24 tanh and
+    FC 120->48 tanh (multimodal), or FC 13->48 tanh, FC 48->48 tanh (sensor, 5.1.1)."""
+
+    config: NetworkConfig
+
+    @nn.compact
+    def __call__(self, features, action):
+        cfg = self.config
+        dtype = cfg.compute_dtype
+        if cfg.obs == "multimodal":
+            act = jnp.tanh(nn.Dense(cfg.d_model // 2, dtype=dtype, name="action_fc")(action))
+            x = jnp.concatenate([features, act], -1)
+            return jnp.tanh(nn.Dense(cfg.d_model, dtype=dtype, name="joint_fc")(x))
+        x = jnp.concatenate([features, action.astype(dtype)], -1)
+        x = jnp.tanh(nn.Dense(cfg.d_model, dtype=dtype, name="fc_1")(x))
+        return jnp.tanh(nn.Dense(cfg.d_model, dtype=dtype, name="fc_2")(x))
+
+
+def _gaussian_head(cfg: NetworkConfig, raw):
+    mean, pre_log_std = jnp.split(raw.astype(jnp.float32), 2, axis=-1)
+    half_range = 0.5 * (cfg.log_std_max - cfg.log_std_min)
+    log_std = cfg.log_std_min + half_range * (jnp.tanh(pre_log_std) + 1.0)
+    return mean, log_std
+
+
+class GTrXLActor(nn.Module):
+    """GTrXL-SAC actor (Table 1 / 5.1.1 encoder -> 4 GTrXL layers -> FC 48 -> 2 x A)."""
+
+    config: NetworkConfig
+
+    def setup(self):
+        cfg = self.config
+        self.encoder = ActorEncoder(cfg)
+        self.core = gtrxl.GTrXL(cfg.gtrxl_config())
+        self.head = nn.Dense(2 * cfg.action_dim, dtype=cfg.compute_dtype)
+
+    def __call__(self, obs, first):
+        return _gaussian_head(self.config, self.head(self.core(self.encoder(obs), first)))
+
+    def step(self, obs, first, memory):
+        y, memory = self.core.step(self.encoder(obs), first, memory)
+        return _gaussian_head(self.config, self.head(y)), memory
+
+
+class GTrXLCritic(nn.Module):
+    """One GTrXL-SAC critic (Table 2 / 5.1.1 -> 4 GTrXL layers -> FC 48 -> 1)."""
+
+    config: NetworkConfig
+
+    def setup(self):
+        cfg = self.config
+        self.obs_encoder = CriticObsEncoder(cfg)
+        self.token = CriticToken(cfg)
+        self.core = gtrxl.GTrXL(cfg.gtrxl_config())
+        self.head = nn.Dense(1, dtype=cfg.compute_dtype)
+
+    def __call__(self, obs, action, first):
+        y = self.core(self.token(self.obs_encoder(obs), action), first)
+        return self.head(y)[..., 0].astype(jnp.float32)
+
+    def two_stream(self, obs, action, policy_action, first):
+        # Image features are computed once and shared by both streams: the CNN dominates cost.
+        features = self.obs_encoder(obs)
+        _, y = self.core.two_stream(
+            self.token(features, action), self.token(features, policy_action), first
+        )
+        return self.head(y)[..., 0].astype(jnp.float32)
+
+
+def _mlp_features(cfg: NetworkConfig, obs):
+    dtype = cfg.compute_dtype
+    state = obs["state"].astype(dtype)
+    if cfg.obs == "sensor":
+        return state
+    return jnp.concatenate([CNN(cfg, name="cnn")(_image(obs)).astype(dtype), state], -1)
+
+
+class MLPActor(nn.Module):
+    """Baseline SAC actor (Figs. 6b, 9b): [CNN ++] state -> 4 x FC hidden ReLU -> FC 2 x A,
+    five FC layers in all."""
+
+    config: NetworkConfig
+
+    @nn.compact
+    def __call__(self, obs, first):
+        del first
+        cfg = self.config
+        x = _mlp_features(cfg, obs)
+        for index in range(4):
+            x = nn.relu(nn.Dense(cfg.mlp_hidden, dtype=cfg.compute_dtype, name=f"fc_{index}")(x))
+        raw = nn.Dense(2 * cfg.action_dim, dtype=cfg.compute_dtype, name="head")(x)
+        return _gaussian_head(cfg, raw)
+
+    def step(self, obs, first, memory):
+        return self(obs, first), memory
+
+
+class MLPCritic(nn.Module):
+    """Baseline SAC critic (Figs. 7b, 10b): [CNN ++] state ++ action -> 3 x FC hidden ReLU ->
+    FC 1, four FC layers in all."""
+
+    config: NetworkConfig
+
+    @nn.compact
+    def __call__(self, obs, action, first):
+        del first
+        cfg = self.config
+        x = jnp.concatenate([_mlp_features(cfg, obs), action.astype(cfg.compute_dtype)], -1)
+        for index in range(3):
+            x = nn.relu(nn.Dense(cfg.mlp_hidden, dtype=cfg.compute_dtype, name=f"fc_{index}")(x))
+        return nn.Dense(1, dtype=cfg.compute_dtype, name="head")(x)[..., 0].astype(jnp.float32)
+
+    def two_stream(self, obs, action, policy_action, first):
+        del action
+        return self(obs, policy_action, first)
+
+
+def sample_action(key, mean, log_std, v_max):
+    """Tanh-squashed Gaussian sample scaled to [-v_max, v_max] and its log-density.
+
+    a = v_max tanh(u), u = mean + exp(log_std) eps, eps ~ N(0, I);
+    log pi(a) = sum_i [log N(u_i; mean_i, std_i) - log v_max_i - log(1 - tanh(u_i)^2)].
+    mean, log_std [..., A]; v_max scalar or [A] (dynamic) -> (action [..., A], log_prob [...]).
+    """
+    mean = jnp.asarray(mean, jnp.float32)
+    log_std = jnp.asarray(log_std, jnp.float32)
+    eps = jax.random.normal(key, mean.shape, jnp.float32)
+    u = mean + jnp.exp(log_std) * eps
+    gaussian = -0.5 * eps**2 - log_std - 0.5 * np.log(2.0 * np.pi)
+    # log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)), stable where tanh saturates.
+    log_dtanh = 2.0 * (np.log(2.0) - u - jax.nn.softplus(-2.0 * u))
+    scale = jnp.broadcast_to(jnp.asarray(v_max, jnp.float32), mean.shape)
+    log_prob = jnp.sum(gaussian - log_dtanh - jnp.log(scale), axis=-1)
+    return scale * jnp.tanh(u), log_prob
+
+
+def deterministic_action(mean, v_max):
+    """The squashed mean v_max tanh(mean), for evaluation."""
+    return jnp.asarray(v_max, jnp.float32) * jnp.tanh(jnp.asarray(mean, jnp.float32))
+
+
+@dataclasses.dataclass(frozen=True)
+class Networks:
+    """Pure functions of the actor and the twin critics; see the module docstring."""
+
+    config: NetworkConfig
+    actor_init: Callable[..., Any]
+    actor_window: Callable[..., Any]
+    actor_step: Callable[..., Any]
+    actor_init_memory: Callable[[], Any]
+    critic_init: Callable[..., Any]
+    critic_window: Callable[..., Any]
+    critic_two_stream: Callable[..., Any]
+    sample_action: Callable[..., Any]
+    deterministic_action: Callable[..., Any]
+
+
+NUM_CRITICS = 2
+
+
+def _init_first(obs_window) -> jax.Array:
+    num_steps = jax.tree.leaves(obs_window)[0].shape[0]
+    return jnp.zeros((num_steps,), bool).at[0].set(True)
+
+
+def make_networks(config: NetworkConfig) -> Networks:
+    """Build the actor, twin critics and action functions for ``config``."""
+    if config.agent == "gtrxl":
+        actor, critic = GTrXLActor(config), GTrXLCritic(config)
+        gtrxl_config = config.gtrxl_config()
+
+        def actor_init_memory():
+            return gtrxl.init_memory(gtrxl_config)
+
+    else:
+        actor, critic = MLPActor(config), MLPCritic(config)
+
+        def actor_init_memory():
+            return ()
+
+    def actor_init(key, obs_window):
+        return actor.init(key, obs_window, _init_first(obs_window))
+
+    def actor_window(params, obs_window, first):
+        return actor.apply(params, obs_window, jnp.asarray(first, bool))
+
+    def actor_step(params, obs, first, memory):
+        return actor.apply(params, obs, jnp.asarray(first, bool), memory, method="step")
+
+    def critic_init(key, obs_window, act_window):
+        first = _init_first(obs_window)
+        keys = jax.random.split(key, NUM_CRITICS)
+        return jax.vmap(lambda k: critic.init(k, obs_window, act_window, first))(keys)
+
+    def critic_window(params, obs_window, act_window, first):
+        first = jnp.asarray(first, bool)
+        return jax.vmap(lambda p: critic.apply(p, obs_window, act_window, first))(params)
+
+    def critic_two_stream(params, obs_window, act_window, policy_act_window, first):
+        first = jnp.asarray(first, bool)
+        return jax.vmap(
+            lambda p: critic.apply(
+                p, obs_window, act_window, policy_act_window, first, method="two_stream"
+            )
+        )(params)
+
+    return Networks(
+        config=config,
+        actor_init=actor_init,
+        actor_window=actor_window,
+        actor_step=actor_step,
+        actor_init_memory=actor_init_memory,
+        critic_init=critic_init,
+        critic_window=critic_window,
+        critic_two_stream=critic_two_stream,
+        sample_action=sample_action,
+        deterministic_action=deterministic_action,
+    )
+
+
+__all__ = [
+    "CNN",
+    "CNN_LAYERS",
+    "CNN_MIN_SIDE",
+    "NUM_CRITICS",
+    "NetworkConfig",
+    "Networks",
+    "cnn_feature_count",
+    "cnn_output_shape",
+    "deterministic_action",
+    "make_networks",
+    "sample_action",
+]

@@ -1,0 +1,237 @@
+"""GTrXL (paper 3.4, eqs. 17-20): masks, causality, step vs window, resets, two-stream, init."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxuav import gtrxl
+
+# These tests are bound by XLA:CPU compile time; optimisation level 0 compiles about a third
+# faster and changes results only at float-rounding level.
+_jit = functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0})
+
+CFG = gtrxl.GTrXLConfig()
+MODEL = gtrxl.GTrXL(CFG)
+
+
+def _tokens(key, num_steps, d=CFG.d_model):
+    # GTrXL inputs come out of a tanh layer in the networks, so keep them in (-1, 1).
+    return jnp.tanh(jax.random.normal(key, (num_steps, d)))
+
+
+def _first(num_steps, resets=()):
+    first = np.zeros(num_steps, bool)
+    first[0] = True
+    first[list(resets)] = True
+    return jnp.asarray(first)
+
+
+# One long window length for most tests so that each jitted path compiles once.
+LONG = 40
+
+
+@pytest.fixture(scope="module")
+def params():
+    # unsafe_rbg: XLA:CPU compiles its draws far faster than threefry's; any key type works.
+    key = jax.random.key(0, impl="unsafe_rbg")
+    return _jit(MODEL.init)(key, _tokens(jax.random.key(1), 8), _first(8))
+
+
+@pytest.fixture(scope="module")
+def window_fn():
+    return _jit(lambda p, x, f: MODEL.apply(p, x, f))
+
+
+@pytest.fixture(scope="module")
+def scan_steps_fn():
+    @_jit
+    def run(p, x, first):
+        def body(memory, inputs):
+            y, memory = MODEL.apply(p, *inputs, memory, method="step")
+            return memory, y
+
+        return jax.lax.scan(body, gtrxl.init_memory(CFG), (x, first))[1]
+
+    return run
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="divisible"):
+        gtrxl.GTrXLConfig(d_model=50, num_heads=4)
+    with pytest.raises(ValueError, match="dtype"):
+        gtrxl.GTrXLConfig(dtype="float16")
+    with pytest.raises(ValueError, match="mem_len"):
+        gtrxl.GTrXLConfig(mem_len=0)
+
+
+def test_window_mask_small_example():
+    allowed, dist = gtrxl.window_mask(jnp.array([True, False, False, True, False]), mem_len=1)
+    expected = np.array(
+        [
+            [1, 0, 0, 0, 0],
+            [1, 1, 0, 0, 0],
+            [0, 1, 1, 0, 0],
+            [0, 0, 0, 1, 0],
+            [0, 0, 0, 1, 1],
+        ],
+        bool,
+    )
+    np.testing.assert_array_equal(np.asarray(allowed), expected)
+    assert dist[4, 3] == 1 and dist[4, 4] == 0 and dist.max() == 1
+
+
+def test_shapes_and_memory(params, window_fn):
+    x = _tokens(jax.random.key(2), LONG)
+    assert window_fn(params, x, _first(LONG)).shape == (LONG, CFG.d_model)
+    memory = gtrxl.init_memory(CFG)
+    assert memory.tokens.shape == (CFG.num_layers, CFG.mem_len, CFG.d_model)
+    assert memory.valid.shape == (CFG.mem_len,) and not memory.valid.any()
+    step = _jit(lambda p, x, f, m: MODEL.apply(p, x, f, m, method="step"))
+    y, memory = step(params, x[0], True, memory)
+    assert y.shape == (CFG.d_model,)
+    assert memory.valid.tolist() == [False] * (CFG.mem_len - 1) + [True]
+    np.testing.assert_allclose(memory.tokens[0, -1], x[0], atol=1e-7)
+
+
+def test_causality(params, window_fn):
+    num_steps, t = LONG, 9
+    x = _tokens(jax.random.key(3), num_steps)
+    changed = x.at[t + 1 :].set(_tokens(jax.random.key(4), num_steps - t - 1))
+    first = _first(num_steps, resets=(15,))
+    out, out_changed = window_fn(params, x, first), window_fn(params, changed, first)
+    np.testing.assert_allclose(out[: t + 1], out_changed[: t + 1], atol=1e-6)
+    assert np.abs(out[t + 1 :] - out_changed[t + 1 :]).max() > 1e-3
+
+
+@pytest.mark.parametrize("num_steps", [5, LONG])
+@pytest.mark.parametrize("resets", [(), (3, 11, 30)])
+def test_step_matches_window(params, window_fn, scan_steps_fn, num_steps, resets):
+    resets = tuple(r for r in resets if r < num_steps)
+    x = _tokens(jax.random.key(5), num_steps)
+    first = _first(num_steps, resets)
+    window = window_fn(params, x, first)
+    steps = scan_steps_fn(params, x, first)
+    err = float(np.abs(window - steps).max())
+    print(f"T={num_steps} resets={resets}: max |step - window| = {err:.2e}")
+    assert err < 1e-5
+
+
+def test_step_matches_window_without_leading_reset(params, window_fn, scan_steps_fn):
+    # A replayed window may start mid-episode: it then sees nothing before its first step,
+    # which is what the step path sees from a fresh memory.
+    x = _tokens(jax.random.key(6), LONG)
+    first = jnp.zeros(LONG, bool)
+    np.testing.assert_allclose(window_fn(params, x, first), scan_steps_fn(params, x, first), atol=1e-5)
+
+
+def test_reset_masking(params, window_fn, scan_steps_fn):
+    num_steps, k = LONG, 12
+    x = _tokens(jax.random.key(7), num_steps)
+    other = x.at[:k].set(_tokens(jax.random.key(8), k))
+    first = _first(num_steps, resets=(k,))
+    for fn in (window_fn, scan_steps_fn):
+        out, out_other = fn(params, x, first), fn(params, other, first)
+        np.testing.assert_allclose(out[k:], out_other[k:], atol=1e-6)
+        assert np.abs(out[:k] - out_other[:k]).max() > 1e-3
+
+
+def test_each_layer_sees_at_most_mem_len_steps_back(params):
+    num_steps, t = LONG, 35
+    x = _tokens(jax.random.key(9), num_steps)
+    first = _first(num_steps)
+    old = t - CFG.mem_len
+    other = x.at[:old].set(_tokens(jax.random.key(10), old))
+    layer = _jit(
+        lambda p, x, f: MODEL.apply(p, 0, x, f, method="apply_layer")
+    )
+    out, out_other = layer(params, x, first), layer(params, other, first)
+    np.testing.assert_allclose(out[t], out_other[t], atol=1e-6)
+    step_back = x.at[old].set(-x[old])
+    assert np.abs(layer(params, step_back, first)[t] - out[t]).max() > 1e-5
+
+
+@pytest.mark.parametrize("resets", [(), (4, 9)])
+def test_two_stream_matches_naive_substitution(params, window_fn, resets):
+    num_steps = 14
+    x = _tokens(jax.random.key(11), num_steps)
+    xq = _tokens(jax.random.key(12), num_steps)
+    first = _first(num_steps, resets)
+    context, query = _jit(lambda p, x, xq, f: MODEL.apply(p, x, xq, f, method="two_stream"))(
+        params, x, xq, first
+    )
+    naive = jnp.stack(
+        [window_fn(params, x.at[t].set(xq[t]), first)[t] for t in range(num_steps)]
+    )
+    err = float(np.abs(query - naive).max())
+    print(f"resets={resets}: max |two_stream - naive| = {err:.2e}")
+    assert err < 1e-5
+    np.testing.assert_allclose(context, window_fn(params, x, first), atol=1e-5)
+
+
+def test_identity_at_init(params):
+    """Gate bias b_g = 2 keeps every layer near the identity at init (Parisotto et al. 2019)."""
+    x = jax.vmap(lambda k: _tokens(k, 16))(jax.random.split(jax.random.key(13), 8))
+    first = _first(16)
+    no_bias = jax.tree_util.tree_map_with_path(
+        lambda path, leaf: jnp.zeros_like(leaf) if "b_g" in jax.tree_util.keystr(path) else leaf,
+        params,
+    )
+
+    @_jit
+    def relative_changes(p, x, first):
+        changes = []
+        for index in range(CFG.num_layers):
+            out = jax.vmap(lambda w: MODEL.apply(p, index, w, first, method="apply_layer"))(x)
+            changes.append(jnp.linalg.norm(out - x) / jnp.linalg.norm(x))
+        return jnp.stack(changes)
+
+    with_bias = relative_changes(params, x, first)
+    without = relative_changes(no_bias, x, first)
+    for index in range(CFG.num_layers):
+        print(
+            f"layer {index}: ||out-in||/||in|| = {float(with_bias[index]):.3f} (b_g=2) "
+            f"vs {float(without[index]):.3f} (b_g=0)"
+        )
+    assert np.all(with_bias < 0.5 * without)
+    assert np.all(with_bias < 0.4)
+
+
+def test_vmap_and_gradients(params):
+    x = jax.vmap(lambda k: _tokens(k, 10))(jax.random.split(jax.random.key(14), 3))
+    first = jnp.stack([_first(10), _first(10, (5,)), jnp.zeros(10, bool)])
+
+    def loss(p):
+        return jnp.mean(jax.vmap(lambda w, f: MODEL.apply(p, w, f))(x, first) ** 2)
+
+    grads = _jit(jax.grad(loss))(params)
+    dead = [
+        jax.tree_util.keystr(path)
+        for path, g in jax.tree_util.tree_leaves_with_path(grads)
+        if not np.any(np.asarray(g))
+    ]
+    assert not dead, dead
+
+
+def test_bfloat16_step_matches_window(params):
+    cfg = gtrxl.GTrXLConfig(dtype="bfloat16")
+    model = gtrxl.GTrXL(cfg)
+    x = _tokens(jax.random.key(15), 20)
+    first = _first(20, (7,))
+    p = params  # parameters are float32 whatever the compute dtype
+    window = _jit(model.apply)(p, x, first)
+    assert window.dtype == jnp.float32
+
+    def run_steps(p, x, first):
+        def body(memory, inputs):
+            y, memory = model.apply(p, *inputs, memory, method="step")
+            return memory, y
+
+        return jax.lax.scan(body, gtrxl.init_memory(cfg), (x, first))[1]
+
+    steps = _jit(run_steps)(p, x, first)
+    err = float(np.abs(window.astype(np.float32) - steps.astype(np.float32)).max())
+    print(f"bf16 max |step - window| = {err:.2e}")
+    assert err < 1e-2
