@@ -497,7 +497,10 @@ def render_gray(world, layout, pos, quat, camera: Camera = DEFAULT_CAMERA):
 def _mjx_data0(world):
     from mujoco import mjx
 
-    return mjx.make_data(world.mjx_model)
+    # Cached across calls, so it must be concrete even when first reached inside a trace
+    # (a traced value cached here leaks into the next jit: UnexpectedTracerError).
+    with jax.ensure_compile_time_eval():
+        return mjx.make_data(world.mjx_model)
 
 
 def _rotate(q, v):
