@@ -27,7 +27,7 @@ class SACConfig:
     gamma: float = 0.99
     tau: float = 0.005  # soft target update every gradient step (Table 4: frequency 1)
     init_alpha: float = 0.2
-    target_entropy: float | None = None  # None: -|A|
+    target_entropy: float | None = None  # None: -|A| for actions scaled to [-1, 1] (sac.py)
     learning_rate: float = 6e-4
     lr_schedule: str = "constant"  # or "exponential"
     lr_decay_rate: float = 0.5  # per lr_decay_steps updates, for "exponential"
@@ -104,7 +104,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "cpu": dict(
         num_drones=16, total_steps=40_000, random_steps=1_000, replay_size=40_000,
         iters_per_chunk=50, eval_every=5, eval_episodes=16,
-        sac=dict(batch_size=64, window=8, grad_updates_per_step=1, learning_rate=1e-3),
+        sac=dict(batch_size=64, window=8, grad_updates_per_step=1, learning_rate=6e-4),
     ),
     "gpu": dict(
         num_drones=256, total_steps=2_000_000, random_steps=10_000, replay_size=1_000_000,

@@ -136,7 +136,7 @@ def _series(rows, key):
 
 
 CURVES = (("episode/return", "episode return (train)"), ("episode/success", "success (train episodes)"),
-          ("eval/success_rate", "eval success (deterministic)"))
+          ("eval/success_rate", "eval success (deterministic)"), ("eval/obstacles_passed", "obstacles passed (eval)"))
 
 
 def training_curves(runs, path=None, labels=None, groups=None):
@@ -149,7 +149,7 @@ def training_curves(runs, path=None, labels=None, groups=None):
 
     labels = labels or [f"run {i}" for i in range(len(runs))]
     groups = groups or labels
-    fig, axes = plt.subplots(1, len(CURVES), figsize=(5 * len(CURVES), 3.6), constrained_layout=True)
+    fig, axes = plt.subplots(1, len(CURVES), figsize=(4.5 * len(CURVES), 3.4), constrained_layout=True)
     for ax, (key, title) in zip(axes, CURVES):
         for g in dict.fromkeys(groups):
             members = [r for r, gg in zip(runs, groups) if gg == g]

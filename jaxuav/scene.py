@@ -531,6 +531,15 @@ def _point_in_section(c: Corridor, x, z) -> bool:
     return -c.width / 2 - 1e-9 <= x <= c.width / 2 + 1e-9 and -1e-9 <= z <= c.height + 1e-9
 
 
+def _opening_across(what: str, p: dict, W: float) -> list[tuple[str, str]]:
+    """An opening `width` wide centred on `x` must fit inside the corridor's width W."""
+    if p["width"] >= W:
+        return [("width", f"{what} width {p['width']:g} is not smaller than the corridor width {W:g}")]
+    if abs(p["x"]) + p["width"] / 2 > W / 2:
+        return [("x", f"{what} centred at x = {p['x']:g} leaves the section")]
+    return []
+
+
 def _check_kind(o: Obstacle, p: dict, c: Corridor) -> list[tuple[str, str]]:
     """Kind-specific geometric rules at one set of field values -> [(field, problem)]."""
     bad = []
@@ -563,17 +572,11 @@ def _check_kind(o: Obstacle, p: dict, c: Corridor) -> list[tuple[str, str]]:
         if p["length"] < 2 * p["thickness"]:
             bad.append(("length", f"length {p['length']:g} is shorter than two walls of {p['thickness']:g}"))
     elif k == "u_channel":
-        if p["width"] >= W:
-            bad.append(("width", f"trough width {p['width']:g} is not smaller than the corridor width {W:g}"))
-        elif abs(p["x"]) + p["width"] / 2 > W / 2:
-            bad.append(("x", f"trough centred at x = {p['x']:g} leaves the section"))
+        bad += _opening_across("trough", p, W)
         if p["floor"] >= H:
             bad.append(("floor", f"trough floor {p['floor']:g} is not below the ceiling {H:g}"))
     elif k == "arch":
-        if p["width"] >= W:
-            bad.append(("width", f"arch width {p['width']:g} is not smaller than the corridor width {W:g}"))
-        elif abs(p["x"]) + p["width"] / 2 > W / 2:
-            bad.append(("x", f"arch centred at x = {p['x']:g} leaves the section"))
+        bad += _opening_across("arch", p, W)
         if p["height"] + p["width"] / 2 >= H:
             bad.append(("height", f"arch top {p['height'] + p['width'] / 2:g} reaches the ceiling {H:g}"))
     return bad
