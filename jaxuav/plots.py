@@ -164,6 +164,7 @@ def training_curves(runs, path=None, labels=None, groups=None):
                 ax.fill_between(grid, ys.min(0), ys.max(0), color=line.get_color(), alpha=0.2)
         ax.set_title(title, fontsize=10)
         ax.set_xlabel("env steps")
+        ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 3))
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
     if path is not None:
