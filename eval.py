@@ -78,7 +78,7 @@ def run(args) -> int:
     import jax
     import numpy as np
 
-    from jaxuav import camera, evaluate, plots
+    from jaxuav import camera, evaluate
     from jaxuav import env as E
     from jaxuav import scene as sc
     from jaxuav.evaluate import EvalError

@@ -37,7 +37,6 @@ from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from brax.envs.base import Env, State, Wrapper
 from flax import struct
 
