@@ -144,6 +144,31 @@ def _step_vs_window(nets, actor_params, obs, first, sequences):
     return float(max(diffs))
 
 
+def _print_row(row):
+    label = f"{row['agent']:6s} {row['dtype']:9s} {row['case']:20s}"
+    if "error" in row:
+        print(f"{label} ERROR {row['error'][:80]}", flush=True)
+    elif row["case"] == "step_vs_window":
+        print(f"{label} max |step - window| = {row['max_abs_diff']:.2e} "
+              f"(within 1e-2: {row['within_1e-2']})", flush=True)
+    elif row["case"] == "bf16_vs_f32_mean":
+        print(f"{label} max |actor mean bf16 - f32| = {row['max_abs_diff']:.2e}", flush=True)
+    else:
+        print(f"{label} {row['median_ms']:10.2f} {row['min_ms']:9.2f} "
+              f"{row['compile_and_first_s']:10.2f}", flush=True)
+
+
+def _save(header, results):
+    out_dir = os.environ.get("OUT")
+    if not out_dir:
+        return None
+    os.makedirs(out_dir, exist_ok=True)
+    path = os.path.join(out_dir, "bench_networks.json")
+    with open(path, "w") as f:
+        json.dump({"header": header, "results": results}, f, indent=2)
+    return path
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="tiny sizes (CPU smoke test)")
@@ -178,6 +203,16 @@ def main(argv=None):
     )
     obs, act, first = _data(jax.random.key(0), args.batch, args.window, image_hw)
     results = []
+
+    def emit(row):
+        # Rows print (and the JSON is rewritten) as they finish, so a run cut off by a time
+        # limit still reports what it measured.
+        results.append(row)
+        _print_row(row)
+        _save(header, results)
+
+    print(f"{'agent':6s} {'dtype':9s} {'case':20s} {'median ms':>10s} {'min ms':>9s} "
+          f"{'compile s':>10s}", flush=True)
     for agent in args.agents.split(","):
         # Same key and float32 parameters for every dtype, so the outputs are comparable.
         reference_means = {}
@@ -197,7 +232,7 @@ def main(argv=None):
                 except Exception as error:  # an OOM in one case should not lose the others
                     row["error"] = f"{type(error).__name__}: {error}"[:500]
                     traceback.print_exc()
-                results.append(row)
+                emit(row)
             memory = jax.tree.map(
                 lambda m: jnp.broadcast_to(m, (args.batch,) + m.shape), nets.actor_init_memory()
             )
@@ -211,14 +246,14 @@ def main(argv=None):
                     args.iters,
                 )
             )
-            results.append(row)
+            emit(row)
             sequences = min(8, args.batch)
             sub = jax.tree.map(lambda x: x[:sequences], (obs, first))
             reference_means[dtype] = jax.jit(jax.vmap(nets.actor_window, in_axes=(None, 0, 0)))(
                 actor_params, *sub
             )[0]
             diff = _step_vs_window(nets, actor_params, obs, first, sequences)
-            results.append(
+            emit(
                 {
                     "agent": agent,
                     "dtype": dtype,
@@ -229,7 +264,7 @@ def main(argv=None):
             )
         if "float32" in reference_means and "bfloat16" in reference_means:
             deviation = jnp.max(jnp.abs(reference_means["bfloat16"] - reference_means["float32"]))
-            results.append(
+            emit(
                 {
                     "agent": agent,
                     "dtype": "bfloat16",
@@ -238,26 +273,8 @@ def main(argv=None):
                 }
             )
 
-    print(f"{'agent':6s} {'dtype':9s} {'case':20s} {'median ms':>10s} {'min ms':>9s} "
-          f"{'compile s':>10s}")
-    for row in results:
-        label = f"{row['agent']:6s} {row['dtype']:9s} {row['case']:20s}"
-        if "error" in row:
-            print(f"{label} ERROR {row['error'][:80]}")
-        elif row["case"] == "step_vs_window":
-            print(f"{label} max |step - window| = {row['max_abs_diff']:.2e} "
-                  f"(within 1e-2: {row['within_1e-2']})")
-        elif row["case"] == "bf16_vs_f32_mean":
-            print(f"{label} max |actor mean bf16 - f32| = {row['max_abs_diff']:.2e}")
-        else:
-            print(f"{label} {row['median_ms']:10.2f} {row['min_ms']:9.2f} "
-                  f"{row['compile_and_first_s']:10.2f}")
-    out_dir = os.environ.get("OUT")
-    if out_dir:
-        os.makedirs(out_dir, exist_ok=True)
-        path = os.path.join(out_dir, "bench_networks.json")
-        with open(path, "w") as f:
-            json.dump({"header": header, "results": results}, f, indent=2)
+    path = _save(header, results)
+    if path:
         print(f"wrote {path}")
     return results
 
