@@ -88,6 +88,11 @@ def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--scene", default="scenes/env1.toml")
+    ap.add_argument("--counts", type=int, nargs="*", help="sensor-env drone counts (default 256 .. 65536)")
+    ap.add_argument("--mm-counts", type=int, nargs="*", help="multimodal-env drone counts (default 256 .. 4096)")
+    ap.add_argument("--ray-counts", type=int, nargs="*", help="vmapped mjx.ray drone counts (default 256, 1024)")
+    ap.add_argument("--steps", type=int, help="decisions per timed call (default 10)")
+    ap.add_argument("--reps", type=int, help="timed calls (default 3)")
     args = ap.parse_args(argv)
     dev = jax.devices()[0]
     name = f"{dev.platform}:{dev.device_kind}"
@@ -95,6 +100,11 @@ def main(argv=None):
         counts, mm_counts, ray_counts, steps, reps, cam = [16], [8], [8], 2, 1, C.Camera(height=36, width=64)
     else:
         counts, mm_counts, ray_counts, steps, reps, cam = [256, 4096, 16384, 65536], [256, 1024, 4096], [256, 1024], 10, 3, C.Camera()
+    steps = steps if args.steps is None else args.steps
+    reps = reps if args.reps is None else args.reps
+    counts = counts if args.counts is None else args.counts
+    mm_counts = mm_counts if args.mm_counts is None else args.mm_counts
+    ray_counts = ray_counts if args.ray_counts is None else args.ray_counts
     sensor = E.CorridorEnv(args.scene, E.EnvConfig(obs="sensor"))
     multi = E.CorridorEnv(sensor.world, E.EnvConfig(obs="multimodal", camera=cam))
     world = sensor.world

@@ -180,6 +180,7 @@ def main(argv=None):
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--agents", default="gtrxl,mlp")
     parser.add_argument("--dtypes", default="float32,bfloat16")
+    parser.add_argument("--cases", default="", help="comma-separated subset of the timed cases (default all)")
     args = parser.parse_args(argv)
     if args.quick:
         args.batch, args.window, args.iters, args.warmup = 2, 4, 2, 1
@@ -224,6 +225,12 @@ def main(argv=None):
             actor_params = jax.jit(nets.actor_init)(k_actor, one[0])
             critic_params = jax.jit(nets.critic_init)(k_critic, *one)
             cases, acting_step = _cases(nets)
+            if args.cases:
+                wanted = args.cases.split(",")
+                unknown = sorted(set(wanted) - set(cases))
+                if unknown:
+                    parser.error(f"--cases: unknown {', '.join(unknown)} (known: {', '.join(cases)})")
+                cases = {k: v for k, v in cases.items() if k in wanted}
             inputs = (actor_params, critic_params, obs, act, first, jax.random.key(2))
             for name, fn in cases.items():
                 row = {"agent": agent, "dtype": dtype, "case": name}

@@ -98,29 +98,43 @@ def ours_pendulum(steps, envs, grad, quick):
     return {"env_steps_per_s": sps, "evals": list(zip(marks, evals)), "total_s": time.perf_counter() - t0}
 
 
-def corridor(agent, obs, minutes, seed, scene, drones, image_hw):
-    cfg = C.preset("gpu", agent=agent, obs=obs, seed=seed, scene=scene, num_drones=drones, total_steps=50_000_000,
-                   iters_per_chunk=50, eval_every=2, eval_episodes=64, image_hw=tuple(image_hw))
+def corridor(agent, obs, minutes, seed, scene, drones, image_hw, preset="gpu", assignments=()):
+    cfg = C.preset(preset, agent=agent, obs=obs, seed=seed, scene=scene, num_drones=drones, total_steps=10**9,
+                   eval_episodes=64, image_hw=tuple(image_hw))
+    cfg = C.override(cfg, list(assignments))
+    print(f"  config: {C.to_dict(cfg)}", flush=True)
     tr = T.make_train(cfg)
     t0 = time.perf_counter()
     ts = tr.init(jax.random.PRNGKey(seed))
     history = []
     reached = None
+    first_chunk_s = None
     c = 0
     while time.perf_counter() - t0 < minutes * 60:
         ts, m = tr.run_chunk(ts)
         c += 1
+        if first_chunk_s is None:
+            jax.block_until_ready(ts.env_steps)
+            first_chunk_s = time.perf_counter() - t0
+            steps_at_first = int(ts.env_steps)
         if c % cfg.eval_every == 0:
             e = jax.device_get(tr.evaluate(ts.sac.actor, jax.random.PRNGKey(10_000 + c)))
-            row = {"wall_s": time.perf_counter() - t0, "env_steps": int(ts.env_steps),
+            wall = time.perf_counter() - t0
+            row = {"wall_s": round(wall, 1), "env_steps": int(ts.env_steps),
+                   "steps_per_s_after_first_chunk": round((int(ts.env_steps) - steps_at_first)
+                                                          / max(wall - first_chunk_s, 1e-9)),
                    "eval_success": float(e["eval/success_rate"]), "eval_obstacles": float(e["eval/obstacles_passed"]),
-                   "train_success": float(m["episode/success"]), "critic_loss": float(m["train/critic_loss"])}
+                   "eval_collision": float(e["eval/collision"]),
+                   "train_success": float(m["episode/success"]), "train_obstacles": float(m["episode/obstacles_passed"]),
+                   "critic_loss": float(m["train/critic_loss"]), "alpha": float(m["train/alpha"]),
+                   "q": float(m["train/q"])}
             history.append(row)
             print(f"  {agent}/{obs} seed {seed}: {row}", flush=True)
             if reached is None and row["eval_success"] >= 0.9:
                 reached = row
                 break
-    return {"agent": agent, "obs": obs, "seed": seed, "drones": drones, "reached_90": reached, "history": history,
+    return {"agent": agent, "obs": obs, "seed": seed, "drones": drones, "config": C.to_dict(cfg),
+            "first_chunk_s": first_chunk_s, "reached_90": reached, "history": history,
             "final": history[-1] if history else None}
 
 
@@ -139,6 +153,9 @@ def main(argv=None):
     ap.add_argument("--drones", type=int, default=256)
     ap.add_argument("--image-hw", type=int, nargs=2, default=[144, 256])
     ap.add_argument("--skip-brax", action="store_true")
+    ap.add_argument("--preset", default="gpu", help="corridor: the config preset")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="corridor: config overrides, as train.py's --set")
     args = ap.parse_args(argv)
     dev = jax.devices()[0]
     res = {"device": f"{dev.platform}:{dev.device_kind}"}
@@ -153,12 +170,19 @@ def main(argv=None):
             res["speedup"] = res["ours"]["env_steps_per_s"] / res["brax"]["env_steps_per_s"]
         print(json.dumps({k: v for k, v in res.items()}, indent=1))
     else:
-        res["runs"] = [corridor(args.agent, args.obs, args.minutes, s, args.scene, args.drones, args.image_hw)
-                       for s in args.seeds]
+        res["runs"] = []
+        for s in args.seeds:
+            res["runs"].append(corridor(args.agent, args.obs, args.minutes, s, args.scene, args.drones,
+                                        args.image_hw, args.preset, args.set))
+            _write(args, res)
         print(json.dumps(res, indent=1))
+    _write(args, res)
+
+
+def _write(args, res):
     out = os.environ.get("OUT")
     if out:
-        tag = args.mode if args.mode == "pendulum" else f"corridor_{args.agent}_{args.obs}"
+        tag = args.mode if args.mode == "pendulum" else f"corridor_{args.agent}_{args.obs}_{args.drones}"
         pathlib.Path(out, f"bench_train_{tag}.json").write_text(json.dumps(res, indent=1))
 
 
