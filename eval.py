@@ -41,10 +41,12 @@ def parse(argv=None):
 
 def main(argv=None) -> int:
     args = parse(argv)
+    from jaxuav import compile_cache
     from jaxuav.checkpoint import CheckpointError
     from jaxuav.evaluate import EvalError
     from jaxuav.scene import SceneError
 
+    compile_cache.enable()
     try:
         return run(args)
     except (CheckpointError, EvalError, SceneError, ValueError) as e:

@@ -37,11 +37,13 @@ def main(argv=None) -> int:
     args = parse(argv)
     import jax
 
+    from jaxuav import compile_cache
     from jaxuav import config as C
     from jaxuav.checkpoint import CheckpointError, has_checkpoint
     from jaxuav.scene import SceneError, scene_path
     from jaxuav.train import TrainingDiverged, fit
 
+    compile_cache.enable()
     try:
         name = args.preset or ("gpu" if jax.default_backend() == "gpu" else "cpu")
         fields = {k: v for k, v in dict(scene=args.scene, agent=args.agent, obs=args.obs, num_drones=args.num_drones,
