@@ -106,20 +106,29 @@ def _cases(nets):
 
 def _time(fn, args, warmup, iters):
     start = time.perf_counter()
-    jax.block_until_ready(fn(*args))
+    compiled = fn.lower(*args).compile()
+    jax.block_until_ready(compiled(*args))
     compile_s = time.perf_counter() - start
     for _ in range(warmup):
-        jax.block_until_ready(fn(*args))
+        jax.block_until_ready(compiled(*args))
     times = []
     for _ in range(iters):
         start = time.perf_counter()
-        jax.block_until_ready(fn(*args))
+        jax.block_until_ready(compiled(*args))
         times.append(time.perf_counter() - start)
-    return {
+    row = {
         "compile_and_first_s": compile_s,
         "median_ms": 1e3 * statistics.median(times),
         "min_ms": 1e3 * min(times),
     }
+    # XLA's own count of the program's FLOPs: with the time, the achieved rate against the
+    # card's peak is the distance to the compute floor.
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    if cost and cost.get("flops"):
+        row["gflop"] = float(cost["flops"]) / 1e9
+        row["tflop_per_s"] = float(cost["flops"]) / (row["min_ms"] * 1e9)
+    return row
 
 
 def _step_vs_window(nets, actor_params, obs, first, sequences):
@@ -155,7 +164,8 @@ def _print_row(row):
         print(f"{label} max |actor mean bf16 - f32| = {row['max_abs_diff']:.2e}", flush=True)
     else:
         print(f"{label} {row['median_ms']:10.2f} {row['min_ms']:9.2f} "
-              f"{row['compile_and_first_s']:10.2f}", flush=True)
+              f"{row['compile_and_first_s']:10.2f} {row.get('gflop', float('nan')):9.1f} "
+              f"{row.get('tflop_per_s', float('nan')):8.2f}", flush=True)
 
 
 def _save(header, results):
@@ -213,7 +223,7 @@ def main(argv=None):
         _save(header, results)
 
     print(f"{'agent':6s} {'dtype':9s} {'case':20s} {'median ms':>10s} {'min ms':>9s} "
-          f"{'compile s':>10s}", flush=True)
+          f"{'compile s':>10s} {'GFLOP':>9s} {'TFLOP/s':>8s}", flush=True)
     for agent in args.agents.split(","):
         # Same key and float32 parameters for every dtype, so the outputs are comparable.
         reference_means = {}
