@@ -27,7 +27,7 @@ class SACConfig:
     gamma: float = 0.99
     tau: float = 0.005  # soft target update every gradient step (Table 4: frequency 1)
     init_alpha: float = 0.2
-    target_entropy: float | None = None  # None: -|A| for actions scaled to [-1, 1] (sac.py)
+    target_entropy: float | None = None  # H_0 for actions scaled to [-1, 1]; None: -|A| (sac.py)
     learning_rate: float = 6e-4
     lr_schedule: str = "constant"  # or "exponential"
     lr_decay_rate: float = 0.5  # per lr_decay_steps updates, for "exponential"

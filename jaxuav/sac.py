@@ -9,9 +9,10 @@ with positions t = 0..L-1:
         a' ~ pi(.|s_{<=t+1}); truncation does NOT cut the bootstrap.
     actor (eq. 14):    J_pi(theta) = E[alpha log pi(a_t|s_t) - min_j Q_phi_j(s_t, a_t)],
         a_t ~ pi, at every position t.
-    alpha (eq. 16):    J(alpha) = E[-log alpha (log pi(a_t|s_t) + H_0)], H_0 = -|A| in
-        units of the squashed action in [-1, 1] by default (= -|A| + |A| log v_max for the
-        m/s density the actor reports); alpha is learned as log alpha from log(0.2).
+    alpha (eq. 16):    J(alpha) = E[-log alpha (log pi(a_t|s_t) + H_0)], H_0 in units of
+        the squashed action in [-1, 1] (`SACConfig.target_entropy`, default -|A|; shifted
+        by |A| log v_max for the m/s density the actor reports); alpha is learned as
+        log alpha from log(0.2).
 
 Positions whose record is an episode's `last` observation carry no transition (their action
 is void) and are masked out of every loss. Q of a policy action at position t uses the
@@ -96,15 +97,23 @@ def alpha_loss(log_alpha, mean_logp, target_entropy):
     return -log_alpha * jax.lax.stop_gradient(mean_logp + target_entropy)
 
 
+def entropy_target(cfg: SACConfig, action_dim: int, v_max) -> float:
+    """H_0 of eq. 16 for the m/s density the actor reports.
+
+    `cfg.target_entropy` is given for actions in [-1, 1] (SAC's -|A| when None); scaling the
+    action by v_max adds |A| log v_max to every entropy, so the target moves with it.
+    """
+    v_scale = float(np.sum(np.log(np.broadcast_to(np.asarray(v_max, np.float64), (action_dim,)))))
+    h0 = -float(action_dim) if cfg.target_entropy is None else float(cfg.target_entropy)
+    return h0 + v_scale
+
+
 def make_sac(nets: Networks, cfg: SACConfig, action_dim: int, v_max):
     """-> (init(key, example_window) -> SACState, update(state, batch, key) -> (state, metrics)).
 
     `batch` leaves are `[B, L, ...]` windows from `replay.sample`.
     """
-    # H_0 = -|A| is SAC's target for actions in [-1, 1]; the actor's log-prob is a density in
-    # m/s (v_max-scaled), which shifts entropy by |A| log v_max, so the default is shifted too.
-    v_scale = float(np.sum(np.log(np.broadcast_to(np.asarray(v_max, np.float64), (action_dim,)))))
-    target_entropy = (-float(action_dim) + v_scale) if cfg.target_entropy is None else float(cfg.target_entropy)
+    target_entropy = entropy_target(cfg, action_dim, v_max)
     opt = optimizer(cfg)
     alpha_opt = optax.adam(learning_rate(cfg))
 

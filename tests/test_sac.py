@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from jaxuav import config as C
+from jaxuav.config import SACConfig
 from jaxuav import sac as S
 from jaxuav import train as T
 from jaxuav.networks import Networks
@@ -80,6 +81,14 @@ def test_truncation_bootstraps_and_last_is_masked():
     w2 = dict(w, action=w["action"].at[2].set(jnp.array([9.0, 9.0])))
     loss2, _ = S.critic_loss(fake_nets(), cfg, 1.0, critic, target, {"scale": 1.0}, jnp.log(1.0), w2, None)
     assert float(loss2) == pytest.approx(float(loss), rel=1e-6)
+
+
+def test_entropy_target_is_given_for_unit_actions():
+    # 3 axes of v_max = 2 m/s: the m/s density's entropy is the unit one plus 3 ln 2.
+    assert S.entropy_target(SACConfig(), 3, 2.0) == pytest.approx(-3.0 + 3.0 * np.log(2.0))
+    assert S.entropy_target(SACConfig(target_entropy=0.0), 3, 2.0) == pytest.approx(3.0 * np.log(2.0))
+    assert S.entropy_target(SACConfig(target_entropy=-1.5), 3, 1.0) == pytest.approx(-1.5)
+    assert S.entropy_target(SACConfig(), 2, np.array([1.0, np.e])) == pytest.approx(-1.0)
 
 
 def test_actor_and_alpha_loss_by_hand():
