@@ -49,6 +49,7 @@ class TrainConfig:
     random_steps: int = 1_000  # uniform random actions before learning (Table 4)
     replay_size: int = 100_000  # transitions, all drones together (Table 4)
     max_episode_steps: int = 200  # Table 3
+    spread_starts: float = 0.0  # training episodes started along the corridor (EnvConfig); eval never
     iters_per_chunk: int = 50  # vectorised steps per jitted call (logging granularity)
     eval_every: int = 5  # chunks
     eval_episodes: int = 16
@@ -76,6 +77,8 @@ class TrainConfig:
                 f"replay_size = {self.replay_size}: holds {self.replay_size // max(self.num_drones, 1)} steps per "
                 f"drone, fewer than a window of {self.window + 1} plus one"
             )
+        if not 0.0 <= self.spread_starts <= 1.0:
+            problems.append(f"spread_starts = {self.spread_starts}: expected a fraction in [0, 1]")
         if self.sac.lr_schedule not in ("constant", "exponential"):
             problems.append(f"sac.lr_schedule = {self.sac.lr_schedule!r}: expected 'constant' or 'exponential'")
         if self.sac.batch_size < 1 or self.sac.window < 1 or self.sac.grad_updates_per_step < 0:

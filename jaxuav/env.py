@@ -82,6 +82,11 @@ class EnvConfig:
     z_band         (z_min, z_max) altitude band; None = the corridor's floor to ceiling
     attitude_limit tilt (rad) beyond which the episode terminates (the PID caps its
                    command at 35 deg; this catches loss of control)
+    spread_starts  fraction of episodes that start at rest at a random collision-free
+                   point of the corridor between the start and the goal instead of at the
+                   paper's start (a training aid for exploration; 0, the default, is the
+                   paper). Obstacles behind such a start count as passed, so r1 keeps each
+                   obstacle's own index and no pass is paid twice.
     """
 
     obs: str = "sensor"
@@ -90,6 +95,7 @@ class EnvConfig:
     z_band: tuple | None = None
     attitude_limit: float = float(np.deg2rad(60.0))
     normalize_state: bool = True
+    spread_starts: float = 0.0
     rewards: RewardParams = dataclasses.field(default_factory=RewardParams)
     flight: Any = None
 
@@ -98,6 +104,8 @@ class EnvConfig:
             raise ValueError(f"EnvConfig.obs = {self.obs!r}: expected 'sensor' or 'multimodal'")
         if self.max_steps < 1:
             raise ValueError(f"EnvConfig.max_steps = {self.max_steps}: expected >= 1")
+        if not 0.0 <= self.spread_starts <= 1.0:
+            raise ValueError(f"EnvConfig.spread_starts = {self.spread_starts}: expected a fraction in [0, 1]")
 
 
 @struct.dataclass
@@ -200,12 +208,16 @@ class CorridorEnv(Env):
 
     def reset_physics(self, rng) -> State:
         """A fresh episode without its observation (see `observe`): new layout and start."""
-        k_layout, k_start = jax.random.split(rng)
+        k_layout, k_start, k_spread = jax.random.split(rng, 3)
         world, c = self.world, self.world.corridor
         layout = world.sample_layout(k_layout)
         jitter = jnp.asarray(c.start_jitter, jnp.float32)
         start = jnp.asarray(c.start, jnp.float32) + jitter * jax.random.uniform(k_start, (3,), minval=-1.0, maxval=1.0)
+        if self.config.spread_starts > 0.0:
+            start = self._spread_start(k_spread, layout, start)
         drone = flight.init_drone_state(world, layout, start, params=self.config.flight)
+        # Obstacles already behind the start are passed (none for the paper's start).
+        passed = jnp.sum(layout.obstacle_y[:, 1] < start[1]).astype(jnp.int32)
         zero = jnp.float32(0.0)
         info = {
             "layout": layout,
@@ -213,10 +225,25 @@ class CorridorEnv(Env):
             "truncation": zero,
             "command": jnp.zeros(3, jnp.float32),
             "clearance": self.clearance(layout, start),
-            "episode": EpisodeStats.zeros(),
+            "episode": EpisodeStats.zeros().replace(passed=passed),
         }
         return State(pipeline_state=drone, obs={}, reward=zero, done=zero,
-                     metrics=self._metrics(jnp.zeros(5), EpisodeStats.zeros(), zero), info=info)
+                     metrics=self._metrics(jnp.zeros(5), info["episode"], zero), info=info)
+
+    def _spread_start(self, key, layout, start, candidates: int = 16, margin: float = 0.3):
+        """With probability `spread_starts`, a uniform point of the corridor box between the
+        start and the goal whose clearance exceeds `margin` (the first of `candidates` draws
+        that does); otherwise, or if no draw is clear, `start`."""
+        c = self.world.corridor
+        k_use, k_points = jax.random.split(key)
+        half_w = 0.5 * c.width - margin
+        lo = jnp.array([-half_w, c.start[1], self.z_band[0] + margin], jnp.float32)
+        hi = jnp.array([half_w, c.goal_y - margin, self.z_band[1] - margin], jnp.float32)
+        points = jax.random.uniform(k_points, (candidates, 3), minval=lo, maxval=hi)
+        clear = self.clearance(layout, points) > margin
+        pick = points[jnp.argmax(clear)]
+        use = jax.random.bernoulli(k_use, self.config.spread_starts) & jnp.any(clear)
+        return jnp.where(use, pick, start)
 
     def clearance(self, layout, p):
         """Distance [...] from the drone's surface to the nearest static geom (< 0: touching)."""

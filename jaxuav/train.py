@@ -118,6 +118,13 @@ def make_train(config: TrainConfig, env: Env | None = None) -> Trainer:
     v_max = float(getattr(base, "v_max", 1.0))
     eval_env = base if isinstance(base.observation_size, dict) else DictObs(base)
     train_env = AutoReset(eval_env)
+    if cfg.spread_starts > 0.0:
+        from jaxuav.env import CorridorEnv
+
+        if not isinstance(base, CorridorEnv):
+            raise ValueError(f"spread_starts = {cfg.spread_starts}: only a CorridorEnv can start along its corridor")
+        # Training episodes may start along the corridor; evaluation keeps the paper's start.
+        train_env = AutoReset(CorridorEnv(base.world, dataclasses.replace(base.config, spread_starts=cfg.spread_starts)))
     nets = make_networks(network_config(cfg, base))
     init_sac, update = S.make_sac(nets, cfg.sac, base.action_size, v_max)
     n = cfg.num_drones

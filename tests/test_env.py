@@ -178,6 +178,37 @@ def test_step_does_not_retrace_across_events():
     assert seen_done >= 3 and len(traces) == 1
 
 
+@pytest.mark.parametrize("name", ["env1", "random"])
+def test_spread_starts_clear_inside_and_credited(name):
+    base = E.CorridorEnv(f"scenes/{name}.toml")
+    env = E.CorridorEnv(base.world, E.EnvConfig(spread_starts=0.5))
+    n = 256
+    s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(3), n))
+    p = np.asarray(flight.position(s.pipeline_state))
+    layout, c = s.info["layout"], base.world.corridor
+    nominal = np.all(np.abs(p - np.asarray(c.start)) <= np.asarray(c.start_jitter) + 1e-6, axis=1)
+    spread = ~nominal
+    # About half the episodes start along the corridor (binomial, n = 256: 0.5 +- 0.1 is > 3 sigma).
+    assert 0.4 < spread.mean() < 0.6
+    assert np.all(p[spread, 1] >= c.start[1]) and np.all(p[spread, 1] <= c.goal_y)
+    assert np.all(np.abs(p[spread, 0]) <= 0.5 * c.width) and np.all((p[:, 2] > 0) & (p[:, 2] < c.height))
+    # Every spread start is at least the 0.3 m margin from every geom, and at rest.
+    assert float(np.min(np.asarray(s.info["clearance"])[spread])) > 0.3
+    np.testing.assert_array_equal(np.asarray(flight.velocity(s.pipeline_state)), 0.0)
+    # Obstacles behind the start count as passed, so r1 pays only the ones ahead, each once.
+    behind = np.sum(np.asarray(layout.obstacle_y)[:, :, 1] < p[:, 1:2], axis=1)
+    np.testing.assert_array_equal(np.asarray(s.info["episode"].passed), behind)
+    assert behind[spread].max() >= 2 and np.all(behind[nominal] == 0)
+
+
+def test_spread_starts_off_is_the_paper_start(env1):
+    a = env1.reset(jax.random.PRNGKey(7))
+    b = E.CorridorEnv(env1.world, E.EnvConfig(spread_starts=0.0)).reset(jax.random.PRNGKey(7))
+    np.testing.assert_array_equal(np.asarray(a.obs["state"]), np.asarray(b.obs["state"]))
+    with pytest.raises(ValueError, match="spread_starts"):
+        E.EnvConfig(spread_starts=1.5)
+
+
 def test_reset_is_deterministic(env1):
     a = env1.reset(jax.random.PRNGKey(7))
     b = env1.reset(jax.random.PRNGKey(7))

@@ -123,3 +123,13 @@ def test_cli_refuses_bad_scene(tmp_path, capsys):
     assert cli.main(["--scene", str(bad), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
     assert "bad.toml" in err and "missing required field" in err and "Traceback" not in err
+
+
+def test_spread_starts_train_only():
+    tr = T.make_train(C.preset("cpu", spread_starts=0.25))
+    assert tr.env.env.config.spread_starts == 0.25
+    assert tr.eval_env.config.spread_starts == 0.0  # evaluation always flies from the paper's start
+    with pytest.raises(ValueError, match="only a CorridorEnv"):
+        T.make_train(probe_cfg(spread_starts=0.25), env=OneStep())
+    with pytest.raises(ValueError, match="spread_starts"):
+        C.preset("cpu", spread_starts=-0.1)
