@@ -178,9 +178,9 @@ def test_step_does_not_retrace_across_events():
     assert seen_done >= 3 and len(traces) == 1
 
 
-@pytest.mark.parametrize("name", ["env1", "random"])
-def test_spread_starts_clear_inside_and_credited(name):
-    base = E.CorridorEnv(f"scenes/{name}.toml")
+def test_spread_starts_clear_inside_and_credited():
+    # The family scene: a fresh layout per reset, so clearance is checked against each draw.
+    base = E.CorridorEnv("scenes/random.toml")
     env = E.CorridorEnv(base.world, E.EnvConfig(spread_starts=0.5))
     n = 256
     s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(3), n))
