@@ -54,9 +54,15 @@ def env_rate(env, n, steps, reps):
 
     @jax.jit
     def run(s):
-        def body(s, _):
-            return jax.vmap(wrapped.step)(s, action), None
-        return jax.lax.scan(body, s, None, length=steps)[0].reward
+        # Every step's observation feeds a checksum: returning only the reward let XLA drop
+        # the camera from the loop (measured: the multimodal program had the sensor one's FLOPs).
+        def body(carry, _):
+            s, check = carry
+            s = jax.vmap(wrapped.step)(s, action)
+            check = check + sum(jnp.sum(x.astype(jnp.float32)) for x in jax.tree.leaves(s.obs))
+            return (s, check), None
+        (s, check), _ = jax.lax.scan(body, (s, jnp.float32(0.0)), None, length=steps)
+        return s.reward, check
 
     return n * steps / timeit(run, s, reps)
 

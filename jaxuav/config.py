@@ -27,6 +27,9 @@ class SACConfig:
     gamma: float = 0.99
     tau: float = 0.005  # soft target update every gradient step (Table 4: frequency 1)
     init_alpha: float = 0.2
+    # r in the critic target is multiplied by this (Haarnoja et al. 2018's reward scale; the
+    # paper: 1). It sets the task reward against the entropy bonus alpha H (sac.py).
+    reward_scale: float = 1.0
     target_entropy: float | None = None  # H_0 for actions scaled to [-1, 1]; None: -|A| (sac.py)
     learning_rate: float = 6e-4
     lr_schedule: str = "constant"  # or "exponential"
@@ -83,6 +86,8 @@ class TrainConfig:
             problems.append(f"sac.lr_schedule = {self.sac.lr_schedule!r}: expected 'constant' or 'exponential'")
         if self.sac.batch_size < 1 or self.sac.window < 1 or self.sac.grad_updates_per_step < 0:
             problems.append("sac.batch_size and sac.window must be >= 1, sac.grad_updates_per_step >= 0")
+        if not self.sac.reward_scale > 0.0:
+            problems.append(f"sac.reward_scale = {self.sac.reward_scale}: expected > 0")
         if problems:
             raise ValueError("bad training config: " + "; ".join(problems))
 

@@ -141,6 +141,11 @@ class NetworkConfig:
         default (Haarnoja et al. 2018).
     log_std_min, log_std_max: range of the actor's log standard deviation.
     dtype: compute dtype, 'float32' or 'bfloat16' (parameters and outputs stay float32).
+    cnn_chunk: images per rematerialised CNN step when one call holds more images (a window
+        of L images, under vmap over B windows: B x cnn_chunk images a step); 0 runs them
+        all at once. The paper's batch (256 x 17 images of 144 x 256) needs about 280 GiB
+        for the twin critics' backward at once; a step of B images keeps one step's
+        activations alive (the CNN's own backward recomputes them).
     """
 
     agent: str = "gtrxl"
@@ -156,6 +161,7 @@ class NetworkConfig:
     log_std_min: float = -5.0
     log_std_max: float = 2.0
     dtype: str = "float32"
+    cnn_chunk: int = 1
 
     def __post_init__(self):
         if self.agent not in ("gtrxl", "mlp"):
@@ -174,6 +180,8 @@ class NetworkConfig:
                 raise ValueError(f"NetworkConfig.{name} must be >= 1, got {getattr(self, name)}")
         if not self.log_std_min < self.log_std_max:
             raise ValueError("NetworkConfig.log_std_min must be < log_std_max")
+        if self.cnn_chunk < 0:
+            raise ValueError(f"NetworkConfig.cnn_chunk must be >= 0 (0: no chunking), got {self.cnn_chunk}")
         self.gtrxl_config()
 
     def gtrxl_config(self) -> gtrxl.GTrXLConfig:
@@ -191,8 +199,29 @@ class NetworkConfig:
         return jnp.dtype(self.dtype)
 
 
+class _ConvStack(nn.Module):
+    """The layers of Table 1 on uint8 [N, H, W] -> [N, F]; a scan body (carry untouched)."""
+
+    config: NetworkConfig
+
+    @nn.compact
+    def __call__(self, carry, image):
+        dtype = self.config.compute_dtype
+        x = (image.astype(jnp.float32) / 255.0)[..., None]
+        for channels, pool in CNN_LAYERS:
+            x = nn.elu(nn.Conv(channels, (_CONV_KERNEL,) * 2, padding="VALID", dtype=dtype)(x))
+            if pool is not None:
+                x = nn.max_pool(x, (pool, pool), strides=(_POOL_STRIDE,) * 2, padding="VALID")
+        return carry, x.reshape(x.shape[0], -1)
+
+
 class CNN(nn.Module):
-    """Image encoder of Tables 1-2: uint8 [..., H, W] -> f32-or-compute-dtype [..., F]."""
+    """Image encoder of Tables 1-2: uint8 [..., H, W] -> f32-or-compute-dtype [..., F].
+
+    More than `cnn_chunk` images run as a scan over chunks of them with the body
+    rematerialised, so the backward pass holds one chunk's activations at a time; both
+    paths use the same parameters ("layers").
+    """
 
     config: NetworkConfig
 
@@ -203,13 +232,20 @@ class CNN(nn.Module):
             raise ValueError(
                 f"image is {height} x {width} but NetworkConfig.image_hw is {self.config.image_hw}"
             )
-        dtype = self.config.compute_dtype
-        x = (image.astype(jnp.float32) / 255.0)[..., None]
-        for channels, pool in CNN_LAYERS:
-            x = nn.elu(nn.Conv(channels, (_CONV_KERNEL,) * 2, padding="VALID", dtype=dtype)(x))
-            if pool is not None:
-                x = nn.max_pool(x, (pool, pool), strides=(_POOL_STRIDE,) * 2, padding="VALID")
-        return x.reshape(x.shape[:-3] + (-1,))
+        lead = image.shape[:-2]
+        n = int(np.prod(lead, dtype=np.int64))
+        flat = image.reshape((n, height, width))
+        chunk = self.config.cnn_chunk
+        if chunk < 1 or n <= chunk:
+            _, features = _ConvStack(self.config, name="layers")(None, flat)
+        else:
+            steps = -(-n // chunk)
+            flat = jnp.pad(flat, ((0, steps * chunk - n), (0, 0), (0, 0)))
+            scan = nn.scan(nn.remat(_ConvStack, prevent_cse=False), variable_broadcast="params",
+                           split_rngs={"params": False}, length=steps)
+            _, features = scan(self.config, name="layers")(None, flat.reshape(steps, chunk, height, width))
+            features = features.reshape(steps * chunk, -1)[:n]
+        return features.reshape(lead + (-1,))
 
 
 def _image(obs: dict) -> jax.Array:

@@ -4,9 +4,12 @@ Paper section 3.3 and Table 4. Over a window of L = eta + 1 consecutive records 
 with positions t = 0..L-1:
 
     critic (eq. 12-13): J_Q(phi_i) = 1/2 E[(Q_phi_i(s_t, a_t) - y_t)^2] over t < L-1 with
-        y_t = r_t + gamma (1 - terminated_t) [min_j Qbar_j(s_{t+1}, a'_{t+1})
-                                              - alpha log pi(a'_{t+1} | s_{t+1})],
-        a' ~ pi(.|s_{<=t+1}); truncation does NOT cut the bootstrap.
+        y_t = c r_t + gamma (1 - terminated_t) [min_j Qbar_j(s_{t+1}, a'_{t+1})
+                                                - alpha log pi(a'_{t+1} | s_{t+1})],
+        a' ~ pi(.|s_{<=t+1}); truncation does NOT cut the bootstrap. c is
+        `SACConfig.reward_scale` (1 in the paper): the paper's rewards are 0.01-0.07 a step
+        between passes, while alpha H starts near 0.2 x 3, so at c = 1 the entropy bonus
+        outweighs the task and staying alive pays more than flying on.
     actor (eq. 14):    J_pi(theta) = E[alpha log pi(a_t|s_t) - min_j Q_phi_j(s_t, a_t)],
         a_t ~ pi, at every position t.
     alpha (eq. 16):    J(alpha) = E[-log alpha (log pi(a_t|s_t) + H_0)], H_0 in units of
@@ -72,7 +75,7 @@ def critic_loss(nets: Networks, cfg: SACConfig, v_max, critic, target, actor, lo
     q_next = nets.critic_two_stream(target, obs, act, a_next, first)  # [2, L]
     alpha = jnp.exp(log_alpha)
     v_next = jnp.min(q_next, axis=0) - alpha * logp_next
-    y = window["reward"][:-1] + cfg.gamma * (1.0 - window["terminated"][:-1]) * v_next[1:]
+    y = cfg.reward_scale * window["reward"][:-1] + cfg.gamma * (1.0 - window["terminated"][:-1]) * v_next[1:]
     y = jax.lax.stop_gradient(y)
     q = nets.critic_window(critic, obs, act, first)  # [2, L]
     mask = 1.0 - window["last"][:-1].astype(jnp.float32)

@@ -150,6 +150,27 @@ def test_feature_count_formula_matches_cnn(hw):
     assert jax.eval_shape(cnn.apply, variables, image).shape == (3, N.cnn_feature_count(*hw))
 
 
+def test_chunked_cnn_matches_all_at_once():
+    # 2 x 3 images in chunks of 4: two scan steps, the second padded by 2 images.
+    hw = (128, 128)
+    image = jax.random.randint(jax.random.key(0), (2, 3) + hw, 0, 256).astype(jnp.uint8)
+    whole = N.CNN(N.NetworkConfig(obs="multimodal", image_hw=hw, cnn_chunk=0))
+    chunked = N.CNN(N.NetworkConfig(obs="multimodal", image_hw=hw, cnn_chunk=4))
+    variables = whole.init(jax.random.key(1), image)
+    assert jax.tree.structure(variables) == jax.tree.structure(jax.eval_shape(chunked.init, jax.random.key(1), image))
+
+    def loss(module):
+        return lambda v: jnp.sum(jnp.sin(module.apply(v, image)))
+
+    (l0, g0), (l1, g1) = (jax.value_and_grad(loss(m))(variables) for m in (whole, chunked))
+    assert chunked.apply(variables, image).shape == (2, 3, 4)
+    np.testing.assert_allclose(l1, l0, rtol=1e-5)
+    for a, b in zip(jax.tree.leaves(g0), jax.tree.leaves(g1)):
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-6)
+    with pytest.raises(ValueError, match="cnn_chunk"):
+        N.NetworkConfig(obs="multimodal", cnn_chunk=-1)
+
+
 def test_too_small_image_is_a_clear_error():
     assert N.CNN_MIN_SIDE == 128 and N.cnn_feature_count(128, 128) == 4
     for hw in [(127, 256), (144, 127), (36, 64)]:

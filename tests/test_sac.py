@@ -68,6 +68,16 @@ def test_critic_loss_by_hand():
     assert float(aux["target_q"]) == pytest.approx((y0 + y1) / 2, rel=1e-6)
 
 
+def test_reward_scale_multiplies_the_reward_in_the_target():
+    cfg = C.SACConfig(gamma=0.9, reward_scale=10.0)
+    critic = {"w": jnp.array([1.0, 2.0])}
+    target = {"w": jnp.array([0.5, 0.25])}
+    _, aux = S.critic_loss(fake_nets(), cfg, 1.0, critic, target, {"scale": 1.0}, jnp.log(0.5), WINDOW, None)
+    y0 = 10.0 * 1.0 + 0.9 * (0.05 - 0.5 * 0.2)  # as in test_critic_loss_by_hand, r scaled
+    y1 = 10.0 * 2.0
+    assert float(aux["target_q"]) == pytest.approx((y0 + y1) / 2, rel=1e-6)
+
+
 def test_truncation_bootstraps_and_last_is_masked():
     cfg = C.SACConfig(gamma=0.9)
     w = dict(WINDOW, terminated=jnp.array([0.0, 0.0, 0.0]))  # t=1 truncated, not terminated
