@@ -28,6 +28,7 @@ runs out of memory it is reported as an error and the others still run (lower --
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -104,7 +105,9 @@ def _cases(nets):
     }, acting_step
 
 
-def _time(fn, args, warmup, iters):
+def _time(fn, args, warmup, iters, flop_fn=None):
+    """Compile and time `fn`; GFLOP from `flop_fn` (default `fn`) lowered, not compiled: XLA
+    counts a loop body once, so a chunked CNN's FLOPs come from its all-at-once twin."""
     start = time.perf_counter()
     compiled = fn.lower(*args).compile()
     jax.block_until_ready(compiled(*args))
@@ -123,7 +126,7 @@ def _time(fn, args, warmup, iters):
     }
     # XLA's own count of the program's FLOPs: with the time, the achieved rate against the
     # card's peak is the distance to the compute floor.
-    cost = compiled.cost_analysis()
+    cost = (flop_fn or fn).lower(*args).cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     if cost and cost.get("flops"):
         row["gflop"] = float(cost["flops"]) / 1e9
@@ -191,6 +194,8 @@ def main(argv=None):
     parser.add_argument("--agents", default="gtrxl,mlp")
     parser.add_argument("--dtypes", default="float32,bfloat16")
     parser.add_argument("--cases", default="", help="comma-separated subset of the timed cases (default all)")
+    parser.add_argument("--cnn-chunk", type=int, default=N.NetworkConfig.cnn_chunk,
+                        help="images per rematerialised CNN step (NetworkConfig.cnn_chunk; 0: all at once)")
     args = parser.parse_args(argv)
     if args.quick:
         args.batch, args.window, args.iters, args.warmup = 2, 4, 2, 1
@@ -228,13 +233,15 @@ def main(argv=None):
         # Same key and float32 parameters for every dtype, so the outputs are comparable.
         reference_means = {}
         for dtype in args.dtypes.split(","):
-            config = N.NetworkConfig(agent=agent, obs="multimodal", image_hw=image_hw, dtype=dtype)
+            config = N.NetworkConfig(agent=agent, obs="multimodal", image_hw=image_hw, dtype=dtype,
+                                      cnn_chunk=args.cnn_chunk)
             nets = N.make_networks(config)
             k_actor, k_critic = jax.random.split(jax.random.key(1))
             one = jax.tree.map(lambda x: x[0], (obs, act))
             actor_params = jax.jit(nets.actor_init)(k_actor, one[0])
             critic_params = jax.jit(nets.critic_init)(k_critic, *one)
             cases, acting_step = _cases(nets)
+            whole_cases, _ = _cases(N.make_networks(dataclasses.replace(config, cnn_chunk=0)))
             if args.cases:
                 wanted = args.cases.split(",")
                 unknown = sorted(set(wanted) - set(cases))
@@ -245,7 +252,7 @@ def main(argv=None):
             for name, fn in cases.items():
                 row = {"agent": agent, "dtype": dtype, "case": name}
                 try:
-                    row.update(_time(jax.jit(fn), inputs, args.warmup, args.iters))
+                    row.update(_time(jax.jit(fn), inputs, args.warmup, args.iters, jax.jit(whole_cases[name])))
                 except Exception as error:  # an OOM in one case should not lose the others
                     row["error"] = f"{type(error).__name__}: {error}"[:500]
                     traceback.print_exc()
