@@ -156,14 +156,14 @@ def test_chunked_cnn_matches_all_at_once():
     image = jax.random.randint(jax.random.key(0), (2, 3) + hw, 0, 256).astype(jnp.uint8)
     whole = N.CNN(N.NetworkConfig(obs="multimodal", image_hw=hw, cnn_chunk=0))
     chunked = N.CNN(N.NetworkConfig(obs="multimodal", image_hw=hw, cnn_chunk=4))
-    variables = whole.init(jax.random.key(1), image)
+    variables = jax.jit(whole.init)(jax.random.key(1), image)
     assert jax.tree.structure(variables) == jax.tree.structure(jax.eval_shape(chunked.init, jax.random.key(1), image))
+    assert jax.eval_shape(chunked.apply, variables, image).shape == (2, 3, 4)
 
     def loss(module):
         return lambda v: jnp.sum(jnp.sin(module.apply(v, image)))
 
-    (l0, g0), (l1, g1) = (jax.value_and_grad(loss(m))(variables) for m in (whole, chunked))
-    assert chunked.apply(variables, image).shape == (2, 3, 4)
+    (l0, g0), (l1, g1) = (jax.jit(jax.value_and_grad(loss(m)))(variables) for m in (whole, chunked))
     np.testing.assert_allclose(l1, l0, rtol=1e-5)
     for a, b in zip(jax.tree.leaves(g0), jax.tree.leaves(g1)):
         np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-6)
