@@ -28,7 +28,8 @@ class SACConfig:
     tau: float = 0.005  # soft target update every gradient step (Table 4: frequency 1)
     init_alpha: float = 0.2
     # r in the critic target is multiplied by this (Haarnoja et al. 2018's reward scale; the
-    # paper: 1). It sets the task reward against the entropy bonus alpha H (sac.py).
+    # paper: 1). It sets the task reward against the entropy bonus alpha H (sac.py); Q and
+    # its metrics are in scaled units, episode returns are not.
     reward_scale: float = 1.0
     target_entropy: float | None = None  # H_0 for actions scaled to [-1, 1]; None: -|A| (sac.py)
     learning_rate: float = 6e-4

@@ -143,9 +143,10 @@ class NetworkConfig:
     dtype: compute dtype, 'float32' or 'bfloat16' (parameters and outputs stay float32).
     cnn_chunk: images per rematerialised CNN step when one call holds more images (a window
         of L images, under vmap over B windows: B x cnn_chunk images a step); 0 runs them
-        all at once. The paper's batch (256 x 17 images of 144 x 256) needs about 280 GiB
-        for the twin critics' backward at once; a step of B images keeps one step's
-        activations alive (the CNN's own backward recomputes them).
+        all at once. At the paper's batch (256 windows x 16 images of 144 x 256, float32)
+        the twin critics' forward + backward needs 282 GiB of temporaries all at once and
+        18 GiB in steps of 256 images (XLA's memory analysis): a step's activations are
+        recomputed in the backward pass instead of kept.
     """
 
     agent: str = "gtrxl"
