@@ -2,6 +2,7 @@
 
     python bench/bench_train.py pendulum           # ours vs brax SAC on brax inverted_pendulum
     python bench/bench_train.py corridor --agent gtrxl --obs sensor --minutes 4 --seeds 0
+    python bench/bench_train.py corridor --agent mlp --seeds 0 1 2 --parallel   # 3 processes, one card
     python bench/bench_train.py pendulum --quick   # CPU smoke run
 
 pendulum: brax 0.14.2 `sac.train` and our trainer on the same brax env (backend mjx,
@@ -156,7 +157,12 @@ def main(argv=None):
     ap.add_argument("--preset", default="gpu", help="corridor: the config preset")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="corridor: config overrides, as train.py's --set")
-    args = ap.parse_args(argv)
+    ap.add_argument("--parallel", action="store_true",
+                    help="corridor: run the seeds as concurrent processes sharing the card (each gets "
+                         "1/n of its memory; their wall-clocks are then upper bounds of a lone run's)")
+    args = ap.parse_args(argv if argv is not None else sys.argv[1:])
+    if args.mode == "corridor" and args.parallel and len(args.seeds) > 1:
+        return _parallel_seeds(args, argv if argv is not None else sys.argv[1:])
     dev = jax.devices()[0]
     res = {"device": f"{dev.platform}:{dev.device_kind}"}
     print("device", res["device"], flush=True)
@@ -177,6 +183,40 @@ def main(argv=None):
             _write(args, res)
         print(json.dumps(res, indent=1))
     _write(args, res)
+
+
+def _parallel_seeds(args, argv):
+    """One child process a seed (same arguments, --seeds s), run at once on the one card;
+    their JSONs are merged into this run's, marked as shared."""
+    import subprocess
+
+    base = [a for a in argv if a != "--parallel"]
+    i = base.index("--seeds")
+    j = i + 1
+    while j < len(base) and not base[j].startswith("--"):
+        j += 1
+    out = pathlib.Path(os.environ.get("OUT") or ".")
+    env = dict(os.environ, XLA_PYTHON_CLIENT_MEM_FRACTION=f"{0.9 / len(args.seeds):.3f}")
+    procs = []
+    for s in args.seeds:
+        d = out / f"seed{s}"
+        d.mkdir(parents=True, exist_ok=True)
+        cmd = [sys.executable, __file__] + base[:i] + ["--seeds", str(s)] + base[j:]
+        log = open(d / "log.txt", "w")
+        procs.append((s, d, subprocess.Popen(cmd, env=dict(env, OUT=str(d)), stdout=log, stderr=subprocess.STDOUT)))
+    res = {"shared_card_by": len(procs), "runs": []}
+    for s, d, p in procs:
+        p.wait()
+        files = sorted(d.glob("bench_train_*.json"))
+        if files:
+            child = json.loads(files[0].read_text())
+            res["device"] = child.get("device")
+            res["runs"] += child["runs"]
+        else:
+            res["runs"].append({"seed": s, "error": f"exit {p.returncode}; see {d / 'log.txt'}"})
+    print(json.dumps(res, indent=1))
+    _write(args, res)
+    return 0
 
 
 def _write(args, res):
