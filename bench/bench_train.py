@@ -160,9 +160,10 @@ def main(argv=None):
     ap.add_argument("--parallel", action="store_true",
                     help="corridor: run the seeds as concurrent processes sharing the card (each gets "
                          "1/n of its memory; their wall-clocks are then upper bounds of a lone run's)")
-    args = ap.parse_args(argv if argv is not None else sys.argv[1:])
+    argv = sys.argv[1:] if argv is None else argv
+    args = ap.parse_args(argv)
     if args.mode == "corridor" and args.parallel and len(args.seeds) > 1:
-        return _parallel_seeds(args, argv if argv is not None else sys.argv[1:])
+        return _parallel_seeds(args, argv)
     dev = jax.devices()[0]
     res = {"device": f"{dev.platform}:{dev.device_kind}"}
     print("device", res["device"], flush=True)
@@ -203,10 +204,12 @@ def _parallel_seeds(args, argv):
         d.mkdir(parents=True, exist_ok=True)
         cmd = [sys.executable, __file__] + base[:i] + ["--seeds", str(s)] + base[j:]
         log = open(d / "log.txt", "w")
-        procs.append((s, d, subprocess.Popen(cmd, env=dict(env, OUT=str(d)), stdout=log, stderr=subprocess.STDOUT)))
+        procs.append((s, d, log, subprocess.Popen(cmd, env=dict(env, OUT=str(d)), stdout=log,
+                                                  stderr=subprocess.STDOUT)))
     res = {"shared_card_by": len(procs), "runs": []}
-    for s, d, p in procs:
+    for s, d, log, p in procs:
         p.wait()
+        log.close()
         files = sorted(d.glob("bench_train_*.json"))
         if files:
             child = json.loads(files[0].read_text())
