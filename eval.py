@@ -91,7 +91,7 @@ def run(args) -> int:
         cfg, trainer, actor, meta = _load_agent(args)
         scenes = [cfg.scene]
         env_cfg = dict(obs=cfg.obs, camera=camera.Camera(height=cfg.image_hw[0], width=cfg.image_hw[1]),
-                       max_steps=cfg.max_episode_steps)
+                       max_steps=cfg.max_episode_steps, rewards=cfg.rewards)
         info = {"checkpoint": str(pathlib.Path(args.checkpoint).absolute()), "which": args.which,
                 "env_steps": meta.get("env_steps"), "config": meta.get("config"), "policy": f"{cfg.agent}_sac"}
         default_out = pathlib.Path(args.checkpoint) / "eval"

@@ -19,6 +19,8 @@ import json
 from dataclasses import dataclass, field, fields
 from typing import Any
 
+from jaxuav.rewards import RewardParams
+
 
 @dataclass(frozen=True)
 class SACConfig:
@@ -66,6 +68,7 @@ class TrainConfig:
     mlp_hidden: int = 256
     dtype: str = "float32"
     sac: SACConfig = field(default_factory=SACConfig)
+    rewards: RewardParams = field(default_factory=RewardParams)  # eqs. 25-30; defaults are the paper's
 
     def __post_init__(self):
         problems = []
@@ -89,6 +92,11 @@ class TrainConfig:
             problems.append("sac.batch_size and sac.window must be >= 1, sac.grad_updates_per_step >= 0")
         if not self.sac.reward_scale > 0.0:
             problems.append(f"sac.reward_scale = {self.sac.reward_scale}: expected > 0")
+        if not 0.0 <= self.rewards.r2_progress <= 1.0:
+            problems.append(f"rewards.r2_progress = {self.rewards.r2_progress}: expected a fraction in [0, 1]")
+        if self.rewards.v_min < 0.0 or self.rewards.d_safe < 0.0:
+            problems.append(f"rewards.v_min = {self.rewards.v_min}, rewards.d_safe = {self.rewards.d_safe}: "
+                            "expected >= 0")
         if problems:
             raise ValueError("bad training config: " + "; ".join(problems))
 
@@ -133,16 +141,21 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+SECTIONS = {"sac": SACConfig, "rewards": RewardParams}  # nested sections of TrainConfig
+
+
 def _build(cls, values: dict, where: str = ""):
     known = {f.name: f for f in fields(cls)}
     kw = {}
     for k, v in values.items():
         if k not in known:
             raise ValueError(f"unknown config field {where}{k!r} (known: {', '.join(known)})")
-        if k == "sac" and isinstance(v, dict):
-            v = _build(SACConfig, v, "sac.")
+        if k in SECTIONS and cls is TrainConfig and isinstance(v, dict):
+            v = _build(SECTIONS[k], v, f"{k}.")
         elif k == "image_hw":
             v = tuple(int(x) for x in v)
+        elif known[k].type == "float" and isinstance(v, int) and not isinstance(v, bool):
+            v = float(v)  # `--set rewards.r2_progress=1` parses as an int
         kw[k] = v
     return cls(**kw)
 

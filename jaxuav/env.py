@@ -15,11 +15,11 @@ Action (paper eq. 24): the velocity command [vx, vy, vz] in m/s; values beyond
 [-v_max, v_max] are clipped per axis by the PID (`control`). The agents' tanh-squashed
 Gaussian already emits m/s (networks scale by v_max).
 
-Reward (paper eqs. 25-30), each term in `metrics['reward/r1'..'reward/r5']`:
+Reward (paper eqs. 25-30; `jaxuav/rewards.py`), each term in `metrics['reward/r1'..'reward/r5']`:
     r1 = 2 (1 + n_p / N_b) when obstacle n_p (1-based, counted in the order their far edges
          are crossed) is passed, i.e. the drone crosses its far y edge for the first time
     r2 = ||p_t - p_{t-1}|| / ||d||, d = (0, goal_y, start_z), the goal point as the paper
-         writes it
+         writes it (`RewardParams.r2_progress` = 1: the decrease of ||p - d|| instead)
     r3 = 0.03 v_y if v_y > 0 else -0.1
     r4 = -0.1 if ||v|| < v_min else 0
     r5 = -2 on collision
@@ -54,23 +54,7 @@ from jaxuav import camera as cam
 from jaxuav import flight
 from jaxuav import scene as sc
 from jaxuav.geometry import quat_to_euler
-
-REWARD_TERMS = ("r1", "r2", "r3", "r4", "r5")
-
-
-@struct.dataclass
-class RewardParams:
-    """Coefficients of paper eqs. 25-30 (dynamic leaves)."""
-
-    pass_base: float = 2.0  # r1 = pass_base (1 + n_p / N_b)
-    forward_gain: float = 0.03  # r3 for v_y > 0
-    backward_penalty: float = -0.1  # r3 otherwise
-    slow_penalty: float = -0.1  # r4
-    v_min: float = 0.1  # r4 threshold (m/s)
-    collision_penalty: float = -2.0  # r5
-    safety_penalty: float = 0.0  # per step with clearance < d_safe; 0 = off
-    d_safe: float = 0.3  # m, the safety margin of eq. 31
-
+from jaxuav.rewards import REWARD_TERMS, RewardParams, reward_terms
 
 @dataclass(frozen=True)
 class EnvConfig:
@@ -128,26 +112,6 @@ class EpisodeStats:
                    passed=jnp.int32(0), success=f, collision=f)
 
 
-def reward_terms(rp: RewardParams, obstacle_y, passed_before, p_prev, p, v, collision, goal_norm):
-    """[r1, r2, r3, r4, r5] of paper eqs. 25-30 for one decision, and the new pass count.
-
-    `obstacle_y` [N_b, 2] near/far y edges; `passed_before` obstacles already rewarded. An
-    obstacle counts as passed when its far edge lies behind p without a collision this step;
-    each is rewarded once, the k-th passed one with 2 (1 + k / N_b).
-    """
-    n_b = obstacle_y.shape[0]
-    behind = jnp.sum(obstacle_y[:, 1] < p[1]).astype(jnp.int32)
-    passed = jnp.maximum(passed_before, jnp.where(collision, passed_before, behind))
-    k = jnp.arange(1, n_b + 1)
-    newly = (k > passed_before) & (k <= passed)
-    r1 = jnp.sum(jnp.where(newly, rp.pass_base * (1.0 + k / max(n_b, 1)), 0.0))
-    r2 = jnp.linalg.norm(p - p_prev) / goal_norm
-    r3 = jnp.where(v[1] > 0, rp.forward_gain * v[1], rp.backward_penalty)
-    r4 = jnp.where(jnp.linalg.norm(v) < rp.v_min, rp.slow_penalty, 0.0)
-    r5 = jnp.where(collision, rp.collision_penalty, 0.0)
-    return jnp.stack([r1, r2, r3, r4, r5]).astype(jnp.float32), passed
-
-
 def _where(c, a, b):
     return jax.tree.map(lambda x, y: jnp.where(c, x, y), a, b)
 
@@ -174,7 +138,7 @@ class CorridorEnv(Env):
         self.config = config
         c = world.corridor
         self.z_band = config.z_band if config.z_band is not None else (0.0, c.height)
-        self.goal_norm = float(np.linalg.norm([0.0, c.goal_y, c.start[2]]))
+        self.goal = np.array([0.0, c.goal_y, c.start[2]], np.float32)  # d of eq. 26
         self.decision_dt = float(config.flight.decision_dt)
 
     # ------------------------------------------------------------------ brax Env API
@@ -271,7 +235,7 @@ class CorridorEnv(Env):
         success = (p[1] >= world.goal_y) & ~collision
 
         ep = info["episode"]
-        terms, passed = reward_terms(rp, layout.obstacle_y, ep.passed, p_prev, p, v, collision, self.goal_norm)
+        terms, passed = reward_terms(rp, layout.obstacle_y, ep.passed, p_prev, p, v, collision, self.goal)
         safety = jnp.where(clear < rp.d_safe, rp.safety_penalty, 0.0)
         reward = jnp.sum(terms) + safety
 

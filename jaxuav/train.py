@@ -100,13 +100,14 @@ def network_config(cfg: TrainConfig, env: Env) -> NetworkConfig:
 
 
 def make_env(cfg: TrainConfig):
-    """The corridor environment of a config (scene file, observation mode, episode length)."""
+    """The corridor environment of a config (scene, observation mode, episode length, rewards)."""
     from jaxuav import camera
     from jaxuav import env as E
     from jaxuav import scene
 
     cam = camera.Camera(height=cfg.image_hw[0], width=cfg.image_hw[1])
-    return E.CorridorEnv(scene.scene_path(cfg.scene), E.EnvConfig(obs=cfg.obs, camera=cam, max_steps=cfg.max_episode_steps))
+    return E.CorridorEnv(scene.scene_path(cfg.scene), E.EnvConfig(obs=cfg.obs, camera=cam, max_steps=cfg.max_episode_steps,
+                                                                   rewards=cfg.rewards))
 
 
 def make_train(config: TrainConfig, env: Env | None = None) -> Trainer:

@@ -14,12 +14,13 @@ from jaxuav import scene
 RP = E.RewardParams()
 # env1's four obstacles: far edges at 5.5, 20.2, 26.0, 35.0 (tests/test_scene.py).
 OY = jnp.array([[4.5, 5.5], [19.8, 20.2], [24.0, 26.0], [30.0, 35.0]])
-GOAL_NORM = float(np.hypot(35.0, 1.0))  # ||(0, goal_y, start_z)||
+GOAL = np.array([0.0, 35.0, 1.0])  # d = (0, goal_y, start_z)
+GOAL_NORM = float(np.hypot(35.0, 1.0))  # ||d||
 
 
 def terms(passed_before, p_prev, p, v, collision=False):
     t, passed = E.reward_terms(RP, OY, jnp.int32(passed_before), jnp.array(p_prev), jnp.array(p),
-                               jnp.array(v), jnp.bool_(collision), GOAL_NORM)
+                               jnp.array(v), jnp.bool_(collision), GOAL)
     return np.asarray(t), int(passed)
 
 
@@ -50,6 +51,27 @@ def test_reward_hovering_below_v_min():
     t, _ = terms(0, [0.0, 3.0, 1.0], [0.0, 3.0, 1.0], [0.05, 0.0, 0.05])
     # v_y = 0 is not > 0, so r3 = -0.1; ||v|| = 0.07 < 0.1, so r4 = -0.1.
     np.testing.assert_allclose(t, [0.0, 0.0, -0.1, -0.1, 0.0], atol=1e-7)
+
+
+def test_reward_r2_progress():
+    # r2_progress = 1 pays the decrease of the distance to d = (0, 35, 1), not the step length.
+    rp = RP.replace(r2_progress=1.0)
+
+    def r2(p_prev, p):
+        t, _ = E.reward_terms(rp, OY, jnp.int32(0), jnp.array(p_prev), jnp.array(p), jnp.array([0.0, 1.0, 0.0]),
+                              jnp.bool_(False), GOAL)
+        return float(t[1])
+
+    assert r2([0.0, 3.0, 1.0], [0.0, 3.4, 1.0]) == pytest.approx(0.4 / GOAL_NORM, rel=1e-5)  # 32 -> 31.6 m
+    assert r2([0.0, 3.0, 1.0], [0.0, 2.8, 1.0]) == pytest.approx(-0.2 / GOAL_NORM, rel=1e-5)
+    # Sideways 0.4 m: the distance grows from 32 to sqrt(32^2 + 0.4^2) m, where eq. 26 pays 0.4 / ||d||.
+    assert r2([0.0, 3.0, 1.0], [0.4, 3.0, 1.0]) == pytest.approx((32.0 - np.hypot(32.0, 0.4)) / GOAL_NORM, rel=1e-3)
+    # Halfway between the two readings, half of each.
+    half = RP.replace(r2_progress=0.5)
+    t, _ = E.reward_terms(half, OY, jnp.int32(0), jnp.array([0.0, 3.0, 1.0]), jnp.array([0.3, 3.4, 1.0]),
+                          jnp.array([0.0, 1.0, 0.0]), jnp.bool_(False), GOAL)
+    expected = 0.5 * (0.5 + 32.0 - np.hypot(31.6, 0.3)) / GOAL_NORM
+    assert float(t[1]) == pytest.approx(expected, rel=1e-5)
 
 
 def test_reward_two_obstacles_in_one_step_sum():

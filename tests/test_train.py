@@ -133,3 +133,19 @@ def test_spread_starts_train_only():
         T.make_train(probe_cfg(spread_starts=0.25), env=OneStep())
     with pytest.raises(ValueError, match="spread_starts"):
         C.preset("cpu", spread_starts=-0.1)
+
+
+def test_reward_coefficients_from_the_config_reach_both_envs():
+    cfg = C.override(C.preset("cpu"), ["rewards.r2_progress=1", "rewards.collision_penalty=-5"])
+    assert cfg.rewards.r2_progress == 1.0 and isinstance(cfg.rewards.r2_progress, float)
+    assert cfg.rewards.collision_penalty == -5.0 and cfg.rewards.pass_base == 2.0
+    assert C.from_dict(json.loads(C.to_json(cfg))) == cfg
+    old = C.to_dict(C.preset("cpu"))
+    del old["rewards"]  # a config.json written before the section existed: the paper's rewards
+    assert C.from_dict(old).rewards == C.preset("cpu").rewards
+    tr = T.make_train(cfg)
+    assert tr.env.env.config.rewards == cfg.rewards and tr.eval_env.config.rewards == cfg.rewards
+    with pytest.raises(ValueError, match="rewards.r2_progress = 2"):
+        C.override(cfg, ["rewards.r2_progress=2"])
+    with pytest.raises(ValueError, match="unknown field"):
+        C.override(cfg, ["rewards.r9=1"])

@@ -1,0 +1,63 @@
+"""The paper's reward (section 4.1.3, eqs. 25-30) for one decision, as a pure function.
+
+    r1 = 2 (1 + n_p / N_b) when obstacle n_p (1-based, counted in the order their far edges
+         are crossed) is passed, i.e. the drone crosses its far y edge for the first time
+    r2 = ||p_t - p_{t-1}|| / ||d||, d = (0, goal_y, start_z), the goal point (eq. 26 as the
+         paper writes it), or, with `r2_progress` = 1, (||p_{t-1} - d|| - ||p_t - d||) / ||d||
+         (the "continuous function of the distance to the destination" of the paper's prose)
+    r3 = 0.03 v_y if v_y > 0 else -0.1
+    r4 = -0.1 if ||v|| < v_min else 0
+    r5 = -2 on collision
+
+Kept apart from env.py so that a training config can carry the coefficients without
+importing the simulator.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from flax import struct
+
+REWARD_TERMS = ("r1", "r2", "r3", "r4", "r5")
+
+
+@struct.dataclass
+class RewardParams:
+    """Coefficients of paper eqs. 25-30 (dynamic leaves; defaults are the paper's)."""
+
+    pass_base: float = 2.0  # r1 = pass_base (1 + n_p / N_b)
+    forward_gain: float = 0.03  # r3 for v_y > 0
+    backward_penalty: float = -0.1  # r3 otherwise
+    slow_penalty: float = -0.1  # r4
+    v_min: float = 0.1  # r4 threshold (m/s)
+    collision_penalty: float = -2.0  # r5
+    safety_penalty: float = 0.0  # per step with clearance < d_safe; 0 = off
+    d_safe: float = 0.3  # m, the safety margin of eq. 31
+    # r2's blend: 0 pays the step length (eq. 26 as written: any motion earns it, so flying
+    # back and forth forever is worth 0.0114 / (1 - gamma) on env1); 1 pays the decrease of
+    # the distance to the goal point, which sums to the same ~1 over a flight to the goal.
+    r2_progress: float = 0.0
+
+
+def reward_terms(rp: RewardParams, obstacle_y, passed_before, p_prev, p, v, collision, goal):
+    """[r1, r2, r3, r4, r5] for one decision, and the new pass count.
+
+    `obstacle_y` [N_b, 2] near/far y edges; `passed_before` obstacles already rewarded;
+    `goal` the point d of eq. 26. An obstacle counts as passed when its far edge lies behind
+    p without a collision this step; each is rewarded once, the k-th with 2 (1 + k / N_b).
+    """
+    n_b = obstacle_y.shape[0]
+    behind = jnp.sum(obstacle_y[:, 1] < p[1]).astype(jnp.int32)
+    passed = jnp.maximum(passed_before, jnp.where(collision, passed_before, behind))
+    k = jnp.arange(1, n_b + 1)
+    newly = (k > passed_before) & (k <= passed)
+    r1 = jnp.sum(jnp.where(newly, rp.pass_base * (1.0 + k / max(n_b, 1)), 0.0))
+    goal = jnp.asarray(goal, jnp.float32)
+    goal_norm = jnp.linalg.norm(goal)
+    step = jnp.linalg.norm(p - p_prev)
+    progress = jnp.linalg.norm(p_prev - goal) - jnp.linalg.norm(p - goal)
+    r2 = ((1.0 - rp.r2_progress) * step + rp.r2_progress * progress) / goal_norm
+    r3 = jnp.where(v[1] > 0, rp.forward_gain * v[1], rp.backward_penalty)
+    r4 = jnp.where(jnp.linalg.norm(v) < rp.v_min, rp.slow_penalty, 0.0)
+    r5 = jnp.where(collision, rp.collision_penalty, 0.0)
+    return jnp.stack([r1, r2, r3, r4, r5]).astype(jnp.float32), passed
