@@ -125,8 +125,9 @@ def _time(fn, args, warmup, iters, flop_fn=None):
         "min_ms": 1e3 * min(times),
     }
     # XLA's own count of the program's FLOPs: with the time, the achieved rate against the
-    # card's peak is the distance to the compute floor.
-    cost = (flop_fn or fn).lower(*args).cost_analysis()
+    # card's peak is the distance to the compute floor. XLA:GPU has no cost analysis before
+    # compiling (measured: none on an H100), so the count comes from the CPU lowering.
+    cost = (flop_fn or fn).trace(*args).lower(lowering_platforms=("cpu",)).cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     if cost and cost.get("flops"):
         row["gflop"] = float(cost["flops"]) / 1e9
