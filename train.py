@@ -4,6 +4,7 @@
     python train.py --preset gpu --num-drones 1024   # GPU-sized
     python train.py --obs multimodal --set image_hw=[72,128] --set sac.learning_rate=1e-4
     python train.py --out runs/a --resume            # continue from the last checkpoint
+    python train.py --minutes 10                     # stop (with a checkpoint) after 10 minutes
 
 Writes into --out: config.json, metrics.jsonl, checkpoints/{last,best}/, curves.png (and
 TensorBoard logs under tb/ when tensorboardX is installed). Any config field can be set with
@@ -13,6 +14,7 @@ TensorBoard logs under tb/ when tensorboardX is installed). Any config field can
 from __future__ import annotations
 
 import argparse
+import json
 import pathlib
 import sys
 
@@ -29,6 +31,9 @@ def parse(argv=None):
     ap.add_argument("--out", default=None, help="run directory (default runs/<scene>-<agent>-<obs>-s<seed>)")
     ap.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override any config field")
+    ap.add_argument("--minutes", type=float, default=None,
+                    help="stop at the first chunk past this wall-clock budget (compiling included), "
+                         "with a checkpoint there; --resume continues the run")
     ap.add_argument("--no-progress", action="store_true", help="print one line per chunk instead of a progress bar")
     return ap.parse_args(argv)
 
@@ -57,7 +62,10 @@ def main(argv=None) -> int:
             return 2
         print(f"jaxuav: {name} preset on {jax.default_backend()} ({jax.devices()[0].device_kind}); "
               f"{cfg.agent}-SAC, {cfg.obs}, {cfg.num_drones} drones, {cfg.total_steps} env steps -> {out}")
-        _, rows = fit(cfg, out, resume=args.resume, progress=_progress(cfg, args.no_progress))
+        if args.minutes is not None and not args.minutes > 0:
+            raise ValueError(f"--minutes {args.minutes}: expected > 0")
+        limit = None if args.minutes is None else 60.0 * args.minutes
+        _, rows = fit(cfg, out, resume=args.resume, progress=_progress(cfg, args.no_progress), time_limit_s=limit)
     except (SceneError, ValueError, CheckpointError, TrainingDiverged) as e:
         print(f"\nerror: {e}", file=sys.stderr)
         return 2
@@ -65,6 +73,10 @@ def main(argv=None) -> int:
 
     plots.training_curves([rows], out / "curves.png", labels=[out.name])
     last_eval = next((r for r in reversed(rows) if "eval/success_rate" in r), {})
+    run_cfg = C.from_dict(json.loads((out / "config.json").read_text()))  # the checkpoint's, on --resume
+    if rows and limit is not None and rows[-1]["chunk"] < run_cfg.iterations // run_cfg.iters_per_chunk - 1:
+        print(f"\nstopped at the {args.minutes:g}-minute limit after chunk {rows[-1]['chunk']}; "
+              f"continue with: python train.py --out {out} --resume")
     print(f"\ndone: {rows[-1]['env_steps'] if rows else 0} env steps; eval success {last_eval.get('eval/success_rate', float('nan')):.2f}, "
           f"first obstacle passed in {last_eval.get('eval/first_obstacle_rate', float('nan')):.0%} of eval episodes; "
           f"checkpoints in {out / 'checkpoints'}, curves in {out / 'curves.png'}")

@@ -291,13 +291,18 @@ def score_of(row: dict) -> float:
     return float(row.get("eval/success_rate", 0.0)) * 10.0 + float(row.get("eval/obstacles_passed", 0.0))
 
 
-def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None = None, env: Env | None = None):
+def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None = None, env: Env | None = None,
+        time_limit_s: float | None = None):
     """Train `cfg` into run directory `out` (config.json, metrics.jsonl, checkpoints, curves.png).
 
     With `resume`, the config and state come from the run's last checkpoint and training
     continues where it stopped; the same seed then gives the same metrics as a run that was
     never interrupted (the replay is part of the checkpoint when `checkpoint_replay`).
-    Raises TrainingDiverged on a non-finite loss, before that state is saved.
+    `wall_s` in the metrics counts on from the resumed run's last row, so it is the run's
+    time over all its sessions. With `time_limit_s`, the first chunk that ends that many
+    seconds into this call (compiling included) is evaluated and checkpointed, and training
+    stops there; `resume` continues it. Raises TrainingDiverged on a non-finite loss,
+    before that state is saved.
     """
     import json
     import pathlib
@@ -330,6 +335,7 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
         rows = []
     metrics_path.write_text("".join(json.dumps(r) + "\n" for r in rows))
     writer = _tensorboard(out)
+    wall0 = rows[-1]["wall_s"] if rows else 0.0
     t0 = time.perf_counter()
     steps0 = int(ts.env_steps)
     try:
@@ -339,9 +345,10 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
             check_finite(m, f"chunk {c} (env step {int(ts.env_steps)})")
             env_steps = int(ts.env_steps)
             wall = time.perf_counter() - t0
-            row = {"chunk": c, "env_steps": env_steps, "wall_s": round(wall, 3),
+            out_of_time = time_limit_s is not None and wall >= time_limit_s
+            row = {"chunk": c, "env_steps": env_steps, "wall_s": round(wall0 + wall, 3),
                    "env_steps_per_s": (env_steps - steps0) / max(wall, 1e-9), **m}
-            if (c + 1) % cfg.eval_every == 0 or c == n_chunks - 1:
+            if (c + 1) % cfg.eval_every == 0 or c == n_chunks - 1 or out_of_time:
                 e = {k: float(v) for k, v in jax.device_get(trainer.evaluate(ts.sac.actor, _eval_key(cfg, c))).items()}
                 row.update(e)
                 meta = {"config": C.to_dict(cfg), "chunk": c, "env_steps": env_steps, "eval": e,
@@ -356,6 +363,8 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
                         writer.add_scalar(k, v, env_steps)
             if progress is not None:
                 progress(row, n_chunks)
+            if out_of_time:
+                break
     finally:
         saver.close()
         if writer is not None:

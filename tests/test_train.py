@@ -48,6 +48,25 @@ def test_resume_reproduces_uninterrupted_run(tmp_path):
     assert [json.loads(l)["chunk"] for l in lines] == [0, 1, 2, 3]
 
 
+def test_time_limit_stops_at_a_checkpoint_and_resume_finishes_the_same_run(tmp_path):
+    cfg = probe_cfg()
+    _, full = T.fit(cfg, tmp_path / "full", env=OneStep())
+    _, cut = T.fit(cfg, tmp_path / "cut", env=OneStep(), time_limit_s=0.0)
+    # Past the limit after chunk 0: evaluated and checkpointed there, although eval_every is 2.
+    assert [r["chunk"] for r in cut] == [0] and "eval/return" in cut[0]
+    assert ckpt.read_meta(tmp_path / "cut", "last")["chunk"] == 0
+    _, resumed = T.fit(cfg, tmp_path / "cut", resume=True, env=OneStep())
+    assert [r["chunk"] for r in resumed] == [0, 1, 2, 3]
+    assert resumed[1]["wall_s"] >= resumed[0]["wall_s"]  # the run's time over both calls
+
+    def without(rows, extra):
+        # "best" says whether a save beat the run's earlier ones, and the cut run saved once more.
+        return [{k: v for k, v in r.items() if k != "best" and not extra(k)} for r in _strip(rows)]
+
+    assert without(resumed, lambda k: k.startswith("eval/")) == without(full, lambda k: k.startswith("eval/"))
+    assert without(resumed, lambda k: False)[1:] == without(full, lambda k: False)[1:]
+
+
 def _abstract(cfg):
     tr = T.make_train(cfg, OneStep())
     return jax.eval_shape(lambda k: ckpt.state_tree(tr.init(k), cfg.checkpoint_replay), jax.random.PRNGKey(0))
@@ -123,6 +142,8 @@ def test_cli_refuses_bad_scene(tmp_path, capsys):
     assert cli.main(["--scene", str(bad), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
     assert "bad.toml" in err and "missing required field" in err and "Traceback" not in err
+    assert cli.main(["--minutes", "0", "--out", str(tmp_path / "o")]) == 2
+    assert "--minutes 0" in capsys.readouterr().err
 
 
 def test_spread_starts_train_only():
