@@ -56,6 +56,7 @@ from jaxuav import scene as sc
 from jaxuav.geometry import quat_to_euler
 from jaxuav.rewards import REWARD_TERMS, RewardParams, reward_terms
 
+
 @dataclass(frozen=True)
 class EnvConfig:
     """Static environment configuration.
