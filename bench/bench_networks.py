@@ -127,7 +127,11 @@ def _time(fn, args, warmup, iters, flop_fn=None):
     # XLA's own count of the program's FLOPs: with the time, the achieved rate against the
     # card's peak is the distance to the compute floor. XLA:GPU has no cost analysis before
     # compiling (measured: none on an H100), so the count comes from the CPU lowering.
-    cost = (flop_fn or fn).trace(*args).lower(lowering_platforms=("cpu",)).cost_analysis()
+    try:
+        cost = (flop_fn or fn).trace(*args).lower(lowering_platforms=("cpu",)).cost_analysis()
+    except Exception as error:  # a count that fails must not lose the timing
+        print(f"  (no FLOP count: {type(error).__name__}: {str(error)[:120]})", flush=True)
+        cost = None
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     if cost and cost.get("flops"):
         row["gflop"] = float(cost["flops"]) / 1e9
