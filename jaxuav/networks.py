@@ -57,6 +57,7 @@ unbounded real, where Table 2 writes "Softmax" (a softmax over one output would 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, Callable
 
 import flax.linen as nn
@@ -200,6 +201,22 @@ class NetworkConfig:
         return jnp.dtype(self.dtype)
 
 
+def max_pool(x, window: int, stride: int = _POOL_STRIDE):
+    """VALID max-pool of [N, H, W, C], window x window, as a max over strided slices (rows,
+    then columns).
+
+    The same values as `flax.linen.max_pool`, whose `reduce_window` has XLA's
+    `select_and_scatter` as its gradient; here the gradient is elementwise selects (at ties
+    it is split among the tied inputs, another valid subgradient). Measured on a 2-core CPU
+    (16 images of 144 x 256, bench/bench_cnn.py): the first layer's pool forward + backward
+    77 ms against 193 ms, the whole CNN's 411 ms against 498 ms.
+    """
+    h, w = x.shape[1], x.shape[2]
+    oh, ow = (h - window) // stride + 1, (w - window) // stride + 1
+    rows = functools.reduce(jnp.maximum, [x[:, i:i + stride * (oh - 1) + 1:stride] for i in range(window)])
+    return functools.reduce(jnp.maximum, [rows[:, :, j:j + stride * (ow - 1) + 1:stride] for j in range(window)])
+
+
 class _ConvStack(nn.Module):
     """The layers of Table 1 on uint8 [N, H, W] -> [N, F]; a scan body (carry untouched)."""
 
@@ -212,7 +229,7 @@ class _ConvStack(nn.Module):
         for channels, pool in CNN_LAYERS:
             x = nn.elu(nn.Conv(channels, (_CONV_KERNEL,) * 2, padding="VALID", dtype=dtype)(x))
             if pool is not None:
-                x = nn.max_pool(x, (pool, pool), strides=(_POOL_STRIDE,) * 2, padding="VALID")
+                x = max_pool(x, pool)
         return carry, x.reshape(x.shape[0], -1)
 
 

@@ -171,6 +171,24 @@ def test_chunked_cnn_matches_all_at_once():
         N.NetworkConfig(obs="multimodal", cnn_chunk=-1)
 
 
+@pytest.mark.parametrize("window,hw", [(4, (13, 22)), (3, (9, 14)), (4, (10, 10))])
+def test_max_pool_matches_reduce_window_values_and_gradient(window, hw):
+    import flax.linen as nn
+
+    x = jax.random.normal(jax.random.PRNGKey(window), (2,) + hw + (3,))  # no ties
+    g = jax.random.normal(jax.random.PRNGKey(7), (2, (hw[0] - window) // 2 + 1, (hw[1] - window) // 2 + 1, 3))
+
+    def reference(x):
+        return nn.max_pool(x, (window, window), strides=(2, 2), padding="VALID")
+
+    np.testing.assert_array_equal(N.max_pool(x, window), reference(x))
+    grad = jax.grad(lambda x: jnp.sum(N.max_pool(x, window) * g))(x)
+    np.testing.assert_allclose(grad, jax.grad(lambda x: jnp.sum(reference(x) * g))(x), rtol=1e-6, atol=1e-7)
+    # At a tie the gradient is shared, not duplicated: a constant map passes sum(g) on in total.
+    flat = jax.grad(lambda x: jnp.sum(N.max_pool(x, window) * g))(jnp.ones_like(x))
+    np.testing.assert_allclose(jnp.sum(flat), jnp.sum(g), rtol=1e-5)
+
+
 def test_too_small_image_is_a_clear_error():
     assert N.CNN_MIN_SIDE == 128 and N.cnn_feature_count(128, 128) == 4
     for hw in [(127, 256), (144, 127), (36, 64)]:

@@ -1,0 +1,200 @@
+"""Where the CNN's time goes: each layer of Table 1, forward and forward + backward, against its floor.
+
+    python bench/bench_cnn.py                       # GPU: 256 and 4096 images of 144 x 256
+    python bench/bench_cnn.py --quick               # CPU smoke run (tiny sizes)
+
+bench_networks.py puts the multimodal actor's forward + backward at 64x its TF32 FLOP floor
+(2026-12-14, H100). This splits the CNN (paper Table 1: conv 3x3 + ELU, max-pool 4 or 3 with
+stride 2, VALID) into its layers and times, for each, on the input shape that layer sees:
+
+    conv           the 3x3 convolution alone
+    layer          conv + ELU + pool (`networks.max_pool`), as the network runs it (one jit)
+    pool           the pool alone on the conv output: `reduce_window` (flax `nn.max_pool`), whose
+                   gradient is XLA's `select_and_scatter` (what the network ran until 2026-12-14)
+    pool_slices    the same pool as `networks.max_pool`, a max over strided slices, rows then
+                   columns (the same values; its gradient is elementwise selects, no scatter)
+
+each as "fwd" and "fwd+bwd" (gradients of sum(out * g) for a fixed random g, with respect to
+the input and, for convolutions, the kernel). Then the whole CNN (`networks.CNN`, all at once)
+for comparison with the sum of its layers.
+
+Floor columns: FLOPs of the convolution (2 N Ho Wo Cout 9 Cin forward, twice that for the two
+backward convolutions), and the bytes that must cross memory at least once: forward reads
+the input and writes the output; forward + backward also reads g and the input again and
+writes the input's gradient. The achieved GB/s against the card's (3.35 TB/s on an H100
+SXM) says whether a stage is bound by memory; TFLOP/s against about 495 dense TF32 whether
+by arithmetic.
+
+Writes $OUT/bench_cnn.json when $OUT is set; rows print as they finish.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import os
+import pathlib
+import statistics
+import sys
+import time
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+import flax.linen as nn  # noqa: E402
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+from jaxuav import networks as N  # noqa: E402
+
+
+def pool_slices(x, window: int, stride: int):
+    return N.max_pool(x, window, stride)
+
+
+def pool_window(x, window: int, stride: int):
+    return nn.max_pool(x, (window, window), strides=(stride, stride), padding="VALID")
+
+
+def conv(x, kernel):
+    return jax.lax.conv_general_dilated(x, kernel, (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+
+def _time(fn, args, warmup, iters):
+    start = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    jax.block_until_ready(compiled(*args))
+    compile_s = time.perf_counter() - start
+    for _ in range(warmup):
+        jax.block_until_ready(compiled(*args))
+    times = []
+    for _ in range(iters):
+        start = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        times.append(time.perf_counter() - start)
+    return {"median_ms": 1e3 * statistics.median(times), "min_ms": 1e3 * min(times), "compile_s": compile_s}
+
+
+def _fwd_bwd(f, n_diff):
+    """Gradient of sum(f(*diff, *rest) * g) with respect to the first n_diff arguments."""
+    def run(g, *args):
+        return jax.grad(lambda *d: jnp.sum(f(*d, *args[n_diff:]) * g), argnums=tuple(range(n_diff)))(*args[:n_diff])
+    return run
+
+
+def layer_cases(n, height, width, dtype, key):
+    """(name, layer index, fwd fn, args, n_diff, floor dict) for every stage of every layer."""
+    cases = []
+    h, w, c_in = height, width, 1
+    for index, (c_out, pool) in enumerate(N.CNN_LAYERS):
+        k_x, k_k, key = jax.random.split(key, 3)
+        x = jax.random.normal(k_x, (n, h, w, c_in), dtype)
+        kernel = (jax.random.normal(k_k, (3, 3, c_in, c_out), jnp.float32) / (3.0 * c_in ** 0.5)).astype(dtype)
+        ho, wo = h - 2, w - 2
+        size = jnp.dtype(dtype).itemsize
+        conv_in, conv_out = n * h * w * c_in * size, n * ho * wo * c_out * size
+        flop = 2 * n * ho * wo * c_out * 9 * c_in
+        cases.append(("conv", index, conv, (x, kernel), 2, (x.shape, (ho, wo, c_out)),
+                      dict(gflop=flop / 1e9, fwd_gb=(conv_in + conv_out) / 1e9,
+                           bwd_gb=(3 * conv_in + 2 * conv_out) / 1e9)))
+        if pool is None:
+            out_bytes = conv_out
+            layer = lambda x, k: jax.nn.elu(conv(x, k))  # noqa: E731
+            ph, pw = ho, wo
+        else:
+            ph, pw = (ho - pool) // N._POOL_STRIDE + 1, (wo - pool) // N._POOL_STRIDE + 1
+            out_bytes = n * ph * pw * c_out * size
+            layer = functools.partial(lambda x, k, p: pool_slices(jax.nn.elu(conv(x, k)), p, N._POOL_STRIDE), p=pool)
+            y = jax.random.normal(key, (n, ho, wo, c_out), dtype)
+            pool_floor = dict(fwd_gb=(conv_out + out_bytes) / 1e9, bwd_gb=(3 * conv_out + 2 * out_bytes) / 1e9)
+            cases.append(("pool", index, functools.partial(pool_window, window=pool, stride=N._POOL_STRIDE),
+                          (y,), 1, (y.shape, (ph, pw, c_out)), pool_floor))
+            cases.append(("pool_slices", index, functools.partial(pool_slices, window=pool, stride=N._POOL_STRIDE),
+                          (y,), 1, (y.shape, (ph, pw, c_out)), pool_floor))
+        cases.append(("layer", index, layer, (x, kernel), 2, (x.shape, (ph, pw, c_out)),
+                      dict(gflop=flop / 1e9, fwd_gb=(conv_in + out_bytes) / 1e9,
+                           bwd_gb=(3 * conv_in + 2 * out_bytes) / 1e9)))
+        h, w, c_in = ph, pw, c_out
+    return cases
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="tiny sizes (CPU smoke test)")
+    ap.add_argument("--images", type=int, nargs="+", default=[256, 4096],
+                    help="images per call (256: one step of the chunked CNN at batch 256; 4096: 256 x 16 at once)")
+    ap.add_argument("--height", type=int, default=144)
+    ap.add_argument("--width", type=int, default=256)
+    ap.add_argument("--dtypes", default="float32")
+    ap.add_argument("--iters", type=int, default=10)
+    ap.add_argument("--warmup", type=int, default=2)
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.images, args.iters, args.warmup = [2], 2, 1
+        args.height = args.width = N.CNN_MIN_SIDE
+    dev = jax.devices()[0]
+    header = {"device": f"{dev.platform}:{dev.device_kind}", "jax": jax.__version__,
+              "image_hw": [args.height, args.width], "iters": args.iters}
+    print(f"device {header['device']}  image {args.height}x{args.width}  ({args.iters} timed iters)")
+    print(f"{'images':>6} {'dtype':8} {'layer':>5} {'stage':12} {'pass':8} {'median ms':>10} {'GB floor':>9} "
+          f"{'GB/s':>8} {'GFLOP':>8} {'TFLOP/s':>8}", flush=True)
+    rows = []
+    out_dir = os.environ.get("OUT")
+
+    def emit(row):
+        rows.append(row)
+        if "error" in row:
+            print(f"{row['images']:>6} {row['dtype']:8} {row['layer']:>5} {row['stage']:12} {row['pass']:8} "
+                  f"ERROR {row['error'][:80]}", flush=True)
+        else:
+            print(f"{row['images']:>6} {row['dtype']:8} {row['layer']:>5} {row['stage']:12} {row['pass']:8} "
+                  f"{row['median_ms']:10.3f} {row['gb_floor']:9.3f} {row['gb_per_s']:8.0f} "
+                  f"{row.get('gflop', float('nan')):8.1f} {row.get('tflop_per_s', float('nan')):8.2f}", flush=True)
+        if out_dir:
+            pathlib.Path(out_dir).mkdir(parents=True, exist_ok=True)
+            pathlib.Path(out_dir, "bench_cnn.json").write_text(json.dumps({"header": header, "rows": rows}, indent=1))
+
+    for dtype_name in args.dtypes.split(","):
+        dtype = jnp.dtype(dtype_name)
+        for n in args.images:
+            key = jax.random.PRNGKey(0)
+            for stage, index, fn, inputs, n_diff, (in_shape, out_hwc), floor in layer_cases(
+                    n, args.height, args.width, dtype, key):
+                g = jax.random.normal(jax.random.PRNGKey(index + 1), (n,) + out_hwc, dtype)
+                for pass_name, f, f_args, gb in (("fwd", fn, inputs, floor["fwd_gb"]),
+                                                 ("fwd+bwd", _fwd_bwd(fn, n_diff), (g,) + inputs, floor["bwd_gb"])):
+                    row = {"images": n, "dtype": dtype_name, "layer": index, "stage": stage, "pass": pass_name,
+                           "input": list(in_shape), "gb_floor": gb}
+                    try:
+                        row.update(_time(f, f_args, args.warmup, args.iters))
+                        row["gb_per_s"] = gb / (row["min_ms"] * 1e-3)
+                        if "gflop" in floor:
+                            gflop = floor["gflop"] * (1 if pass_name == "fwd" else 3)
+                            row["gflop"] = gflop
+                            row["tflop_per_s"] = gflop / row["min_ms"]
+                    except Exception as error:  # out of memory at 4096: record, go on
+                        row["error"] = f"{type(error).__name__}: {error}"[:300]
+                    emit(row)
+            config = N.NetworkConfig(agent="gtrxl", obs="multimodal", image_hw=(args.height, args.width),
+                                     dtype=dtype_name, cnn_chunk=0)
+            cnn = N.CNN(config)
+            image = jax.random.randint(key, (n, args.height, args.width), 0, 256, jnp.int32).astype(jnp.uint8)
+            params = jax.jit(cnn.init)(key, image[:1])
+            for pass_name, f, f_args in (
+                    ("fwd", lambda p, x: cnn.apply(p, x), (params, image)),
+                    ("fwd+bwd", lambda p, x: jax.grad(lambda q: jnp.sum(cnn.apply(q, x) ** 2))(p), (params, image))):
+                row = {"images": n, "dtype": dtype_name, "layer": "all", "stage": "networks.CNN", "pass": pass_name,
+                       "gb_floor": float("nan")}
+                try:
+                    row.update(_time(f, f_args, args.warmup, args.iters))
+                    row["gb_per_s"] = float("nan")
+                except Exception as error:
+                    row["error"] = f"{type(error).__name__}: {error}"[:300]
+                emit(row)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
