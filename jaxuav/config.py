@@ -19,6 +19,7 @@ import json
 from dataclasses import dataclass, field, fields
 from typing import Any
 
+from jaxuav.networks import NetworkConfig
 from jaxuav.rewards import RewardParams
 
 
@@ -62,11 +63,11 @@ class TrainConfig:
     keep_checkpoints: int = 3
     checkpoint_replay: bool = False
     seed: int = 0
-    d_model: int = 48
-    num_layers: int = 4
-    num_heads: int = 4
-    mlp_hidden: int = 256
-    dtype: str = "float32"
+    d_model: int = NetworkConfig.d_model  # network sizes: defaults from networks.py / gtrxl.py
+    num_layers: int = NetworkConfig.num_layers
+    num_heads: int = NetworkConfig.num_heads
+    mlp_hidden: int = NetworkConfig.mlp_hidden
+    dtype: str = NetworkConfig.dtype
     sac: SACConfig = field(default_factory=SACConfig)
     rewards: RewardParams = field(default_factory=RewardParams)  # eqs. 25-30; defaults are the paper's
 

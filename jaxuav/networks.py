@@ -153,11 +153,11 @@ class NetworkConfig:
     agent: str = "gtrxl"
     obs: str = "sensor"
     image_hw: tuple[int, int] = (144, 256)
-    d_model: int = 48
-    num_heads: int = 4
-    num_layers: int = 4
-    mem_len: int = 16
-    ff_dim: int = 192
+    d_model: int = gtrxl.GTrXLConfig.d_model  # the sizes' defaults live in one place, gtrxl.py
+    num_heads: int = gtrxl.GTrXLConfig.num_heads
+    num_layers: int = gtrxl.GTrXLConfig.num_layers
+    mem_len: int = gtrxl.GTrXLConfig.mem_len
+    ff_dim: int = gtrxl.GTrXLConfig.ff_dim
     action_dim: int = 3
     mlp_hidden: int = 256
     log_std_min: float = -5.0
