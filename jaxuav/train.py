@@ -90,11 +90,12 @@ class Trainer:
 
 
 def network_config(cfg: TrainConfig, env: Env) -> NetworkConfig:
+    """The agent's static sizes for `env`; the GTrXL's feed-forward width is 4 d_model (gtrxl.py)."""
     size = env.observation_size
     hw = tuple(size["image"]) if isinstance(size, dict) and "image" in size else tuple(cfg.image_hw)
     return NetworkConfig(
         agent=cfg.agent, obs=cfg.obs, image_hw=hw, d_model=cfg.d_model, num_heads=cfg.num_heads,
-        num_layers=cfg.num_layers, mem_len=cfg.window, action_dim=env.action_size,
+        num_layers=cfg.num_layers, mem_len=cfg.window, ff_dim=4 * cfg.d_model, action_dim=env.action_size,
         mlp_hidden=cfg.mlp_hidden, dtype=cfg.dtype,
     )
 

@@ -170,3 +170,10 @@ def test_reward_coefficients_from_the_config_reach_both_envs():
         C.override(cfg, ["rewards.r2_progress=2"])
     with pytest.raises(ValueError, match="unknown field"):
         C.override(cfg, ["rewards.r9=1"])
+
+
+def test_network_sizes_follow_the_config():
+    net = T.network_config(probe_cfg(agent="gtrxl", d_model=64, num_heads=8, num_layers=2), OneStep())
+    assert (net.d_model, net.num_heads, net.num_layers, net.ff_dim, net.mem_len) == (64, 8, 2, 256, 2)
+    default = T.network_config(C.preset("cpu"), OneStep())
+    assert (default.d_model, default.ff_dim) == (48, 192)  # paper 5.1: d = 48; ff 4 d
