@@ -44,7 +44,7 @@ def main(argv=None) -> int:
 
     from jaxuav import compile_cache
     from jaxuav import config as C
-    from jaxuav.checkpoint import CheckpointError, has_checkpoint
+    from jaxuav.checkpoint import CheckpointError, has_checkpoint, read_meta
     from jaxuav.scene import SceneError, scene_path
     from jaxuav.train import TrainingDiverged, fit
 
@@ -60,7 +60,16 @@ def main(argv=None) -> int:
         if not args.resume and has_checkpoint(out):
             print(f"error: {out} already holds a run; pass --resume to continue it or --out for a new one", file=sys.stderr)
             return 2
-        print(f"jaxuav: {name} preset on {jax.default_backend()} ({jax.devices()[0].device_kind}); "
+        if args.resume:
+            meta = read_meta(out, "last")
+            if not isinstance(meta.get("config"), dict):
+                raise CheckpointError(f"{out}: the last checkpoint's metadata holds no config")
+            cfg = C.from_dict(meta["config"])
+            if args.set or fields or args.preset:
+                print("note: with --resume the run keeps its checkpoint's config; --preset, --set and the "
+                      "config flags are ignored", file=sys.stderr)
+        what = "resuming a run" if args.resume else f"{name} preset"
+        print(f"jaxuav: {what} on {jax.default_backend()} ({jax.devices()[0].device_kind}); "
               f"{cfg.agent}-SAC, {cfg.obs}, {cfg.num_drones} drones, {cfg.total_steps} env steps -> {out}")
         if args.minutes is not None and not args.minutes > 0:
             raise ValueError(f"--minutes {args.minutes}: expected > 0")

@@ -144,6 +144,9 @@ def test_cli_refuses_bad_scene(tmp_path, capsys):
     assert "bad.toml" in err and "missing required field" in err and "Traceback" not in err
     assert cli.main(["--minutes", "0", "--out", str(tmp_path / "o")]) == 2
     assert "--minutes 0" in capsys.readouterr().err
+    assert cli.main(["--resume", "--out", str(tmp_path / "never")]) == 2
+    err = capsys.readouterr().err
+    assert "never" in err and "Traceback" not in err
 
 
 def test_spread_starts_train_only():
