@@ -35,9 +35,7 @@ import functools
 import json
 import os
 import pathlib
-import statistics
 import sys
-import time
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
@@ -47,6 +45,7 @@ import flax.linen as nn  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
+from bench_networks import time_compiled  # noqa: E402  (bench/ is the script's directory)
 from jaxuav import networks as N  # noqa: E402
 
 
@@ -63,18 +62,7 @@ def conv(x, kernel):
 
 
 def _time(fn, args, warmup, iters):
-    start = time.perf_counter()
-    compiled = jax.jit(fn).lower(*args).compile()
-    jax.block_until_ready(compiled(*args))
-    compile_s = time.perf_counter() - start
-    for _ in range(warmup):
-        jax.block_until_ready(compiled(*args))
-    times = []
-    for _ in range(iters):
-        start = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
-        times.append(time.perf_counter() - start)
-    return {"median_ms": 1e3 * statistics.median(times), "min_ms": 1e3 * min(times), "compile_s": compile_s}
+    return time_compiled(jax.jit(fn), args, warmup, iters)
 
 
 def _fwd_bwd(f, n_diff):

@@ -105,9 +105,8 @@ def _cases(nets):
     }, acting_step
 
 
-def _time(fn, args, warmup, iters, flop_fn=None):
-    """Compile and time `fn`; GFLOP from `flop_fn` (default `fn`) lowered, not compiled: XLA
-    counts a loop body once, so a chunked CNN's FLOPs come from its all-at-once twin."""
+def time_compiled(fn, args, warmup, iters) -> dict:
+    """Compile jitted `fn` for `args`, run it `warmup` times, then time `iters` calls."""
     start = time.perf_counter()
     compiled = fn.lower(*args).compile()
     jax.block_until_ready(compiled(*args))
@@ -119,11 +118,17 @@ def _time(fn, args, warmup, iters, flop_fn=None):
         start = time.perf_counter()
         jax.block_until_ready(compiled(*args))
         times.append(time.perf_counter() - start)
-    row = {
+    return {
         "compile_and_first_s": compile_s,
         "median_ms": 1e3 * statistics.median(times),
         "min_ms": 1e3 * min(times),
     }
+
+
+def _time(fn, args, warmup, iters, flop_fn=None):
+    """`time_compiled`, plus GFLOP from `flop_fn` (default `fn`) lowered, not compiled: XLA
+    counts a loop body once, so a chunked CNN's FLOPs come from its all-at-once twin."""
+    row = time_compiled(fn, args, warmup, iters)
     # XLA's own count of the program's FLOPs: with the time, the achieved rate against the
     # card's peak is the distance to the compute floor. XLA:GPU has no cost analysis before
     # compiling (measured: none on an H100), so the count comes from the CPU lowering.
