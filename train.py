@@ -2,19 +2,19 @@
 
     python train.py                                  # CPU default: env1, sensor-only, minutes
     python train.py --preset gpu --num-drones 1024   # GPU-sized
-    python train.py --obs multimodal --set image_hw=[72,128] --set sac.learning_rate=1e-4
+    python train.py --obs multimodal --set image_hw=[128,224] --set sac.learning_rate=1e-4
     python train.py --out runs/a --resume            # continue from the last checkpoint
     python train.py --minutes 10                     # stop (with a checkpoint) after 10 minutes
 
 Writes into --out: config.json, metrics.jsonl, checkpoints/{last,best}/, curves.png (and
 TensorBoard logs under tb/ when tensorboardX is installed). Any config field can be set with
---set FIELD=VALUE (sac.FIELD for SAC fields); see jaxuav/config.py for all of them.
+--set FIELD=VALUE (sac.FIELD for SAC, rewards.FIELD for the reward coefficients); see
+jaxuav/config.py for all of them.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
 import sys
 
@@ -82,8 +82,7 @@ def main(argv=None) -> int:
 
     plots.training_curves([rows], out / "curves.png", labels=[out.name])
     last_eval = next((r for r in reversed(rows) if "eval/success_rate" in r), {})
-    run_cfg = C.from_dict(json.loads((out / "config.json").read_text()))  # the checkpoint's, on --resume
-    if rows and limit is not None and rows[-1]["chunk"] < run_cfg.iterations // run_cfg.iters_per_chunk - 1:
+    if rows and limit is not None and rows[-1]["chunk"] < cfg.iterations // cfg.iters_per_chunk - 1:
         print(f"\nstopped at the {args.minutes:g}-minute limit after chunk {rows[-1]['chunk']}; "
               f"continue with: python train.py --out {out} --resume")
     print(f"\ndone: {rows[-1]['env_steps'] if rows else 0} env steps; eval success {last_eval.get('eval/success_rate', float('nan')):.2f}, "
