@@ -58,17 +58,11 @@ def _load_agent(args):
     import jax
 
     from jaxuav import checkpoint as ckpt
-    from jaxuav import config as C
-    from jaxuav.checkpoint import CheckpointError
     from jaxuav.train import make_train
 
     if not args.checkpoint:
         raise ValueError("a CHECKPOINT is needed unless --policy expert")
-    meta = ckpt.read_meta(args.checkpoint, args.which)
-    try:
-        cfg = C.from_dict(meta["config"])
-    except (KeyError, TypeError, ValueError) as e:
-        raise CheckpointError(f"{args.checkpoint}: checkpoint metadata holds no usable config ({e})") from None
+    cfg, _ = ckpt.read_config(args.checkpoint, args.which)
     trainer = make_train(cfg)
     key = jax.random.PRNGKey(0)
     abstract = jax.eval_shape(lambda k: ckpt.state_tree(trainer.init(k), cfg.checkpoint_replay), key)

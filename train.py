@@ -44,12 +44,14 @@ def main(argv=None) -> int:
 
     from jaxuav import compile_cache
     from jaxuav import config as C
-    from jaxuav.checkpoint import CheckpointError, has_checkpoint, read_meta
+    from jaxuav.checkpoint import CheckpointError, has_checkpoint, read_config
     from jaxuav.scene import SceneError, scene_path
     from jaxuav.train import TrainingDiverged, fit
 
     compile_cache.enable()
     try:
+        if args.minutes is not None and not args.minutes > 0:
+            raise ValueError(f"--minutes {args.minutes}: expected > 0")
         name = args.preset or ("gpu" if jax.default_backend() == "gpu" else "cpu")
         fields = {k: v for k, v in dict(scene=args.scene, agent=args.agent, obs=args.obs, num_drones=args.num_drones,
                                          total_steps=args.steps, seed=args.seed).items() if v is not None}
@@ -61,18 +63,13 @@ def main(argv=None) -> int:
             print(f"error: {out} already holds a run; pass --resume to continue it or --out for a new one", file=sys.stderr)
             return 2
         if args.resume:
-            meta = read_meta(out, "last")
-            if not isinstance(meta.get("config"), dict):
-                raise CheckpointError(f"{out}: the last checkpoint's metadata holds no config")
-            cfg = C.from_dict(meta["config"])
+            cfg, _ = read_config(out, "last")
             if args.set or fields or args.preset:
                 print("note: with --resume the run keeps its checkpoint's config; --preset, --set and the "
                       "config flags are ignored", file=sys.stderr)
         what = "resuming a run" if args.resume else f"{name} preset"
         print(f"jaxuav: {what} on {jax.default_backend()} ({jax.devices()[0].device_kind}); "
               f"{cfg.agent}-SAC, {cfg.obs}, {cfg.num_drones} drones, {cfg.total_steps} env steps -> {out}")
-        if args.minutes is not None and not args.minutes > 0:
-            raise ValueError(f"--minutes {args.minutes}: expected > 0")
         limit = None if args.minutes is None else 60.0 * args.minutes
         _, rows = fit(cfg, out, resume=args.resume, progress=_progress(cfg, args.no_progress), time_limit_s=limit)
     except (SceneError, ValueError, CheckpointError, TrainingDiverged) as e:

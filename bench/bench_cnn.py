@@ -49,10 +49,6 @@ from bench_networks import time_compiled  # noqa: E402  (bench/ is the script's 
 from jaxuav import networks as N  # noqa: E402
 
 
-def pool_slices(x, window: int, stride: int):
-    return N.max_pool(x, window, stride)
-
-
 def pool_window(x, window: int, stride: int):
     return nn.max_pool(x, (window, window), strides=(stride, stride), padding="VALID")
 
@@ -94,12 +90,12 @@ def layer_cases(n, height, width, dtype, key):
         else:
             ph, pw = (ho - pool) // N._POOL_STRIDE + 1, (wo - pool) // N._POOL_STRIDE + 1
             out_bytes = n * ph * pw * c_out * size
-            layer = functools.partial(lambda x, k, p: pool_slices(jax.nn.elu(conv(x, k)), p, N._POOL_STRIDE), p=pool)
+            layer = functools.partial(lambda x, k, p: N.max_pool(jax.nn.elu(conv(x, k)), p), p=pool)
             y = jax.random.normal(key, (n, ho, wo, c_out), dtype)
             pool_floor = dict(fwd_gb=(conv_out + out_bytes) / 1e9, bwd_gb=(3 * conv_out + 2 * out_bytes) / 1e9)
             cases.append(("pool", index, functools.partial(pool_window, window=pool, stride=N._POOL_STRIDE),
                           (y,), 1, (y.shape, (ph, pw, c_out)), pool_floor))
-            cases.append(("pool_slices", index, functools.partial(pool_slices, window=pool, stride=N._POOL_STRIDE),
+            cases.append(("pool_slices", index, functools.partial(N.max_pool, window=pool),
                           (y,), 1, (y.shape, (ph, pw, c_out)), pool_floor))
         cases.append(("layer", index, layer, (x, kernel), 2, (x.shape, (ph, pw, c_out)),
                       dict(gflop=flop / 1e9, fwd_gb=(conv_in + out_bytes) / 1e9,

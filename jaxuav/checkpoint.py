@@ -136,6 +136,17 @@ def read_meta(path, which: str = "best") -> dict:
         raise CheckpointError(f"{d / str(step)}: unreadable checkpoint metadata ({e})") from None
 
 
+def read_config(path, which: str = "best"):
+    """The TrainConfig saved in a checkpoint's metadata (with its metadata), or CheckpointError."""
+    from jaxuav import config as C
+
+    meta = read_meta(path, which)
+    try:
+        return C.from_dict(meta["config"]), meta
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{path}: checkpoint metadata holds no usable config ({e})") from None
+
+
 def restore(path, abstract_tree: dict, which: str = "best") -> tuple[dict, dict]:
     """Restore `(state tree, meta)` against `abstract_tree` (e.g. from `jax.eval_shape`)."""
     d, step = resolve(path, which)

@@ -314,8 +314,7 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
     out = pathlib.Path(out)
     start_chunk = 0
     if resume:
-        meta = ckpt.read_meta(out, "last")
-        cfg = C.from_dict(meta["config"])
+        cfg, meta = ckpt.read_config(out, "last")
         start_chunk = int(meta["chunk"]) + 1
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(C.to_json(cfg))
