@@ -1,0 +1,103 @@
+"""How long the training programs take to compile, and what a chunk costs once compiled.
+
+    python bench/bench_compile.py --agents gtrxl mlp --drones 1024 --set sac.batch_size=512
+    XLA_FLAGS=--xla_gpu_autotune_level=0 python bench/bench_compile.py ...   # autotuning off
+    python bench/bench_compile.py --quick                                    # CPU smoke run
+
+A cold `python train.py` waits for `init`, `run_chunk` and `evaluate` to compile before it
+learns anything; on the GPU that was most of the first chunk (157 s of a 273 s run to 90%
+success, BENCHMARKS 2026-12-14). For each agent this times, separately: tracing and lowering
+to StableHLO, XLA's compile, and then `--chunks` runs of the compiled chunk and one
+evaluation, so a compiler flag's saving can be weighed against what it costs at run time.
+The MLP agent, same env and sizes, is the baseline in the same run (the difference is the
+GTrXL). With `JAX_COMPILATION_CACHE_DIR` set and warm, "compile" is the cache's load time.
+Writes $OUT/bench_compile.json when $OUT is set.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import sys
+import time
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+import jax  # noqa: E402
+
+from jaxuav import config as C  # noqa: E402
+from jaxuav import train as T  # noqa: E402
+
+
+def _timed(fn):
+    t = time.perf_counter()
+    out = fn()
+    jax.block_until_ready(out)
+    return out, time.perf_counter() - t
+
+
+def measure(agent: str, args) -> dict:
+    cfg = C.preset(args.preset, agent=agent, obs=args.obs, seed=0, scene=args.scene, num_drones=args.drones,
+                   total_steps=10**9, eval_episodes=args.eval_episodes)
+    if args.quick:
+        cfg = C.override(cfg, ["random_steps=0", "iters_per_chunk=2", "sac.batch_size=4", "replay_size=512",
+                               "max_episode_steps=20"])
+    cfg = C.override(cfg, list(args.set))
+    tr = T.make_train(cfg)
+    key = jax.random.PRNGKey(0)
+    row = {"agent": agent, "obs": args.obs, "drones": cfg.num_drones, "batch": cfg.sac.batch_size,
+           "grad_updates_per_step": cfg.sac.grad_updates_per_step, "iters_per_chunk": cfg.iters_per_chunk}
+    ts, row["init_s"] = _timed(lambda: tr.init(key))  # compile included: init is run once
+    # random_steps = 0 would leave the learning branch untaken in the timed chunks; the
+    # compiled program holds it either way, so compile times do not depend on it.
+    lowered, row["chunk_lower_s"] = _timed(lambda: tr.run_chunk.lower(ts))
+    row["chunk_stablehlo_mb"] = round(len(lowered.as_text()) / 1e6, 2)
+    chunk, row["chunk_compile_s"] = _timed(lambda: lowered.compile())
+    times = []
+    for _ in range(args.chunks):
+        (ts, m), dt = _timed(lambda: chunk(ts))
+        times.append(dt)
+    row["chunk_run_s"] = times
+    row["learning_fraction_last_chunk"] = float(m["chunk/learning_fraction"])
+    lowered_e, row["eval_lower_s"] = _timed(lambda: tr.evaluate.lower(ts.sac.actor, key))
+    ev, row["eval_compile_s"] = _timed(lambda: lowered_e.compile())
+    _, row["eval_run_s"] = _timed(lambda: ev(ts.sac.actor, key))
+    row["compile_total_s"] = round(row["chunk_lower_s"] + row["chunk_compile_s"] + row["eval_lower_s"]
+                                   + row["eval_compile_s"], 2)
+    return row
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="tiny sizes (CPU smoke run)")
+    ap.add_argument("--agents", nargs="+", default=["gtrxl", "mlp"])
+    ap.add_argument("--obs", default="sensor")
+    ap.add_argument("--drones", type=int, default=1024)
+    ap.add_argument("--scene", default="scenes/env1.toml")
+    ap.add_argument("--preset", default="gpu")
+    ap.add_argument("--eval-episodes", type=int, default=64)
+    ap.add_argument("--chunks", type=int, default=3, help="timed runs of the compiled chunk")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="config overrides")
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.drones, args.eval_episodes, args.chunks, args.preset = 4, 2, 1, "cpu"
+    dev = jax.devices()[0]
+    res = {"device": f"{dev.platform}:{dev.device_kind}", "xla_flags": os.environ.get("XLA_FLAGS", ""),
+           "compilation_cache_dir": jax.config.jax_compilation_cache_dir, "rows": []}
+    print(f"device {res['device']}; XLA_FLAGS={res['xla_flags']!r}; cache {res['compilation_cache_dir']}", flush=True)
+    for agent in args.agents:
+        row = measure(agent, args)
+        res["rows"].append(row)
+        print(json.dumps(row), flush=True)
+    out = os.environ.get("OUT")
+    if out:
+        pathlib.Path(out, "bench_compile.json").write_text(json.dumps(res, indent=1))
+    return res
+
+
+if __name__ == "__main__":
+    main()
