@@ -244,13 +244,36 @@ class GTrXLLayer(nn.Module):
         return GRUGate(cfg, name="gate_mlp")(y, nn.relu(e_bar))
 
 
+def _layer_slice(stacked, index: int):
+    return jax.tree.map(lambda leaf: leaf[index], stacked)
+
+
 class GTrXL(nn.Module):
-    """Stack of ``num_layers`` GTrXL layers; see the module docstring for the three paths."""
+    """Stack of ``num_layers`` GTrXL layers; see the module docstring for the three paths.
+
+    The layers' parameters are stacked along a leading axis (``params['layers']``, each leaf
+    [num_layers, ...]) and every path runs them as one ``lax.scan`` over that axis: the layer
+    is traced and compiled once, not ``num_layers`` times, which is most of what this network
+    costs to compile (bench/BENCHMARKS.md, 2026-12-15). Each layer still has its own weights,
+    initialised from its own key.
+    """
 
     config: GTrXLConfig
 
     def setup(self):
-        self.layers = [GTrXLLayer(self.config) for _ in range(self.config.num_layers)]
+        cfg = self.config
+        self._layer = GTrXLLayer(cfg, parent=None)
+
+        def init_stack(rng):
+            e = jnp.zeros((1, cfg.d_model), jnp.float32)
+            allowed, dist = jnp.ones((1, 1), bool), np.zeros((1, 1), np.int32)
+            init_one = lambda key: self._layer.init(key, e, e, allowed, dist)["params"]
+            return jax.vmap(init_one)(jax.random.split(rng, cfg.num_layers))
+
+        self.layers = self.param("layers", init_stack)
+
+    def _run(self, params, e, kv, allowed, dist):
+        return self._layer.apply({"params": params}, e, kv, allowed, dist)
 
     def __call__(self, x, first):
         """Window path: x [T, d], first [T] bool -> [T, d]."""
@@ -259,18 +282,20 @@ class GTrXL(nn.Module):
     def hidden_states(self, x, first):
         """Window path keeping every layer's input and the final output: [num_layers + 1, T, d]."""
         allowed, dist = window_mask(first, self.config.mem_len)
-        e = x.astype(jnp.float32)
-        states = [e]
-        for layer in self.layers:
-            e = layer(e, e, allowed, dist)
-            states.append(e)
-        return jnp.stack(states)
+        e0 = x.astype(jnp.float32)
+
+        def body(e, params):
+            out = self._run(params, e, e, allowed, dist)
+            return out, out
+
+        _, outs = jax.lax.scan(body, e0, self.layers)
+        return jnp.concatenate([e0[None], outs], axis=0)
 
     def apply_layer(self, index: int, x, first):
         """Window path through layer ``index`` alone (a diagnostic: identity at init)."""
         allowed, dist = window_mask(first, self.config.mem_len)
         e = x.astype(jnp.float32)
-        return self.layers[index](e, e, allowed, dist)
+        return self._run(_layer_slice(self.layers, index), e, e, allowed, dist)
 
     def step(self, x, first, memory: Memory):
         """Step path: x [d], first scalar bool, memory -> (y [d], new memory).
@@ -282,14 +307,16 @@ class GTrXL(nn.Module):
         valid = memory.valid & ~jnp.asarray(first, bool)
         allowed = jnp.concatenate([valid, jnp.ones((1,), bool)])[None, :]
         dist = np.arange(cfg.mem_len, -1, -1)[None, :]
-        e = x.astype(jnp.float32)[None, :]
-        new_tokens = []
-        for index, layer in enumerate(self.layers):
-            past = jax.lax.stop_gradient(memory.tokens[index]).astype(jnp.float32)
-            new_tokens.append(jnp.concatenate([past[1:], e], axis=0))
-            e = layer(e, jnp.concatenate([past, e], axis=0), allowed, dist)
+
+        def body(e, layer_in):
+            params, tokens = layer_in
+            past = jax.lax.stop_gradient(tokens).astype(jnp.float32)
+            out = self._run(params, e, jnp.concatenate([past, e], axis=0), allowed, dist)
+            return out, jnp.concatenate([past[1:], e], axis=0)
+
+        e, new_tokens = jax.lax.scan(body, x.astype(jnp.float32)[None, :], (self.layers, memory.tokens))
         new_memory = Memory(
-            tokens=jnp.stack(new_tokens).astype(memory.tokens.dtype),
+            tokens=new_tokens.astype(memory.tokens.dtype),
             valid=jnp.concatenate([valid[1:], jnp.ones((1,), bool)]),
         )
         return e[0], new_memory
@@ -303,9 +330,11 @@ class GTrXL(nn.Module):
         """
         num_steps = x.shape[0]
         allowed, dist = two_stream_mask(first, self.config.mem_len)
-        e = jnp.concatenate([x, xq], axis=0).astype(jnp.float32)
-        for layer in self.layers:
-            e = layer(e, e, allowed, dist)
+
+        def body(e, params):
+            return self._run(params, e, e, allowed, dist), None
+
+        e, _ = jax.lax.scan(body, jnp.concatenate([x, xq], axis=0).astype(jnp.float32), self.layers)
         return e[:num_steps], e[num_steps:]
 
 

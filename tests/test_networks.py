@@ -67,6 +67,11 @@ def _random_like(shapes, seed, ensemble=False):
     def fill(path, leaf):
         name = jax.tree_util.keystr(path)
         shape = leaf.shape[1:] if ensemble else leaf.shape
+        if "['layers']" in name and "['core']" in name:  # GTrXL layers, stacked after any ensemble axis
+            return jnp.stack([one(name, shape[1:], leaf.dtype) for _ in range(shape[0])], axis=1 if ensemble else 0)
+        return one(name, shape, leaf.dtype)
+
+    def one(name, shape, dtype):
         if name.endswith("['b_g']"):
             value = np.full(shape, 2.0)
         elif name.endswith("['scale']"):
@@ -79,7 +84,7 @@ def _random_like(shapes, seed, ensemble=False):
             value = 0.1 * rng.standard_normal(shape)
         if ensemble:
             value = np.stack([value, rng.permutation(value.reshape(-1)).reshape(shape)])
-        return jnp.asarray(value, leaf.dtype)
+        return jnp.asarray(value, dtype)
 
     return jax.tree_util.tree_map_with_path(fill, shapes)
 
