@@ -13,7 +13,8 @@ Throughput is env steps/s after the first evaluation (compile excluded) for both
 are deterministic-policy eval returns at the same env steps.
 
 corridor: our trainer on a corridor scene until `--minutes` of wall-clock or 90% eval
-success; reports wall-clock and env steps to 90% (compile included, as a user waits it).
+success; reports wall-clock and env steps to 90% (compile included, as a user waits it), and
+the time spent in init and in compiling the chunk and the evaluation apart.
 Writes $OUT/bench_train_<mode>.json when $OUT is set.
 """
 
@@ -107,19 +108,27 @@ def corridor(agent, obs, minutes, seed, scene, drones, image_hw, preset="gpu", a
     tr = T.make_train(cfg)
     t0 = time.perf_counter()
     ts = tr.init(jax.random.PRNGKey(seed))
+    jax.block_until_ready(ts)
+    init_s = time.perf_counter() - t0
+    # Compiled ahead of the first chunk so that compile time is reported apart from training
+    # (both count towards the wall-clock, as a user waits for both).
+    run_chunk = tr.run_chunk.lower(ts).compile()
+    evaluate = tr.evaluate.lower(ts.sac.actor, jax.random.PRNGKey(0)).compile()
+    compile_s = time.perf_counter() - t0 - init_s
+    print(f"  init {init_s:.1f} s (compile included), run_chunk + evaluate compile {compile_s:.1f} s", flush=True)
     history = []
     reached = None
     first_chunk_s = None
     c = 0
     while time.perf_counter() - t0 < minutes * 60:
-        ts, m = tr.run_chunk(ts)
+        ts, m = run_chunk(ts)
         c += 1
         if first_chunk_s is None:
             jax.block_until_ready(ts.env_steps)
             first_chunk_s = time.perf_counter() - t0
             steps_at_first = int(ts.env_steps)
         if c % cfg.eval_every == 0:
-            e = jax.device_get(tr.evaluate(ts.sac.actor, jax.random.PRNGKey(10_000 + c)))
+            e = jax.device_get(evaluate(ts.sac.actor, jax.random.PRNGKey(10_000 + c)))
             wall = time.perf_counter() - t0
             row = {"wall_s": round(wall, 1), "env_steps": int(ts.env_steps),
                    "steps_per_s_after_first_chunk": round((int(ts.env_steps) - steps_at_first)
@@ -135,7 +144,7 @@ def corridor(agent, obs, minutes, seed, scene, drones, image_hw, preset="gpu", a
                 reached = row
                 break
     return {"agent": agent, "obs": obs, "seed": seed, "drones": drones, "config": C.to_dict(cfg),
-            "first_chunk_s": first_chunk_s, "reached_90": reached, "history": history,
+            "init_s": init_s, "compile_s": compile_s, "first_chunk_s": first_chunk_s, "reached_90": reached, "history": history,
             "final": history[-1] if history else None}
 
 
