@@ -1,6 +1,7 @@
 """How long the training programs take to compile, and what a chunk costs once compiled.
 
     python bench/bench_compile.py --agents gtrxl mlp --drones 1024 --set sac.batch_size=512
+    python bench/bench_compile.py --agents gtrxl --layouts scan unrolled   # GTrXL layers both ways
     XLA_FLAGS=--xla_gpu_autotune_level=0 python bench/bench_compile.py ...   # autotuning off
     python bench/bench_compile.py --quick                                    # CPU smoke run
 
@@ -10,7 +11,7 @@ success, BENCHMARKS 2026-12-14). For each agent this times, separately: tracing 
 to StableHLO, XLA's compile, and then `--chunks` runs of the compiled chunk and one
 evaluation, so a compiler flag's saving can be weighed against what it costs at run time.
 The MLP agent, same env and sizes, is the baseline in the same run (the difference is the
-GTrXL). With `JAX_COMPILATION_CACHE_DIR` set and warm, "compile" is the cache's load time.
+GTrXL); `--layouts` compiles the GTrXL with its layers scanned (the default) and/or unrolled. With `JAX_COMPILATION_CACHE_DIR` set and warm, "compile" is the cache's load time.
 Writes $OUT/bench_compile.json when $OUT is set.
 """
 
@@ -40,16 +41,16 @@ def _timed(fn):
     return out, time.perf_counter() - t
 
 
-def measure(agent: str, args) -> dict:
+def measure(agent: str, layout: str | None, args) -> dict:
     cfg = C.preset(args.preset, agent=agent, obs=args.obs, seed=0, scene=args.scene, num_drones=args.drones,
                    total_steps=10**9, eval_episodes=args.eval_episodes)
     if args.quick:
         cfg = C.override(cfg, ["random_steps=0", "iters_per_chunk=2", "sac.batch_size=4", "replay_size=512",
                                "max_episode_steps=20"])
-    cfg = C.override(cfg, list(args.set))
+    cfg = C.override(cfg, list(args.set) + ([f"scan_layers={str(layout == 'scan').lower()}"] if layout else []))
     tr = T.make_train(cfg)
     key = jax.random.PRNGKey(0)
-    row = {"agent": agent, "obs": args.obs, "drones": cfg.num_drones, "batch": cfg.sac.batch_size,
+    row = {"agent": agent, "layers": layout, "obs": args.obs, "drones": cfg.num_drones, "batch": cfg.sac.batch_size,
            "grad_updates_per_step": cfg.sac.grad_updates_per_step, "iters_per_chunk": cfg.iters_per_chunk}
     ts, row["init_s"] = _timed(lambda: tr.init(key))  # compile included: init is run once
     # random_steps = 0 would leave the learning branch untaken in the timed chunks; the
@@ -75,6 +76,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="tiny sizes (CPU smoke run)")
     ap.add_argument("--agents", nargs="+", default=["gtrxl", "mlp"])
+    ap.add_argument("--layouts", nargs="+", default=["scan"], choices=["scan", "unrolled"],
+                    help="GTrXL layers as one lax.scan and/or unrolled")
     ap.add_argument("--obs", default="sensor")
     ap.add_argument("--drones", type=int, default=1024)
     ap.add_argument("--scene", default="scenes/env1.toml")
@@ -90,9 +93,10 @@ def main(argv=None):
            "compilation_cache_dir": jax.config.jax_compilation_cache_dir, "rows": []}
     print(f"device {res['device']}; XLA_FLAGS={res['xla_flags']!r}; cache {res['compilation_cache_dir']}", flush=True)
     for agent in args.agents:
-        row = measure(agent, args)
-        res["rows"].append(row)
-        print(json.dumps(row), flush=True)
+        for layout in args.layouts if agent == "gtrxl" else [None]:
+            row = measure(agent, layout, args)
+            res["rows"].append(row)
+            print(json.dumps(row), flush=True)
     out = os.environ.get("OUT")
     if out:
         pathlib.Path(out, "bench_compile.json").write_text(json.dumps(res, indent=1))

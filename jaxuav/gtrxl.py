@@ -62,7 +62,9 @@ class GTrXLConfig:
     ``ff_dim`` (hidden width of the per-layer MLP f of eq. 19) is not given by the paper; 4 d is
     the usual Transformer ratio. ``dtype`` is the matmul compute dtype; parameters, the
     residual stream between layers (gate outputs, memory), LayerNorm statistics and the
-    attention softmax stay float32.
+    attention softmax stay float32. ``scan_layers`` runs the layers as one ``lax.scan``
+    (compiled once); False unrolls them (compiled once per layer, and XLA may fuse across
+    layers). Same parameters and the same numbers either way.
     """
 
     d_model: int = 48
@@ -72,6 +74,7 @@ class GTrXLConfig:
     ff_dim: int = 192
     gate_bias_init: float = 2.0
     dtype: str = "float32"
+    scan_layers: bool = True
 
     def __post_init__(self):
         for name in ("d_model", "num_heads", "num_layers", "mem_len", "ff_dim"):
@@ -252,10 +255,10 @@ class GTrXL(nn.Module):
     """Stack of ``num_layers`` GTrXL layers; see the module docstring for the three paths.
 
     The layers' parameters are stacked along a leading axis (``params['layers']``, each leaf
-    [num_layers, ...]) and every path runs them as one ``lax.scan`` over that axis: the layer
-    is traced and compiled once, not ``num_layers`` times, which is most of what this network
-    costs to compile (bench/BENCHMARKS.md, 2026-12-15). Each layer still has its own weights,
-    initialised from its own key.
+    [num_layers, ...]) and, with ``config.scan_layers``, every path runs them as one
+    ``lax.scan`` over that axis: the layer is traced and compiled once, not ``num_layers``
+    times (bench/BENCHMARKS.md, 2026-12-15). Each layer still has its own weights, initialised
+    from its own key.
     """
 
     config: GTrXLConfig
@@ -275,6 +278,16 @@ class GTrXL(nn.Module):
     def _run(self, params, e, kv, allowed, dist):
         return self._layer.apply({"params": params}, e, kv, allowed, dist)
 
+    def _over_layers(self, body, e, per_layer):
+        """``lax.scan(body, e, per_layer)`` over the layer axis, or the same loop unrolled."""
+        if self.config.scan_layers:
+            return jax.lax.scan(body, e, per_layer)
+        outs = []
+        for index in range(self.config.num_layers):
+            e, out = body(e, _layer_slice(per_layer, index))
+            outs.append(out)
+        return e, jax.tree.map(lambda *leaves: jnp.stack(leaves), *outs)
+
     def __call__(self, x, first):
         """Window path: x [T, d], first [T] bool -> [T, d]."""
         return self.hidden_states(x, first)[-1]
@@ -288,7 +301,7 @@ class GTrXL(nn.Module):
             out = self._run(params, e, e, allowed, dist)
             return out, out
 
-        _, outs = jax.lax.scan(body, e0, self.layers)
+        _, outs = self._over_layers(body, e0, self.layers)
         return jnp.concatenate([e0[None], outs], axis=0)
 
     def apply_layer(self, index: int, x, first):
@@ -314,7 +327,7 @@ class GTrXL(nn.Module):
             out = self._run(params, e, jnp.concatenate([past, e], axis=0), allowed, dist)
             return out, jnp.concatenate([past[1:], e], axis=0)
 
-        e, new_tokens = jax.lax.scan(body, x.astype(jnp.float32)[None, :], (self.layers, memory.tokens))
+        e, new_tokens = self._over_layers(body, x.astype(jnp.float32)[None, :], (self.layers, memory.tokens))
         new_memory = Memory(
             tokens=new_tokens.astype(memory.tokens.dtype),
             valid=jnp.concatenate([valid[1:], jnp.ones((1,), bool)]),
@@ -334,7 +347,7 @@ class GTrXL(nn.Module):
         def body(e, params):
             return self._run(params, e, e, allowed, dist), None
 
-        e, _ = jax.lax.scan(body, jnp.concatenate([x, xq], axis=0).astype(jnp.float32), self.layers)
+        e, _ = self._over_layers(body, jnp.concatenate([x, xq], axis=0).astype(jnp.float32), self.layers)
         return e[:num_steps], e[num_steps:]
 
 

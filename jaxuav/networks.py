@@ -148,6 +148,8 @@ class NetworkConfig:
         the twin critics' forward + backward needs 282 GiB of temporaries all at once and
         18 GiB in steps of 256 images (XLA's memory analysis): a step's activations are
         recomputed in the backward pass instead of kept.
+    scan_layers: the GTrXL's layers as one lax.scan (compiled once) or unrolled; the same
+        parameters and numbers either way (gtrxl.GTrXLConfig).
     """
 
     agent: str = "gtrxl"
@@ -164,6 +166,7 @@ class NetworkConfig:
     log_std_max: float = 2.0
     dtype: str = "float32"
     cnn_chunk: int = 1
+    scan_layers: bool = gtrxl.GTrXLConfig.scan_layers
 
     def __post_init__(self):
         if self.agent not in ("gtrxl", "mlp"):
@@ -194,6 +197,7 @@ class NetworkConfig:
             mem_len=self.mem_len,
             ff_dim=self.ff_dim,
             dtype=self.dtype,
+            scan_layers=self.scan_layers,
         )
 
     @property

@@ -235,3 +235,29 @@ def test_bfloat16_step_matches_window(params):
     err = float(np.abs(window.astype(np.float32) - steps.astype(np.float32)).max())
     print(f"bf16 max |step - window| = {err:.2e}")
     assert err < 1e-2
+
+
+def test_unrolled_layers_match_scanned(params):
+    """scan_layers=False runs the same stacked parameters as a Python loop: same numbers on the
+    window, step and two-stream paths."""
+    unrolled = gtrxl.GTrXL(gtrxl.GTrXLConfig(scan_layers=False))
+    num_steps = 12
+    x, xq = _tokens(jax.random.key(20), num_steps), _tokens(jax.random.key(21), num_steps)
+    first = _first(num_steps, resets=(5,))
+    memory = gtrxl.init_memory(CFG)
+    memory = memory.replace(tokens=jax.random.normal(jax.random.key(22), memory.tokens.shape),
+                            valid=jnp.arange(CFG.mem_len) >= 6)
+
+    @functools.partial(_jit, static_argnums=1)
+    def paths(p, model_is_unrolled: bool):
+        model = unrolled if model_is_unrolled else MODEL
+        window = model.apply(p, x, first)
+        step, new_memory = model.apply(p, x[0], False, memory, method="step")
+        context, query = model.apply(p, x, xq, first, method="two_stream")
+        return window, step, new_memory.tokens, context, query
+
+    scanned_out = paths(params, False)
+    unrolled_out = paths(params, True)
+    for a, b in zip(scanned_out, unrolled_out):
+        np.testing.assert_allclose(a, b, atol=1e-6)
+    assert float(np.abs(scanned_out[2] - memory.tokens).max()) > 1e-3  # the memory did move
