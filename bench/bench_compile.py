@@ -1,7 +1,7 @@
 """How long the training programs take to compile, and what a chunk costs once compiled.
 
     python bench/bench_compile.py --agents gtrxl mlp --drones 1024 --set sac.batch_size=512
-    python bench/bench_compile.py --agents gtrxl --layouts scan unrolled   # GTrXL layers both ways
+    python bench/bench_compile.py --agents gtrxl --layouts unrolled   # GTrXL layers one way only
     XLA_FLAGS=--xla_gpu_autotune_level=0 python bench/bench_compile.py ...   # autotuning off
     python bench/bench_compile.py --quick                                    # CPU smoke run
 
@@ -11,7 +11,8 @@ success, BENCHMARKS 2026-12-14). For each agent this times, separately: tracing 
 to StableHLO, XLA's compile, and then `--chunks` runs of the compiled chunk and one
 evaluation, so a compiler flag's saving can be weighed against what it costs at run time.
 The MLP agent, same env and sizes, is the baseline in the same run (the difference is the
-GTrXL); `--layouts` compiles the GTrXL with its layers scanned (the default) and/or unrolled. With `JAX_COMPILATION_CACHE_DIR` set and warm, "compile" is the cache's load time.
+GTrXL); the GTrXL is compiled with its layers unrolled (the default) and scanned unless
+`--layouts` names one. With `JAX_COMPILATION_CACHE_DIR` set and warm, "compile" is the cache's load time.
 Writes $OUT/bench_compile.json when $OUT is set.
 """
 
@@ -76,7 +77,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="tiny sizes (CPU smoke run)")
     ap.add_argument("--agents", nargs="+", default=["gtrxl", "mlp"])
-    ap.add_argument("--layouts", nargs="+", default=["scan"], choices=["scan", "unrolled"],
+    ap.add_argument("--layouts", nargs="+", default=["unrolled", "scan"], choices=["unrolled", "scan"],
                     help="GTrXL layers as one lax.scan and/or unrolled")
     ap.add_argument("--obs", default="sensor")
     ap.add_argument("--drones", type=int, default=1024)

@@ -68,7 +68,7 @@ class TrainConfig:
     num_heads: int = NetworkConfig.num_heads
     mlp_hidden: int = NetworkConfig.mlp_hidden
     dtype: str = NetworkConfig.dtype
-    scan_layers: bool = NetworkConfig.scan_layers  # GTrXL layers as one lax.scan (False: unrolled)
+    scan_layers: bool = NetworkConfig.scan_layers  # GTrXL layers as one lax.scan (default: unrolled)
     sac: SACConfig = field(default_factory=SACConfig)
     rewards: RewardParams = field(default_factory=RewardParams)  # eqs. 25-30; defaults are the paper's
 

@@ -63,8 +63,10 @@ class GTrXLConfig:
     the usual Transformer ratio. ``dtype`` is the matmul compute dtype; parameters, the
     residual stream between layers (gate outputs, memory), LayerNorm statistics and the
     attention softmax stay float32. ``scan_layers`` runs the layers as one ``lax.scan``
-    (compiled once); False unrolls them (compiled once per layer, and XLA may fuse across
-    layers). Same parameters and the same numbers either way.
+    (compiled once) instead of unrolled (compiled once per layer, and XLA may fuse across
+    layers); same parameters and the same numbers either way. Off by default: on the CPU the
+    scan saves about 8 s of compile but runs the training chunk about 20% slower
+    (bench/BENCHMARKS.md, 2026-12-15); on the GPU it is not measured yet.
     """
 
     d_model: int = 48
@@ -74,7 +76,7 @@ class GTrXLConfig:
     ff_dim: int = 192
     gate_bias_init: float = 2.0
     dtype: str = "float32"
-    scan_layers: bool = True
+    scan_layers: bool = False
 
     def __post_init__(self):
         for name in ("d_model", "num_heads", "num_layers", "mem_len", "ff_dim"):
@@ -255,10 +257,9 @@ class GTrXL(nn.Module):
     """Stack of ``num_layers`` GTrXL layers; see the module docstring for the three paths.
 
     The layers' parameters are stacked along a leading axis (``params['layers']``, each leaf
-    [num_layers, ...]) and, with ``config.scan_layers``, every path runs them as one
-    ``lax.scan`` over that axis: the layer is traced and compiled once, not ``num_layers``
-    times (bench/BENCHMARKS.md, 2026-12-15). Each layer still has its own weights, initialised
-    from its own key.
+    [num_layers, ...]; each layer initialised from its own key), so one parameter tree serves
+    both ways of running them: unrolled, or with ``config.scan_layers`` as one ``lax.scan``
+    over that axis (the layer traced and compiled once, not ``num_layers`` times).
     """
 
     config: GTrXLConfig

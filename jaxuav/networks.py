@@ -148,8 +148,8 @@ class NetworkConfig:
         the twin critics' forward + backward needs 282 GiB of temporaries all at once and
         18 GiB in steps of 256 images (XLA's memory analysis): a step's activations are
         recomputed in the backward pass instead of kept.
-    scan_layers: the GTrXL's layers as one lax.scan (compiled once) or unrolled; the same
-        parameters and numbers either way (gtrxl.GTrXLConfig).
+    scan_layers: the GTrXL's layers as one lax.scan (compiled once) or, by default, unrolled;
+        the same parameters and numbers either way (gtrxl.GTrXLConfig).
     """
 
     agent: str = "gtrxl"

@@ -238,9 +238,9 @@ def test_bfloat16_step_matches_window(params):
 
 
 def test_unrolled_layers_match_scanned(params):
-    """scan_layers=False runs the same stacked parameters as a Python loop: same numbers on the
-    window, step and two-stream paths."""
-    unrolled = gtrxl.GTrXL(gtrxl.GTrXLConfig(scan_layers=False))
+    """scan_layers runs the same stacked parameters as one lax.scan instead of a Python loop:
+    same numbers on the window, step and two-stream paths."""
+    models = {scan: gtrxl.GTrXL(gtrxl.GTrXLConfig(scan_layers=scan)) for scan in (False, True)}
     num_steps = 12
     x, xq = _tokens(jax.random.key(20), num_steps), _tokens(jax.random.key(21), num_steps)
     first = _first(num_steps, resets=(5,))
@@ -249,15 +249,14 @@ def test_unrolled_layers_match_scanned(params):
                             valid=jnp.arange(CFG.mem_len) >= 6)
 
     @functools.partial(_jit, static_argnums=1)
-    def paths(p, model_is_unrolled: bool):
-        model = unrolled if model_is_unrolled else MODEL
+    def paths(p, scan: bool):
+        model = models[scan]
         window = model.apply(p, x, first)
         step, new_memory = model.apply(p, x[0], False, memory, method="step")
         context, query = model.apply(p, x, xq, first, method="two_stream")
         return window, step, new_memory.tokens, context, query
 
-    scanned_out = paths(params, False)
-    unrolled_out = paths(params, True)
-    for a, b in zip(scanned_out, unrolled_out):
+    unrolled_out, scanned_out = paths(params, False), paths(params, True)
+    for a, b in zip(unrolled_out, scanned_out):
         np.testing.assert_allclose(a, b, atol=1e-6)
     assert float(np.abs(scanned_out[2] - memory.tokens).max()) > 1e-3  # the memory did move

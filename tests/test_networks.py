@@ -128,7 +128,9 @@ def test_real_init(agent):
         for path, leaf in jax.tree_util.tree_leaves_with_path(actor_params)
         if jax.tree_util.keystr(path).endswith("['b_g']")
     ]
-    assert len(gate_biases) == (2 * SHALLOW if agent == "gtrxl" else 0)
+    # Two gates a layer, each b_g leaf stacked over the layers: [num_layers, d_model].
+    assert sum(b.shape[0] for b in gate_biases) == (2 * SHALLOW if agent == "gtrxl" else 0)
+    assert all(b.shape[-1] == N.NetworkConfig.d_model for b in gate_biases)
     assert all(np.all(b == 2.0) for b in gate_biases)
     twin_kernel = critic_params["params"]["head"]["kernel"]
     assert twin_kernel.shape[0] == N.NUM_CRITICS
