@@ -12,7 +12,8 @@ to StableHLO, XLA's compile, and then `--chunks` runs of the compiled chunk and 
 evaluation, so a compiler flag's saving can be weighed against what it costs at run time.
 The MLP agent, same env and sizes, is the baseline in the same run (the difference is the
 GTrXL); the GTrXL is compiled with its layers unrolled (the default) and scanned unless
-`--layouts` names one. With `JAX_COMPILATION_CACHE_DIR` set and warm, "compile" is the cache's load time.
+`--layouts` names one. With `JAX_COMPILATION_CACHE_DIR` set and warm, "compile" is the
+cache's load time.
 Writes $OUT/bench_compile.json when $OUT is set.
 """
 
@@ -54,8 +55,9 @@ def measure(agent: str, layout: str | None, args) -> dict:
     row = {"agent": agent, "layers": layout, "obs": args.obs, "drones": cfg.num_drones, "batch": cfg.sac.batch_size,
            "grad_updates_per_step": cfg.sac.grad_updates_per_step, "iters_per_chunk": cfg.iters_per_chunk}
     ts, row["init_s"] = _timed(lambda: tr.init(key))  # compile included: init is run once
-    # random_steps = 0 would leave the learning branch untaken in the timed chunks; the
-    # compiled program holds it either way, so compile times do not depend on it.
+    # The compiled chunk holds the learning branch whether or not the timed chunks take it
+    # (it waits for random_steps and a full window in the replay): compile times do not
+    # depend on it, run times do (learning_fraction_last_chunk says which was timed).
     lowered, row["chunk_lower_s"] = _timed(lambda: tr.run_chunk.lower(ts))
     row["chunk_stablehlo_mb"] = round(len(lowered.as_text()) / 1e6, 2)
     chunk, row["chunk_compile_s"] = _timed(lambda: lowered.compile())
