@@ -114,9 +114,13 @@ def _progress(cfg, plain: bool):
 
 
 def _describe(row, short=False) -> str:
+    # The losses are means over the chunk's updating iterations; a chunk of random steps has none.
+    if row.get("chunk/learning_fraction", 0.0) > 0 and "train/alpha" in row:
+        learning = f"critic {row['train/critic_loss']:.3f}, alpha {row['train/alpha']:.3f}"
+    else:
+        learning = "random actions, no updates yet"
     s = (f"{row['env_steps_per_s']:.0f} sps, {row['chunk/episodes']:.0f} ep, "
-         f"success {row['episode/success']:.2f}, return {row['episode/return']:.2f}, "
-         f"critic {row.get('train/critic_loss', 0.0):.3f}, alpha {row.get('train/alpha', 0.0):.3f}")
+         f"success {row['episode/success']:.2f}, return {row['episode/return']:.2f}, {learning}")
     if short:
         return s
     if "eval/success_rate" in row:
