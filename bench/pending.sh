@@ -14,7 +14,8 @@ dry=0
 [ "${1:-}" = "--dry-run" ] && { dry=1; shift; }
 cd "$(dirname "$0")/.."
 R=${1:-runs/pending-$(date -u +%Y%m%d)}
-export PYTHONUNBUFFERED=1 JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$PWD/$R/jaxcache}
+[[ $R = /* ]] || R=$PWD/$R
+export PYTHONUNBUFFERED=1 JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$R/jaxcache}
 [ $dry = 1 ] || mkdir -p "$R"
 
 log() { [ $dry = 1 ] || echo "[$(date -u +%H:%M:%S)] $*" >> "$R/queue.log"; }
