@@ -1,6 +1,7 @@
 #!/bin/bash
-# The GPU measurements that BENCHMARKS.md lists under "Not yet measured", in its order, one
-# after the other (never two on the card at once, so each wall-clock is a lone run's).
+# The GPU measurements that BENCHMARKS.md lists under "Not yet measured", one after the other
+# (never two on the card at once, so each wall-clock is a lone run's): issue 5's compile-only
+# memory plans first, as they take minutes, then the list in its order.
 #
 #     bash bench/pending.sh [RESULTS_DIR]     # default runs/pending-<UTC date>
 #     bash bench/pending.sh --dry-run         # print the commands, run nothing

@@ -143,12 +143,12 @@ def _cli():
 def test_progress_line_reports_losses_only_once_updates_run():
     row = {"env_steps": 160, "env_steps_per_s": 12.4, "chunk/episodes": 3.0, "episode/success": 0.25,
            "episode/return": -2.5, "chunk/learning_fraction": 0.0, "train/critic_loss": 0.0, "train/alpha": 0.0}
-    line = _cli()._describe(row)
-    assert line == "step 160: 12 sps, 3 ep, success 0.25, return -2.50, random actions, no updates yet"
+    describe = _cli()._describe
+    assert describe(row) == "step 160: 12 sps, 3 ep, success 0.25, return -2.50, random actions, no updates yet"
     row.update({"chunk/learning_fraction": 0.5, "train/critic_loss": 1.25, "train/alpha": 0.2,
                 "eval/success_rate": 0.5, "eval/obstacles_passed": 1.5, "eval/first_obstacle_rate": 0.75})
-    assert _cli()._describe(row) == ("step 160: 12 sps, 3 ep, success 0.25, return -2.50, critic 1.250, alpha 0.200"
-                                     " | eval success 0.50, obstacles 1.50, first obstacle 0.75")
+    assert describe(row) == ("step 160: 12 sps, 3 ep, success 0.25, return -2.50, critic 1.250, alpha 0.200"
+                             " | eval success 0.50, obstacles 1.50, first obstacle 0.75")
 
 
 def test_cli_refuses_bad_scene(tmp_path, capsys):
