@@ -65,8 +65,7 @@ def _load_agent(args):
     cfg, _ = ckpt.read_config(args.checkpoint, args.which)
     trainer = make_train(cfg)
     key = jax.random.PRNGKey(0)
-    shapes = jax.eval_shape(trainer.init, key)
-    abstract = ckpt.state_tree(shapes, ckpt.includes_replay(cfg, shapes))
+    abstract = ckpt.abstract_target(cfg, jax.eval_shape(trainer.init, key))
     tree, meta = ckpt.restore(args.checkpoint, abstract, args.which)
     return cfg, trainer, tree["sac"].actor, meta
 

@@ -59,6 +59,13 @@ def state_tree(ts, include_replay: bool) -> dict:
     return tree
 
 
+def abstract_target(cfg, ts) -> dict:
+    """The shapes and dtypes that `restore` fills for this run: `state_tree` of a TrainState,
+    concrete or from `jax.eval_shape`, with the replay where `includes_replay` says."""
+    shapes = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), ts)
+    return state_tree(shapes, includes_replay(cfg, shapes))
+
+
 def _pack(tree) -> dict:
     """A flat {key path: array} of the non-empty leaves (orbax cannot store zero-size
     arrays, which mjx.Data has for absent actuators and contacts)."""

@@ -323,8 +323,7 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
     ts = trainer.init(key)
     with_replay = ckpt.includes_replay(cfg, ts)
     if resume:
-        abstract = ckpt.state_tree(jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), ts), with_replay)
-        tree, _ = ckpt.restore(out, abstract, "last")
+        tree, _ = ckpt.restore(out, ckpt.abstract_target(cfg, ts), "last")
         ts = ts.replace(**tree)
     saver = ckpt.Checkpointer(out, cfg.keep_checkpoints)
     n_chunks = cfg.iterations // cfg.iters_per_chunk

@@ -69,7 +69,7 @@ def test_time_limit_stops_at_a_checkpoint_and_resume_finishes_the_same_run(tmp_p
 
 def _abstract(cfg):
     tr = T.make_train(cfg, OneStep())
-    return jax.eval_shape(lambda k: ckpt.state_tree(tr.init(k), cfg.checkpoint_replay), jax.random.PRNGKey(0))
+    return ckpt.abstract_target(cfg, jax.eval_shape(tr.init, jax.random.PRNGKey(0)))
 
 
 def test_checkpoint_keeps_last_and_best_and_config(tmp_path):
