@@ -1,7 +1,8 @@
 #!/bin/bash
 # The GPU measurements that BENCHMARKS.md lists under "Not yet measured", one after the other
 # (never two on the card at once, so each wall-clock is a lone run's): issue 5's compile-only
-# memory plans first, as they take minutes, then the list in its order.
+# memory plans and the timing of the largest size that fits first (minutes, and they settle
+# that issue), then issue 7's runs in BENCHMARKS' order.
 #
 #     bash bench/pending.sh [RESULTS_DIR]     # default runs/pending-<UTC date>
 #     bash bench/pending.sh --dry-run         # print the commands, run nothing
@@ -42,12 +43,12 @@ EOF
 
 # Issue 5: whether batches above 262,144 fit, and why 131,072 did not (compile only).
 step mem 300 python3 bench/bench_env.py --memory --mm-counts 393216 524288 262144 131072 --steps 4
-# Issue 7: GTrXL-SAC seeds 1 and 2 (seed 0 is in BENCHMARKS); seed 2 compiles from the cache.
-step gtrxl_s1 540 python3 bench/bench_train.py corridor --agent gtrxl --minutes 5 --seeds 1
-step gtrxl_s2 540 python3 bench/bench_train.py corridor --agent gtrxl --minutes 5 --seeds 2
 N=$(largest_fitting)
 log "largest multimodal batch whose plan fits: ${N:-none}"
 [ -n "$N" ] && step mm_time 300 python3 bench/bench_env.py --counts --mm-counts "$N" --ray-counts 1024 --steps 4 --reps 2
+# Issue 7: GTrXL-SAC seeds 1 and 2 (seed 0 is in BENCHMARKS); seed 2 compiles from the cache.
+step gtrxl_s1 540 python3 bench/bench_train.py corridor --agent gtrxl --minutes 5 --seeds 1
+step gtrxl_s2 540 python3 bench/bench_train.py corridor --agent gtrxl --minutes 5 --seeds 2
 step mlp 480 python3 bench/bench_train.py corridor --agent mlp --seeds 0 1 2 --parallel --minutes 5
 step mm_train 900 python3 train.py --obs multimodal --out "$R/mm_train/run" --minutes 10 --no-progress
 # Compile times from cold: without the cache the steps above filled.
