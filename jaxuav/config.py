@@ -164,14 +164,46 @@ def _build(cls, values: dict, where: str = ""):
     for k, v in values.items():
         if k not in known:
             raise ValueError(f"unknown config field {where}{k!r} (known: {', '.join(known)})")
-        if k in SECTIONS and cls is TrainConfig and isinstance(v, dict):
+        if k in SECTIONS and cls is TrainConfig:
+            if not isinstance(v, dict):
+                raise ValueError(f"config section {k!r} = {v!r}: expected a table of fields")
             v = _build(SECTIONS[k], v, f"{k}.")
         elif k == "image_hw":
+            if not (isinstance(v, (list, tuple)) and len(v) == 2 and all(_is_int(x) for x in v)):
+                raise ValueError(f"config field 'image_hw' = {v!r}: expected [height, width], two integers")
             v = tuple(int(x) for x in v)
-        elif known[k].type == "float" and isinstance(v, int) and not isinstance(v, bool):
-            v = float(v)  # `--set rewards.r2_progress=1` parses as an int
+        else:
+            v = _checked(f"{where}{k}", str(known[k].type), v)
         kw[k] = v
     return cls(**kw)
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+_KINDS = {  # annotation -> (accepts, what the error says it expected)
+    "int": (_is_int, "an integer"),
+    "float": (lambda x: isinstance(x, float), "a number"),
+    "bool": (lambda x: isinstance(x, bool), "true or false"),
+    "str": (lambda x: isinstance(x, str), "a string"),
+}
+
+
+def _checked(name: str, type_: str, v):
+    """A field's value against its annotation ('int', 'float', 'bool', 'str', 'T | None'), so
+    that `--set sac.batch_size=abc` or a hand-edited config.json is refused by name, not by a
+    comparison deep in validation."""
+    if type_.endswith(" | None"):
+        if v is None:
+            return v
+        type_ = type_[: -len(" | None")]
+    if type_ == "float" and _is_int(v):
+        return float(v)  # `--set rewards.r2_progress=1` parses as an int
+    accepts, expected = _KINDS.get(type_, (lambda x: True, ""))
+    if not accepts(v):
+        raise ValueError(f"config field {name!r} = {v!r}: expected {expected}")
+    return v
 
 
 def preset(name: str = "cpu", **overrides) -> TrainConfig:

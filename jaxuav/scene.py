@@ -845,9 +845,17 @@ SCENES_DIR = pathlib.Path(__file__).resolve().parent.parent / "scenes"
 
 
 def scene_path(name_or_path) -> pathlib.Path:
-    """A scene file by path, or by bare name ('env1') from the repository's scenes/."""
+    """A scene file by path, or by bare name ('env1') from the repository's scenes/.
+
+    A relative path that is not found from the working directory is looked up from the
+    repository's root as well, so that the default `scenes/env1.toml` (and a checkpoint's
+    config that names it) works from any directory."""
     p = pathlib.Path(name_or_path)
-    if p.exists() or p.suffix == ".toml":
+    if p.exists():
+        return p
+    if not p.is_absolute() and (SCENES_DIR.parent / p).exists():
+        return SCENES_DIR.parent / p
+    if p.suffix == ".toml":
         return p
     return SCENES_DIR / f"{name_or_path}.toml"
 

@@ -316,9 +316,9 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
     if resume:
         cfg, meta = ckpt.read_config(out, "last")
         start_chunk = int(meta["chunk"]) + 1
+    trainer = make_train(cfg, env)  # a bad scene or config fails here, before the run directory is touched
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(C.to_json(cfg))
-    trainer = make_train(cfg, env)
     key = jax.random.PRNGKey(cfg.seed)
     ts = trainer.init(key)
     with_replay = ckpt.includes_replay(cfg, ts)

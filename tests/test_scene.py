@@ -38,6 +38,19 @@ def test_all_paper_scenes_present():
     assert {"env1", "env2", "env3", "random"} <= {p.stem for p in SCENES}
 
 
+def test_scene_path_by_name_and_from_any_directory(tmp_path, monkeypatch):
+    root = scene.SCENES_DIR.parent
+    assert scene.scene_path("env2") == scene.SCENES_DIR / "env2.toml"
+    monkeypatch.chdir(tmp_path)
+    # The config default names the repository's scene relative to its root; a file of the same
+    # relative path in the working directory comes first.
+    assert scene.scene_path("scenes/env1.toml") == root / "scenes/env1.toml"
+    (tmp_path / "scenes").mkdir()
+    (tmp_path / "scenes/env1.toml").write_text(BASE)
+    assert scene.scene_path("scenes/env1.toml") == pathlib.Path("scenes/env1.toml")
+    assert scene.scene_path("missing.toml") == pathlib.Path("missing.toml")
+
+
 def _step_two(w, model, steps=3):
     layouts = jax.vmap(w.sample_layout)(jax.random.split(jax.random.PRNGKey(1), 2))
     d0 = mjx.make_data(model)

@@ -129,6 +129,20 @@ def test_config_overrides_and_errors():
         C.preset("cpu", agent="ppo")
     with pytest.raises(ValueError, match="preset"):
         C.preset("tpu")
+    # Values of the wrong type are refused by field name, before any validation compares them.
+    for assignment, message in (("sac.batch_size=abc", "'sac.batch_size' = 'abc': expected an integer"),
+                                ("num_drones=2.5", "'num_drones' = 2.5: expected an integer"),
+                                ("sac.learning_rate=fast", "'sac.learning_rate' = 'fast': expected a number"),
+                                ("sac.reward_scale=true", "'sac.reward_scale' = True: expected a number"),
+                                ("checkpoint_replay=1", "'checkpoint_replay' = 1: expected true or false"),
+                                ("agent=3", "'agent' = 3: expected a string"),
+                                ("image_hw=[72, 128, 3]", "'image_hw' = [72, 128, 3]: expected [height, width]"),
+                                ("sac=3", "section 'sac' = 3: expected a table")):
+        with pytest.raises(ValueError) as e:
+            C.override(cfg, [assignment])
+        assert message in str(e.value), (assignment, str(e.value))
+    assert C.override(cfg, ["sac.target_entropy=null"]).sac.target_entropy is None
+    assert C.override(cfg, ["sac.target_entropy=-2"]).sac.target_entropy == -2.0
 
 
 def _cli():
@@ -158,6 +172,9 @@ def test_cli_refuses_bad_scene(tmp_path, capsys):
     assert cli.main(["--scene", str(bad), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
     assert "bad.toml" in err and "missing required field" in err and "Traceback" not in err
+    assert not (tmp_path / "o").exists()  # a run that cannot start leaves no run directory behind
+    assert cli.main(["--set", "sac.batch_size=abc", "--out", str(tmp_path / "o")]) == 2
+    assert "'sac.batch_size' = 'abc'" in capsys.readouterr().err
     assert cli.main(["--minutes", "0", "--out", str(tmp_path / "o")]) == 2
     assert "--minutes 0" in capsys.readouterr().err
     assert cli.main(["--resume", "--out", str(tmp_path / "never")]) == 2
