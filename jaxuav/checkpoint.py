@@ -16,7 +16,9 @@ user as a `CheckpointError` naming the path.
 
 from __future__ import annotations
 
+import contextlib
 import json
+import logging
 import math
 import pathlib
 
@@ -175,6 +177,22 @@ def read_config(path, which: str = "best"):
         raise CheckpointError(f"{path}: checkpoint metadata holds no usable config ({e})") from None
 
 
+@contextlib.contextmanager
+def _quiet_read_only():
+    """Drop orbax's warnings that a read-only manager turns off creating and saving: restoring is
+    read-only on purpose, and those warnings on every `eval.py` read like a fault."""
+    def keep(record):
+        msg = record.getMessage()
+        return "CheckpointManagerOptions.read_only=True" not in msg and "Given directory is read only" not in msg
+
+    log = logging.getLogger("absl")
+    log.addFilter(keep)
+    try:
+        yield
+    finally:
+        log.removeFilter(keep)
+
+
 def restore(path, abstract_tree: dict, which: str = "best") -> tuple[dict, dict]:
     """Restore `(state tree, meta)` against `abstract_tree` (e.g. from `jax.eval_shape`)."""
     d, step = resolve(path, which)
@@ -182,7 +200,8 @@ def restore(path, abstract_tree: dict, which: str = "best") -> tuple[dict, dict]
     if meta.get("format_version") != FORMAT_VERSION:
         raise CheckpointError(f"{d / str(step)}: checkpoint format {meta.get('format_version')} is not {FORMAT_VERSION}")
     target = jax.tree.map(ocp.utils.to_shape_dtype_struct, _pack(abstract_tree))
-    mgr = ocp.CheckpointManager(d, item_names=("state", "meta"), options=ocp.CheckpointManagerOptions(read_only=True))
+    with _quiet_read_only():
+        mgr = ocp.CheckpointManager(d, item_names=("state", "meta"), options=ocp.CheckpointManagerOptions(read_only=True))
     try:
         out = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target)))
     except Exception as e:  # orbax raises many types; all of them mean "this checkpoint cannot be used"

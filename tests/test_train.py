@@ -106,7 +106,7 @@ def test_corrupt_checkpoint_is_refused(tmp_path):
         ckpt.resolve(tmp_path / "nothing")
 
 
-def test_nan_stops_training_and_keeps_last_good_checkpoint(tmp_path):
+def test_nan_stops_training_and_keeps_last_good_checkpoint(tmp_path, caplog):
     # Learning starts at chunk 1; an absurd step size then drives the losses to inf/NaN.
     cfg = probe_cfg(total_steps=8 * 40 * 4, eval_every=1, random_steps=8 * 40,
                     sac=dict(batch_size=32, window=2, learning_rate=1e30, max_grad_norm=0.0))
@@ -115,8 +115,11 @@ def test_nan_stops_training_and_keeps_last_good_checkpoint(tmp_path):
     assert "last good checkpoint" in str(e.value)
     meta = ckpt.read_meta(tmp_path / "r", "last")
     assert meta["chunk"] == 0
+    caplog.clear()
     tree, _ = ckpt.restore(tmp_path / "r", _abstract(cfg), "last")
     assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(tree["sac"]))
+    # Restoring is read-only on purpose; orbax's warnings about it are not passed on.
+    assert not [r for r in caplog.records if "read only" in r.getMessage() or "read_only" in r.getMessage()]
 
 
 def test_config_overrides_and_errors():
