@@ -76,7 +76,7 @@ def main(argv=None) -> int:
         what = "resuming a run" if args.resume else f"{name} preset"
         print(f"jaxuav: {what} on {jax.default_backend()} ({jax.devices()[0].device_kind}); "
               f"{cfg.agent}-SAC, {cfg.obs}, {cfg.num_drones} drones, {cfg.total_steps} env steps -> {out}\n"
-              f"compiling; progress shows from the first chunk of {cfg.iters_per_chunk * cfg.num_drones} env steps", flush=True)
+              f"compiling; progress shows from the first chunk of {cfg.env_steps_per_chunk} env steps", flush=True)
         limit = None if args.minutes is None else 60.0 * args.minutes
         _, rows = fit(cfg, out, resume=args.resume, progress=_progress(cfg, args.no_progress), time_limit_s=limit)
     except (SceneError, ValueError, CheckpointError, TrainingDiverged) as e:
@@ -102,13 +102,12 @@ def _progress(cfg, plain: bool):
         return line
     from tqdm import tqdm
 
-    bars = []  # opened at the first chunk, so that an error while compiling is not printed under an empty bar
+    bar = None  # opened at the first chunk, so that an error while compiling is not printed under an empty bar
 
     def update(row, n):
-        if not bars:
-            bars.append(tqdm(total=cfg.iterations * cfg.num_drones, initial=row["env_steps"], unit="step",
-                             dynamic_ncols=True))
-        bar = bars[0]
+        nonlocal bar
+        if bar is None:
+            bar = tqdm(total=cfg.iterations * cfg.num_drones, initial=row["env_steps"], unit="step", dynamic_ncols=True)
         bar.n = row["env_steps"]
         bar.set_postfix_str(_describe(row, short=True))
         bar.refresh()

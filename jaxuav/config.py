@@ -115,10 +115,14 @@ class TrainConfig:
         return max(self.replay_size // self.num_drones, self.window + 2)
 
     @property
+    def env_steps_per_chunk(self) -> int:
+        """Env steps (all drones) of one jitted chunk: the logging and checkpointing granularity."""
+        return self.iters_per_chunk * self.num_drones
+
+    @property
     def iterations(self) -> int:
         """Vectorised env steps, rounded up to whole chunks."""
-        per_chunk = self.iters_per_chunk * self.num_drones
-        return -(-self.total_steps // per_chunk) * self.iters_per_chunk
+        return -(-self.total_steps // self.env_steps_per_chunk) * self.iters_per_chunk
 
 
 PRESETS: dict[str, dict[str, Any]] = {
