@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -71,6 +72,7 @@ class TrainConfig:
     mlp_hidden: int = NetworkConfig.mlp_hidden
     dtype: str = NetworkConfig.dtype
     scan_layers: bool = NetworkConfig.scan_layers  # GTrXL layers as one lax.scan (default: unrolled)
+    cnn_chunk: int = NetworkConfig.cnn_chunk  # images per rematerialised CNN step; 0: all at once
     sac: SACConfig = field(default_factory=SACConfig)
     rewards: RewardParams = field(default_factory=RewardParams)  # eqs. 25-30; defaults are the paper's
 
@@ -80,9 +82,15 @@ class TrainConfig:
             problems.append(f"agent = {self.agent!r}: expected 'gtrxl' or 'mlp'")
         if self.obs not in ("sensor", "multimodal"):
             problems.append(f"obs = {self.obs!r}: expected 'sensor' or 'multimodal'")
-        for name in ("num_drones", "total_steps", "iters_per_chunk", "eval_episodes", "max_episode_steps"):
+        for name in ("num_drones", "total_steps", "iters_per_chunk", "eval_every", "eval_episodes",
+                     "max_episode_steps", "keep_checkpoints", "d_model", "num_layers", "num_heads", "mlp_hidden"):
             if getattr(self, name) < 1:
                 problems.append(f"{name} = {getattr(self, name)}: expected >= 1")
+        for name in ("random_steps", "replay_size", "cnn_chunk"):
+            if getattr(self, name) < 0:
+                problems.append(f"{name} = {getattr(self, name)}: expected >= 0")
+        if min(self.image_hw) < 1:
+            problems.append(f"image_hw = {list(self.image_hw)}: expected a positive height and width")
         if self.replay_size // max(self.num_drones, 1) < self.window + 2:
             problems.append(
                 f"replay_size = {self.replay_size}: holds {self.replay_size // max(self.num_drones, 1)} steps per "
@@ -92,10 +100,7 @@ class TrainConfig:
             problems.append(f"spread_starts = {self.spread_starts}: expected a fraction in [0, 1]")
         if self.sac.lr_schedule not in ("constant", "exponential"):
             problems.append(f"sac.lr_schedule = {self.sac.lr_schedule!r}: expected 'constant' or 'exponential'")
-        if self.sac.batch_size < 1 or self.sac.window < 1 or self.sac.grad_updates_per_step < 0:
-            problems.append("sac.batch_size and sac.window must be >= 1, sac.grad_updates_per_step >= 0")
-        if not self.sac.reward_scale > 0.0:
-            problems.append(f"sac.reward_scale = {self.sac.reward_scale}: expected > 0")
+        problems += _sac_problems(self.sac)
         if not 0.0 <= self.rewards.r2_progress <= 1.0:
             problems.append(f"rewards.r2_progress = {self.rewards.r2_progress}: expected a fraction in [0, 1]")
         if self.rewards.v_min < 0.0 or self.rewards.d_safe < 0.0:
@@ -123,6 +128,26 @@ class TrainConfig:
     def iterations(self) -> int:
         """Vectorised env steps, rounded up to whole chunks."""
         return -(-self.total_steps // self.env_steps_per_chunk) * self.iters_per_chunk
+
+
+def _sac_problems(sac: SACConfig) -> list[str]:
+    """Values outside the range where eqs. 12-16 mean anything (a negative alpha or rate, a
+    discount past 1), named, before anything compiles."""
+    checks = (
+        ("batch_size", sac.batch_size >= 1, ">= 1"),
+        ("window", sac.window >= 1, ">= 1"),
+        ("grad_updates_per_step", sac.grad_updates_per_step >= 0, ">= 0"),
+        ("gamma", 0.0 <= sac.gamma < 1.0, "in [0, 1)"),
+        ("tau", 0.0 < sac.tau <= 1.0, "in (0, 1]"),
+        ("init_alpha", sac.init_alpha > 0.0, "> 0 (log alpha is learned)"),
+        ("reward_scale", sac.reward_scale > 0.0, "> 0"),
+        ("learning_rate", sac.learning_rate > 0.0, "> 0"),
+        ("lr_decay_rate", 0.0 < sac.lr_decay_rate <= 1.0, "in (0, 1]"),
+        ("lr_decay_steps", sac.lr_decay_steps >= 1, ">= 1"),
+        ("max_grad_norm", sac.max_grad_norm > 0.0, "> 0"),
+        ("target_entropy", sac.target_entropy is None or math.isfinite(sac.target_entropy), "finite or null"),
+    )
+    return [f"sac.{name} = {getattr(sac, name)}: expected {want}" for name, ok, want in checks if not ok]
 
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -188,7 +213,7 @@ def _is_int(v) -> bool:
 
 _KINDS = {  # annotation -> (accepts, what the error says it expected)
     "int": (_is_int, "an integer"),
-    "float": (lambda x: isinstance(x, float), "a number"),
+    "float": (lambda x: isinstance(x, float) and math.isfinite(x), "a finite number"),
     "bool": (lambda x: isinstance(x, bool), "true or false"),
     "str": (lambda x: isinstance(x, str), "a string"),
 }

@@ -135,8 +135,9 @@ def test_config_overrides_and_errors():
     # Values of the wrong type are refused by field name, before any validation compares them.
     for assignment, message in (("sac.batch_size=abc", "'sac.batch_size' = 'abc': expected an integer"),
                                 ("num_drones=2.5", "'num_drones' = 2.5: expected an integer"),
-                                ("sac.learning_rate=fast", "'sac.learning_rate' = 'fast': expected a number"),
-                                ("sac.reward_scale=true", "'sac.reward_scale' = True: expected a number"),
+                                ("sac.learning_rate=fast", "'sac.learning_rate' = 'fast': expected a finite number"),
+                                ("sac.reward_scale=true", "'sac.reward_scale' = True: expected a finite number"),
+                                ("rewards.v_min=NaN", "'rewards.v_min' = nan: expected a finite number"),
                                 ("checkpoint_replay=1", "'checkpoint_replay' = 1: expected true or false"),
                                 ("agent=3", "'agent' = 3: expected a string"),
                                 ("image_hw=[72, 128, 3]", "'image_hw' = [72, 128, 3]: expected [height, width]"),
@@ -144,6 +145,24 @@ def test_config_overrides_and_errors():
         with pytest.raises(ValueError) as e:
             C.override(cfg, [assignment])
         assert message in str(e.value), (assignment, str(e.value))
+    # Values of the right type but outside their range are refused by name too (a zero
+    # eval_every divided by zero after a chunk; a negative alpha gave NaN at the first update).
+    for assignment, message in (("eval_every=0", "eval_every = 0: expected >= 1"),
+                                ("keep_checkpoints=0", "keep_checkpoints = 0: expected >= 1"),
+                                ("random_steps=-5", "random_steps = -5: expected >= 0"),
+                                ("image_hw=[-5, 10]", "image_hw = [-5, 10]: expected a positive"),
+                                ("mlp_hidden=0", "mlp_hidden = 0: expected >= 1"),
+                                ("cnn_chunk=-1", "cnn_chunk = -1: expected >= 0"),
+                                ("sac.init_alpha=-1", "sac.init_alpha = -1.0: expected > 0"),
+                                ("sac.learning_rate=0", "sac.learning_rate = 0.0: expected > 0"),
+                                ("sac.gamma=1", "sac.gamma = 1.0: expected in [0, 1)"),
+                                ("sac.tau=5", "sac.tau = 5.0: expected in (0, 1]"),
+                                ("sac.lr_decay_rate=0", "sac.lr_decay_rate = 0.0: expected in (0, 1]"),
+                                ("sac.max_grad_norm=-1", "sac.max_grad_norm = -1.0: expected > 0")):
+        with pytest.raises(ValueError) as e:
+            C.override(cfg, [assignment])
+        assert message in str(e.value), (assignment, str(e.value))
+    assert C.override(cfg, ["cnn_chunk=0"]).cnn_chunk == 0
     assert C.override(cfg, ["sac.target_entropy=null"]).sac.target_entropy is None
     assert C.override(cfg, ["sac.target_entropy=-2"]).sac.target_entropy == -2.0
 
