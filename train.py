@@ -15,6 +15,7 @@ jaxuav/config.py for all of them.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import pathlib
 import sys
 
@@ -65,56 +66,83 @@ def main(argv=None) -> int:
             name = C.default_preset(backend, cfg.obs)
             cfg = C.override(C.preset(name, **fields), args.set)
         out = pathlib.Path(args.out or f"runs/{pathlib.Path(cfg.scene).stem}-{cfg.agent}-{cfg.obs}-s{cfg.seed}")
+        if out.exists() and not out.is_dir():
+            raise ValueError(f"--out {out}: is a file, not a run directory")
         if not args.resume and has_checkpoint(out):
             print(f"error: {out} already holds a run; pass --resume to continue it or --out for a new one", file=sys.stderr)
             return 2
         if args.resume:
-            cfg, _ = read_config(out, "last")
-            if args.set or fields or args.preset:
+            cfg, meta = read_config(out, "last")
+            ignored = args.set or args.preset or set(fields) - {"total_steps"}
+            if ignored:
                 print("note: with --resume the run keeps its checkpoint's config; --preset, --set and the "
-                      "config flags are ignored", file=sys.stderr)
+                      "config flags other than --steps are ignored", file=sys.stderr)
+            if args.steps is not None:
+                if args.steps < int(meta["env_steps"]):
+                    raise ValueError(f"--steps {args.steps}: the run in {out} is already at {meta['env_steps']} env steps")
+                cfg = dataclasses.replace(cfg, total_steps=args.steps)
+            if int(meta["chunk"]) + 1 >= cfg.iterations // cfg.iters_per_chunk:
+                print(f"{out}: the run is complete ({meta['env_steps']} env steps); "
+                      f"train it on with --resume --steps N (N > {meta['env_steps']})")
+                return 0
         what = "resuming a run" if args.resume else f"{name} preset"
         print(f"jaxuav: {what} on {jax.default_backend()} ({jax.devices()[0].device_kind}); "
               f"{cfg.agent}-SAC, {cfg.obs}, {cfg.num_drones} drones, {cfg.total_steps} env steps -> {out}\n"
               f"compiling; progress shows from the first chunk of {cfg.env_steps_per_chunk} env steps", flush=True)
         limit = None if args.minutes is None else 60.0 * args.minutes
-        _, rows = fit(cfg, out, resume=args.resume, progress=_progress(cfg, args.no_progress), time_limit_s=limit)
+        progress = _Progress(cfg, args.no_progress)
+        try:
+            _, rows = fit(cfg, out, resume=args.resume, progress=progress, time_limit_s=limit,
+                          total_steps=args.steps if args.resume else None)
+        finally:
+            progress.close()
     except (SceneError, ValueError, CheckpointError, TrainingDiverged) as e:
         print(f"\nerror: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: the checkpoints saved so far are kept in {out / 'checkpoints'}; "
+              f"continue with: python train.py --out {out} --resume", file=sys.stderr)
+        return 130
     from jaxuav import plots
 
     plots.training_curves([rows], out / "curves.png", labels=[out.name])
     last_eval = next((r for r in reversed(rows) if "eval/success_rate" in r), {})
-    if rows and limit is not None and rows[-1]["chunk"] < cfg.iterations // cfg.iters_per_chunk - 1:
-        print(f"\nstopped at the {args.minutes:g}-minute limit after chunk {rows[-1]['chunk']}; "
+    stopped = rows[-1].get("stopped") if rows else None
+    if stopped:
+        why = f"the {args.minutes:g}-minute limit" if stopped == "time_limit" else "the interrupt"
+        print(f"\nstopped at {why} after chunk {rows[-1]['chunk']}, with a checkpoint; "
               f"continue with: python train.py --out {out} --resume")
     print(f"\ndone: {rows[-1]['env_steps'] if rows else 0} env steps; eval success {last_eval.get('eval/success_rate', float('nan')):.2f}, "
           f"first obstacle passed in {last_eval.get('eval/first_obstacle_rate', float('nan')):.0%} of eval episodes; "
           f"checkpoints in {out / 'checkpoints'}, curves in {out / 'curves.png'}")
-    return 0
+    return 130 if stopped == "interrupt" else 0
 
 
-def _progress(cfg, plain: bool):
-    if plain:
-        def line(row, n):
+class _Progress:
+    """One line per chunk (`plain`), or a tqdm bar opened at the first chunk, so that an error
+    while compiling is not printed under an empty bar."""
+
+    def __init__(self, cfg, plain: bool):
+        self.cfg, self.plain, self.bar = cfg, plain, None
+
+    def __call__(self, row, n):
+        if self.plain:
             print(_describe(row), flush=True)
-        return line
-    from tqdm import tqdm
+            return
+        if self.bar is None:
+            from tqdm import tqdm
 
-    bar = None  # opened at the first chunk, so that an error while compiling is not printed under an empty bar
-
-    def update(row, n):
-        nonlocal bar
-        if bar is None:
-            bar = tqdm(total=cfg.iterations * cfg.num_drones, initial=row["env_steps"], unit="step", dynamic_ncols=True)
-        bar.n = row["env_steps"]
-        bar.set_postfix_str(_describe(row, short=True))
-        bar.refresh()
+            self.bar = tqdm(total=self.cfg.iterations * self.cfg.num_drones, initial=row["env_steps"], unit="step",
+                            dynamic_ncols=True)
+        self.bar.n = row["env_steps"]
+        self.bar.set_postfix_str(_describe(row, short=True))
+        self.bar.refresh()
         if "eval/success_rate" in row:
-            bar.write(_describe(row))
+            self.bar.write(_describe(row))
 
-    return update
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
 
 
 def _describe(row, short=False) -> str:

@@ -45,7 +45,7 @@ class SACConfig:
     batch_size: int = 256
     window: int = 16  # eta: steps of history recomputed per sampled window
     grad_updates_per_step: int = 1  # per vectorised env step (all drones)
-    max_grad_norm: float = 10.0
+    max_grad_norm: float = 10.0  # global-norm gradient clipping; 0 turns it off
 
 
 @dataclass(frozen=True)
@@ -144,7 +144,7 @@ def _sac_problems(sac: SACConfig) -> list[str]:
         ("learning_rate", sac.learning_rate > 0.0, "> 0"),
         ("lr_decay_rate", 0.0 < sac.lr_decay_rate <= 1.0, "in (0, 1]"),
         ("lr_decay_steps", sac.lr_decay_steps >= 1, ">= 1"),
-        ("max_grad_norm", sac.max_grad_norm > 0.0, "> 0"),
+        ("max_grad_norm", sac.max_grad_norm >= 0.0, ">= 0 (0: no clipping)"),
         ("target_entropy", sac.target_entropy is None or math.isfinite(sac.target_entropy), "finite or null"),
     )
     return [f"sac.{name} = {getattr(sac, name)}: expected {want}" for name, ok, want in checks if not ok]

@@ -30,8 +30,12 @@ apart from the env through the replay to the critic target.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
+import signal
+import sys
+import threading
 import time
 from typing import Any, Callable
 
@@ -293,16 +297,22 @@ def score_of(row: dict) -> float:
 
 
 def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None = None, env: Env | None = None,
-        time_limit_s: float | None = None):
+        time_limit_s: float | None = None, total_steps: int | None = None):
     """Train `cfg` into run directory `out` (config.json, metrics.jsonl, checkpoints, curves.png).
 
     With `resume`, the config and state come from the run's last checkpoint and training
     continues where it stopped; the same seed then gives the same metrics as a run that was
     never interrupted when the replay is part of the checkpoint (`checkpoint.includes_replay`).
-    `wall_s` in the metrics counts on from the resumed run's last row, so it is the run's
-    time over all its sessions. With `time_limit_s`, the first chunk that ends that many
-    seconds into this call (compiling included) is evaluated and checkpointed, and training
-    stops there; `resume` continues it. Raises TrainingDiverged on a non-finite loss,
+    `total_steps` with `resume` trains on to that many env steps instead of the run's own
+    total (the one config field a resume may change: it shapes nothing). `wall_s` in the
+    metrics counts on from the resumed run's last row, so it is the run's time over all its
+    sessions; `env_steps_per_s` is the chunk's own rate (its first chunk includes the compile).
+
+    Training stops early, with an evaluation and a checkpoint at the chunk where it stops and
+    `stopped` in that chunk's row, at the first chunk that ends `time_limit_s` seconds into
+    this call (compiling included) or after an interrupt (Ctrl-C: the chunk on the device
+    finishes first, since a running XLA program cannot be stopped; a Ctrl-C after that raises
+    KeyboardInterrupt, keeping the checkpoints saved so far). `resume` continues it. Raises TrainingDiverged on a non-finite loss,
     before that state is saved.
     """
     import json
@@ -316,6 +326,11 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
     if resume:
         cfg, meta = ckpt.read_config(out, "last")
         start_chunk = int(meta["chunk"]) + 1
+        if total_steps is not None:
+            if total_steps < int(meta["env_steps"]):
+                raise ValueError(f"total_steps = {total_steps}: the run in {out} is already at "
+                                 f"{meta['env_steps']} env steps")
+            cfg = dataclasses.replace(cfg, total_steps=total_steps)
     trainer = make_train(cfg, env)  # a bad scene or config fails here, before the run directory is touched
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(C.to_json(cfg))
@@ -334,37 +349,45 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
     else:
         rows = []
     metrics_path.write_text("".join(json.dumps(r) + "\n" for r in rows))
-    writer = _tensorboard(out)
-    wall0 = rows[-1]["wall_s"] if rows else 0.0
-    t0 = time.perf_counter()
     steps0 = int(ts.env_steps)
+    writer = _tensorboard(out, purge_after=steps0 if resume else None)
+    wall0 = rows[-1]["wall_s"] if rows else 0.0
+    t0 = t_prev = time.perf_counter()
     try:
-        for c in range(start_chunk, n_chunks):
-            ts, m = trainer.run_chunk(ts)
-            m = {k: float(v) for k, v in jax.device_get(m).items()}
-            check_finite(m, f"chunk {c} (env step {int(ts.env_steps)})")
-            env_steps = int(ts.env_steps)
-            wall = time.perf_counter() - t0
-            out_of_time = time_limit_s is not None and wall >= time_limit_s
-            row = {"chunk": c, "env_steps": env_steps, "wall_s": round(wall0 + wall, 3),
-                   "env_steps_per_s": (env_steps - steps0) / max(wall, 1e-9), **m}
-            if (c + 1) % cfg.eval_every == 0 or c == n_chunks - 1 or out_of_time:
-                e = {k: float(v) for k, v in jax.device_get(trainer.evaluate(ts.sac.actor, _eval_key(cfg, c))).items()}
-                row.update(e)
-                meta = {"config": C.to_dict(cfg), "chunk": c, "env_steps": env_steps, "eval": e,
-                        "replay": with_replay}
-                row["best"] = saver.save(env_steps, ckpt.state_tree(ts, with_replay), meta, score_of(row))
-            rows.append(row)
-            with metrics_path.open("a") as f:
-                f.write(json.dumps(row) + "\n")
-            if writer is not None:
-                for k, v in row.items():
-                    if isinstance(v, float) and "/" in k:
-                        writer.add_scalar(k, v, env_steps)
-            if progress is not None:
-                progress(row, n_chunks)
-            if out_of_time:
-                break
+        with _interruptible() as interrupt:
+            for c in range(start_chunk, n_chunks):
+                ts, m = trainer.run_chunk(ts)
+                m = {k: float(v) for k, v in jax.device_get(m).items()}
+                check_finite(m, f"chunk {c} (env step {int(ts.env_steps)})")
+                if m["chunk/learning_fraction"] == 0.0:  # random actions: no update, so no losses to report
+                    m = {k: v for k, v in m.items() if not k.startswith("train/")}
+                env_steps = int(ts.env_steps)
+                now = time.perf_counter()
+                wall = now - t0
+                stopped = ("time_limit" if time_limit_s is not None and wall >= time_limit_s
+                           else "interrupt" if interrupt.requested else None)
+                row = {"chunk": c, "env_steps": env_steps, "wall_s": round(wall0 + wall, 3),
+                       "env_steps_per_s": cfg.env_steps_per_chunk / max(now - t_prev, 1e-9), **m}
+                if (c + 1) % cfg.eval_every == 0 or c == n_chunks - 1 or stopped:
+                    e = {k: float(v) for k, v in jax.device_get(trainer.evaluate(ts.sac.actor, _eval_key(cfg, c))).items()}
+                    row.update(e)
+                    meta = {"config": C.to_dict(cfg), "chunk": c, "env_steps": env_steps, "eval": e,
+                            "replay": with_replay}
+                    row["best"] = saver.save(env_steps, ckpt.state_tree(ts, with_replay), meta, score_of(row))
+                if stopped and c < n_chunks - 1:
+                    row["stopped"] = stopped
+                rows.append(row)
+                with metrics_path.open("a") as f:
+                    f.write(json.dumps(row) + "\n")
+                if writer is not None:
+                    for k, v in row.items():
+                        if isinstance(v, float) and "/" in k:
+                            writer.add_scalar(k, v, env_steps)
+                if progress is not None:
+                    progress(row, n_chunks)
+                if stopped:
+                    break
+                t_prev = time.perf_counter()
     finally:
         saver.close()
         if writer is not None:
@@ -372,9 +395,39 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
     return ts, rows
 
 
-def _tensorboard(out):
+class _Interrupt:
+    requested = False
+
+
+@contextlib.contextmanager
+def _interruptible():
+    """The first SIGINT asks the loop to stop at the end of the chunk (with a checkpoint); the
+    handler then steps aside, so a second one raises KeyboardInterrupt as usual. Outside the
+    main thread, where no handler can be set, SIGINT keeps its usual meaning."""
+    flag = _Interrupt()
+    if threading.current_thread() is not threading.main_thread():
+        yield flag
+        return
+    previous = signal.getsignal(signal.SIGINT)
+
+    def handler(signum, frame):
+        flag.requested = True
+        signal.signal(signal.SIGINT, previous)
+        print("\ninterrupt: stopping after this chunk, with an evaluation and a checkpoint "
+              "(Ctrl-C again to stop without them)", file=sys.stderr, flush=True)
+
+    signal.signal(signal.SIGINT, handler)
+    try:
+        yield flag
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def _tensorboard(out, purge_after: int | None = None):
+    """A TensorBoard writer when tensorboardX is installed. A resumed run hides the events its
+    first run wrote after the checkpoint it resumes from, as metrics.jsonl drops those rows."""
     try:
         from tensorboardX import SummaryWriter
     except ImportError:
         return None
-    return SummaryWriter(str(out / "tb"))
+    return SummaryWriter(str(out / "tb"), purge_step=None if purge_after is None else purge_after + 1)

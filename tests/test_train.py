@@ -53,18 +53,46 @@ def test_time_limit_stops_at_a_checkpoint_and_resume_finishes_the_same_run(tmp_p
     _, full = T.fit(cfg, tmp_path / "full", env=OneStep())
     _, cut = T.fit(cfg, tmp_path / "cut", env=OneStep(), time_limit_s=0.0)
     # Past the limit after chunk 0: evaluated and checkpointed there, although eval_every is 2.
-    assert [r["chunk"] for r in cut] == [0] and "eval/return" in cut[0]
+    assert [r["chunk"] for r in cut] == [0] and "eval/return" in cut[0] and cut[0]["stopped"] == "time_limit"
     assert ckpt.read_meta(tmp_path / "cut", "last")["chunk"] == 0
     _, resumed = T.fit(cfg, tmp_path / "cut", resume=True, env=OneStep())
     assert [r["chunk"] for r in resumed] == [0, 1, 2, 3]
     assert resumed[1]["wall_s"] >= resumed[0]["wall_s"]  # the run's time over both calls
 
     def without(rows, extra):
-        # "best" says whether a save beat the run's earlier ones, and the cut run saved once more.
-        return [{k: v for k, v in r.items() if k != "best" and not extra(k)} for r in _strip(rows)]
+        # "best" says whether a save beat the run's earlier ones, and the cut run saved once more
+        # ("stopped" in the chunk where it did).
+        return [{k: v for k, v in r.items() if k not in ("best", "stopped") and not extra(k)} for r in _strip(rows)]
 
     assert without(resumed, lambda k: k.startswith("eval/")) == without(full, lambda k: k.startswith("eval/"))
     assert without(resumed, lambda k: False)[1:] == without(full, lambda k: False)[1:]
+
+
+def test_interrupt_stops_at_the_chunk_end_with_a_checkpoint_and_resume_extends(tmp_path):
+    import os
+    import signal
+
+    # Chunk 0 is all random actions (random_steps = one chunk): it reports no losses.
+    cfg = probe_cfg(random_steps=8 * 40)
+    _, full = T.fit(cfg, tmp_path / "full", env=OneStep())
+    assert not any(k.startswith("train/") for k in full[0]) and "train/critic_loss" in full[1]
+
+    def ctrl_c_at_chunk_0(row, n):
+        if row["chunk"] == 0:
+            os.kill(os.getpid(), signal.SIGINT)  # what Ctrl-C sends, while chunk 1 is ahead
+
+    _, cut = T.fit(cfg, tmp_path / "cut", env=OneStep(), progress=ctrl_c_at_chunk_0)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is gone again
+    assert [r["chunk"] for r in cut] == [0, 1] and cut[1]["stopped"] == "interrupt"
+    assert ckpt.read_meta(tmp_path / "cut", "last")["chunk"] == 1
+    _, resumed = T.fit(cfg, tmp_path / "cut", resume=True, env=OneStep())
+    assert _strip([{k: v for k, v in r.items() if k != "stopped"} for r in resumed]) == _strip(full)
+    # A finished run trains on with a larger total; a smaller one than it has done is refused.
+    _, longer = T.fit(cfg, tmp_path / "cut", resume=True, env=OneStep(), total_steps=cfg.total_steps * 3 // 2)
+    assert [r["chunk"] for r in longer] == [0, 1, 2, 3, 4, 5] and _strip(longer[:4]) == _strip(resumed)
+    assert C.from_dict(json.loads((tmp_path / "cut/config.json").read_text())).total_steps == cfg.total_steps * 3 // 2
+    with pytest.raises(ValueError, match="already at"):
+        T.fit(cfg, tmp_path / "cut", resume=True, env=OneStep(), total_steps=8)
 
 
 def _abstract(cfg):
@@ -158,7 +186,7 @@ def test_config_overrides_and_errors():
                                 ("sac.gamma=1", "sac.gamma = 1.0: expected in [0, 1)"),
                                 ("sac.tau=5", "sac.tau = 5.0: expected in (0, 1]"),
                                 ("sac.lr_decay_rate=0", "sac.lr_decay_rate = 0.0: expected in (0, 1]"),
-                                ("sac.max_grad_norm=-1", "sac.max_grad_norm = -1.0: expected > 0")):
+                                ("sac.max_grad_norm=-1", "sac.max_grad_norm = -1.0: expected >= 0")):
         with pytest.raises(ValueError) as e:
             C.override(cfg, [assignment])
         assert message in str(e.value), (assignment, str(e.value))
@@ -202,6 +230,27 @@ def test_cli_refuses_bad_scene(tmp_path, capsys):
     assert cli.main(["--resume", "--out", str(tmp_path / "never")]) == 2
     err = capsys.readouterr().err
     assert "never" in err and "Traceback" not in err
+
+
+def test_cli_resume_of_a_complete_run_and_a_hard_interrupt(tmp_path, capsys, monkeypatch):
+    cli = _cli()
+    cfg = probe_cfg(total_steps=8 * 40 * 2)
+    T.fit(cfg, tmp_path / "r", env=OneStep())
+    assert cli.main(["--out", str(tmp_path / "r"), "--resume"]) == 0
+    assert "the run is complete (640 env steps)" in capsys.readouterr().out
+    assert cli.main(["--out", str(tmp_path / "r"), "--resume", "--steps", "320"]) == 2
+    assert "--steps 320: the run in" in capsys.readouterr().err
+    (tmp_path / "afile").write_text("")
+    assert cli.main(["--out", str(tmp_path / "afile")]) == 2
+    assert "is a file" in capsys.readouterr().err
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(T, "fit", interrupted)
+    assert cli.main(["--out", str(tmp_path / "new")]) == 130
+    err = capsys.readouterr().err
+    assert "interrupted" in err and "--resume" in err and "Traceback" not in err
 
 
 def test_default_preset_and_replay_checkpointing_by_size():
