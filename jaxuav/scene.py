@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import math
 import pathlib
+import re
 import sys
 import tomllib
 from dataclasses import dataclass
@@ -258,7 +259,7 @@ def loads(text: str, path: str = "<string>") -> Scene:
         if not isinstance(t, dict):
             raise SceneError(f"{path}: obstacle[{i}]: expected a table, got {t!r}")
         kind = t.get("kind")
-        if kind not in OBSTACLE_FIELDS:
+        if not isinstance(kind, str) or kind not in OBSTACLE_FIELDS:
             raise SceneError(
                 f"{path}: obstacle[{i}] ({kind}): field 'kind': unknown kind {kind!r} "
                 f"(known: {', '.join(OBSTACLE_FIELDS)})"
@@ -266,8 +267,10 @@ def loads(text: str, path: str = "<string>") -> Scene:
         lo, hi = _parse_table(path, (i, kind), t, OBSTACLE_FIELDS[kind], True, skip=("kind",))
         obstacles.append(Obstacle(i, kind, lo, hi))
     name = data.get("name", pathlib.Path(path).stem)
-    if not isinstance(name, str):
-        raise SceneError(f"{path}: field 'name': expected a string, got {name!r}")
+    if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", name):
+        # It names the scene's figures and rows in eval.py's output, so it must be a file name.
+        raise SceneError(f"{path}: field 'name': expected a non-empty name of letters, digits, '_', '-' or '.', "
+                         f"got {name!r}")
     scene = Scene(path=str(path), name=name, corridor=corridor, obstacles=tuple(obstacles))
     _validate(scene)
     return scene
@@ -277,9 +280,11 @@ def load(path) -> Scene:
     """Read a scene file. Raises SceneError (file, obstacle index and kind, field) on bad input."""
     p = pathlib.Path(path)
     try:
-        text = p.read_text()
+        text = p.read_text(encoding="utf-8")
     except OSError as e:
         raise SceneError(f"{p}: cannot read scene file: {e.strerror}") from None
+    except UnicodeDecodeError as e:
+        raise SceneError(f"{p}: not a TOML text file (not UTF-8 at byte {e.start})") from None
     return loads(text, str(p))
 
 
@@ -540,25 +545,56 @@ def _opening_across(what: str, p: dict, W: float) -> list[tuple[str, str]]:
     return []
 
 
+def _narrow(what: str, opening: float) -> str | None:
+    """Why an opening `opening` m across stops the drone (a sphere of DEFAULT_DRONE_RADIUS), or None."""
+    if opening < 2 * DEFAULT_DRONE_RADIUS:
+        return f"{what} is {opening:.3g} m, too narrow for the drone ({2 * DEFAULT_DRONE_RADIUS:g} m across)"
+    return None
+
+
+def _section_clearance(c: Corridor, a, b, r: float, step: float = 0.05) -> float:
+    """The largest clearance (m) from any point of the corridor's x-z section to both its
+    walls and the 2-D stadium of radius r around segment a-b: the radius of the largest
+    sphere that passes an inclined cylinder, on a `step` grid."""
+    x, z = np.meshgrid(np.arange(-c.width / 2, c.width / 2 + 1e-9, step), np.arange(0.0, c.height + 1e-9, step))
+    q = np.stack([x.ravel(), z.ravel()], -1)
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    ab = b - a
+    t = np.clip(((q - a) @ ab) / max(float(ab @ ab), 1e-12), 0.0, 1.0)
+    to_cylinder = np.linalg.norm(q - (a + t[:, None] * ab), axis=-1) - r
+    to_walls = np.minimum.reduce([q[:, 0] + c.width / 2, c.width / 2 - q[:, 0], q[:, 1], c.height - q[:, 1]])
+    return float(np.max(np.minimum(to_cylinder, to_walls)))
+
+
 def _check_kind(o: Obstacle, p: dict, c: Corridor) -> list[tuple[str, str]]:
-    """Kind-specific geometric rules at one set of field values -> [(field, problem)]."""
+    """Kind-specific geometric rules at one set of field values -> [(field, problem)]: the
+    obstacle stays in the section and leaves an opening the drone fits through (free-form
+    box, capsule and sphere are checked against the corridor and the start only)."""
     bad = []
     W, H = c.width, c.height
     k = o.kind
     if k == "cylinder":
         if abs(p["x"]) > W / 2:
             bad.append(("x", f"column centre x = {p['x']:g} is outside the corridor |x| <= {W / 2:g}"))
-        if 2 * p["radius"] >= W:
+        elif 2 * p["radius"] >= W:
             bad.append(("radius", f"column of radius {p['radius']:g} blocks the {W:g} m wide corridor"))
+        elif why := _narrow("the wider gap beside the column", W / 2 + abs(p["x"]) - p["radius"]):
+            bad.append(("radius", why))
     elif k == "inclined_cylinder":
         for f in ("0", "1"):
             if not _point_in_section(c, p["x" + f], p["z" + f]):
                 bad.append(("x" + f, f"end point ({p['x' + f]:g}, {p['z' + f]:g}) is outside the section"))
+        free = _section_clearance(c, (p["x0"], p["z0"]), (p["x1"], p["z1"]), p["radius"])
+        if not bad and (why := _narrow("the widest opening left beside the cylinder", 2 * free)):
+            bad.append(("radius", why))
     elif k == "beam":
         if not 0 < p["z"] < H:
             bad.append(("z", f"beam height z = {p['z']:g} is outside (0, {H:g})"))
-        if p["thickness"] >= H:
+        elif p["thickness"] >= H:
             bad.append(("thickness", f"beam of thickness {p['thickness']:g} fills the {H:g} m high section"))
+        elif why := _narrow("the larger gap above or below the beam",
+                            max(p["z"] - p["thickness"] / 2, H - p["z"] - p["thickness"] / 2)):
+            bad.append(("z", why))
     elif k == "window":
         cx, cz = p["center"]
         w, h = p["size"]
@@ -566,19 +602,32 @@ def _check_kind(o: Obstacle, p: dict, c: Corridor) -> list[tuple[str, str]]:
             bad.append(("size", f"opening {w:g} x {h:g} is not smaller than the section {W:g} x {H:g}"))
         elif not (-W / 2 <= cx - w / 2 and cx + w / 2 <= W / 2 and 0 <= cz - h / 2 and cz + h / 2 <= H):
             bad.append(("center", f"opening centred at ({cx:g}, {cz:g}) of {w:g} x {h:g} leaves the section"))
+        elif why := _narrow("the window's smaller side", min(w, h)):
+            bad.append(("size", why))
     elif k == "s_curve":
         if p["gap"] >= W:
             bad.append(("gap", f"gap {p['gap']:g} is not smaller than the width {W:g}"))
+        elif why := _narrow("the gap", p["gap"]):
+            bad.append(("gap", why))
         if p["length"] < 2 * p["thickness"]:
             bad.append(("length", f"length {p['length']:g} is shorter than two walls of {p['thickness']:g}"))
     elif k == "u_channel":
         bad += _opening_across("trough", p, W)
         if p["floor"] >= H:
             bad.append(("floor", f"trough floor {p['floor']:g} is not below the ceiling {H:g}"))
+        elif why := _narrow("the trough's height above its floor", H - p["floor"]):
+            bad.append(("floor", why))
+        if not bad and (why := _narrow("the trough's width", p["width"])):
+            bad.append(("width", why))
     elif k == "arch":
         bad += _opening_across("arch", p, W)
         if p["height"] + p["width"] / 2 >= H:
             bad.append(("height", f"arch top {p['height'] + p['width'] / 2:g} reaches the ceiling {H:g}"))
+        if not bad and (why := _narrow("the arch's width", p["width"])):
+            bad.append(("width", why))
+    elif k == "capsule":
+        if np.allclose(p["from"], p["to"]):
+            bad.append(("to", f"'from' and 'to' are the same point {list(p['from'])}: a sphere is the kind for that"))
     return bad
 
 
@@ -616,11 +665,10 @@ def _validate(scene: Scene) -> None:
                     f"y [{lo[1]:.3g}, {hi[1]:.3g}], z [{lo[2]:.3g}, {hi[2]:.3g}], outside the corridor "
                     f"(x within +-{c.width / 2:g}, y in [{c.back_y:g}, {c.length:g}], z in [0, {c.height:g}]){label}"
                 )
-    # The start (and the corners of its jitter box) must be clear of every obstacle.
+    # The start (and the corners of its jitter box) must be clear of every obstacle; for a
+    # family, `compile` checks sampled layouts too.
     prims, spans, _ = _expand_scene(scene.obstacles, c, [o.nominal() for o in scene.obstacles])
-    corners = np.array(c.start) + np.array(c.start_jitter) * np.array(
-        [[i, j, k] for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)], dtype=float
-    )
+    corners = _start_corners(c)
     for o, (a, b) in zip(scene.obstacles, spans):
         for q in prims[a:b]:
             d = np.asarray(G.geom_sdf(q.type, q.pos, q.quat, q.size, jnp.asarray(corners, jnp.float32)))
@@ -630,6 +678,54 @@ def _validate(scene: Scene) -> None:
                     f"{list(c.start)} (jitter {list(c.start_jitter)}) lies inside or within the drone's "
                     f"radius {DEFAULT_DRONE_RADIUS} m of this obstacle"
                 )
+
+
+def _start_corners(c: Corridor) -> np.ndarray:
+    """The start and the corners and edge midpoints of its jitter box, [27, 3]."""
+    return np.array(c.start) + np.array(c.start_jitter) * np.array(
+        [[i, j, k] for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)], dtype=float
+    )
+
+
+FAMILY_CHECK_LAYOUTS = 128
+
+
+def _draw(o: Obstacle, key) -> dict:
+    """One uniform draw of an obstacle's fields within their ranges (fixed fields stay)."""
+    p = {}
+    for k, name in zip(jax.random.split(key, len(o.lo)), sorted(o.lo)):
+        lo = jnp.asarray(o.lo[name], jnp.float32)
+        hi = jnp.asarray(o.hi[name], jnp.float32)
+        p[name] = lo + (hi - lo) * jax.random.uniform(k, lo.shape)
+    return p
+
+
+def _check_family_start(world: "World") -> None:
+    """Refuse a family whose ranges can put an obstacle on the start: `_validate` sees the
+    nominal layout and the ends of each range, not what lies between (a sphere whose y
+    ranges across the start); FAMILY_CHECK_LAYOUTS draws of each ranged obstacle do."""
+    sc, c = world.scene, world.corridor
+    corners = jnp.asarray(_start_corners(c), jnp.float32)
+    rng = np.random.default_rng(0)
+    for o in sc.obstacles:
+        ranged = sorted(k for k in o.lo if not np.array_equal(o.lo[k], o.hi[k]))
+        if not ranged:
+            continue
+        draws = {k: (o.lo[k] + (o.hi[k] - o.lo[k]) * rng.random((FAMILY_CHECK_LAYOUTS,) + np.shape(o.lo[k]))
+                     ).astype(np.float32) for k in o.lo}
+
+        def clearance(p, o=o):
+            prims = EXPAND[o.kind](p, c)
+            return jnp.min(jnp.stack([jnp.min(G.geom_sdf(q.type, q.pos, q.quat, q.size, corners)) for q in prims]))
+
+        near = np.asarray(jax.vmap(clearance)(draws)) < world.drone_radius
+        if near.any():
+            raise SceneError(
+                f"{_where(sc.path, (o.index, o.kind), ranged[0])}: in {int(near.sum())} of "
+                f"{FAMILY_CHECK_LAYOUTS} draws of its ranges this obstacle lies on the start "
+                f"{list(c.start)} (jitter {list(c.start_jitter)}) or within the drone's radius "
+                f"{world.drone_radius:g} m of it; narrow its ranges ({', '.join(ranged)})"
+            )
 
 
 # ----------------------------------------------------------------------------- World
@@ -690,15 +786,7 @@ class World:
         if not self.scene.is_family:
             return self.nominal
         keys = jax.random.split(key, max(1, len(self.scene.obstacles)))
-        params = []
-        for k, o in zip(keys, self.scene.obstacles):
-            sub = jax.random.split(k, len(o.lo))
-            p = {}
-            for kk, name in zip(sub, sorted(o.lo)):
-                lo = jnp.asarray(o.lo[name], jnp.float32)
-                hi = jnp.asarray(o.hi[name], jnp.float32)
-                p[name] = lo + (hi - lo) * jax.random.uniform(kk, lo.shape)
-            params.append(p)
+        params = [_draw(o, k) for k, o in zip(keys, self.scene.obstacles)]
         prims, _, obstacle_y = _expand_scene(self.scene.obstacles, self.corridor, params)
         return _layout_from(prims, obstacle_y)
 
@@ -821,7 +909,7 @@ def compile(
     free.geom_contype[:] = 0
     free.geom_conaffinity[:] = 0
     physics_model = mjx.put_model(free)
-    return World(
+    world = World(
         scene=scene,
         mj_model=mj_model,
         mjx_model=mjx_model,
@@ -834,6 +922,9 @@ def compile(
         drone_radius=float(drone_radius),
         airframe=airframe,
     )
+    if scene.is_family:
+        _check_family_start(world)
+    return world
 
 
 def load_world(path, **kwargs) -> World:
@@ -894,25 +985,31 @@ def main(argv=None) -> int:
     ap.add_argument("--png", metavar="OUT.png", help="draw top and side views")
     ap.add_argument("--samples", type=int, default=0, help="with --png, overlay N sampled layouts of a family")
     args = ap.parse_args(argv)
+    if args.samples < 0:
+        ap.error(f"--samples {args.samples}: expected >= 0")
     try:
         world = load_world(scene_path(args.file))
     except SceneError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(summary(world))
-    if args.mjcf:
-        pathlib.Path(args.mjcf).write_text(world.mjcf())
-        mujoco.MjModel.from_xml_path(args.mjcf)
-        print(f"wrote {args.mjcf}")
-    if args.png:
-        from jaxuav import plots
+    try:
+        if args.mjcf:
+            pathlib.Path(args.mjcf).write_text(world.mjcf())
+            mujoco.MjModel.from_xml_path(args.mjcf)
+            print(f"wrote {args.mjcf}")
+        if args.png:
+            from jaxuav import plots
 
-        layouts = None
-        if args.samples:
-            keys = jax.random.split(jax.random.PRNGKey(0), args.samples)
-            layouts = jax.vmap(world.sample_layout)(keys)
-        plots.corridor_figure(world, layouts=layouts, path=args.png)
-        print(f"wrote {args.png}")
+            layouts = None
+            if args.samples:
+                keys = jax.random.split(jax.random.PRNGKey(0), args.samples)
+                layouts = jax.vmap(world.sample_layout)(keys)
+            plots.corridor_figure(world, layouts=layouts, path=args.png)
+            print(f"wrote {args.png}")
+    except OSError as e:
+        print(f"error: cannot write {e.filename}: {e.strerror}", file=sys.stderr)
+        return 2
     return 0
 
 

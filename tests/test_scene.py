@@ -195,6 +195,8 @@ def test_cli_reports_scene_error(tmp_path, capsys):
     assert scene.main([str(bad)]) == 2
     err = capsys.readouterr().err
     assert "radius" in err and "bad.toml" in err and "Traceback" not in err
+    assert scene.main(["env1", "--png", str(tmp_path / "no" / "such" / "dir.png")]) == 2
+    assert "cannot write" in capsys.readouterr().err
 
 
 BAD = {
@@ -214,6 +216,24 @@ BAD = {
     "range end invalid": (
         one('kind = "cylinder"\ny = 5.0\nx = { uniform = [-1.0, 3.0] }\nradius = 0.5\n'), ["'x'", "high end"]),
     "bad vector": (one('kind = "sphere"\npos = [0.0, 5.0]\nradius = 0.5\n'), ["'pos'", "3 numbers"]),
+    "kind not a string": (one('kind = ["cylinder"]\ny = 5.0\n'), ["obstacle[0]", "'kind'", "unknown kind"]),
+    "capsule of one point": (
+        one('kind = "capsule"\nfrom = [0.0, 8.0, 1.0]\nto = [0.0, 8.0, 1.0]\nradius = 0.3\n'), ["'to'", "same point"]),
+    "name not a file name": ('name = "a/b"\n' + BASE, ["'name'", "'a/b'"]),
+    "empty name": ('name = ""\n' + BASE, ["'name'", "non-empty"]),
+    # Openings the drone (0.5 m across) cannot pass, with the field to change.
+    "s-curve gap": (one('kind = "s_curve"\ny = 8.0\nlength = 3.0\ngap = 0.3\n'), ["'gap'", "0.3 m, too narrow"]),
+    "column beside no gap": (one('kind = "cylinder"\ny = 8.0\nx = 0.0\nradius = 1.8\n'), ["'radius'", "0.2 m, too narrow"]),
+    "beam fills the height": (one('kind = "beam"\ny = 8.0\nz = 1.5\nthickness = 2.2\n'), ["'z'", "0.4 m, too narrow"]),
+    "window too small": (
+        one('kind = "window"\ny = 8.0\ncenter = [0.0, 1.5]\nsize = [0.4, 1.0]\ndepth = 0.3\n'), ["'size'", "0.4 m"]),
+    "trough floor under the ceiling": (
+        one('kind = "u_channel"\ny = 8.0\nlength = 3.0\nx = 0.0\nwidth = 1.0\nfloor = 2.9\n'), ["'floor'", "0.1 m"]),
+    "inclined cylinder across the section": (
+        one('kind = "inclined_cylinder"\ny = 8.0\nx0 = -2.0\nz0 = 0.0\nx1 = 2.0\nz1 = 3.0\nradius = 2.2\n'),
+        ["'radius'", "too narrow"]),
+    "narrow at the end of a range": (
+        one('kind = "s_curve"\ny = 8.0\nlength = 3.0\ngap = { uniform = [0.2, 1.0] }\n'), ["'gap'", "low end"]),
 }
 
 
@@ -242,6 +262,26 @@ def test_bad_corridor(old, new, needle):
     with pytest.raises(scene.SceneError) as e:
         scene.loads(BASE.replace(old, new), "c.toml")
     assert str(e.value).startswith("c.toml") and needle in str(e.value)
+
+
+def test_family_whose_ranges_reach_the_start_is_refused():
+    # Both range ends are clear of the start; a third of the draws in between are not.
+    text = one('kind = "sphere"\npos = [0.0, { uniform = [-1.5, 5.0] }, 1.0]\nradius = 0.5\n').replace(
+        "start_jitter = [0.5, 0.5, 0.3]", "start_jitter = [0.2, 0.2, 0.2]")
+    fam = scene.loads(text, "fam.toml")  # the nominal layout and the range ends pass
+    with pytest.raises(scene.SceneError) as e:
+        scene.compile(fam)
+    msg = str(e.value)
+    assert msg.startswith("fam.toml: obstacle[0] (sphere): field 'pos'") and "draws of its ranges" in msg
+    n = int(msg.split(": in ")[1].split(" of ")[0])
+    assert 0.2 * scene.FAMILY_CHECK_LAYOUTS < n < 0.5 * scene.FAMILY_CHECK_LAYOUTS  # |y| < 0.95 of 6.5 m: 29%
+
+
+def test_non_utf8_scene_file(tmp_path):
+    bad = tmp_path / "bin.toml"
+    bad.write_bytes(b"\xff\xfe garbage")
+    with pytest.raises(scene.SceneError, match="bin.toml: not a TOML text file"):
+        scene.load(bad)
 
 
 def test_toml_syntax_error_names_line_and_column():
