@@ -4,9 +4,10 @@
     python eval.py runs/env1-gtrxl-sensor-s0 --all-scenes --episodes 64
     python eval.py --policy expert --scene scenes/env3.toml --out eval/expert-env3
 
-Restores the checkpoint (best, or --which last) with its saved config, runs N deterministic
-episodes per scene in parallel (start jitter, fresh layouts for families) and writes into
---out: summary.json, trajectories.npz, and per scene <scene>_views.png (top and side with
+Restores the checkpoint (best, or --which last) with its saved config and scene, runs N
+deterministic episodes per scene in parallel (start jitter, fresh layouts for families) and
+writes into --out (default <run>/eval/best-<env steps>, with -all-scenes or -<scene names>
+when those are chosen): summary.json, trajectories.npz, and per scene <scene>_views.png (top and side with
 every trajectory), <scene>_position.png, <scene>_velocity.png, <scene>_attitude.png and
 <scene>_episode.gif (camera frames beside the moving top view).
 """
@@ -33,7 +34,8 @@ def parse(argv=None):
     ap.add_argument("--all-scenes", action="store_true", help="every scene in scenes/")
     ap.add_argument("--episodes", type=int, default=32)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", default=None, help="output dir (default <checkpoint>/eval or eval/expert)")
+    ap.add_argument("--out", default=None, help="output dir (default <run>/eval/<best|last>-<env steps>[-<scenes>], "
+                                                "or eval/expert[-<scenes>])")
     ap.add_argument("--max-steps", type=int, default=None, help="decisions per episode (default: the checkpoint's, or 200)")
     ap.add_argument("--no-gif", action="store_true")
     return ap.parse_args(argv)
@@ -58,16 +60,31 @@ def _load_agent(args):
     import jax
 
     from jaxuav import checkpoint as ckpt
-    from jaxuav.train import make_train
+    from jaxuav.train import make_env, make_train
 
     if not args.checkpoint:
         raise ValueError("a CHECKPOINT is needed unless --policy expert")
-    cfg, _ = ckpt.read_config(args.checkpoint, args.which)
-    trainer = make_train(cfg)
+    cfg, meta = ckpt.read_config(args.checkpoint, args.which)
+    text = meta.get("scene_toml")  # the run's own scene (older checkpoints: the file cfg.scene names)
+    trainer = make_train(cfg, None if text is None else make_env(cfg, text))
     key = jax.random.PRNGKey(0)
     abstract = ckpt.abstract_target(cfg, jax.eval_shape(trainer.init, key))
     tree, meta = ckpt.restore(args.checkpoint, abstract, args.which)
     return cfg, trainer, tree["sac"].actor, meta
+
+
+def _default_out(args, scenes_named: str) -> pathlib.Path:
+    """<run>/eval/<best|last>-<env steps>[-<scenes>] beside the checkpoints (never inside a step
+    directory, which rotation deletes), or eval/expert[-<scenes>]; one folder per choice of
+    checkpoint and scenes, so that one evaluation does not overwrite another."""
+    from jaxuav import checkpoint as ckpt
+
+    suffix = f"-{scenes_named}" if scenes_named else ""
+    if args.policy == "expert":
+        return pathlib.Path("eval") / f"expert{suffix}"
+    d, step = ckpt.resolve(args.checkpoint, args.which)
+    name = f"{d.name}-{step}{suffix}"
+    return d.parent.parent / "eval" / name if d.parent.name == "checkpoints" else pathlib.Path("eval") / name
 
 
 def run(args) -> int:
@@ -83,27 +100,28 @@ def run(args) -> int:
         raise ValueError(f"--episodes {args.episodes}: expected >= 1")
     if args.policy == "agent":
         cfg, trainer, actor, meta = _load_agent(args)
-        scenes = [cfg.scene]
+        scenes = [trainer.eval_env.world.scene]
         env_cfg = dict(obs=cfg.obs, camera=camera.Camera(height=cfg.image_hw[0], width=cfg.image_hw[1]),
                        max_steps=cfg.max_episode_steps, rewards=cfg.rewards)
         info = {"checkpoint": str(pathlib.Path(args.checkpoint).absolute()), "which": args.which,
                 "env_steps": meta.get("env_steps"), "config": meta.get("config"), "policy": f"{cfg.agent}_sac"}
-        default_out = pathlib.Path(args.checkpoint) / "eval"
     else:
         cfg = trainer = actor = None
         scenes = ["scenes/env1.toml"]
         env_cfg = dict(obs="sensor")
         info = {"policy": "expert"}
-        default_out = pathlib.Path("eval") / "expert"
     if args.max_steps is not None:
         if args.max_steps < 1:
             raise ValueError(f"--max-steps {args.max_steps}: expected >= 1")
         env_cfg["max_steps"] = args.max_steps
+    named = ""
     if args.all_scenes:
         scenes = [str(p) for p in sorted(sc.SCENES_DIR.glob("*.toml"))]
+        named = "all-scenes"
     elif args.scene:
         scenes = [str(sc.scene_path(s)) for s in args.scene]
-    out = pathlib.Path(args.out) if args.out else default_out
+        named = "-".join(pathlib.Path(s).stem for s in scenes)
+    out = pathlib.Path(args.out) if args.out else _default_out(args, named)
     try:
         out.mkdir(parents=True, exist_ok=True)
         probe = out / ".write-test"
@@ -115,9 +133,13 @@ def run(args) -> int:
     summary = {"meta": info, "scenes": {}}
     arrays = {}
     key = jax.random.PRNGKey(args.seed)
-    for path in scenes:
-        env = E.CorridorEnv(sc.scene_path(path), E.EnvConfig(**env_cfg))
+    for src in scenes:
+        env = E.CorridorEnv(src if isinstance(src, sc.Scene) else sc.scene_path(src), E.EnvConfig(**env_cfg))
+        path = env.world.scene.path
         name = env.world.scene.name
+        base, k = name, 2
+        while name in summary["scenes"]:  # two files of one name: keep both, apart
+            name, k = f"{base}-{k}", k + 1
         if args.policy == "agent":
             _check_compatible(trainer, actor, env, path)
             policy = evaluate.agent_policy(trainer.nets, actor, env.v_max)

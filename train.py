@@ -58,7 +58,7 @@ def main(argv=None) -> int:
         fields = {k: v for k, v in dict(scene=args.scene, agent=args.agent, obs=args.obs, num_drones=args.num_drones,
                                          total_steps=args.steps, seed=args.seed).items() if v is not None}
         if "scene" in fields:
-            fields["scene"] = str(scene_path(fields["scene"]))
+            fields["scene"] = _scene_name(scene_path(fields["scene"]))
         backend = jax.default_backend()
         name = args.preset or C.default_preset(backend, args.obs)
         cfg = C.override(C.preset(name, **fields), args.set)
@@ -116,6 +116,18 @@ def main(argv=None) -> int:
           f"first obstacle passed in {last_eval.get('eval/first_obstacle_rate', float('nan')):.0%} of eval episodes; "
           f"checkpoints in {out / 'checkpoints'}, curves in {out / 'curves.png'}")
     return 130 if stopped == "interrupt" else 0
+
+
+def _scene_name(path: pathlib.Path) -> str:
+    """How config.json names a scene: from the repository's root for a bundled one (found from
+    any directory, `scene.scene_path`), else as an absolute path."""
+    from jaxuav.scene import SCENES_DIR
+
+    p = path.resolve()
+    try:
+        return str(p.relative_to(SCENES_DIR.parent))
+    except ValueError:
+        return str(p)
 
 
 class _Progress:

@@ -106,7 +106,8 @@ class Checkpointer:
         tree = _pack(tree)
         args = ocp.args.Composite(state=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta))
         self.last.save(step, args=args, force=True)
-        is_best = score is not None and score > self.best_score
+        # Ties go to the later checkpoint: the same score after more training.
+        is_best = score is not None and score >= self.best_score
         if is_best:
             self.best_score = score
             self.best.wait_until_finished()

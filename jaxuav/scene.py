@@ -276,16 +276,20 @@ def loads(text: str, path: str = "<string>") -> Scene:
     return scene
 
 
-def load(path) -> Scene:
-    """Read a scene file. Raises SceneError (file, obstacle index and kind, field) on bad input."""
+def read_text(path) -> str:
+    """A scene file's text, or SceneError naming the file."""
     p = pathlib.Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
+        return p.read_text(encoding="utf-8")
     except OSError as e:
         raise SceneError(f"{p}: cannot read scene file: {e.strerror}") from None
     except UnicodeDecodeError as e:
         raise SceneError(f"{p}: not a TOML text file (not UTF-8 at byte {e.start})") from None
-    return loads(text, str(p))
+
+
+def load(path) -> Scene:
+    """Read a scene file. Raises SceneError (file, obstacle index and kind, field) on bad input."""
+    return loads(read_text(path), str(path))
 
 
 # ----------------------------------------------------------------------------- geometry

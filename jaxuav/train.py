@@ -104,15 +104,18 @@ def network_config(cfg: TrainConfig, env: Env) -> NetworkConfig:
     )
 
 
-def make_env(cfg: TrainConfig):
-    """The corridor environment of a config (scene, observation mode, episode length, rewards)."""
+def make_env(cfg: TrainConfig, scene_text: str | None = None):
+    """The corridor environment of a config (scene, observation mode, episode length, rewards).
+
+    `scene_text`: the scene's TOML as a run saved it (checkpoint metadata), so that resuming
+    or evaluating a run flies its own corridor whatever became of the file `cfg.scene` names."""
     from jaxuav import camera
     from jaxuav import env as E
     from jaxuav import scene
 
     cam = camera.Camera(height=cfg.image_hw[0], width=cfg.image_hw[1])
-    return E.CorridorEnv(scene.scene_path(cfg.scene), E.EnvConfig(obs=cfg.obs, camera=cam, max_steps=cfg.max_episode_steps,
-                                                                   rewards=cfg.rewards))
+    src = scene.scene_path(cfg.scene) if scene_text is None else scene.loads(scene_text, cfg.scene)
+    return E.CorridorEnv(src, E.EnvConfig(obs=cfg.obs, camera=cam, max_steps=cfg.max_episode_steps, rewards=cfg.rewards))
 
 
 def make_train(config: TrainConfig, env: Env | None = None) -> Trainer:
@@ -261,6 +264,10 @@ def make_train(config: TrainConfig, env: Env | None = None) -> Trainer:
             out["eval/success_rate"] = jnp.mean(final["episode/success"])
         if "episode/obstacles_passed" in final:
             out["eval/first_obstacle_rate"] = jnp.mean((final["episode/obstacles_passed"] >= 1).astype(jnp.float32))
+        if "episode/time_to_goal" in final and "episode/success" in final:
+            # Over the episodes that reached the goal (failures hold 0); `fit` drops it when none did.
+            won = final["episode/success"]
+            out["eval/time_to_goal"] = jnp.sum(final["episode/time_to_goal"] * won) / jnp.maximum(jnp.sum(won), 1.0)
         out["eval/ended_fraction"] = jnp.mean(ended.astype(jnp.float32))
         return out
 
@@ -321,19 +328,31 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
     from jaxuav import checkpoint as ckpt
     from jaxuav import config as C
 
+    from jaxuav import scene
+
     out = pathlib.Path(out)
     start_chunk = 0
+    scene_text = None
     if resume:
         cfg, meta = ckpt.read_config(out, "last")
         start_chunk = int(meta["chunk"]) + 1
+        scene_text = meta.get("scene_toml")
         if total_steps is not None:
             if total_steps < int(meta["env_steps"]):
                 raise ValueError(f"total_steps = {total_steps}: the run in {out} is already at "
                                  f"{meta['env_steps']} env steps")
             cfg = dataclasses.replace(cfg, total_steps=total_steps)
+    if env is None:
+        # The run keeps its scene's text (scene.toml, checkpoint metadata): an edited or moved
+        # file changes nothing for its resume or its evaluation.
+        if scene_text is None:
+            scene_text = scene.read_text(scene.scene_path(cfg.scene))
+        env = make_env(cfg, scene_text)
     trainer = make_train(cfg, env)  # a bad scene or config fails here, before the run directory is touched
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(C.to_json(cfg))
+    if scene_text is not None:
+        (out / "scene.toml").write_text(scene_text)
     key = jax.random.PRNGKey(cfg.seed)
     ts = trainer.init(key)
     with_replay = ckpt.includes_replay(cfg, ts)
@@ -370,9 +389,13 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
                        "env_steps_per_s": cfg.env_steps_per_chunk / max(now - t_prev, 1e-9), **m}
                 if (c + 1) % cfg.eval_every == 0 or c == n_chunks - 1 or stopped:
                     e = {k: float(v) for k, v in jax.device_get(trainer.evaluate(ts.sac.actor, _eval_key(cfg, c))).items()}
+                    if e.get("eval/success_rate") == 0.0:
+                        e.pop("eval/time_to_goal", None)
                     row.update(e)
                     meta = {"config": C.to_dict(cfg), "chunk": c, "env_steps": env_steps, "eval": e,
                             "replay": with_replay}
+                    if scene_text is not None:
+                        meta["scene_toml"] = scene_text
                     row["best"] = saver.save(env_steps, ckpt.state_tree(ts, with_replay), meta, score_of(row))
                 if stopped and c < n_chunks - 1:
                     row["stopped"] = stopped

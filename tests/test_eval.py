@@ -81,6 +81,32 @@ def test_eval_writes_every_file(outputs, which):
         assert row["success_rate"] == 1.0
 
 
+def test_eval_flies_the_runs_own_scene_into_a_folder_per_choice(outputs, tmp_path, capsys):
+    import shutil
+
+    from jaxuav import checkpoint as ckpt
+
+    run = tmp_path / "run"
+    shutil.copytree(outputs / "run", run)
+    assert (run / "scene.toml").read_text() == SHORT == ckpt.read_meta(run, "best")["scene_toml"]
+    step = ckpt.read_meta(run, "best")["env_steps"]
+    ev = _cli("eval")
+    scene = outputs / "short.toml"
+    moved = outputs / "short.moved"
+    scene.rename(moved)  # the file the config names is gone: the checkpoint's copy is flown
+    try:
+        assert ev.main([str(run), "--episodes", "2", "--no-gif"]) == 0
+    finally:
+        moved.rename(scene)
+    assert json.loads((run / "eval" / f"best-{step}" / "summary.json").read_text())["scenes"]["short"]["episodes"] == 2
+    # Another choice of scenes writes beside it, and two files of one name both get a row.
+    assert ev.main([str(run / "checkpoints" / "best" / str(step)), "--episodes", "2", "--no-gif",
+                    "--scene", str(scene), "--scene", str(scene)]) == 0
+    s = json.loads((run / "eval" / f"best-{step}-short-short" / "summary.json").read_text())
+    assert set(s["scenes"]) == {"short", "short-2"}
+    capsys.readouterr()
+
+
 def test_notebooks_execute(outputs, monkeypatch):
     import nbformat
     from nbclient import NotebookClient
