@@ -358,7 +358,9 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
     with_replay = ckpt.includes_replay(cfg, ts)
     if resume:
         tree, _ = ckpt.restore(out, ckpt.abstract_target(cfg, ts), "last")
-        ts = ts.replace(**tree)
+        # Every leaf committed to the restored one's device: orbax leaves the empty arrays of
+        # the MJX state uncommitted, and that mix made the second chunk compile run_chunk again.
+        ts = jax.device_put(ts.replace(**tree), jax.tree.leaves(tree)[0].sharding)
     saver = ckpt.Checkpointer(out, cfg.keep_checkpoints)
     n_chunks = cfg.iterations // cfg.iters_per_chunk
     metrics_path = out / "metrics.jsonl"

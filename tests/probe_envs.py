@@ -20,7 +20,8 @@ class OneStep(Env):
     def reset(self, rng):
         c = jnp.where(jax.random.bernoulli(rng), 1.0, -1.0)
         obs = {"state": jnp.stack([c, jnp.float32(1.0)]).astype(jnp.float32)}
-        return State(pipeline_state=None, obs=obs, reward=jnp.float32(0.0), done=jnp.float32(0.0),
+        # An empty array, like the unused fields of an MJX state (orbax restores those uncommitted).
+        return State(pipeline_state={"unused": jnp.zeros((0,), jnp.float32)}, obs=obs, reward=jnp.float32(0.0), done=jnp.float32(0.0),
                      metrics={"episode/return": jnp.float32(0.0)}, info={"t": jnp.int32(0)})
 
     def step(self, state, action):

@@ -30,7 +30,7 @@ def _strip(rows):
     return [{k: v for k, v in r.items() if k not in ("wall_s", "env_steps_per_s")} for r in rows]
 
 
-def test_resume_reproduces_uninterrupted_run(tmp_path):
+def test_resume_reproduces_uninterrupted_run(tmp_path, monkeypatch):
     cfg = probe_cfg()
     _, full = T.fit(cfg, tmp_path / "full", env=OneStep())
     assert len(full) == 4 and ckpt.has_checkpoint(tmp_path / "full")
@@ -41,8 +41,11 @@ def test_resume_reproduces_uninterrupted_run(tmp_path):
 
     with pytest.raises(Stop):
         T.fit(cfg, tmp_path / "cut", env=OneStep(), progress=stop_after_checkpoint)
+    trainers = []
+    monkeypatch.setattr(T, "make_train", lambda *a, make=T.make_train, **k: trainers.append(make(*a, **k)) or trainers[-1])
     _, resumed = T.fit(cfg, tmp_path / "cut", resume=True, env=OneStep())
     assert [r["chunk"] for r in resumed] == [0, 1, 2, 3]
+    assert trainers[0].run_chunk._cache_size() == 1  # the restored state and its successors: one program
     assert _strip(resumed) == _strip(full)
     lines = (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(l)["chunk"] for l in lines] == [0, 1, 2, 3]
