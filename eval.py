@@ -204,12 +204,13 @@ def _figures(env, rec, name, out, gif: bool):
 
 def _table(summary, policy):
     cols = SUMMARY_COLUMNS
-    head = f"{'scene':<10}" + "".join(f"{c[1]:>10}" for c in cols)
+    w = max(10, 1 + max(len(n) for n in summary["scenes"]))
+    head = f"{'scene':<{w}}" + "".join(f"{c[1]:>10}" for c in cols)
     print(f"\n{policy} — {next(iter(summary['scenes'].values()))['episodes']} episodes per scene")
     print(head)
     for name, s in summary["scenes"].items():
         cells = "".join(f"{(c[2].format(s[c[0]]) if s[c[0]] is not None else '-'):>10}" for c in cols)
-        print(f"{name:<10}{cells}")
+        print(f"{name:<{w}}{cells}")
 
 
 if __name__ == "__main__":

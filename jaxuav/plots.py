@@ -159,7 +159,8 @@ def training_curves(runs, path=None, labels=None, groups=None):
                 continue
             grid = series[0][0]
             ys = np.stack([np.interp(grid, x, y) for x, y in series])
-            (line,) = ax.plot(grid, ys.mean(0), label=f"{g}" + (f" ({len(series)} seeds)" if len(series) > 1 else ""))
+            (line,) = ax.plot(grid, ys.mean(0), marker="o" if len(grid) < 3 else None,  # one eval is a point
+                              label=f"{g}" + (f" ({len(series)} seeds)" if len(series) > 1 else ""))
             if len(series) > 1:
                 ax.fill_between(grid, ys.min(0), ys.max(0), color=line.get_color(), alpha=0.2)
         ax.set_title(title, fontsize=10)
