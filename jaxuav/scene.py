@@ -288,8 +288,11 @@ def read_text(path) -> str:
 
 
 def load(path) -> Scene:
-    """Read a scene file. Raises SceneError (file, obstacle index and kind, field) on bad input."""
-    return loads(read_text(path), str(path))
+    """Read a scene file (a path, or a name or path as `scene_path` finds it, so that
+    `load_world("scenes/env1.toml")` works from any directory). Raises SceneError (file,
+    obstacle index and kind, field) on bad input."""
+    p = scene_path(path)
+    return loads(read_text(p), str(p))
 
 
 # ----------------------------------------------------------------------------- geometry

@@ -49,6 +49,8 @@ def test_scene_path_by_name_and_from_any_directory(tmp_path, monkeypatch):
     (tmp_path / "scenes/env1.toml").write_text(BASE)
     assert scene.scene_path("scenes/env1.toml") == pathlib.Path("scenes/env1.toml")
     assert scene.scene_path("missing.toml") == pathlib.Path("missing.toml")
+    (tmp_path / "scenes/env1.toml").unlink()
+    assert scene.load("scenes/env1.toml").name == "env1" and scene.load("env2").name == "env2"  # as in the README
 
 
 def _step_two(w, model, steps=3):
