@@ -15,7 +15,6 @@ jaxuav/config.py for all of them.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import pathlib
 import sys
 
@@ -47,9 +46,9 @@ def main(argv=None) -> int:
 
     from jaxuav import compile_cache
     from jaxuav import config as C
-    from jaxuav.checkpoint import CheckpointError, has_checkpoint, read_config
+    from jaxuav.checkpoint import CheckpointError, has_checkpoint
     from jaxuav.scene import SceneError, scene_path
-    from jaxuav.train import TrainingDiverged, fit
+    from jaxuav.train import TrainingDiverged, fit, resume_config
 
     compile_cache.enable()
     try:
@@ -72,15 +71,11 @@ def main(argv=None) -> int:
             print(f"error: {out} already holds a run; pass --resume to continue it or --out for a new one", file=sys.stderr)
             return 2
         if args.resume:
-            cfg, meta = read_config(out, "last")
+            cfg, meta = resume_config(out, args.steps)
             ignored = args.set or args.preset or set(fields) - {"total_steps"}
             if ignored:
                 print("note: with --resume the run keeps its checkpoint's config; --preset, --set and the "
                       "config flags other than --steps are ignored", file=sys.stderr)
-            if args.steps is not None:
-                if args.steps < int(meta["env_steps"]):
-                    raise ValueError(f"--steps {args.steps}: the run in {out} is already at {meta['env_steps']} env steps")
-                cfg = dataclasses.replace(cfg, total_steps=args.steps)
             if int(meta["chunk"]) + 1 >= cfg.iterations // cfg.iters_per_chunk:
                 print(f"{out}: the run is complete ({meta['env_steps']} env steps); "
                       f"train it on with --resume --steps N (N > {meta['env_steps']})")

@@ -303,6 +303,19 @@ def score_of(row: dict) -> float:
     return float(row.get("eval/success_rate", 0.0)) * 10.0 + float(row.get("eval/obstacles_passed", 0.0))
 
 
+def resume_config(out, total_steps: int | None = None) -> tuple[TrainConfig, dict]:
+    """The config and metadata a resume of the run in `out` continues from (its last
+    checkpoint's), with `total_steps` when given: no fewer than the run has done."""
+    from jaxuav import checkpoint as ckpt
+
+    cfg, meta = ckpt.read_config(out, "last")
+    if total_steps is None:
+        return cfg, meta
+    if total_steps < int(meta["env_steps"]):
+        raise ValueError(f"total_steps = {total_steps}: the run in {out} is already at {meta['env_steps']} env steps")
+    return dataclasses.replace(cfg, total_steps=total_steps), meta
+
+
 def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None = None, env: Env | None = None,
         time_limit_s: float | None = None, total_steps: int | None = None):
     """Train `cfg` into run directory `out` (config.json, metrics.jsonl, checkpoints, curves.png).
@@ -319,29 +332,23 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
     `stopped` in that chunk's row, at the first chunk that ends `time_limit_s` seconds into
     this call (compiling included) or after an interrupt (Ctrl-C: the chunk on the device
     finishes first, since a running XLA program cannot be stopped; a Ctrl-C after that raises
-    KeyboardInterrupt, keeping the checkpoints saved so far). `resume` continues it. Raises TrainingDiverged on a non-finite loss,
-    before that state is saved.
+    KeyboardInterrupt, keeping the checkpoints saved so far). `resume` continues it. Raises
+    TrainingDiverged on a non-finite loss, before that state is saved.
     """
     import json
     import pathlib
 
     from jaxuav import checkpoint as ckpt
     from jaxuav import config as C
-
     from jaxuav import scene
 
     out = pathlib.Path(out)
     start_chunk = 0
     scene_text = None
     if resume:
-        cfg, meta = ckpt.read_config(out, "last")
+        cfg, meta = resume_config(out, total_steps)
         start_chunk = int(meta["chunk"]) + 1
         scene_text = meta.get("scene_toml")
-        if total_steps is not None:
-            if total_steps < int(meta["env_steps"]):
-                raise ValueError(f"total_steps = {total_steps}: the run in {out} is already at "
-                                 f"{meta['env_steps']} env steps")
-            cfg = dataclasses.replace(cfg, total_steps=total_steps)
     if env is None:
         # The run keeps its scene's text (scene.toml, checkpoint metadata): an edited or moved
         # file changes nothing for its resume or its evaluation.

@@ -242,7 +242,7 @@ def test_cli_resume_of_a_complete_run_and_a_hard_interrupt(tmp_path, capsys, mon
     assert cli.main(["--out", str(tmp_path / "r"), "--resume"]) == 0
     assert "the run is complete (640 env steps)" in capsys.readouterr().out
     assert cli.main(["--out", str(tmp_path / "r"), "--resume", "--steps", "320"]) == 2
-    assert "--steps 320: the run in" in capsys.readouterr().err
+    assert "total_steps = 320: the run in" in capsys.readouterr().err
     (tmp_path / "afile").write_text("")
     assert cli.main(["--out", str(tmp_path / "afile")]) == 2
     assert "is a file" in capsys.readouterr().err
