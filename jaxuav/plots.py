@@ -232,11 +232,47 @@ def episode_gif(world, layout, pos, frames, path, every: int = 2, fps: int = 10)
         dot.set_data([pos[t, 1]], [pos[t, 0]])
         title.set_text(f"camera, step {t}")
         fig.canvas.draw()
-        rgba = np.asarray(fig.canvas.buffer_rgba())
-        images.append(Image.fromarray(rgba[..., :3]).convert("P", palette=Image.ADAPTIVE, colors=64))
+        images.append(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())
     plt.close(fig)
-    images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
-    return len(images)
+    frames_p = _paletted(images)
+    frames_p[0].save(path, save_all=True, append_images=frames_p[1:], duration=int(1000 / fps), loop=0)
+    return len(frames_p)
+
+
+def _paletted(images, grays: int = 192):
+    """RGB frames -> paletted PIL images sharing one palette: a gray ramp and the plot's colours.
+
+    A per-frame adaptive palette spent its few entries on the camera's many grays, so the trail
+    lost its blue, the camera took on the trail's blue-gray and colours flickered between frames.
+    Here grays map to the nearest of `grays` even levels (within 255 / (grays - 1) / 2 of the
+    camera's value) and coloured pixels to the nearest of up to 256 - `grays` colours median-cut
+    from every frame's colours, so the same colour is the same entry in every frame.
+    """
+    from PIL import Image
+
+    px = np.concatenate([a.reshape(-1, 3) for a in images]).astype(np.int16)
+    uniq = np.unique(px[np.ptp(px, axis=1) > 8], axis=0).astype(np.uint8)
+    n = min(256 - grays, len(uniq))
+    extra = np.zeros((0, 3), np.uint8)
+    if n:
+        q = Image.fromarray(uniq[None]).quantize(colors=n, method=Image.Quantize.MEDIANCUT)
+        extra = np.asarray(q.getpalette()[: 3 * n], np.uint8).reshape(-1, 3)
+    ramp = np.round(np.linspace(0, 255, grays)).astype(np.uint8)
+    table = np.concatenate([np.repeat(ramp[:, None], 3, 1), extra])
+    table = np.concatenate([table, np.zeros((256 - len(table), 3), np.uint8)]).reshape(-1).tolist()
+    out = []
+    for a in images:
+        a16 = a.astype(np.int16)
+        idx = np.round(a16.mean(-1) * ((grays - 1) / 255)).astype(np.uint8)
+        coloured = np.ptp(a16, axis=-1) > 8
+        if n and coloured.any():
+            c = a16[coloured].astype(np.int32)
+            d = ((c[:, None, :] - extra[None].astype(np.int32)) ** 2).sum(-1)
+            idx[coloured] = grays + d.argmin(1)
+        im = Image.fromarray(idx, "P")
+        im.putpalette(table)
+        out.append(im)
+    return out
 
 
 # ----------------------------------------------------------------------------- notebooks
