@@ -212,8 +212,6 @@ def episode_gif(world, layout, pos, frames, path, every: int = 2, fps: int = 10)
 
     pos [T, 3] (NaN after the end), frames uint8 [T, H, W].
     """
-    from PIL import Image
-
     plt = _plt()
     valid = np.isfinite(pos[:, 0])
     n = int(valid.sum())
