@@ -495,7 +495,7 @@ def render_gray(world, layout, pos, quat, camera: Camera = DEFAULT_CAMERA):
 
 @functools.lru_cache(maxsize=16)
 def _mjx_data0(world):
-    from mujoco import mjx
+    from jaxuav._mjx import mjx
 
     # Cached across calls, so it must be concrete even when first reached inside a trace
     # (a traced value cached here leaks into the next jit: UnexpectedTracerError).
@@ -518,7 +518,7 @@ def render_depth_mjx(world, layout, pos, quat, camera: Camera = DEFAULT_CAMERA, 
     `mjx.make_data` (pass them to keep them jit arguments rather than constants). `mjx.ray`
     maps rays with matmuls, so on GPUs it carries their reduced float32 precision.
     """
-    from mujoco import mjx
+    from jaxuav._mjx import mjx
 
     pos = jnp.asarray(pos, jnp.float32)
     quat = jnp.asarray(quat, jnp.float32)

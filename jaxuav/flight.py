@@ -47,7 +47,7 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 from flax import struct
-from mujoco import mjx
+from jaxuav._mjx import mjx
 
 from jaxuav import control as C
 from jaxuav import geometry as G

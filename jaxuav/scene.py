@@ -888,7 +888,7 @@ def compile(
     of `drone_radius` in geom group 1 that collides only with the world (contype 1,
     conaffinity 0 vs the world's 0/1: static-static pairs are never checked).
     """
-    from mujoco import mjx
+    from jaxuav._mjx import mjx
 
     airframe = Airframe() if airframe is None else airframe
     prims, spans, obstacle_y = _expand_scene(scene.obstacles, scene.corridor, [
