@@ -298,3 +298,13 @@ def test_init_drone_state(rollout, world, params):
     s1 = rollout["init"](rollout["layouts"], s0.data.qpos[:, 0:3] + 1.0, jnp.ones((B, 3)) * 0.5)
     np.testing.assert_allclose(np.asarray(F.velocity(s1)), 0.5)
     np.testing.assert_allclose(np.asarray(F.position(s1)), np.broadcast_to(START + 1.0, (B, 3)), atol=1e-6)
+
+
+def test_import_prints_no_warp_notice():
+    """MJX's "Failed to import warp" line (warp is an optional backend jaxuav does not use)."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", "import jaxuav.flight, jaxuav.camera"], capture_output=True,
+                         text=True, check=True)
+    assert "warp" not in out.stdout + out.stderr
