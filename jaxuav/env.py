@@ -339,7 +339,9 @@ class AutoReset(Wrapper):
         env = self.env
         k_env, k_next = jax.random.split(state.info["reset_key"])
         inner = state.replace(info={k: v for k, v in state.info.items() if k not in ("reset_key",)})
-        split = hasattr(env, "step_physics")
+        # Not hasattr: a brax Wrapper forwards attributes, so a wrapped CorridorEnv has
+        # step_physics too, and calling it would skip the wrapper's own step.
+        split = isinstance(env, CorridorEnv)
         stepped = env.step_physics(inner, action) if split else env.step(inner, action)
         fresh = env.reset_physics(k_env) if split else env.reset(k_env)
         stepped = self._mark(stepped, 0.0, state.info["reset_key"])

@@ -182,6 +182,19 @@ def test_autoreset_fresh_start_and_layout():
     assert not np.allclose(p6, p3)
 
 
+def test_autoreset_runs_a_wrapped_corridor_envs_own_step():
+    """A brax Wrapper forwards `step_physics`; AutoReset must still call the wrapper's step."""
+    from brax.envs.base import Wrapper
+
+    class Constant(Wrapper):
+        def step(self, state, action):
+            return self.env.step(state, action).replace(reward=jnp.float32(5.0))
+
+    env = E.AutoReset(Constant(E.CorridorEnv("scenes/env1.toml", E.EnvConfig(max_steps=4))))
+    reward = jax.jit(lambda k: env.step(env.reset(k), jnp.zeros(3)).reward)(jax.random.PRNGKey(0))
+    assert float(reward) == 5.0
+
+
 def test_step_does_not_retrace_across_events():
     env = E.AutoReset(E.CorridorEnv("scenes/env1.toml", E.EnvConfig(max_steps=4)))
     traces = []
