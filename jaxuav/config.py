@@ -56,7 +56,7 @@ class TrainConfig:
     image_hw: tuple = (144, 256)
     num_drones: int = 16
     total_steps: int = 40_000  # environment steps, all drones together
-    random_steps: int = 1_000  # uniform random actions before learning (Table 4)
+    random_steps: int = 1_000  # random actions, and replay fill before learning (Table 4's training start)
     replay_size: int = 100_000  # transitions, all drones together (Table 4)
     max_episode_steps: int = 200  # Table 3
     spread_starts: float = 0.0  # training episodes started along the corridor (EnvConfig); eval never

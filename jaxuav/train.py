@@ -14,7 +14,8 @@ Jit nesting (the one place it is written down):
                       env:    vmap over drones of AutoReset(env).step (K physics substeps
                               under lax.scan inside `flight.fly`);
                       store:  replay.add of the record for all drones;
-                      learn:  lax.cond(ready, scan over G gradient updates of
+                      learn:  lax.cond(ready: past random_steps and the replay
+                              holding as many, scan over G gradient updates of
                               { replay.sample -> vmap over windows of the SAC losses
                                 -> optax steps -> soft target update }) }
     evaluate  = jit(vmap over episodes of reset, scan over max_episode_steps of the
@@ -200,7 +201,11 @@ def make_train(config: TrainConfig, env: Env | None = None) -> Trainer:
         action = jnp.where(exploring, a_rand, a_pi)
         nxt = vstep(s, action)
         buf = R.add(ts.replay, record_of(s, action, nxt))
-        ready = (~exploring) & R.can_sample(buf, length) & (cfg.sac.grad_updates_per_step > 0)
+        # Table 4's training start: updates begin once the replay holds random_steps
+        # transitions. A fresh run has them when exploring ends; a resume whose checkpoint
+        # left the replay out refills it with the policy's own flights before learning again.
+        filled = buf.size * n >= min(cfg.random_steps, cfg.replay_capacity * n)
+        ready = (~exploring) & filled & R.can_sample(buf, length) & (cfg.sac.grad_updates_per_step > 0)
         if cfg.sac.grad_updates_per_step > 0:
             shapes = jax.eval_shape(learn, ts.sac, buf, k_learn)[1]
             skip = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)

@@ -288,6 +288,9 @@ def test_resume_without_the_replay_keeps_learning_state(tmp_path):
     _, resumed = T.fit(cfg, tmp_path / "r", resume=True, env=OneStep())
     assert [r["chunk"] for r in resumed] == [0, 1, 2, 3]
     assert resumed[1]["env_steps"] == 2 * cut[0]["env_steps"]
+    # Updates wait for the refilled replay to hold random_steps (80) transitions: rows 10-40.
+    assert resumed[0]["chunk/learning_fraction"] == pytest.approx(30 / 40)
+    assert resumed[1]["chunk/learning_fraction"] == pytest.approx(31 / 40)
 
 
 def test_spread_starts_train_only():
