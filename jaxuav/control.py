@@ -13,10 +13,14 @@ the diagonal (2, 2, 2) stays (2, 2, 2) (3.46 m/s in norm), and (3, -5, 0.5) beco
 (2, -2, 0.5).
 
 Attitude. The desired body z axis b3 is f_des / |f_des|; the desired attitude is
-R_y(theta) R_x(phi), whose body x axis has no world-y component, i.e. its ZYX yaw
-(`geometry.quat_to_euler`) is exactly 0: the nose (body +y) stays in the vertical plane
-through world +y. The collective thrust is the projection f_des . b3 of the desired force on
-the *current* body z, so an attitude error costs thrust rather than producing a sideways push.
+R_x(theta) R_y(phi), whose nose (body +y) has no world-x component: it stays in the vertical
+plane through world +y, so the forward camera keeps facing down the corridor at any tilt
+(`geometry.body_euler` yaw exactly 0). The collective thrust is f_des,z / b3,z on the
+*current* body z (b3,z at least cos 60 deg), so the vertical force is the desired one while
+the attitude lags a changing command (ArduPilot's "angle boost"). The projection f_des . b3
+instead loses lift in every lag, and with the z integrator outside its band the drone sank:
+under fresh horizontal commands every 0.2 s at vz = 0 (tests/test_flight.py, 200 drones,
+10 s) it ended 0.52 m low on average (0.93 m at worst); tilt-compensated, 0.012 m (0.052 m).
 
 Tilt limit: the horizontal part of f_des is limited in norm to f_z tan(tilt_max) (35 deg by
 default), after f_z is clipped to the collective's range, so the desired tilt never exceeds
@@ -37,7 +41,7 @@ it is exactly 0 in single-axis steps, but under a fresh full-range random comman
 0.2 s (SAC's warm-up) it wanders by up to ~20 deg before the yaw loop brings it back.
 
 Default gains, measured through MJX (RK4, sim_dt 0.01, tests/test_flight.py), 1 m/s steps
-from hover: horizontal (vx or vy) 90 % at 0.71 s, overshoot 1.8 %, within 5 % from 0.80 s;
+from hover: horizontal (vx or vy) 90 % at 0.71 s, overshoot 1.8 %, within 5 % from 0.79 s;
 vertical (vz = +-1) 90 % at 0.91 s, overshoot 1.0 %, within 5 % from 1.16 s. The rate
 integrator defaults to off (rate_i = 0; the model has no unmodelled torques to trim, and
 integrating transient rate errors only adds attitude overshoot); it is clamped like the
@@ -129,20 +133,22 @@ def _vec(t):
 
 
 def attitude_from_z(b3):
-    """Unit quaternion (w first) whose body z is b3 (unit, b3_z > 0) and whose ZYX yaw is 0.
+    """Unit quaternion (w first) whose body z is b3 (unit, b3_z > 0) and whose nose (body +y)
+    has no world-x component: the heading stays +y (`geometry.body_euler` yaw exactly 0).
 
-    R = R_y(theta) R_x(phi): R e3 = (cos phi sin theta, -sin phi, cos phi cos theta); the
-    half-angle cosines and sines come from b3 directly (no trig).
+    R = R_x(theta) R_y(phi): the nose R e2 = (0, cos theta, sin theta) and
+    R e3 = (sin phi, -sin theta cos phi, cos theta cos phi); the half-angle cosines and sines
+    come from b3 directly (no trig).
     """
     bx, by, bz = b3[..., 0], b3[..., 1], b3[..., 2]
-    rho = jnp.sqrt(bx * bx + bz * bz)  # cos phi
+    rho = jnp.sqrt(by * by + bz * bz)  # cos phi
     c_t = bz / rho  # cos theta
     ch_t = jnp.sqrt(0.5 * (1.0 + c_t))
-    sh_t = (bx / rho) / (2.0 * ch_t)
+    sh_t = (-by / rho) / (2.0 * ch_t)
     ch_p = jnp.sqrt(0.5 * (1.0 + rho))
-    sh_p = -by / (2.0 * ch_p)
-    # q_y(theta) * q_x(phi)
-    return jnp.stack([ch_t * ch_p, ch_t * sh_p, sh_t * ch_p, -sh_t * sh_p], axis=-1)
+    sh_p = bx / (2.0 * ch_p)
+    # q_x(theta) * q_y(phi)
+    return jnp.stack([ch_t * ch_p, sh_t * ch_p, ch_t * sh_p, sh_t * sh_p], axis=-1)
 
 
 def mix_prioritized(thrust, torque, airframe: Q.Airframe, rotor: Q.Rotor):
@@ -202,9 +208,9 @@ def pid(gains: Gains, limits: Limits, airframe: Q.Airframe, rotor: Q.Rotor, stat
     f_norm = jnp.sqrt(jnp.sum(f_des * f_des, axis=-1, keepdims=True))
     b3_des = f_des / f_norm
 
-    # --- collective thrust: projection on the current body z
+    # --- collective thrust: the desired vertical force on the current body z
     b3 = G.quat_rotate(quat, jnp.broadcast_to(jnp.asarray([0.0, 0.0, 1.0], jnp.float32), quat[..., 1:].shape))
-    thrust_raw = jnp.sum(f_des * b3, axis=-1)
+    thrust_raw = f_des[..., 2] / jnp.maximum(b3[..., 2], 0.5)
     thrust = jnp.clip(thrust_raw, t_lo, t_hi)
 
     # velocity integrator with conditional integration (anti-windup) and a clamp

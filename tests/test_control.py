@@ -40,22 +40,26 @@ def test_command_clipped_per_axis():
     np.testing.assert_allclose(np.asarray(info.command), [2, 2, -2])
 
 
-def test_attitude_from_z_has_zero_yaw():
+def test_attitude_from_z_keeps_the_nose_facing_plus_y():
     @jax.jit
     def f(key):
         b3 = jax.random.normal(key, (256, 3)) * jnp.array([0.6, 0.6, 0.2]) + jnp.array([0, 0, 1.0])
         b3 = b3 / jnp.linalg.norm(b3, axis=-1, keepdims=True)
         q = C.attitude_from_z(b3)
         axes = [G.quat_rotate(q, jnp.broadcast_to(e, b3.shape)) for e in jnp.eye(3)]
-        return b3, q, G.quat_to_euler(q), axes
+        return b3, q, G.body_euler(q), axes
 
-    b3, q, eul, (body_x, nose, z) = f(jax.random.PRNGKey(0))
+    b3, q, eul, (_, nose, z) = f(jax.random.PRNGKey(0))
     np.testing.assert_allclose(np.asarray(jnp.linalg.norm(q, axis=-1)), 1.0, atol=1e-6)
     np.testing.assert_allclose(np.asarray(z), np.asarray(b3), atol=1e-5)
-    np.testing.assert_allclose(np.asarray(eul[:, 2]), 0.0, atol=1e-5)
     # the nose (body +y) stays in the vertical plane through world +y, pointing forward
-    np.testing.assert_allclose(np.asarray(body_x[:, 1]), 0.0, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(nose[:, 0]), 0.0, atol=1e-5)
     assert float(jnp.min(nose[:, 1])) > 0
+    np.testing.assert_allclose(np.asarray(eul[:, 2]), 0.0, atol=1e-5)
+    # a 35 deg tilt toward 45 deg azimuth: the old R_y R_x order turned the nose 11.1 deg
+    t = np.radians(35.0)
+    q45 = C.attitude_from_z(jnp.array([np.sin(t) / np.sqrt(2), np.sin(t) / np.sqrt(2), np.cos(t)], jnp.float32))
+    assert abs(float(G.body_euler(q45)[2])) < 1e-6
 
 
 def test_hover_command_at_rest():

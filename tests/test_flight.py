@@ -30,6 +30,7 @@ back_y = -500.0
 START = np.array([0.0, 0.0, 2.0])
 B, D = 1000, 50  # drones (command sequences) and decisions (10 s)
 STEPS = {1: ("vy", 1, 1.0), 2: ("vx", 0, 1.0), 3: ("vz+", 2, 1.0), 4: ("vz-", 2, -1.0)}
+HOLD = slice(7, 207)  # rows of horizontal-only random commands
 REPORT = {}
 
 
@@ -54,13 +55,16 @@ def offset_layouts(world, n):
 def rollout(world, params):
     """Row 0 hovers (command 0), rows 1-4 are steps vy, vx, vz = +1, -1; row 5 the diagonal
     (2, 2, 2), row 6 (3, 3, 3) (clipped per axis to (2, 2, 2)); rows 7.. get a fresh uniform
-    command in [-3, 3]^3 at every decision (beyond v_max, to exercise the clip).
+    command at every decision: HOLD rows horizontal in [-2, 2]^2 at vz = 0 (altitude hold
+    while manoeuvring), the rest in [-3, 3]^3 (beyond v_max, to exercise the clip).
 
     One jitted vmapped decision step (one layout per drone), called once per decision from
     Python: the trace counter shows that it compiles once for the batch."""
     rng = np.random.default_rng(0)
     cmds = rng.uniform(-3.0, 3.0, (D, B, 3)).astype(np.float32)
     cmds[:, :7] = 0.0
+    cmds[:, HOLD, :2] = rng.uniform(-2.0, 2.0, (D, HOLD.stop - HOLD.start, 2))
+    cmds[:, HOLD, 2] = 0.0
     for row, (_, axis, val) in STEPS.items():
         cmds[:, row, axis] = val
     cmds[:, 5], cmds[:, 6] = 2.0, 3.0
@@ -126,7 +130,7 @@ def test_step_response(rollout, row):
     settle = t[outside[-1] + 1] if len(outside) else 0.0
     late = np.abs(vel[t >= 3.0, axis] - val).max()
     dz = np.abs(pos[:, 2] - START[2]).max()
-    yaw = np.degrees(np.abs(G.quat_to_euler(jnp.asarray(quat))[:, 2]).max())
+    yaw = np.degrees(np.abs(G.body_euler(jnp.asarray(quat))[:, 2]).max())
     others = np.abs(np.delete(vel, axis, axis=1)).max()
     REPORT[name] = dict(rise90=rise, overshoot=overshoot, settle5=settle, late_err=late, dz=dz, yaw_deg=yaw)
     print(f"\n{name}: rise(90%) {rise:.2f} s, overshoot {100 * overshoot:.1f} %, settled (5%) at {settle:.2f} s, "
@@ -156,7 +160,7 @@ def test_random_sequences_limits(rollout, params):
     assert u.min() >= 0.0 and u.max() <= 1.0
     tilt = np.asarray(F.tilt_of(jnp.asarray(quat)))
     lim = params.tilt_max
-    yaw = np.degrees(np.abs(np.asarray(G.quat_to_euler(jnp.asarray(quat[7:])))[..., 2]))
+    yaw = np.degrees(np.abs(np.asarray(G.body_euler(jnp.asarray(quat[7:])))[..., 2]))
     REPORT["random"] = dict(max_tilt_deg=np.degrees(tilt.max()), max_tilt_des_deg=np.degrees(tilt_des.max()),
                             max_yaw_deg=yaw.max())
     print(f"\nrandom sequences: max tilt {np.degrees(tilt.max()):.2f} deg (desired {np.degrees(tilt_des.max()):.2f}),"
@@ -167,6 +171,15 @@ def test_random_sequences_limits(rollout, params):
     # yaw has the lowest priority in the mixer (its authority is ~1.3 cm of lever arm): under a
     # fresh full-range command every 0.2 s it wanders, but stays bounded (~20 deg measured)
     assert yaw.max() < 30.0
+
+
+def test_altitude_held_while_manoeuvring(rollout):
+    """vz = 0 with fresh horizontal commands every 0.2 s: the collective is tilt-compensated,
+    so an attitude lagging the command costs no lift (the f_des . b3 projection ended these
+    10 s 0.52 m low on average, 0.93 m at worst; now 0.012 m, 0.052 m)."""
+    dz = rollout["pos"][HOLD, :, 2] - START[2]
+    print(f"\naltitude hold: final dz mean {dz[:, -1].mean():+.4f} m, max |dz| {np.abs(dz).max():.4f} m")
+    assert abs(dz[:, -1].mean()) < 0.05 and np.abs(dz).max() < 0.25
 
 
 # ----------------------------------------------------------------------------- open loop vs RK4
