@@ -23,8 +23,10 @@ Reward (paper eqs. 25-30; `jaxuav/rewards.py`), each term in `metrics['reward/r1
     r3 = 0.03 v_y if v_y > 0 else -0.1
     r4 = -0.1 if ||v|| < v_min else 0
     r5 = -2 on collision
-plus an optional safety penalty (off by default) when the clearance falls below d_safe
-(paper eq. 31's safety margin; the clearance itself is always reported).
+plus an optional safety penalty (off by default) when the clearance to the obstacles falls
+below d_safe (paper eq. 31's safety margin over obstacles i = 1..N_b; that clearance is the
+episode's `min_clearance`, always reported). `info['clearance']` is the distance to the
+nearest surface, walls, floor and ceiling included: what a collision is measured by.
 
 Episode (paper eq. 31, Table 3): collision with any world geom (floor, ceiling and walls
 included), leaving the corridor along y or the altitude band [z_min, z_max], or a tilt
@@ -212,7 +214,16 @@ class CorridorEnv(Env):
 
     def clearance(self, layout, p):
         """Distance [...] from the drone's surface to the nearest static geom (< 0: touching)."""
-        return jnp.min(self.world.sdf(layout, p), axis=-1) - self.world.drone_radius
+        return jnp.min(self._surface_distances(layout, p), axis=-1)
+
+    def _surface_distances(self, layout, p):
+        return self.world.sdf(layout, p) - self.world.drone_radius
+
+    def _obstacle_clearance(self, distances):
+        """Eq. 31's clearance: to the obstacles only (the walls, floor and ceiling are not
+        among its i = 1..N_b); 1e3 m in a corridor without obstacles."""
+        obstacles = distances[..., sc.NUM_WALLS:]
+        return jnp.min(obstacles, axis=-1) if obstacles.shape[-1] else jnp.full(distances.shape[:-1], 1e3)
 
     def step_physics(self, state: State, action) -> State:
         """Advance one decision (K substeps) and score it; `obs` is left for `observe`."""
@@ -225,8 +236,10 @@ class CorridorEnv(Env):
         p_prev = flight.position(state.pipeline_state)
         p = flight.position(drone)
         v = flight.velocity(drone)
-        clear = jnp.min(self.clearance(layout, trace.pos))
+        dist = self._surface_distances(layout, trace.pos)  # [K, G]
+        clear = jnp.min(dist)
         collision = clear < 0.0
+        clear_obstacles = jnp.min(self._obstacle_clearance(dist))
         tilt = jnp.max(flight.tilt_of(trace.quat))
         z = trace.pos[:, 2]
         lo, hi = world.bounds
@@ -237,7 +250,7 @@ class CorridorEnv(Env):
 
         ep = info["episode"]
         terms, passed = reward_terms(rp, layout.obstacle_y, ep.passed, p_prev, p, v, collision, self.goal)
-        safety = jnp.where(clear < rp.d_safe, rp.safety_penalty, 0.0)
+        safety = jnp.where(clear_obstacles < rp.d_safe, rp.safety_penalty, 0.0)
         reward = jnp.sum(terms) + safety
 
         terminated = collision | out | upset | success
@@ -248,7 +261,7 @@ class CorridorEnv(Env):
             steps=steps,
             ret=ep.ret + reward,
             path_length=ep.path_length + jnp.linalg.norm(p - p_prev),
-            min_clearance=jnp.minimum(ep.min_clearance, clear),
+            min_clearance=jnp.minimum(ep.min_clearance, clear_obstacles),
             passed=passed,
             success=success.astype(jnp.float32),
             collision=collision.astype(jnp.float32),

@@ -31,7 +31,7 @@ class RewardParams:
     slow_penalty: float = -0.1  # r4
     v_min: float = 0.1  # r4 threshold (m/s)
     collision_penalty: float = -2.0  # r5
-    safety_penalty: float = 0.0  # per step with clearance < d_safe; 0 = off
+    safety_penalty: float = 0.0  # per step closer than d_safe to an obstacle; 0 = off
     d_safe: float = 0.3  # m, the safety margin of eq. 31
     # r2's blend: 0 pays the step length (eq. 26 as written: any motion earns it, so flying
     # back and forth forever is worth 0.0114 / (1 - gamma) on env1); 1 pays the decrease of

@@ -275,3 +275,40 @@ def test_expert_flies_every_corridor(name):
     succ = _expert_success(f"scenes/{name}.toml", 64)
     print(f"expert success on {name}: {succ.mean():.3f}")
     assert succ.mean() >= 0.95
+
+
+def test_safety_margin_and_min_clearance_count_obstacles_only():
+    """Eq. 31's margin is to the obstacles i = 1..N_b: the floor 0.75 m below the drone's
+    surface is not one. Starts jittered along y put the sphere's surface 1.75-2.75 m away."""
+    text = """
+name = "margin"
+[corridor]
+length = 10.0
+width = 4.0
+height = 3.0
+goal_y = 8.0
+start = [0.0, 0.0, 1.0]
+start_jitter = [0.0, 0.5, 0.0]
+
+[[obstacle]]
+kind = "sphere"
+pos = [0.0, 3.0, 1.0]
+radius = 0.5
+"""
+    rp = E.RewardParams(safety_penalty=-1.0, d_safe=2.25)
+    env = E.CorridorEnv(scene.loads(text, "margin.toml"), E.EnvConfig(rewards=rp))
+
+    def one(key):
+        s = env.step(env.reset(key), jnp.zeros(3))
+        terms = sum(s.metrics[f"reward/{n}"] for n in E.REWARD_TERMS)
+        return flight.position(s.pipeline_state), s.reward - terms, s.metrics["episode/min_clearance"], s.info["clearance"]
+
+    p, safety, min_clear, clear = map(np.asarray, jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(0), 16)))
+    to_sphere = np.linalg.norm(p - [0.0, 3.0, 1.0], axis=1) - 0.5 - 0.25
+    assert to_sphere.min() < 2.15 and to_sphere.max() > 2.35  # both sides of the margin
+    np.testing.assert_allclose(min_clear, to_sphere, atol=0.02)  # hovering: within 2 cm of the end
+    np.testing.assert_allclose(clear, p[:, 2] - 0.25, atol=1e-4)  # the floor is the nearest surface
+    near = to_sphere < 2.25 - 0.02
+    far = to_sphere > 2.25 + 0.02
+    np.testing.assert_allclose(safety[near], -1.0, atol=1e-5)
+    np.testing.assert_allclose(safety[far], 0.0, atol=1e-5)
