@@ -91,14 +91,16 @@ def quat_to_euler(q):
 def body_euler(q):
     """Roll, pitch, yaw (radians) of a drone whose nose is body +y (this project's frame).
 
-    Aviation angles, as AirSim reports them for a nose-forward body: roll about the nose
-    axis (body y), pitch about the right wing (body x, positive nose up), yaw about z
-    (0 facing +y). The quaternion is re-expressed in a forward-left-up frame
-    (forward = y, left = -x, up = z) and decomposed with paper eq. 4.
+    Aviation angles with AirSim's signs (its NED body frame), for comparison with the
+    paper's attitude plots: roll about the nose axis (body y, positive right wing down),
+    pitch about the right wing (body x, positive nose up), yaw about the vertical (0 facing
+    +y, positive turning right, i.e. clockwise seen from above). The quaternion is
+    re-expressed in a forward-left-up frame (forward = y, left = -x, up = z), decomposed
+    with paper eq. 4, and pitch and yaw negated (FLU's are positive nose down and left).
     """
     flu = jnp.stack([q[..., 0], q[..., 2], -q[..., 1], q[..., 3]], axis=-1)
-    roll, pitch_down, yaw = jnp.moveaxis(quat_to_euler(flu), -1, 0)
-    return jnp.stack([roll, -pitch_down, yaw], axis=-1)
+    roll, pitch_down, yaw_left = jnp.moveaxis(quat_to_euler(flu), -1, 0)
+    return jnp.stack([roll, -pitch_down, -yaw_left], axis=-1)
 
 
 def geom_sdf(geom_type: int, pos, quat, size, p):

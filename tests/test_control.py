@@ -62,6 +62,16 @@ def test_attitude_from_z_keeps_the_nose_facing_plus_y():
     assert abs(float(G.body_euler(q45)[2])) < 1e-6
 
 
+@pytest.mark.parametrize("axis, expect", [(1, (10.0, 0.0, 0.0)), (0, (0.0, 10.0, 0.0)), (2, (0.0, 0.0, -10.0))])
+def test_body_euler_has_airsims_signs(axis, expect):
+    """+10 deg about body y (right wing down) is roll +10, about x (nose up) pitch +10, and
+    about +z (counter-clockwise from above: a left turn) yaw -10, as AirSim's NED yaw."""
+    h = math.radians(10.0) / 2
+    q = np.zeros(4, np.float32)
+    q[0], q[1 + axis] = math.cos(h), math.sin(h)
+    np.testing.assert_allclose(np.degrees(np.asarray(G.body_euler(jnp.asarray(q)))), expect, atol=1e-4)
+
+
 def test_hover_command_at_rest():
     u, st, info = run_pid([0.0, 0.0, 0.0])
     np.testing.assert_allclose(np.asarray(u), Q.hover_command(AF, RO), rtol=1e-6)
