@@ -136,7 +136,8 @@ def summarize(rec, decision_dt: float) -> dict:
         "other_termination_rate": float((~success & ~collision & ~timeout).mean()),
         "time_to_goal_mean_s": float(ttg.mean()) if ttg.size else None,
         "time_to_goal_p95_s": float(np.percentile(ttg, 95)) if ttg.size else None,
-        "path_length_mean_m": float(f["episode/path_length"].mean()),
+        # over successes, like time to goal: a crash cut short is not a shorter path
+        "path_length_mean_m": float(f["episode/path_length"][success].mean()) if success.any() else None,
         "mean_speed_mps": stat(speed),
         "min_clearance_m": float(f["episode/min_clearance"].min()),
         "min_clearance_mean_m": float(f["episode/min_clearance"].mean()),

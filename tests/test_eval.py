@@ -79,6 +79,13 @@ def test_eval_writes_every_file(outputs, which):
         assert s["meta"]["config"]["agent"] == "gtrxl" and s["meta"]["which"] == "best"
     else:
         assert row["success_rate"] == 1.0
+    # path length over the successful episodes, from the recorded positions
+    ok = z["short.success"] > 0
+    steps_len = np.nansum(np.linalg.norm(np.diff(z["short.pos"], axis=1), axis=-1), axis=1)
+    if ok.any():
+        assert row["path_length_mean_m"] == pytest.approx(steps_len[ok].mean(), rel=1e-4)
+    else:
+        assert row["path_length_mean_m"] is None
 
 
 def test_eval_flies_the_runs_own_scene_into_a_folder_per_choice(outputs, tmp_path, capsys):
