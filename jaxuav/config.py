@@ -151,10 +151,13 @@ def _sac_problems(sac: SACConfig) -> list[str]:
 
 
 PRESETS: dict[str, dict[str, Any]] = {
+    # reward_scale 10 as in the gpu recipe: at 1, `python train.py` ended passing env1's first
+    # obstacle in 0 of 16 eval episodes (hovering to the time limit); at 10, in 16 of 16 in
+    # two seeds of two (bench/BENCHMARKS.md, 2026-12-16).
     "cpu": dict(
         num_drones=16, total_steps=40_000, random_steps=1_000, replay_size=40_000,
         iters_per_chunk=50, eval_every=5, eval_episodes=16,
-        sac=dict(batch_size=64, window=8, grad_updates_per_step=1, learning_rate=6e-4),
+        sac=dict(batch_size=64, window=8, grad_updates_per_step=1, learning_rate=6e-4, reward_scale=10.0),
     ),
     # The sizes and aids that reached 90% eval success on env1 on one GPU (bench/BENCHMARKS.md;
     # docs/DESIGN.md "The gpu preset is the measured recipe").

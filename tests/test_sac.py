@@ -119,7 +119,8 @@ def _probe_config(agent, **kw):
     base = dict(agent=agent, num_drones=16, total_steps=16 * 300, random_steps=16 * 20, replay_size=16 * 64,
                 iters_per_chunk=100, eval_every=1, eval_episodes=16, max_episode_steps=2,
                 mlp_hidden=64, d_model=16, num_layers=1, num_heads=2, checkpoint_replay=True,
-                sac=dict(batch_size=64, window=2, grad_updates_per_step=1, learning_rate=3e-3, init_alpha=0.05))
+                sac=dict(batch_size=64, window=2, grad_updates_per_step=1, learning_rate=3e-3, init_alpha=0.05,
+                         reward_scale=1.0))
     base.update(kw)
     return C.preset("cpu", **base)
 
