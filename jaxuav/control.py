@@ -209,8 +209,7 @@ def pid(gains: Gains, limits: Limits, airframe: Q.Airframe, rotor: Q.Rotor, stat
     b3_des = f_des / f_norm
 
     # --- collective thrust: the desired vertical force on the current body z
-    b3 = G.quat_rotate(quat, jnp.broadcast_to(jnp.asarray([0.0, 0.0, 1.0], jnp.float32), quat[..., 1:].shape))
-    thrust_raw = f_des[..., 2] / jnp.maximum(b3[..., 2], 0.5)
+    thrust_raw = f_des[..., 2] / jnp.maximum(G.cos_tilt(quat), 0.5)
     thrust = jnp.clip(thrust_raw, t_lo, t_hi)
 
     # velocity integrator with conditional integration (anti-windup) and a clamp

@@ -183,8 +183,7 @@ def tilt(state: DroneState):
 
 
 def tilt_of(quat):
-    x, y = quat[..., 1], quat[..., 2]
-    return jnp.arccos(jnp.clip(1.0 - 2.0 * (x * x + y * y), -1.0, 1.0))
+    return jnp.arccos(jnp.clip(G.cos_tilt(quat), -1.0, 1.0))
 
 
 def state_vector(state: DroneState):

@@ -47,6 +47,12 @@ def quat_rotate(q, v):
     return v + w * t + jnp.cross(u, t)
 
 
+def cos_tilt(q):
+    """World-z component of body z for a unit quaternion (w first): the cosine of the tilt."""
+    x, y = q[..., 1], q[..., 2]
+    return 1.0 - 2.0 * (x * x + y * y)
+
+
 def quat_rotate_inv(q, v):
     return quat_rotate(quat_conj(q), v)
 
