@@ -248,8 +248,9 @@ def _paletted(images, grays: int = 192):
     """
     from PIL import Image
 
-    px = np.concatenate([a.reshape(-1, 3) for a in images]).astype(np.int16)
-    uniq = np.unique(px[np.ptp(px, axis=1) > 8], axis=0).astype(np.uint8)
+    wide = [a.astype(np.int16) for a in images]
+    coloured = [np.ptp(a, axis=-1) > 8 for a in wide]
+    uniq = np.unique(np.concatenate([a[m] for a, m in zip(images, coloured)]), axis=0)
     n = min(256 - grays, len(uniq))
     extra = np.zeros((0, 3), np.uint8)
     if n:
@@ -259,14 +260,12 @@ def _paletted(images, grays: int = 192):
     table = np.concatenate([np.repeat(ramp[:, None], 3, 1), extra])
     table = np.concatenate([table, np.zeros((256 - len(table), 3), np.uint8)]).reshape(-1).tolist()
     out = []
-    for a in images:
-        a16 = a.astype(np.int16)
+    for a16, m in zip(wide, coloured):
         idx = np.round(a16.mean(-1) * ((grays - 1) / 255)).astype(np.uint8)
-        coloured = np.ptp(a16, axis=-1) > 8
-        if n and coloured.any():
-            c = a16[coloured].astype(np.int32)
+        if n and m.any():
+            c = a16[m].astype(np.int32)
             d = ((c[:, None, :] - extra[None].astype(np.int32)) ** 2).sum(-1)
-            idx[coloured] = grays + d.argmin(1)
+            idx[m] = grays + d.argmin(1)
         im = Image.fromarray(idx, "P")
         im.putpalette(table)
         out.append(im)
