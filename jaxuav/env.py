@@ -29,10 +29,13 @@ episode's `min_clearance`, always reported). `info['clearance']` is the distance
 nearest surface, walls, floor and ceiling included: what a collision is measured by.
 
 Episode (paper eq. 31, Table 3): collision with any world geom (floor, ceiling and walls
-included), leaving the corridor along y or the altitude band [z_min, z_max], or a tilt
-beyond `attitude_limit` terminates (no bootstrap); crossing goal_y without collision is
-success and terminates; `max_steps` decisions truncate (bootstrap). Collision and limits are
-checked at every physics substep, so a 0.2 s decision cannot tunnel through a 0.2 m wall.
+included), leaving the corridor backwards (behind `back_y`) or the altitude band
+[z_min, z_max], or a tilt beyond `attitude_limit` terminates (no bootstrap); crossing goal_y
+is success and terminates; `max_steps` decisions truncate (bootstrap). Every physics substep
+is checked, so a 0.2 s decision cannot tunnel through a 0.2 m wall, and the first substep
+with an event ends the episode there: the terminal state is the drone at that substep (at
+the contact, not 0.2 s of flight past it), the reward scores the flight up to it, and a
+contact or limit in the same substep as the goal crossing is a failure.
 `done` is termination or truncation; `info['truncation']` says which, as in brax.
 
 Collision is exact, not MJX contacts: the drone is a sphere, and every static geom is a
@@ -233,27 +236,36 @@ class CorridorEnv(Env):
         command = jnp.asarray(action, jnp.float32)
         drone, trace = flight.fly_substeps(world, layout, state.pipeline_state, command, cfg.flight)
 
+        # Every substep is checked, and the first one that ends the episode ends it there: a
+        # drone that touches an obstacle stops at the contact instead of flying on through it
+        # for the rest of the decision, and reaching the goal before a later contact is success.
+        dist = self._surface_distances(layout, trace.pos)  # [K, G]
+        hit = jnp.min(dist, axis=-1) < 0.0
+        y, z = trace.pos[:, 1], trace.pos[:, 2]
+        lo, _ = world.bounds
+        # The far end (y > length) is never a failure: scene.load keeps goal_y <= length.
+        out = (z < self.z_band[0]) | (z > self.z_band[1]) | (y < lo[1])
+        upset = flight.tilt_of(trace.quat) > cfg.attitude_limit
+        failed = hit | out | upset
+        event = failed | (y >= world.goal_y)
+        terminated = jnp.any(event)
+        k = jnp.where(terminated, jnp.argmax(event), event.shape[0] - 1)
+        collision, success = hit[k], terminated & ~failed[k]
+        drone = jax.lax.cond(terminated, lambda: flight.at_substep(world, layout, drone, trace, k, cfg.flight),
+                             lambda: drone)
+        flown = jnp.arange(event.shape[0]) <= k
+        clear = jnp.min(jnp.where(flown, jnp.min(dist, axis=-1), jnp.inf))
+        clear_obstacles = jnp.min(jnp.where(flown, self._obstacle_clearance(dist), jnp.inf))
+
         p_prev = flight.position(state.pipeline_state)
         p = flight.position(drone)
         v = flight.velocity(drone)
-        dist = self._surface_distances(layout, trace.pos)  # [K, G]
-        clear = jnp.min(dist)
-        collision = clear < 0.0
-        clear_obstacles = jnp.min(self._obstacle_clearance(dist))
-        tilt = jnp.max(flight.tilt_of(trace.quat))
-        z = trace.pos[:, 2]
-        lo, hi = world.bounds
-        out = (jnp.min(z) < self.z_band[0]) | (jnp.max(z) > self.z_band[1])
-        out |= (p[1] > hi[1]) | (p[1] < lo[1])
-        upset = tilt > cfg.attitude_limit
-        success = (p[1] >= world.goal_y) & ~collision
 
         ep = info["episode"]
         terms, passed = reward_terms(rp, layout.obstacle_y, ep.passed, p_prev, p, v, collision, self.goal)
         safety = jnp.where(clear_obstacles < rp.d_safe, rp.safety_penalty, 0.0)
         reward = jnp.sum(terms) + safety
 
-        terminated = collision | out | upset | success
         steps = ep.steps + 1
         truncated = (steps >= cfg.max_steps) & ~terminated
         done = terminated | truncated

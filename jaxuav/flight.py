@@ -302,6 +302,18 @@ def fly_substeps(world, layout, state: DroneState, command, params: FlightParams
     return _run(world, layout, state, params, _pid_controller(params, command), record=True)
 
 
+def at_substep(world, layout, state: DroneState, trace: Substeps, k, params: FlightParams) -> DroneState:
+    """The drone as it was after substep `k` of the decision that `trace` records: qpos, qvel,
+    motor and u from the trace, kinematics recomputed so that `xpos`/`geom_xpos` match. The PID
+    integrators stay the decision's end (the record has no per-substep copy); the env uses this
+    only for a terminal state, whose controller never runs again."""
+    d = state.data
+    qpos = d.qpos.at[0:3].set(trace.pos[k]).at[3:7].set(trace.quat[k])
+    qvel = d.qvel.at[0:3].set(trace.vel[k]).at[3:6].set(trace.rates[k])
+    d = mjx.kinematics(physics_model(world, layout, params), d.replace(qpos=qpos, qvel=qvel))
+    return state.replace(data=d, motor=trace.motor[k], u=trace.u[k])
+
+
 def fly_motors(world, layout, state: DroneState, u, params: FlightParams, record: bool = False):
     """One decision step with the PID bypassed: constant motor commands u in [0, 1]^4.
 
