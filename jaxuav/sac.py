@@ -63,8 +63,10 @@ def optimizer(cfg: SACConfig):
     return adam
 
 
-def _masked_mean(x, mask):
-    return jnp.sum(x * mask) / jnp.maximum(jnp.sum(mask), 1.0)
+def _masked_mean(x, valid):
+    """Mean over the `valid` entries; a select, not a product, so that a non-finite value at a
+    void entry (e.g. the record after an episode's end) cannot turn the mean into NaN."""
+    return jnp.sum(jnp.where(valid, x, 0.0)) / jnp.maximum(jnp.sum(valid), 1)
 
 
 def critic_loss(nets: Networks, cfg: SACConfig, v_max, critic, target, actor, log_alpha, window, key):
@@ -75,13 +77,14 @@ def critic_loss(nets: Networks, cfg: SACConfig, v_max, critic, target, actor, lo
     q_next = nets.critic_two_stream(target, obs, act, a_next, first)  # [2, L]
     alpha = jnp.exp(log_alpha)
     v_next = jnp.min(q_next, axis=0) - alpha * logp_next
-    y = cfg.reward_scale * window["reward"][:-1] + cfg.gamma * (1.0 - window["terminated"][:-1]) * v_next[1:]
+    bootstrap = jnp.where(window["terminated"][:-1] > 0, 0.0, cfg.gamma * v_next[1:])
+    y = cfg.reward_scale * window["reward"][:-1] + bootstrap
     y = jax.lax.stop_gradient(y)
     q = nets.critic_window(critic, obs, act, first)  # [2, L]
-    mask = 1.0 - window["last"][:-1].astype(jnp.float32)
+    valid = window["last"][:-1] == 0
     err = q[:, :-1] - y[None]
-    loss = 0.5 * jnp.sum(jax.vmap(lambda e: _masked_mean(e * e, mask))(err))
-    return loss, {"q": _masked_mean(jnp.mean(q[:, :-1], axis=0), mask), "target_q": _masked_mean(y, mask)}
+    loss = 0.5 * jnp.sum(jax.vmap(lambda e: _masked_mean(e * e, valid))(err))
+    return loss, {"q": _masked_mean(jnp.mean(q[:, :-1], axis=0), valid), "target_q": _masked_mean(y, valid)}
 
 
 def actor_loss(nets: Networks, v_max, actor, critic, log_alpha, window, key):
@@ -90,9 +93,9 @@ def actor_loss(nets: Networks, v_max, actor, critic, log_alpha, window, key):
     mean, log_std = nets.actor_window(actor, obs, first)
     a, logp = nets.sample_action(key, mean, log_std, v_max)
     q = jnp.min(nets.critic_two_stream(critic, obs, act, a, first), axis=0)
-    mask = 1.0 - window["last"].astype(jnp.float32)
+    valid = window["last"] == 0
     alpha = jax.lax.stop_gradient(jnp.exp(log_alpha))
-    return _masked_mean(alpha * logp - q, mask), _masked_mean(logp, mask)
+    return _masked_mean(alpha * logp - q, valid), _masked_mean(logp, valid)
 
 
 def alpha_loss(log_alpha, mean_logp, target_entropy):

@@ -93,6 +93,23 @@ def test_truncation_bootstraps_and_last_is_masked():
     assert float(loss2) == pytest.approx(float(loss), rel=1e-6)
 
 
+def test_non_finite_void_entries_leave_the_losses_finite():
+    """A final observation after a termination is never bootstrapped from and a `last`
+    record is void: NaN there (a blown-up drone's last state) must not reach the loss."""
+    cfg = C.SACConfig(gamma=0.9)
+    critic, target = {"w": jnp.array([1.0, 2.0])}, {"w": jnp.array([0.5, 0.25])}
+    w = dict(WINDOW, obs={"state": WINDOW["obs"]["state"].at[2].set(jnp.nan)})
+    args = (fake_nets(), cfg, 1.0, critic, target, {"scale": 1.0}, jnp.log(0.5))
+    loss, aux = S.critic_loss(*args, w, None)
+    clean, clean_aux = S.critic_loss(*args, WINDOW, None)
+    assert float(loss) == pytest.approx(float(clean), rel=1e-6)
+    assert float(aux["target_q"]) == pytest.approx(float(clean_aux["target_q"]), rel=1e-6)
+    a_loss, logp = S.actor_loss(fake_nets(), 1.0, {"scale": 1.0}, critic, jnp.log(0.5), w, None)
+    a_clean, logp_clean = S.actor_loss(fake_nets(), 1.0, {"scale": 1.0}, critic, jnp.log(0.5), WINDOW, None)
+    assert float(a_loss) == pytest.approx(float(a_clean), rel=1e-6)
+    assert float(logp) == pytest.approx(float(logp_clean), rel=1e-6)
+
+
 def test_entropy_target_is_given_for_unit_actions():
     # 3 axes of v_max = 2 m/s: the m/s density's entropy is the unit one plus 3 ln 2.
     assert S.entropy_target(SACConfig(), 3, 2.0) == pytest.approx(-3.0 + 3.0 * np.log(2.0))
