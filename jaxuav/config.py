@@ -44,6 +44,10 @@ class SACConfig:
     lr_decay_steps: int = 100_000
     batch_size: int = 256
     window: int = 16  # eta: steps of history recomputed per sampled window
+    # Replayed steps before each learning window that only give it context (R2D2's burn-in):
+    # no loss is taken at them, so every fitted position attends to burn_in + t earlier steps
+    # instead of t (GTrXL only; sac.py, DESIGN "Windows and burn-in").
+    burn_in: int = 0
     grad_updates_per_step: int = 1  # per vectorised env step (all drones)
     max_grad_norm: float = 10.0  # global-norm gradient clipping; 0 turns it off
 
@@ -91,10 +95,13 @@ class TrainConfig:
                 problems.append(f"{name} = {getattr(self, name)}: expected >= 0")
         if min(self.image_hw) < 1:
             problems.append(f"image_hw = {list(self.image_hw)}: expected a positive height and width")
-        if self.replay_size // max(self.num_drones, 1) < self.window + 2:
+        if self.sac.burn_in > 0 and self.agent != "gtrxl":
+            problems.append(f"sac.burn_in = {self.sac.burn_in}: only the GTrXL agent has a history to burn in "
+                            f"(agent = {self.agent!r}); use 0")
+        if self.replay_size // max(self.num_drones, 1) < self.sequence_length + 1:
             problems.append(
                 f"replay_size = {self.replay_size}: holds {self.replay_size // max(self.num_drones, 1)} steps per "
-                f"drone, fewer than a window of {self.window + 1} plus one"
+                f"drone, fewer than a sampled sequence of {self.sequence_length} plus one"
             )
         if not 0.0 <= self.spread_starts <= 1.0:
             problems.append(f"spread_starts = {self.spread_starts}: expected a fraction in [0, 1]")
@@ -115,9 +122,14 @@ class TrainConfig:
         return self.sac.window if self.agent == "gtrxl" else 1
 
     @property
+    def sequence_length(self) -> int:
+        """Consecutive records per replayed sample: the burn-in, then the window's eta + 1."""
+        return self.sac.burn_in + self.window + 1
+
+    @property
     def replay_capacity(self) -> int:
         """Rows per drone of the time-major replay."""
-        return max(self.replay_size // self.num_drones, self.window + 2)
+        return max(self.replay_size // self.num_drones, self.sequence_length + 1)
 
     @property
     def env_steps_per_chunk(self) -> int:
@@ -136,6 +148,7 @@ def _sac_problems(sac: SACConfig) -> list[str]:
     checks = (
         ("batch_size", sac.batch_size >= 1, ">= 1"),
         ("window", sac.window >= 1, ">= 1"),
+        ("burn_in", sac.burn_in >= 0, ">= 0"),
         ("grad_updates_per_step", sac.grad_updates_per_step >= 0, ">= 0"),
         ("gamma", 0.0 <= sac.gamma < 1.0, "in [0, 1)"),
         ("tau", 0.0 < sac.tau <= 1.0, "in (0, 1]"),

@@ -18,7 +18,9 @@ with positions t = 0..L-1:
         log alpha from log(0.2).
 
 Positions whose record is an episode's `last` observation carry no transition (their action
-is void) and are masked out of every loss. Q of a policy action at position t uses the
+is void) and are masked out of every loss. With `SACConfig.burn_in` = B > 0 a replayed
+sequence is B + eta + 1 records and positions t < B are context only (R2D2's burn-in): the
+networks run over all of them, the losses above are taken over t >= B. Q of a policy action at position t uses the
 critic's two-stream call: history < t from the replayed (s, a), token t with the new action.
 Targets are updated softly with tau after every gradient step (Table 4: frequency 1).
 """
@@ -70,7 +72,7 @@ def _masked_mean(x, valid):
 
 
 def critic_loss(nets: Networks, cfg: SACConfig, v_max, critic, target, actor, log_alpha, window, key):
-    """Eq. 12-13 on one window; returns (loss, aux)."""
+    """Eq. 12-13 on one window, fitted at positions burn_in <= t < L-1; returns (loss, aux)."""
     obs, act, first = window["obs"], window["action"], window["first"]
     mean, log_std = nets.actor_window(actor, obs, first)
     a_next, logp_next = nets.sample_action(key, mean, log_std, v_max)
@@ -81,19 +83,20 @@ def critic_loss(nets: Networks, cfg: SACConfig, v_max, critic, target, actor, lo
     y = cfg.reward_scale * window["reward"][:-1] + bootstrap
     y = jax.lax.stop_gradient(y)
     q = nets.critic_window(critic, obs, act, first)  # [2, L]
-    valid = window["last"][:-1] == 0
+    valid = (window["last"][:-1] == 0) & (jnp.arange(q.shape[1] - 1) >= cfg.burn_in)
     err = q[:, :-1] - y[None]
     loss = 0.5 * jnp.sum(jax.vmap(lambda e: _masked_mean(e * e, valid))(err))
     return loss, {"q": _masked_mean(jnp.mean(q[:, :-1], axis=0), valid), "target_q": _masked_mean(y, valid)}
 
 
-def actor_loss(nets: Networks, v_max, actor, critic, log_alpha, window, key):
-    """Eq. 14 on one window; returns (loss, mean log-prob for the alpha loss)."""
+def actor_loss(nets: Networks, v_max, actor, critic, log_alpha, window, key, burn_in: int = 0):
+    """Eq. 14 on one window, over positions t >= `burn_in`; returns (loss, mean log-prob for
+    the alpha loss)."""
     obs, act, first = window["obs"], window["action"], window["first"]
     mean, log_std = nets.actor_window(actor, obs, first)
     a, logp = nets.sample_action(key, mean, log_std, v_max)
     q = jnp.min(nets.critic_two_stream(critic, obs, act, a, first), axis=0)
-    valid = window["last"] == 0
+    valid = (window["last"] == 0) & (jnp.arange(q.shape[0]) >= burn_in)
     alpha = jax.lax.stop_gradient(jnp.exp(log_alpha))
     return _masked_mean(alpha * logp - q, valid), _masked_mean(logp, valid)
 
@@ -141,7 +144,7 @@ def make_sac(nets: Networks, cfg: SACConfig, action_dim: int, v_max):
         return jnp.mean(losses), jax.tree.map(jnp.mean, aux)
 
     def batched_actor_loss(actor, critic, log_alpha, batch, keys):
-        losses, logp = jax.vmap(lambda w, k: actor_loss(nets, v_max, actor, critic, log_alpha, w, k))(batch, keys)
+        losses, logp = jax.vmap(lambda w, k: actor_loss(nets, v_max, actor, critic, log_alpha, w, k, cfg.burn_in))(batch, keys)
         return jnp.mean(losses), jnp.mean(logp)
 
     def update(state: SACState, batch, key):

@@ -16,7 +16,8 @@ Jit nesting (the one place it is written down):
                       store:  replay.add of the record for all drones;
                       learn:  lax.cond(ready: past random_steps and the replay
                               holding as many, scan over G gradient updates of
-                              { replay.sample -> vmap over windows of the SAC losses
+                              { replay.sample (burn_in + eta + 1 records per window)
+                                -> vmap over windows of the SAC losses
                                 -> optax steps -> soft target update }) }
     evaluate  = jit(vmap over episodes of reset, scan over max_episode_steps of the
                 deterministic policy)
@@ -138,7 +139,7 @@ def make_train(config: TrainConfig, env: Env | None = None) -> Trainer:
     nets = make_networks(network_config(cfg, base))
     init_sac, update = S.make_sac(nets, cfg.sac, base.action_size, v_max)
     n = cfg.num_drones
-    length = cfg.window + 1
+    length = cfg.sequence_length
     vstep = jax.vmap(train_env.step)
     vreset = jax.vmap(train_env.reset)
 

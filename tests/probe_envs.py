@@ -60,3 +60,45 @@ class ArrayObs(OneStep):
     @property
     def observation_size(self):
         return 2
+
+
+class Recall(Env):
+    """A cue c = +-1 is shown at the first step only; `delay` steps later comes the one step
+    that pays: reward 1 - sum_i (a_i - 0.5 c)^2, then termination (every other reward is 0).
+
+    obs = (c at step 0 else 0, step / delay). Acting with the cue in memory earns 1; a policy
+    blind to it earns at most 0.75 (a = 0). A learner sees the cue at the paying step only if
+    its replayed sequence reaches `delay` steps back from it.
+    """
+
+    def __init__(self, delay: int = 3):
+        self.delay = delay
+
+    def _obs(self, c, t):
+        return {"state": jnp.stack([jnp.where(t == 0, c, 0.0), t / self.delay]).astype(jnp.float32)}
+
+    def reset(self, rng):
+        c = jnp.where(jax.random.bernoulli(rng), 1.0, -1.0).astype(jnp.float32)
+        t = jnp.int32(0)
+        return State(pipeline_state={"unused": jnp.zeros((0,), jnp.float32)}, obs=self._obs(c, t),
+                     reward=jnp.float32(0.0), done=jnp.float32(0.0),
+                     metrics={"episode/return": jnp.float32(0.0)}, info={"t": t, "cue": c})
+
+    def step(self, state, action):
+        c, t = state.info["cue"], state.info["t"]
+        pays = t == self.delay
+        r = jnp.where(pays, 1.0 - jnp.sum((action - 0.5 * c) ** 2), 0.0).astype(jnp.float32)
+        return state.replace(obs=self._obs(c, t + 1), reward=r, done=pays.astype(jnp.float32),
+                             metrics={"episode/return": r}, info={**state.info, "t": t + 1})
+
+    @property
+    def observation_size(self):
+        return {"state": (2,)}
+
+    @property
+    def action_size(self):
+        return 1
+
+    @property
+    def backend(self):
+        return "probe"

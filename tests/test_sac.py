@@ -12,7 +12,7 @@ from jaxuav import sac as S
 from jaxuav import train as T
 from jaxuav.networks import Networks
 
-from probe_envs import ArrayObs, OneStep
+from probe_envs import ArrayObs, OneStep, Recall
 
 
 def fake_nets():
@@ -108,6 +108,40 @@ def test_non_finite_void_entries_leave_the_losses_finite():
     a_clean, logp_clean = S.actor_loss(fake_nets(), 1.0, {"scale": 1.0}, critic, jnp.log(0.5), WINDOW, None)
     assert float(a_loss) == pytest.approx(float(a_clean), rel=1e-6)
     assert float(logp) == pytest.approx(float(logp_clean), rel=1e-6)
+
+
+def test_burn_in_positions_are_context_only():
+    """burn_in = 1 on WINDOW: the critic fits t = 1 only (t = 0 is burn-in, t = 2 the last),
+    the actor t = 1 only; rewards at burn-in positions change nothing."""
+    cfg = C.SACConfig(gamma=0.9, burn_in=1)
+    critic, target = {"w": jnp.array([1.0, 2.0])}, {"w": jnp.array([0.5, 0.25])}
+    args = (fake_nets(), cfg, 1.0, critic, target, {"scale": 1.0}, jnp.log(0.5))
+    loss, aux = S.critic_loss(*args, WINDOW, None)
+    # y1 = 2 (terminated), q1 = (1, 2) x sum(a_1) = (1, 2): 1/2 [(1 - 2)^2 + (2 - 2)^2].
+    assert float(loss) == pytest.approx(0.5, rel=1e-6)
+    assert float(aux["target_q"]) == pytest.approx(2.0, rel=1e-6)
+    changed, _ = S.critic_loss(*args, dict(WINDOW, reward=WINDOW["reward"].at[0].set(50.0)), None)
+    assert float(changed) == pytest.approx(0.5, rel=1e-6)
+    a_loss, logp = S.actor_loss(fake_nets(), 1.0, {"scale": 1.0}, {"w": jnp.array([1.0, 3.0])}, jnp.log(0.5),
+                                WINDOW, None, burn_in=1)
+    # t = 1: a = (0.3, -0.1), logp = 0.2, Q = min(1, 3) x 0.2.
+    assert float(logp) == pytest.approx(0.2, rel=1e-6)
+    assert float(a_loss) == pytest.approx(0.5 * 0.2 - 0.2, rel=1e-6)
+
+
+def test_burn_in_learns_a_cue_beyond_the_window():
+    """Recall(3): the cue is 3 steps before the paying step, the window 2 (3 records). Without
+    burn-in no fitted position can see the cue, and a policy blind to it earns at most 0.75
+    (measured on this CPU: 0.57-0.78 over 6 chunks); with burn_in = 2, 2 layers reach it."""
+    cfg = _probe_config("gtrxl", total_steps=16 * 100 * 4, max_episode_steps=8, replay_size=16 * 128, num_layers=2,
+                        sac=dict(batch_size=64, window=2, burn_in=2, grad_updates_per_step=1, learning_rate=3e-3,
+                                 init_alpha=0.05, reward_scale=1.0))
+    assert cfg.sequence_length == 5
+    tr = T.make_train(cfg, Recall(3))
+    ts = tr.init(jax.random.PRNGKey(0))
+    for _ in range(4):
+        ts, _ = tr.run_chunk(ts)
+    assert float(jax.device_get(tr.evaluate(ts.sac.actor, jax.random.PRNGKey(3)))["eval/return"]) > 0.95
 
 
 def test_entropy_target_is_given_for_unit_actions():

@@ -189,10 +189,14 @@ def test_config_overrides_and_errors():
                                 ("sac.gamma=1", "sac.gamma = 1.0: expected in [0, 1)"),
                                 ("sac.tau=5", "sac.tau = 5.0: expected in (0, 1]"),
                                 ("sac.lr_decay_rate=0", "sac.lr_decay_rate = 0.0: expected in (0, 1]"),
-                                ("sac.max_grad_norm=-1", "sac.max_grad_norm = -1.0: expected >= 0")):
+                                ("sac.max_grad_norm=-1", "sac.max_grad_norm = -1.0: expected >= 0"),
+                                ("sac.burn_in=-1", "sac.burn_in = -1: expected >= 0")):
         with pytest.raises(ValueError) as e:
             C.override(cfg, [assignment])
         assert message in str(e.value), (assignment, str(e.value))
+    with pytest.raises(ValueError, match="sac.burn_in = 4: only the GTrXL agent has a history"):
+        C.override(cfg, ["sac.burn_in=4", "agent=mlp"])
+    assert C.override(cfg, ["sac.burn_in=4"]).sequence_length == 4 + 8 + 1  # the cpu preset's window is 8
     assert C.override(cfg, ["cnn_chunk=0"]).cnn_chunk == 0
     assert C.override(cfg, ["sac.target_entropy=null"]).sac.target_entropy is None
     assert C.override(cfg, ["sac.target_entropy=-2"]).sac.target_entropy == -2.0
