@@ -20,8 +20,9 @@ with positions t = 0..L-1:
 Positions whose record is an episode's `last` observation carry no transition (their action
 is void) and are masked out of every loss. With `SACConfig.burn_in` = B > 0 a replayed
 sequence is B + eta + 1 records and positions t < B are context only (R2D2's burn-in): the
-networks run over all of them, the losses above are taken over t >= B. Q of a policy action at position t uses the
-critic's two-stream call: history < t from the replayed (s, a), token t with the new action.
+networks run over all of them, the losses above are taken over t >= B. Q of a policy action
+at position t uses the critic's two-stream call: history < t from the replayed (s, a), token
+t with the new action.
 Targets are updated softly with tau after every gradient step (Table 4: frequency 1).
 """
 
