@@ -46,6 +46,8 @@ step mem 300 python3 bench/bench_env.py --memory --mm-counts 393216 524288 26214
 N=$(largest_fitting)
 log "largest multimodal batch whose plan fits: ${N:-none}"
 [ -n "$N" ] && step mm_time 300 python3 bench/bench_env.py --counts --mm-counts "$N" --ray-counts 1024 --steps 4 --reps 2
+# The sensor env after the episode-end change, against the same run's bare mjx.step (a minute).
+step env_sensor 240 python3 bench/bench_env.py --counts 65536 --mm-counts --ray-counts
 # Issue 7: GTrXL-SAC seeds 0, 1 and 2, alone on the card for the wall-clock (seed 0 again: the
 # PID cascade changed on 2026-12-16 after its run); seeds 1 and 2 compile from the cache.
 step gtrxl_s0 540 python3 bench/bench_train.py corridor --agent gtrxl --minutes 5 --seeds 0
