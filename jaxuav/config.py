@@ -7,8 +7,9 @@ config is never mutated, `override` returns a new one.
 Presets:
     cpu     the default of `python train.py`: sensor-only GTrXL-SAC on env1, sized to finish
             in minutes on a 2-core CPU
-    gpu     the recipe that reached 90% eval success on env1 on one GPU (one seed of two): 1,024 drones,
-            batch 512 x 4 updates a step, the paper's window, reward scale 10, spread starts 0.5
+    gpu     the recipe that reached 90% eval success on env1 on one GPU (one seed of two, before
+            the 2026-12-16 cascade and episode-end changes): 1,024 drones, batch 512 x 4
+            updates a step, the paper's window, reward scale 10, spread starts 0.5
     gpu_images  the gpu recipe, multimodal 144 x 256: 256 drones, batch 32, replay 300,000
     paper   Table 4 as written (lr 6e-4, replay 100,000, batch 256, 1,000 random steps)
     paper_images  multimodal 144 x 256; lr 1e-4 with exponential decay (paper 5.2)
@@ -45,8 +46,8 @@ class SACConfig:
     batch_size: int = 256
     window: int = 16  # eta: steps of history recomputed per sampled window
     # Replayed steps before each learning window that only give it context (R2D2's burn-in):
-    # no loss is taken at them, so every fitted position attends to burn_in + t earlier steps
-    # instead of t (GTrXL only; sac.py, DESIGN "Windows and burn-in").
+    # no loss is taken at them, so a fitted position's attention (eta back per layer) reaches
+    # before the window as acting's memory does (GTrXL only; sac.py, DESIGN "Windows and burn-in").
     burn_in: int = 0
     grad_updates_per_step: int = 1  # per vectorised env step (all drones)
     max_grad_norm: float = 10.0  # global-norm gradient clipping; 0 turns it off

@@ -305,8 +305,9 @@ def fly_substeps(world, layout, state: DroneState, command, params: FlightParams
 def at_substep(world, layout, state: DroneState, trace: Substeps, k, params: FlightParams) -> DroneState:
     """The drone as it was after substep `k` of the decision that `trace` records: qpos, qvel,
     motor and u from the trace, kinematics recomputed so that `xpos`/`geom_xpos` match. The PID
-    integrators stay the decision's end (the record has no per-substep copy); the env uses this
-    only for a terminal state, whose controller never runs again."""
+    integrators and the other Data fields (`time`, `qacc`, applied forces) stay the decision's
+    end (the record has no per-substep copy); the env uses this only for a terminal state,
+    whose controller never runs again and whose accessors read qpos/qvel."""
     d = state.data
     qpos = d.qpos.at[0:3].set(trace.pos[k]).at[3:7].set(trace.quat[k])
     qvel = d.qvel.at[0:3].set(trace.vel[k]).at[3:6].set(trace.rates[k])

@@ -68,7 +68,10 @@ def optimizer(cfg: SACConfig):
 
 def _masked_mean(x, valid):
     """Mean over the `valid` entries; a select, not a product, so that a non-finite value at a
-    void entry (e.g. the record after an episode's end) cannot turn the mean into NaN."""
+    void entry (a terminal's unused bootstrap, a void record's reward) cannot turn the loss
+    value into NaN. It is no guard for NaN network inputs: attention mixes them into other
+    positions and backprop multiplies them by the zero cotangent (train's finite check
+    reports those)."""
     return jnp.sum(jnp.where(valid, x, 0.0)) / jnp.maximum(jnp.sum(valid), 1)
 
 

@@ -95,7 +95,8 @@ def test_truncation_bootstraps_and_last_is_masked():
 
 def test_non_finite_void_entries_leave_the_losses_finite():
     """A final observation after a termination is never bootstrapped from and a `last`
-    record is void: NaN there (a blown-up drone's last state) must not reach the loss."""
+    record is void: NaN there must not reach the loss value (with these closed-form nets;
+    real networks' attention and gradients still see NaN inputs, `_masked_mean` says why)."""
     cfg = C.SACConfig(gamma=0.9)
     critic, target = {"w": jnp.array([1.0, 2.0])}, {"w": jnp.array([0.5, 0.25])}
     w = dict(WINDOW, obs={"state": WINDOW["obs"]["state"].at[2].set(jnp.nan)})

@@ -157,6 +157,9 @@ def test_config_overrides_and_errors():
     cfg = C.override(C.preset("cpu"), ["sac.learning_rate=1e-4", "num_drones=4", "image_hw=[72, 128]"])
     assert cfg.sac.learning_rate == 1e-4 and cfg.num_drones == 4 and cfg.image_hw == (72, 128)
     assert C.from_dict(json.loads(C.to_json(cfg))) == cfg
+    written_before_burn_in = json.loads(C.to_json(cfg))
+    del written_before_burn_in["sac"]["burn_in"]
+    assert C.from_dict(written_before_burn_in) == cfg
     with pytest.raises(ValueError, match="unknown field"):
         C.override(cfg, ["sac.lr=1"])
     with pytest.raises(ValueError, match="agent"):
@@ -312,6 +315,9 @@ def test_reward_coefficients_from_the_config_reach_both_envs():
     assert cfg.rewards.r2_progress == 1.0 and isinstance(cfg.rewards.r2_progress, float)
     assert cfg.rewards.collision_penalty == -5.0 and cfg.rewards.pass_base == 2.0
     assert C.from_dict(json.loads(C.to_json(cfg))) == cfg
+    written_before_burn_in = json.loads(C.to_json(cfg))
+    del written_before_burn_in["sac"]["burn_in"]
+    assert C.from_dict(written_before_burn_in) == cfg
     old = C.to_dict(C.preset("cpu"))
     del old["rewards"]  # a config.json written before the section existed: the paper's rewards
     assert C.from_dict(old).rewards == C.preset("cpu").rewards
