@@ -240,7 +240,8 @@ class CorridorEnv(Env):
         # drone that touches an obstacle stops at the contact instead of flying on through it
         # for the rest of the decision, and reaching the goal before a later contact is success.
         dist = self._surface_distances(layout, trace.pos)  # [K, G]
-        hit = jnp.min(dist, axis=-1) < 0.0
+        nearest = jnp.min(dist, axis=-1)
+        hit = nearest < 0.0
         y, z = trace.pos[:, 1], trace.pos[:, 2]
         lo, _ = world.bounds
         # The far end (y > length) is never a failure: scene.load keeps goal_y <= length.
@@ -254,7 +255,7 @@ class CorridorEnv(Env):
         drone = jax.lax.cond(terminated, lambda: flight.at_substep(world, layout, drone, trace, k, cfg.flight),
                              lambda: drone)
         flown = jnp.arange(event.shape[0]) <= k
-        clear = jnp.min(jnp.where(flown, jnp.min(dist, axis=-1), jnp.inf))
+        clear = jnp.min(jnp.where(flown, nearest, jnp.inf))
         clear_obstacles = jnp.min(jnp.where(flown, self._obstacle_clearance(dist), jnp.inf))
 
         p_prev = flight.position(state.pipeline_state)

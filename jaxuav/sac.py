@@ -75,6 +75,11 @@ def _masked_mean(x, valid):
     return jnp.sum(jnp.where(valid, x, 0.0)) / jnp.maximum(jnp.sum(valid), 1)
 
 
+def _fitted(last, burn_in: int):
+    """Positions a loss is taken at: not an episode's void `last` record, not burn-in."""
+    return (last == 0) & (jnp.arange(last.shape[0]) >= burn_in)
+
+
 def critic_loss(nets: Networks, cfg: SACConfig, v_max, critic, target, actor, log_alpha, window, key):
     """Eq. 12-13 on one window, fitted at positions burn_in <= t < L-1; returns (loss, aux)."""
     obs, act, first = window["obs"], window["action"], window["first"]
@@ -87,7 +92,7 @@ def critic_loss(nets: Networks, cfg: SACConfig, v_max, critic, target, actor, lo
     y = cfg.reward_scale * window["reward"][:-1] + bootstrap
     y = jax.lax.stop_gradient(y)
     q = nets.critic_window(critic, obs, act, first)  # [2, L]
-    valid = (window["last"][:-1] == 0) & (jnp.arange(q.shape[1] - 1) >= cfg.burn_in)
+    valid = _fitted(window["last"][:-1], cfg.burn_in)
     err = q[:, :-1] - y[None]
     loss = 0.5 * jnp.sum(jax.vmap(lambda e: _masked_mean(e * e, valid))(err))
     return loss, {"q": _masked_mean(jnp.mean(q[:, :-1], axis=0), valid), "target_q": _masked_mean(y, valid)}
@@ -100,7 +105,7 @@ def actor_loss(nets: Networks, v_max, actor, critic, log_alpha, window, key, bur
     mean, log_std = nets.actor_window(actor, obs, first)
     a, logp = nets.sample_action(key, mean, log_std, v_max)
     q = jnp.min(nets.critic_two_stream(critic, obs, act, a, first), axis=0)
-    valid = (window["last"] == 0) & (jnp.arange(q.shape[0]) >= burn_in)
+    valid = _fitted(window["last"], burn_in)
     alpha = jax.lax.stop_gradient(jnp.exp(log_alpha))
     return _masked_mean(alpha * logp - q, valid), _masked_mean(logp, valid)
 
