@@ -233,7 +233,7 @@ def _parse_table(path, where_o, table: dict, specs: dict, allow_range: bool, ski
     return lo, hi
 
 
-def loads(text: str, path: str = "<string>") -> Scene:
+def loads(text: str, path: str = "<string>", *, drone_radius: float | None = None) -> Scene:
     """Parse and validate scene TOML text (see `load`)."""
     try:
         data = tomllib.loads(text)
@@ -272,7 +272,7 @@ def loads(text: str, path: str = "<string>") -> Scene:
         raise SceneError(f"{path}: field 'name': expected a non-empty name of letters, digits, '_', '-' or '.', "
                          f"got {name!r}")
     scene = Scene(path=str(path), name=name, corridor=corridor, obstacles=tuple(obstacles))
-    _validate(scene)
+    _validate(scene, drone_radius)
     return scene
 
 
@@ -287,12 +287,13 @@ def read_text(path) -> str:
         raise SceneError(f"{p}: not a TOML text file (not UTF-8 at byte {e.start})") from None
 
 
-def load(path) -> Scene:
+def load(path, *, drone_radius: float | None = None) -> Scene:
     """Read a scene file (a path, or a name or path as `scene_path` finds it, so that
     `load_world("scenes/env1.toml")` works from any directory). Raises SceneError (file,
-    obstacle index and kind, field) on bad input."""
+    obstacle index and kind, field) on bad input, including an opening or a start a drone
+    sphere of `drone_radius` (default DEFAULT_DRONE_RADIUS) cannot clear."""
     p = scene_path(path)
-    return loads(read_text(p), str(p))
+    return loads(read_text(p), str(p), drone_radius=drone_radius)
 
 
 # ----------------------------------------------------------------------------- geometry
@@ -552,10 +553,10 @@ def _opening_across(what: str, p: dict, W: float) -> list[tuple[str, str]]:
     return []
 
 
-def _narrow(what: str, opening: float) -> str | None:
-    """Why an opening `opening` m across stops the drone (a sphere of DEFAULT_DRONE_RADIUS), or None."""
-    if opening < 2 * DEFAULT_DRONE_RADIUS:
-        return f"{what} is {opening:.3g} m, too narrow for the drone ({2 * DEFAULT_DRONE_RADIUS:g} m across)"
+def _narrow(what: str, opening: float, r: float) -> str | None:
+    """Why an opening `opening` m across stops the drone (a sphere of radius r), or None."""
+    if opening < 2 * r:
+        return f"{what} is {opening:.3g} m, too narrow for the drone ({2 * r:g} m across)"
     return None
 
 
@@ -573,9 +574,9 @@ def _section_clearance(c: Corridor, a, b, r: float, step: float = 0.05) -> float
     return float(np.max(np.minimum(to_cylinder, to_walls)))
 
 
-def _check_kind(o: Obstacle, p: dict, c: Corridor) -> list[tuple[str, str]]:
+def _check_kind(o: Obstacle, p: dict, c: Corridor, r: float) -> list[tuple[str, str]]:
     """Kind-specific geometric rules at one set of field values -> [(field, problem)]: the
-    obstacle stays in the section and leaves an opening the drone fits through (free-form
+    obstacle stays in the section and leaves an opening a drone of radius r fits through (free-form
     box, capsule and sphere are checked against the corridor and the start only)."""
     bad = []
     W, H = c.width, c.height
@@ -585,14 +586,14 @@ def _check_kind(o: Obstacle, p: dict, c: Corridor) -> list[tuple[str, str]]:
             bad.append(("x", f"column centre x = {p['x']:g} is outside the corridor |x| <= {W / 2:g}"))
         elif 2 * p["radius"] >= W:
             bad.append(("radius", f"column of radius {p['radius']:g} blocks the {W:g} m wide corridor"))
-        elif why := _narrow("the wider gap beside the column", W / 2 + abs(p["x"]) - p["radius"]):
+        elif why := _narrow("the wider gap beside the column", W / 2 + abs(p["x"]) - p["radius"], r):
             bad.append(("radius", why))
     elif k == "inclined_cylinder":
         for f in ("0", "1"):
             if not _point_in_section(c, p["x" + f], p["z" + f]):
                 bad.append(("x" + f, f"end point ({p['x' + f]:g}, {p['z' + f]:g}) is outside the section"))
         free = _section_clearance(c, (p["x0"], p["z0"]), (p["x1"], p["z1"]), p["radius"])
-        if not bad and (why := _narrow("the widest opening left beside the cylinder", 2 * free)):
+        if not bad and (why := _narrow("the widest opening left beside the cylinder", 2 * free, r)):
             bad.append(("radius", why))
     elif k == "beam":
         if not 0 < p["z"] < H:
@@ -600,7 +601,7 @@ def _check_kind(o: Obstacle, p: dict, c: Corridor) -> list[tuple[str, str]]:
         elif p["thickness"] >= H:
             bad.append(("thickness", f"beam of thickness {p['thickness']:g} fills the {H:g} m high section"))
         elif why := _narrow("the larger gap above or below the beam",
-                            max(p["z"] - p["thickness"] / 2, H - p["z"] - p["thickness"] / 2)):
+                            max(p["z"] - p["thickness"] / 2, H - p["z"] - p["thickness"] / 2), r):
             bad.append(("z", why))
     elif k == "window":
         cx, cz = p["center"]
@@ -609,12 +610,12 @@ def _check_kind(o: Obstacle, p: dict, c: Corridor) -> list[tuple[str, str]]:
             bad.append(("size", f"opening {w:g} x {h:g} is not smaller than the section {W:g} x {H:g}"))
         elif not (-W / 2 <= cx - w / 2 and cx + w / 2 <= W / 2 and 0 <= cz - h / 2 and cz + h / 2 <= H):
             bad.append(("center", f"opening centred at ({cx:g}, {cz:g}) of {w:g} x {h:g} leaves the section"))
-        elif why := _narrow("the window's smaller side", min(w, h)):
+        elif why := _narrow("the window's smaller side", min(w, h), r):
             bad.append(("size", why))
     elif k == "s_curve":
         if p["gap"] >= W:
             bad.append(("gap", f"gap {p['gap']:g} is not smaller than the width {W:g}"))
-        elif why := _narrow("the gap", p["gap"]):
+        elif why := _narrow("the gap", p["gap"], r):
             bad.append(("gap", why))
         if p["length"] < 2 * p["thickness"]:
             bad.append(("length", f"length {p['length']:g} is shorter than two walls of {p['thickness']:g}"))
@@ -622,15 +623,15 @@ def _check_kind(o: Obstacle, p: dict, c: Corridor) -> list[tuple[str, str]]:
         bad += _opening_across("trough", p, W)
         if p["floor"] >= H:
             bad.append(("floor", f"trough floor {p['floor']:g} is not below the ceiling {H:g}"))
-        elif why := _narrow("the trough's height above its floor", H - p["floor"]):
+        elif why := _narrow("the trough's height above its floor", H - p["floor"], r):
             bad.append(("floor", why))
-        if not bad and (why := _narrow("the trough's width", p["width"])):
+        if not bad and (why := _narrow("the trough's width", p["width"], r)):
             bad.append(("width", why))
     elif k == "arch":
         bad += _opening_across("arch", p, W)
         if p["height"] + p["width"] / 2 >= H:
             bad.append(("height", f"arch top {p['height'] + p['width'] / 2:g} reaches the ceiling {H:g}"))
-        if not bad and (why := _narrow("the arch's width", p["width"])):
+        if not bad and (why := _narrow("the arch's width", p["width"], r)):
             bad.append(("width", why))
     elif k == "capsule":
         if np.allclose(p["from"], p["to"]):
@@ -638,7 +639,10 @@ def _check_kind(o: Obstacle, p: dict, c: Corridor) -> list[tuple[str, str]]:
     return bad
 
 
-def _validate(scene: Scene) -> None:
+def _validate(scene: Scene, r: float | None = None) -> None:
+    """Refuse a scene whose corridor, start or obstacles (at nominal values and both ends of
+    their ranges) a drone sphere of radius r (default DEFAULT_DRONE_RADIUS) cannot fly."""
+    r = DEFAULT_DRONE_RADIUS if r is None else r
     path, c = scene.path, scene.corridor
     if c.goal_y > c.length:
         raise SceneError(f"{path}: [corridor]: field 'goal_y': goal {c.goal_y:g} is beyond the length {c.length:g}")
@@ -656,7 +660,7 @@ def _validate(scene: Scene) -> None:
         where_o = (o.index, o.kind)
         for label, vals in (("", o.nominal()), (" (at the low end of its ranges)", o.lo), (" (at the high end of its ranges)", o.hi)):
             pv = {k: (v.tolist() if v.ndim else float(v)) for k, v in vals.items()}
-            for field, why in _check_kind(o, pv, c):
+            for field, why in _check_kind(o, pv, c, r):
                 raise SceneError(f"{_where(path, where_o, field)}: {why}{label}")
             sub = EXPAND[o.kind]({k: jnp.asarray(v) for k, v in vals.items()}, c)
             lo = np.min([np.asarray(prim_aabb(q)[0]) for q in sub], axis=0)
@@ -679,11 +683,11 @@ def _validate(scene: Scene) -> None:
     for o, (a, b) in zip(scene.obstacles, spans):
         for q in prims[a:b]:
             d = np.asarray(G.geom_sdf(q.type, q.pos, q.quat, q.size, jnp.asarray(corners, jnp.float32)))
-            if np.min(d) < DEFAULT_DRONE_RADIUS:
+            if np.min(d) < r:
                 raise SceneError(
                     f"{_where(path, (o.index, o.kind), 'y' if 'y' in o.lo else 'pos')}: the start "
                     f"{list(c.start)} (jitter {list(c.start_jitter)}) lies inside or within the drone's "
-                    f"radius {DEFAULT_DRONE_RADIUS} m of this obstacle"
+                    f"radius {r:g} m of this obstacle"
                 )
 
 
@@ -886,9 +890,14 @@ def compile(
 
     The drone is a free body (mass and inertia from `airframe`) with a sphere collision geom
     of `drone_radius` in geom group 1 that collides only with the world (contype 1,
-    conaffinity 0 vs the world's 0/1: static-static pairs are never checked).
+    conaffinity 0 vs the world's 0/1: static-static pairs are never checked). A radius other
+    than DEFAULT_DRONE_RADIUS, the one `load` checks openings and the start against by
+    default, checks the scene again for it.
     """
     from jaxuav._mjx import mjx
+
+    if drone_radius != DEFAULT_DRONE_RADIUS:
+        _validate(scene, drone_radius)
 
     airframe = Airframe() if airframe is None else airframe
     prims, spans, obstacle_y = _expand_scene(scene.obstacles, scene.corridor, [
@@ -935,8 +944,8 @@ def compile(
 
 
 def load_world(path, **kwargs) -> World:
-    """`compile(load(path), **kwargs)`."""
-    return compile(load(path), **kwargs)
+    """`compile(load(path), **kwargs)`; a `drone_radius` is the one `load` checks against."""
+    return compile(load(path, drone_radius=kwargs.get("drone_radius")), **kwargs)
 
 
 SCENES_DIR = pathlib.Path(__file__).resolve().parent.parent / "scenes"

@@ -325,3 +325,20 @@ def test_rotated_box_matches_mujoco_euler():
         f'<mujoco><compiler angle="radian"/><worldbody><geom type="box" size="1 1 1" euler="{euler[0]} {euler[1]} {euler[2]}"/></worldbody></mujoco>'
     )
     np.testing.assert_allclose(np.asarray(G.euler_xyz_quat(euler)), m.geom_quat[0], atol=1e-6)
+
+
+def test_openings_and_start_are_checked_for_the_drone_radius():
+    gap = one('kind = "s_curve"\ny = 8.0\nlength = 3.0\ngap = 0.6\n')
+    s = scene.loads(gap, "g.toml")  # 0.6 m passes the default 0.5 m drone
+    with pytest.raises(scene.SceneError, match=r"g.toml: obstacle\[0\] \(s_curve\): field 'gap': the gap is 0.6 m, "
+                                               r"too narrow for the drone \(0.7 m across\)"):
+        scene.compile(s, drone_radius=0.35)
+    narrow = gap.replace("gap = 0.6", "gap = 0.4")
+    with pytest.raises(scene.SceneError, match="0.4 m, too narrow"):
+        scene.loads(narrow, "n.toml")
+    assert scene.loads(narrow, "n.toml", drone_radius=0.15).obstacles[0].lo["gap"] == pytest.approx(0.4)
+    # The start box's nearest corner (y = 0.5) is 1 m from the centre: 0.5 m clear of the sphere.
+    ball = scene.loads(one('kind = "sphere"\npos = [0.0, 1.5, 1.0]\nradius = 0.5\n'), "b.toml")
+    with pytest.raises(scene.SceneError, match=r"b.toml: obstacle\[0\] \(sphere\): field 'pos': the start .* "
+                                               r"radius 0.6 m of this obstacle"):
+        scene.compile(ball, drone_radius=0.6)
