@@ -318,7 +318,9 @@ def test_episode_ends_at_the_first_event_substep():
     """At 3 m/s a decision covers ~0.6 m. The drone touching the sphere at y = 3 (contact at
     y = 2.25) stops at the contact, not 0.4 m inside; the drone crossing goal_y = 8 before
     touching the sphere at y = 8.9 (contact at 8.15) later in the same decision succeeds; the
-    drone climbing out of the altitude band (z <= 2) stops where it left it."""
+    drone climbing out of the altitude band (z <= 2) stops where it left it; the drone whose
+    contact with the box (front face at y = 8.25, contact from y = 8) comes in the substep that
+    crosses the goal fails there."""
     text = """
 name = "events"
 [corridor]
@@ -337,6 +339,11 @@ radius = 0.5
 kind = "sphere"
 pos = [0.0, 8.9, 1.0]
 radius = 0.5
+
+[[obstacle]]
+kind = "box"
+pos = [1.5, 8.5, 1.0]
+size = [1.0, 0.5, 1.0]
 """
     env = E.CorridorEnv(scene.loads(text, "events.toml"), E.EnvConfig(z_band=(0.3, 2.0)))
 
@@ -349,13 +356,13 @@ radius = 0.5
                 s.metrics["episode/collision"], s.metrics["episode/success"], s.info["clearance"],
                 s.metrics["reward/r2"])
 
-    p0 = jnp.array([[0.0, 1.9, 1.0], [0.0, 7.6, 1.0], [0.0, 1.0, 1.85]])
-    commands = jnp.array([[0.0, 3.0, 0.0], [0.0, 3.0, 0.0], [0.0, 0.0, 3.0]])
+    p0 = jnp.array([[0.0, 1.9, 1.0], [0.0, 7.6, 1.0], [0.0, 1.0, 1.85], [1.5, 7.6, 1.0]])
+    commands = jnp.array([[0.0, 3.0, 0.0], [0.0, 3.0, 0.0], [0.0, 0.0, 3.0], [0.0, 3.0, 0.0]])
     p, p_flown, done, trunc, coll, succ, clear, r2 = map(np.asarray, jax.jit(jax.vmap(one))(p0, commands))
-    np.testing.assert_array_equal(done, [1, 1, 1])
-    np.testing.assert_array_equal(trunc, [0, 0, 0])
-    np.testing.assert_array_equal(coll, [1, 0, 0])
-    np.testing.assert_array_equal(succ, [0, 1, 0])
+    np.testing.assert_array_equal(done, [1, 1, 1, 1])
+    np.testing.assert_array_equal(trunc, [0, 0, 0, 0])
+    np.testing.assert_array_equal(coll, [1, 0, 0, 1])
+    np.testing.assert_array_equal(succ, [0, 1, 0, 0])
     # Where the decision's end would have been.
     assert p_flown[0, 1] > 2.4 and p_flown[1, 1] > 8.15 and p_flown[2, 2] > 2.3
     # One substep (0.01 s) at ~3 m/s past the event, no more.
@@ -363,5 +370,6 @@ radius = 0.5
     np.testing.assert_allclose(np.linalg.norm(p[0] - [0.0, 3.0, 1.0]) - 0.75, clear[0], atol=1e-5)
     assert 8.0 <= p[1, 1] < 8.04 and clear[1] > 0.0
     assert 2.0 < p[2, 2] < 2.04 and clear[2] > 0.0
+    assert 8.0 <= p[3, 1] < 8.04 and -0.04 < clear[3] < 0.0
     # r2 scores the flight up to the event: |p_t - p_{t-1}| / ||d||, d = (0, 8, 1).
     np.testing.assert_allclose(r2, np.linalg.norm(p - np.asarray(p0), axis=1) / np.hypot(8.0, 1.0), rtol=1e-4)
