@@ -41,8 +41,11 @@ EOF
 
 [ $dry = 1 ] || nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv >> "$R/queue.log" 2>&1
 
-# Issue 5: whether batches above 262,144 fit, and why 131,072 did not (compile only).
-step mem 300 python3 bench/bench_env.py --memory --mm-counts 393216 524288 262144 131072 --steps 4
+# Issue 5: whether batches above 262,144 fit, and why 131,072 did not (compile only). On an
+# 80 GB card (65,536 fit an H100 on 2026-12-14) the sizes between that and the H200's 262,144.
+MIB=$( [ $dry = 1 ] || nvidia-smi --query-gpu=memory.total --format=csv,noheader,nounits 2>/dev/null | head -n 1)
+if [ "${MIB:-0}" -gt 100000 ] || [ $dry = 1 ]; then MM="393216 524288 262144 131072"; else MM="131072 98304 262144 65536"; fi
+step mem 300 python3 bench/bench_env.py --memory --mm-counts $MM --steps 4
 N=$(largest_fitting)
 log "largest multimodal batch whose plan fits: ${N:-none}"
 [ -n "$N" ] && step mm_time 300 python3 bench/bench_env.py --counts --mm-counts "$N" --ray-counts 1024 --steps 4 --reps 2
