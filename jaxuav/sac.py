@@ -20,9 +20,12 @@ with positions t = 0..L-1:
 Positions whose record is an episode's `last` observation carry no transition (their action
 is void) and are masked out of every loss. With `SACConfig.burn_in` = B > 0 a replayed
 sequence is B + eta + 1 records and positions t < B are context only (R2D2's burn-in): the
-networks run over all of them, the losses above are taken over t >= B. Q of a policy action
+networks run over all of them, the losses above are taken over t >= B (gradients still reach
+the burn-in activations through attention). Q of a policy action
 at position t uses the critic's two-stream call: history < t from the replayed (s, a), token
-t with the new action.
+t with the new action. E[.] is a mean over the batch's fitted positions, so each transition
+weighs the same whichever window holds it (a window cut short by an episode's end, or one
+with no transition at all, is not weighed as a whole one).
 Targets are updated softly with tau after every gradient step (Table 4: frequency 1).
 """
 
@@ -78,6 +81,13 @@ def _masked_mean(x, valid):
 def _fitted(last, burn_in: int):
     """Positions a loss is taken at: not an episode's void `last` record, not burn-in."""
     return (last == 0) & (jnp.arange(last.shape[0]) >= burn_in)
+
+
+def _position_weights(last, burn_in: int):
+    """[B] weights that turn the windows' own means into one mean over all fitted positions:
+    each window's share of them."""
+    n = jnp.sum(jax.vmap(lambda x: _fitted(x, burn_in))(last), axis=1).astype(jnp.float32)
+    return n / jnp.maximum(jnp.sum(n), 1.0)
 
 
 def critic_loss(nets: Networks, cfg: SACConfig, v_max, critic, target, actor, log_alpha, window, key):
@@ -150,11 +160,13 @@ def make_sac(nets: Networks, cfg: SACConfig, action_dim: int, v_max):
         losses, aux = jax.vmap(
             lambda w, k: critic_loss(nets, cfg, v_max, critic, target, actor, log_alpha, w, k)
         )(batch, keys)
-        return jnp.mean(losses), jax.tree.map(jnp.mean, aux)
+        w = _position_weights(batch["last"][:, :-1], cfg.burn_in)
+        return jnp.sum(w * losses), jax.tree.map(lambda x: jnp.sum(w * x), aux)
 
     def batched_actor_loss(actor, critic, log_alpha, batch, keys):
         losses, logp = jax.vmap(lambda w, k: actor_loss(nets, v_max, actor, critic, log_alpha, w, k, cfg.burn_in))(batch, keys)
-        return jnp.mean(losses), jnp.mean(logp)
+        w = _position_weights(batch["last"], cfg.burn_in)
+        return jnp.sum(w * losses), jnp.sum(w * logp)
 
     def update(state: SACState, batch, key):
         b = jax.tree.leaves(batch)[0].shape[0]

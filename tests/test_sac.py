@@ -4,6 +4,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from jaxuav import config as C
@@ -109,6 +110,31 @@ def test_non_finite_void_entries_leave_the_losses_finite():
     a_clean, logp_clean = S.actor_loss(fake_nets(), 1.0, {"scale": 1.0}, critic, jnp.log(0.5), WINDOW, None)
     assert float(a_loss) == pytest.approx(float(a_clean), rel=1e-6)
     assert float(logp) == pytest.approx(float(logp_clean), rel=1e-6)
+
+
+def test_batch_losses_weigh_every_fitted_position_alike():
+    """A window cut short by an episode's end counts for its fitted positions only: WINDOW
+    fits the critic at t = 0, 1 and the actor at t = 0, 1; CUT (an episode's last record at
+    t = 0) at t = 1 and t = 1, 2. The batch loss is the mean over those 3 + 3 positions, not
+    the mean of the two windows' means (the actor's after the critic's step)."""
+    cfg = C.SACConfig(gamma=0.9)
+    nets = fake_nets()
+    critic, target, actor = {"w": jnp.array([1.0, 2.0])}, {"w": jnp.array([0.5, 0.25])}, {"scale": 1.0}
+    cut = dict(WINDOW, last=jnp.array([True, False, False]), first=jnp.array([False, True, False]),
+               terminated=jnp.array([0.0, 0.0, 0.0]))
+    batch = jax.tree.map(lambda a, b: jnp.stack([a, b]), WINDOW, cut)
+    opt = S.optimizer(cfg)
+    state = S.SACState(actor=actor, critic=critic, target=target, log_alpha=jnp.log(jnp.float32(0.5)),
+                       actor_opt=opt.init(actor), critic_opt=opt.init(critic),
+                       alpha_opt=optax.adam(1e-3).init(jnp.float32(0.0)), updates=jnp.int32(0))
+    _, update = S.make_sac(nets, cfg, 2, 1.0)
+    new, m = update(state, batch, jax.random.PRNGKey(0))
+    c = [float(S.critic_loss(nets, cfg, 1.0, critic, target, actor, jnp.log(0.5), w, None)[0]) for w in (WINDOW, cut)]
+    a = [tuple(map(float, S.actor_loss(nets, 1.0, actor, new.critic, jnp.log(0.5), w, None))) for w in (WINDOW, cut)]
+    assert float(m["train/critic_loss"]) == pytest.approx((2 * c[0] + c[1]) / 3, rel=1e-6)
+    assert float(m["train/critic_loss"]) != pytest.approx((c[0] + c[1]) / 2, rel=1e-3)
+    assert float(m["train/actor_loss"]) == pytest.approx((2 * a[0][0] + 2 * a[1][0]) / 4, rel=1e-6)
+    assert float(m["train/entropy"]) == pytest.approx(-(2 * a[0][1] + 2 * a[1][1]) / 4, rel=1e-6)
 
 
 def test_burn_in_positions_are_context_only():
