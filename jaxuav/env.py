@@ -198,7 +198,7 @@ class CorridorEnv(Env):
             "episode": EpisodeStats.zeros().replace(passed=passed),
         }
         return State(pipeline_state=drone, obs={}, reward=zero, done=zero,
-                     metrics=self._metrics(jnp.zeros(5), info["episode"], zero), info=info)
+                     metrics=self._metrics(jnp.zeros(5), info["episode"], zero, zero), info=info)
 
     def _spread_start(self, key, layout, start, candidates: int = 16, margin: float = 0.3):
         """With probability `spread_starts`, a uniform point of the corridor box between the
@@ -292,11 +292,14 @@ class CorridorEnv(Env):
             obs={},
             reward=reward.astype(jnp.float32),
             done=done.astype(jnp.float32),
-            metrics=self._metrics(terms, ep, truncated.astype(jnp.float32)),
+            metrics=self._metrics(terms, ep, truncated.astype(jnp.float32),
+                                  (ep.steps - 1) * self.decision_dt + (k + 1) * cfg.flight.sim_dt),
             info=info,
         )
 
-    def _metrics(self, terms, ep: EpisodeStats, truncated):
+    def _metrics(self, terms, ep: EpisodeStats, truncated, flown_s):
+        """The episode's metrics after a decision; `flown_s` is its time up to the substep
+        the decision ended at (the goal crossing's, not the decision's end)."""
         m = {f"reward/{n}": terms[i] for i, n in enumerate(REWARD_TERMS)}
         m.update({
             "episode/return": ep.ret,
@@ -304,7 +307,7 @@ class CorridorEnv(Env):
             "episode/collision": ep.collision,
             "episode/timeout": truncated,
             "episode/steps": ep.steps.astype(jnp.float32),
-            "episode/time_to_goal": jnp.where(ep.success > 0, ep.steps * self.decision_dt, 0.0).astype(jnp.float32),
+            "episode/time_to_goal": jnp.where(ep.success > 0, flown_s, 0.0).astype(jnp.float32),
             "episode/path_length": ep.path_length,
             "episode/min_clearance": ep.min_clearance,
             "episode/obstacles_passed": ep.passed.astype(jnp.float32),

@@ -354,11 +354,11 @@ size = [1.0, 0.5, 1.0]
         flown = flight.fly(env.world, s.info["layout"], drone, command, env.config.flight)
         return (flight.position(s.pipeline_state), flight.position(flown), s.done, s.info["truncation"],
                 s.metrics["episode/collision"], s.metrics["episode/success"], s.info["clearance"],
-                s.metrics["reward/r2"])
+                s.metrics["reward/r2"], s.metrics["episode/time_to_goal"])
 
     p0 = jnp.array([[0.0, 1.9, 1.0], [0.0, 7.6, 1.0], [0.0, 1.0, 1.85], [1.5, 7.6, 1.0]])
     commands = jnp.array([[0.0, 3.0, 0.0], [0.0, 3.0, 0.0], [0.0, 0.0, 3.0], [0.0, 3.0, 0.0]])
-    p, p_flown, done, trunc, coll, succ, clear, r2 = map(np.asarray, jax.jit(jax.vmap(one))(p0, commands))
+    p, p_flown, done, trunc, coll, succ, clear, r2, ttg = map(np.asarray, jax.jit(jax.vmap(one))(p0, commands))
     np.testing.assert_array_equal(done, [1, 1, 1, 1])
     np.testing.assert_array_equal(trunc, [0, 0, 0, 0])
     np.testing.assert_array_equal(coll, [1, 0, 0, 1])
@@ -369,6 +369,8 @@ size = [1.0, 0.5, 1.0]
     assert 2.25 <= p[0, 1] < 2.25 + 0.04 and -0.04 < clear[0] < 0.0
     np.testing.assert_allclose(np.linalg.norm(p[0] - [0.0, 3.0, 1.0]) - 0.75, clear[0], atol=1e-5)
     assert 8.0 <= p[1, 1] < 8.04 and clear[1] > 0.0
+    # The goal at 0.4 m, 3 m/s: crossed in the 14th substep (0.14 s), not at the decision's end.
+    np.testing.assert_allclose(ttg, [0.0, 0.14, 0.0, 0.0], atol=1e-6)
     assert 2.0 < p[2, 2] < 2.04 and clear[2] > 0.0
     assert 8.0 <= p[3, 1] < 8.04 and -0.04 < clear[3] < 0.0
     # r2 scores the flight up to the event: |p_t - p_{t-1}| / ||d||, d = (0, 8, 1).
