@@ -170,7 +170,11 @@ def test_autoreset_fresh_start_and_layout():
     assert float(s2.done) == 1 and float(s2.info["truncation"]) == 1 and float(s2.info["first"]) == 0
     s3 = step(s2, jnp.zeros(3))  # the reset state of episode 2
     assert float(s3.done) == 0 and float(s3.info["first"]) == 1 and float(s3.reward) == 0
-    assert int(s3.info["episode"].steps) == 0
+    assert int(s3.info["episode"].steps) == 0 and float(s3.info["episode"].ret) == 0.0
+    assert float(s2.info["episode"].ret) != 0.0 and int(s3.info["episode"].passed) == 0
+    # The action given with a done state is void: the reset ignores it.
+    s3_other = step(s2, jnp.array([2.0, -2.0, 1.0]))
+    np.testing.assert_array_equal(np.asarray(s3_other.obs["state"]), np.asarray(s3.obs["state"]))
     p0 = np.asarray(flight.position(s0.pipeline_state))
     p3 = np.asarray(flight.position(s3.pipeline_state))
     assert not np.allclose(p0, p3), "a reset must draw a fresh start, never a cached one"
@@ -237,9 +241,15 @@ def test_spread_starts_clear_inside_and_credited():
 
 
 def test_spread_starts_off_is_the_paper_start(env1):
-    a = env1.reset(jax.random.PRNGKey(7))
-    b = E.CorridorEnv(env1.world, E.EnvConfig(spread_starts=0.0)).reset(jax.random.PRNGKey(7))
-    np.testing.assert_array_equal(np.asarray(a.obs["state"]), np.asarray(b.obs["state"]))
+    """With spread_starts = 0 (the default) every start lies in the corridor's start box
+    (start +- start_jitter), drawn across it, with no obstacle credited."""
+    assert env1.config.spread_starts == 0.0
+    s = jax.jit(jax.vmap(env1.reset))(jax.random.split(jax.random.PRNGKey(7), 64))
+    p = np.asarray(flight.position(s.pipeline_state))
+    c = env1.world.corridor
+    off = np.abs(p - np.asarray(c.start)) / np.asarray(c.start_jitter)
+    assert off.max() <= 1.0 + 1e-5 and (off.max(axis=0) > 0.8).all()
+    assert (np.asarray(s.info["episode"].passed) == 0).all()
     with pytest.raises(ValueError, match="spread_starts"):
         E.EnvConfig(spread_starts=1.5)
 
