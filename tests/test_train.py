@@ -11,7 +11,7 @@ from jaxuav import checkpoint as ckpt
 from jaxuav import config as C
 from jaxuav import train as T
 
-from probe_envs import OneStep
+from probe_envs import OneStep, Recall
 
 
 def probe_cfg(**kw):
@@ -30,9 +30,19 @@ def _strip(rows):
     return [{k: v for k, v in r.items() if k not in ("wall_s", "env_steps_per_s")} for r in rows]
 
 
-def test_resume_reproduces_uninterrupted_run(tmp_path, monkeypatch):
-    cfg = probe_cfg()
-    _, full = T.fit(cfg, tmp_path / "full", env=OneStep())
+RESUME_CASES = {
+    "mlp": (dict(), OneStep),
+    # 3-step episodes against 40-step chunks: the checkpoint falls inside episodes, so the
+    # actor's carried memory and the env's state mid-episode must come back exactly.
+    "gtrxl": (dict(agent="gtrxl", d_model=16, num_layers=1, num_heads=2, max_episode_steps=8), lambda: Recall(2)),
+}
+
+
+@pytest.mark.parametrize("case", sorted(RESUME_CASES))
+def test_resume_reproduces_uninterrupted_run(tmp_path, monkeypatch, case):
+    kw, make_env = RESUME_CASES[case]
+    cfg = probe_cfg(**kw)
+    _, full = T.fit(cfg, tmp_path / "full", env=make_env())
     assert len(full) == 4 and ckpt.has_checkpoint(tmp_path / "full")
 
     def stop_after_checkpoint(row, n):
@@ -40,10 +50,10 @@ def test_resume_reproduces_uninterrupted_run(tmp_path, monkeypatch):
             raise Stop
 
     with pytest.raises(Stop):
-        T.fit(cfg, tmp_path / "cut", env=OneStep(), progress=stop_after_checkpoint)
+        T.fit(cfg, tmp_path / "cut", env=make_env(), progress=stop_after_checkpoint)
     trainers = []
     monkeypatch.setattr(T, "make_train", lambda *a, make=T.make_train, **k: trainers.append(make(*a, **k)) or trainers[-1])
-    _, resumed = T.fit(cfg, tmp_path / "cut", resume=True, env=OneStep())
+    _, resumed = T.fit(cfg, tmp_path / "cut", resume=True, env=make_env())
     assert [r["chunk"] for r in resumed] == [0, 1, 2, 3]
     assert trainers[0].run_chunk._cache_size() == 1  # the restored state and its successors: one program
     assert _strip(resumed) == _strip(full)
