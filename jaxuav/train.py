@@ -189,7 +189,8 @@ def make_train(config: TrainConfig, env: Env | None = None) -> Trainer:
             return c, m
 
         sac_state, ms = jax.lax.scan(one, sac_state, jax.random.split(key, cfg.sac.grad_updates_per_step))
-        return sac_state, jax.tree.map(lambda x: x[-1], ms)
+        # The mean of the G updates' metrics, not the last update's alone.
+        return sac_state, jax.tree.map(lambda x: jnp.mean(x, axis=0), ms)
 
     def iteration(ts: TrainState, _):
         key, k_act, k_rand, k_learn = jax.random.split(ts.key, 4)
