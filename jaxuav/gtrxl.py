@@ -187,12 +187,15 @@ class RelMultiHeadAttention(nn.Module):
         u = self.param("u", nn.initializers.zeros, (heads, head_dim))
         v = self.param("v", nn.initializers.zeros, (heads, head_dim))
 
-        content = jnp.einsum("qhc,khc->hqk", query + u.astype(dtype), key)
+        # Scores accumulate in float32 whatever the compute dtype, so that the softmax sees
+        # logits that were never rounded to bfloat16.
+        f32 = jnp.float32
+        content = jnp.einsum("qhc,khc->hqk", query + u.astype(dtype), key, preferred_element_type=f32)
         # One score per (query, distance) then a constant-index gather: cheaper than
         # projecting R for every (query, key) pair.
-        by_distance = jnp.einsum("qhc,phc->hqp", query + v.astype(dtype), rel_key)
+        by_distance = jnp.einsum("qhc,phc->hqp", query + v.astype(dtype), rel_key, preferred_element_type=f32)
         position = by_distance[:, np.arange(dist.shape[0])[:, None], dist]
-        logits = (content + position).astype(jnp.float32) / np.sqrt(head_dim)
+        logits = (content + position) / np.sqrt(head_dim)
         logits = jnp.where(allowed[None], logits, _MASKED_LOGIT)
         weights = jax.nn.softmax(logits, axis=-1).astype(dtype)
         attended = jnp.einsum("hqk,khc->qhc", weights, value)

@@ -237,6 +237,28 @@ def test_bfloat16_step_matches_window(params):
     assert err < 1e-2
 
 
+def _equations(jaxpr):
+    """Every equation of a jaxpr and of the jaxprs nested in it (pjit, scan, remat)."""
+    for eqn in jaxpr.eqns:
+        yield eqn
+        for value in eqn.params.values():
+            for sub in value if isinstance(value, (list, tuple)) else [value]:
+                inner = getattr(sub, "jaxpr", sub)
+                if hasattr(inner, "eqns"):
+                    yield from _equations(inner)
+
+
+def test_bfloat16_attention_scores_accumulate_in_float32(params):
+    """The content and position scores of every layer (two products each) take bfloat16
+    operands and give float32, so the softmax's logits are never rounded to bfloat16."""
+    cfg = gtrxl.GTrXLConfig(dtype="bfloat16")
+    x, first = _tokens(jax.random.key(16), 8), _first(8)
+    jaxpr = jax.make_jaxpr(gtrxl.GTrXL(cfg).apply)(params, x, first).jaxpr
+    mixed = [eqn for eqn in _equations(jaxpr) if eqn.primitive.name == "dot_general"
+             and all(v.aval.dtype == jnp.bfloat16 for v in eqn.invars) and eqn.outvars[0].aval.dtype == jnp.float32]
+    assert len(mixed) == 2 * cfg.num_layers
+
+
 def test_unrolled_layers_match_scanned(params):
     """scan_layers runs the same stacked parameters as one lax.scan instead of a Python loop:
     same numbers on the window, step and two-stream paths."""
