@@ -1,7 +1,9 @@
 """The training loop end to end: checkpoints, exact resume, refused checkpoints, NaN stop, CLI."""
 
+import gc
 import json
 import pathlib
+import time
 
 import jax
 import numpy as np
@@ -125,15 +127,33 @@ def test_checkpoint_keeps_last_and_best_and_config(tmp_path):
     assert int(tree["env_steps"]) in [r["env_steps"] for r in rows if r.get("best")]
 
 
-def test_mismatched_checkpoint_is_refused(tmp_path):
+def _refused_in_one_line(capfd, caplog, match, restore):
+    """`restore()` raises one short CheckpointError line, and orbax's other reads, still in
+    flight when the first one failed, print nothing (they printed thousands of lines of
+    tracebacks: "Event loop is closed", coroutines and tasks whose exception nobody read)."""
+    capfd.readouterr()
+    caplog.clear()
+    with pytest.raises(ckpt.CheckpointError, match=match) as e:
+        restore()
+    assert len(str(e.value)) < 500 and "\n" not in str(e.value), str(e.value)
+    time.sleep(1.0)  # what a late read would print, and what it would leave to collect
+    gc.collect()
+    err = capfd.readouterr().err
+    assert "Traceback" not in err and "Event loop is closed" not in err, err[:2000]
+    assert not [r for r in caplog.records if "never retrieved" in r.getMessage()]
+
+
+@pytest.mark.filterwarnings("error::pytest.PytestUnraisableExceptionWarning")
+def test_mismatched_checkpoint_is_refused(tmp_path, capfd, caplog):
     cfg = probe_cfg(total_steps=8 * 40 * 2)
     T.fit(cfg, tmp_path / "r", env=OneStep())
     other = probe_cfg(total_steps=8 * 40 * 2, mlp_hidden=48)
-    with pytest.raises(ckpt.CheckpointError, match="does not match|expected"):
-        ckpt.restore(tmp_path / "r", _abstract(other), "last")
+    _refused_in_one_line(capfd, caplog, "does not match|expected",
+                         lambda: ckpt.restore(tmp_path / "r", _abstract(other), "last"))
 
 
-def test_corrupt_checkpoint_is_refused(tmp_path):
+@pytest.mark.filterwarnings("error::pytest.PytestUnraisableExceptionWarning")
+def test_corrupt_checkpoint_is_refused(tmp_path, capfd, caplog):
     cfg = probe_cfg(total_steps=8 * 40 * 2)
     T.fit(cfg, tmp_path / "r", env=OneStep())
     d, step = ckpt.resolve(tmp_path / "r", "last")
@@ -141,8 +161,7 @@ def test_corrupt_checkpoint_is_refused(tmp_path):
     assert files
     for p in files:
         p.write_bytes(b"\0garbage" * 8)
-    with pytest.raises(ckpt.CheckpointError, match=str(step)):
-        ckpt.restore(tmp_path / "r", _abstract(cfg), "last")
+    _refused_in_one_line(capfd, caplog, str(step), lambda: ckpt.restore(tmp_path / "r", _abstract(cfg), "last"))
     with pytest.raises(ckpt.CheckpointError, match="no such"):
         ckpt.resolve(tmp_path / "nothing")
 
