@@ -67,6 +67,9 @@ def main(argv=None) -> int:
         out = pathlib.Path(args.out or f"runs/{pathlib.Path(cfg.scene).stem}-{cfg.agent}-{cfg.obs}-s{cfg.seed}")
         if out.exists() and not out.is_dir():
             raise ValueError(f"--out {out}: is a file, not a run directory")
+        blocker = next((p for p in out.parents if p.exists() and not p.is_dir()), None)
+        if blocker is not None:
+            raise ValueError(f"--out {out}: {blocker} is a file, not a directory")
         if not args.resume and has_checkpoint(out):
             print(f"error: {out} already holds a run; pass --resume to continue it or --out for a new one", file=sys.stderr)
             return 2

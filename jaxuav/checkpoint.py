@@ -103,8 +103,20 @@ class Checkpointer:
         steps = self.best.all_steps()
         self.best_score = -float("inf")
         if steps:
-            meta = self.best.restore(steps[-1], args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
-            self.best_score = float(meta.get("score", -float("inf")))
+            meta_file = root / "best" / str(steps[-1]) / "meta" / "metadata"
+            try:
+                score = json.loads(meta_file.read_text()).get("score")
+                self.best_score = -float("inf") if score is None else float(score)
+            except (OSError, AttributeError, TypeError, ValueError) as e:
+                self.close()
+                raise CheckpointError(f"{meta_file}: the best checkpoint's metadata is unreadable ({e}); move "
+                                      f"{meta_file.parent.parent} aside to go on (the last checkpoints are not "
+                                      f"affected)") from None
+
+    def beats_best(self, score: float | None) -> bool:
+        """Whether a checkpoint of this score would be saved to `best`. Ties go to the later
+        checkpoint: the same score after more training."""
+        return score is not None and score >= self.best_score
 
     def save(self, step: int, tree: dict, meta: dict, score: float | None = None) -> bool:
         """Save to `last`; also to `best` when `score` beats the best so far. Returns is-best."""
@@ -112,11 +124,15 @@ class Checkpointer:
         tree = _pack(tree)
         args = ocp.args.Composite(state=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta))
         self.last.save(step, args=args, force=True)
-        # Ties go to the later checkpoint: the same score after more training.
-        is_best = score is not None and score >= self.best_score
+        is_best = self.beats_best(score)
         if is_best:
             self.best_score = score
             self.best.wait_until_finished()
+            # A run resumed from an older `last` (the newest one moved aside) can reach the
+            # step of the best again, or beat a best saved at a later step: the new one replaces it.
+            for old in self.best.all_steps():
+                if old >= step:
+                    self.best.delete(old)
             self.best.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta)), force=True)
         return is_best
 

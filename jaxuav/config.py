@@ -306,5 +306,9 @@ def override(cfg: TrainConfig, assignments: list[str]) -> TrainConfig:
             node = node[p]
         if parts[-1] not in node:
             raise ValueError(f"override {a!r}: unknown field {key!r}")
+        if isinstance(node[parts[-1]], dict) and isinstance(value, dict):
+            # A whole section (`sac={"gamma": 0.9}`) sets the fields it names; the others keep
+            # the preset's values instead of falling back to the dataclass defaults.
+            value = {**node[parts[-1]], **value}
         node[parts[-1]] = value
     return from_dict(d)

@@ -323,6 +323,35 @@ def resume_config(out, total_steps: int | None = None) -> tuple[TrainConfig, dic
     return dataclasses.replace(cfg, total_steps=total_steps), meta
 
 
+def read_metrics(path) -> list[dict]:
+    """The rows of a run's metrics.jsonl ([] when there is none). An unfinished last line (a
+    run killed while writing it) is dropped with a warning; any other bad line is refused with
+    its file and line number."""
+    import json
+    import pathlib
+
+    path = pathlib.Path(path)
+    if not path.exists():
+        return []
+    text = path.read_text()
+    lines = text.splitlines()
+    rows = []
+    for i, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+            if not isinstance(row, dict) or not isinstance(row.get("chunk"), int):
+                raise ValueError("not a row of a chunk")
+        except ValueError as e:
+            if i == len(lines) - 1 and not text.endswith("\n"):
+                print(f"warning: {path}: line {i + 1} was cut off mid-write; dropped", file=sys.stderr)
+                break
+            raise ValueError(f"{path}: line {i + 1} is not a metrics row ({e})") from None
+        rows.append(row)
+    return rows
+
+
 def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None = None, env: Env | None = None,
         time_limit_s: float | None = None, total_steps: int | None = None):
     """Train `cfg` into run directory `out` (config.json, metrics.jsonl, checkpoints, curves.png).
@@ -363,26 +392,28 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
             scene_text = scene.read_text(scene.scene_path(cfg.scene))
         env = make_env(cfg, scene_text)
     trainer = make_train(cfg, env)  # a bad scene or config fails here, before the run directory is touched
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(C.to_json(cfg))
-    if scene_text is not None:
-        (out / "scene.toml").write_text(scene_text)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ValueError(f"{out}: cannot create the run directory ({e.strerror or e})") from None
     key = jax.random.PRNGKey(cfg.seed)
     ts = trainer.init(key)
     with_replay = ckpt.includes_replay(cfg, ts)
+    metrics_path = out / "metrics.jsonl"
+    rows = []
     if resume:
         tree, _ = ckpt.restore(out, ckpt.abstract_target(cfg, ts), "last")
         # Every leaf committed to the restored one's device: orbax leaves the empty arrays of
         # the MJX state uncommitted, and that mix made the second chunk compile run_chunk again.
         ts = jax.device_put(ts.replace(**tree), jax.tree.leaves(tree)[0].sharding)
+        rows = [r for r in read_metrics(metrics_path) if r["chunk"] < start_chunk]
     saver = ckpt.Checkpointer(out, cfg.keep_checkpoints)
+    # Only now, with the checkpoint restored and the run's files readable, is anything of the
+    # run directory written: a refused resume leaves it as it was.
+    (out / "config.json").write_text(C.to_json(cfg))
+    if scene_text is not None:
+        (out / "scene.toml").write_text(scene_text)
     n_chunks = cfg.iterations // cfg.iters_per_chunk
-    metrics_path = out / "metrics.jsonl"
-    if resume and metrics_path.exists():
-        rows = [json.loads(line) for line in metrics_path.read_text().splitlines() if line.strip()]
-        rows = [r for r in rows if r["chunk"] < start_chunk]
-    else:
-        rows = []
     metrics_path.write_text("".join(json.dumps(r) + "\n" for r in rows))
     steps0 = int(ts.env_steps)
     writer = _tensorboard(out, purge_after=steps0 if resume else None)
@@ -403,6 +434,7 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
                            else "interrupt" if interrupt.requested else None)
                 row = {"chunk": c, "env_steps": env_steps, "wall_s": round(wall0 + wall, 3),
                        "env_steps_per_s": cfg.env_steps_per_chunk / max(now - t_prev, 1e-9), **m}
+                meta = None
                 if (c + 1) % cfg.eval_every == 0 or c == n_chunks - 1 or stopped:
                     e = {k: float(v) for k, v in jax.device_get(trainer.evaluate(ts.sac.actor, _eval_key(cfg, c))).items()}
                     if e.get("eval/success_rate") == 0.0:
@@ -412,12 +444,17 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
                             "replay": with_replay}
                     if scene_text is not None:
                         meta["scene_toml"] = scene_text
-                    row["best"] = saver.save(env_steps, ckpt.state_tree(ts, with_replay), meta, score_of(row))
+                    row["best"] = saver.beats_best(score_of(row))
                 if stopped and c < n_chunks - 1:
                     row["stopped"] = stopped
                 rows.append(row)
+                # The row before its checkpoint: a run killed in between resumes from the
+                # previous checkpoint and drops this row, where the other order would leave a
+                # checkpoint whose row was never written.
                 with metrics_path.open("a") as f:
                     f.write(json.dumps(row) + "\n")
+                if meta is not None:
+                    saver.save(env_steps, ckpt.state_tree(ts, with_replay), meta, score_of(row))
                 if writer is not None:
                     for k, v in row.items():
                         if isinstance(v, float) and "/" in k:

@@ -1,8 +1,10 @@
 """The training loop end to end: checkpoints, exact resume, refused checkpoints, NaN stop, CLI."""
 
+import dataclasses
 import gc
 import json
 import pathlib
+import shutil
 import time
 
 import jax
@@ -125,6 +127,33 @@ def test_checkpoint_keeps_last_and_best_and_config(tmp_path):
     assert C.from_dict(json.loads((tmp_path / "r/config.json").read_text())) == cfg
     tree, _ = ckpt.restore(tmp_path / "r", _abstract(cfg), "best")
     assert int(tree["env_steps"]) in [r["env_steps"] for r in rows if r.get("best")]
+    # The newest `last` moved aside (say it was corrupt): the run resumes from the one before
+    # and reaches the best's step again (ties go to the later one), which it replaces; it
+    # stopped there with "Checkpoint for step 2560 already exists" and no row for that chunk.
+    assert ckpt.resolve(tmp_path / "r", "best")[1] == last[-1]
+    shutil.move(tmp_path / "r/checkpoints/last" / str(last[-1]), tmp_path / "aside")
+    _, again = T.fit(cfg, tmp_path / "r", resume=True, env=OneStep())
+    assert _strip(again) == _strip(rows) and again[-1]["best"]
+    assert _strip(T.read_metrics(tmp_path / "r/metrics.jsonl")) == _strip(rows)
+    assert ckpt.resolve(tmp_path / "r", "best")[1] == ckpt.resolve(tmp_path / "r", "last")[1] == last[-1]
+    # An unreadable best is refused by its file, not as a bare JSON error.
+    (tmp_path / "r/checkpoints/best" / str(last[-1]) / "meta/metadata").write_text("garbage")
+    with pytest.raises(ckpt.CheckpointError, match=f"best/{last[-1]}/meta/metadata: .*unreadable.*aside"):
+        ckpt.Checkpointer(tmp_path / "r")
+
+
+def test_metrics_file_cut_mid_write_loses_only_its_last_line(tmp_path, capsys):
+    path = tmp_path / "metrics.jsonl"
+    rows = [{"chunk": 0, "env_steps": 8}, {"chunk": 1, "env_steps": 16}]
+    text = "".join(json.dumps(r) + "\n" for r in rows)
+    path.write_text(text + '{"chunk": 2, "env_st')
+    assert T.read_metrics(path) == rows
+    assert "line 3 was cut off" in capsys.readouterr().err
+    path.write_text(text)
+    assert T.read_metrics(path) == rows and T.read_metrics(tmp_path / "none.jsonl") == []
+    path.write_text(json.dumps(rows[0]) + "\nnot json\n" + json.dumps(rows[1]) + "\n")
+    with pytest.raises(ValueError, match="metrics.jsonl: line 2 is not a metrics row"):
+        T.read_metrics(path)
 
 
 def _refused_in_one_line(capfd, caplog, match, restore):
@@ -162,6 +191,15 @@ def test_corrupt_checkpoint_is_refused(tmp_path, capfd, caplog):
     for p in files:
         p.write_bytes(b"\0garbage" * 8)
     _refused_in_one_line(capfd, caplog, str(step), lambda: ckpt.restore(tmp_path / "r", _abstract(cfg), "last"))
+    # A refused resume writes nothing: config.json keeps the run's total, not the asked one.
+    before = (tmp_path / "r/config.json").read_text()
+    with pytest.raises(ckpt.CheckpointError, match="corrupt"):
+        T.fit(cfg, tmp_path / "r", resume=True, env=OneStep(), total_steps=cfg.total_steps * 2)
+    assert (tmp_path / "r/config.json").read_text() == before
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    with pytest.raises(ValueError, match="file/run: cannot create the run directory"):
+        T.fit(cfg, blocker / "run", env=OneStep())
     with pytest.raises(ckpt.CheckpointError, match="no such"):
         ckpt.resolve(tmp_path / "nothing")
 
@@ -232,6 +270,12 @@ def test_config_overrides_and_errors():
     assert C.override(cfg, ["cnn_chunk=0"]).cnn_chunk == 0
     assert C.override(cfg, ["sac.target_entropy=null"]).sac.target_entropy is None
     assert C.override(cfg, ["sac.target_entropy=-2"]).sac.target_entropy == -2.0
+    # A whole section sets the fields it names and keeps the preset's others (it replaced them
+    # all with the dataclass defaults: batch 256 and window 16 in place of the cpu preset's).
+    merged = C.override(cfg, ['sac={"gamma": 0.9}'])
+    assert merged.sac == dataclasses.replace(cfg.sac, gamma=0.9)
+    with pytest.raises(ValueError, match="gama"):
+        C.override(cfg, ['sac={"gama": 0.9}'])
 
 
 def _cli():
