@@ -98,6 +98,9 @@ def run(args) -> int:
 
     if args.episodes < 1:
         raise ValueError(f"--episodes {args.episodes}: expected >= 1")
+    if args.policy == "expert" and args.checkpoint:
+        raise ValueError(f"--policy expert flies the scripted expert, not a checkpoint: drop {args.checkpoint} "
+                         f"(and give the scene with --scene)")
     if args.policy == "agent":
         cfg, trainer, actor, meta = _load_agent(args)
         scenes = [trainer.eval_env.world.scene]
@@ -121,7 +124,11 @@ def run(args) -> int:
     elif args.scene:
         scenes = [str(sc.scene_path(s)) for s in args.scene]
         named = "-".join(pathlib.Path(s).stem for s in scenes)
+    # Every scene read and checked before the output directory exists: a bad one leaves none.
+    scenes = [src if isinstance(src, sc.Scene) else sc.load(src) for src in scenes]
     out = pathlib.Path(args.out) if args.out else _default_out(args, named)
+    if out.exists() and not out.is_dir():
+        raise EvalError(f"--out {out}: is a file, not a directory")
     try:
         out.mkdir(parents=True, exist_ok=True)
         probe = out / ".write-test"
@@ -134,7 +141,7 @@ def run(args) -> int:
     arrays = {}
     key = jax.random.PRNGKey(args.seed)
     for src in scenes:
-        env = E.CorridorEnv(src if isinstance(src, sc.Scene) else sc.scene_path(src), E.EnvConfig(**env_cfg))
+        env = E.CorridorEnv(src, E.EnvConfig(**env_cfg))
         path = env.world.scene.path
         name = env.world.scene.name
         base, k = name, 2

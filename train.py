@@ -48,7 +48,7 @@ def main(argv=None) -> int:
     from jaxuav import config as C
     from jaxuav.checkpoint import CheckpointError, has_checkpoint
     from jaxuav.scene import SceneError, scene_path
-    from jaxuav.train import TrainingDiverged, fit, resume_config
+    from jaxuav.train import TrainingDiverged, fit, load_scene, resume_config
 
     compile_cache.enable()
     try:
@@ -83,6 +83,9 @@ def main(argv=None) -> int:
                 print(f"{out}: the run is complete ({meta['env_steps']} env steps); "
                       f"train it on with --resume --steps N (N > {meta['env_steps']})")
                 return 0
+        # The scene is read and checked before the banner: its errors are the user's input's,
+        # not something that went wrong while compiling.
+        load_scene(cfg, meta.get("scene_toml") if args.resume else None)
         what = "resuming a run" if args.resume else f"{name} preset"
         print(f"jaxuav: {what} on {jax.default_backend()} ({jax.devices()[0].device_kind}); "
               f"{cfg.agent}-SAC, {cfg.obs}, {cfg.num_drones} drones, {cfg.total_steps} env steps -> {out}\n"

@@ -94,6 +94,11 @@ class TrainConfig:
         for name in ("random_steps", "replay_size", "cnn_chunk"):
             if getattr(self, name) < 0:
                 problems.append(f"{name} = {getattr(self, name)}: expected >= 0")
+        if self.agent == "gtrxl" and self.d_model % max(self.num_heads, 1):
+            problems.append(f"d_model = {self.d_model}, num_heads = {self.num_heads}: d_model must be a "
+                            f"multiple of num_heads")
+        if self.dtype not in ("float32", "bfloat16"):
+            problems.append(f"dtype = {self.dtype!r}: expected 'float32' or 'bfloat16'")
         if min(self.image_hw) < 1:
             problems.append(f"image_hw = {list(self.image_hw)}: expected a positive height and width")
         if self.sac.burn_in > 0 and self.agent != "gtrxl":

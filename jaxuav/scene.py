@@ -144,8 +144,11 @@ class Scene:
 
 
 def _where(path, obstacle=None, field=None) -> str:
+    """`path: obstacle[i] (kind): field 'f'`; `obstacle` is (index, kind), or a table's name."""
     s = str(path)
-    if obstacle is not None:
+    if isinstance(obstacle, str):
+        s += f": {obstacle}"
+    elif obstacle is not None:
         s += f": obstacle[{obstacle[0]}] ({obstacle[1]})"
     if field is not None:
         s += f": field '{field}'"
@@ -155,7 +158,12 @@ def _where(path, obstacle=None, field=None) -> str:
 def _number(path, where_o, name, value, what="a number") -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise SceneError(f"{_where(path, where_o, name)}: expected {what}, got {value!r}")
-    if not math.isfinite(value):
+    try:
+        finite = math.isfinite(value)
+    except OverflowError:  # an integer beyond any float
+        raise SceneError(f"{_where(path, where_o, name)}: expected a finite number, got an integer of "
+                         f"{len(str(abs(value)))} digits") from None
+    if not finite:
         raise SceneError(f"{_where(path, where_o, name)}: expected a finite number, got {value!r}")
     return float(value)
 
@@ -233,8 +241,11 @@ def _parse_table(path, where_o, table: dict, specs: dict, allow_range: bool, ski
     return lo, hi
 
 
-def loads(text: str, path: str = "<string>", *, drone_radius: float | None = None) -> Scene:
-    """Parse and validate scene TOML text (see `load`)."""
+def loads(text: str, path: str = "<string>", *, drone_radius: float | None = None,
+          default_name: str | None = None) -> Scene:
+    """Parse and validate scene TOML text (see `load`). `path` names the text in errors and
+    `Scene.path`; the scene's name, unless the text gives one, is `default_name` or the
+    stem of `path`."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
@@ -245,7 +256,7 @@ def loads(text: str, path: str = "<string>", *, drone_radius: float | None = Non
             raise SceneError(f"{path}: unknown top-level key '{k}' (allowed: {', '.join(sorted(known))})")
     if "corridor" not in data or not isinstance(data["corridor"], dict):
         raise SceneError(f"{path}: missing [corridor] table")
-    clo, _ = _parse_table(path, None, data["corridor"], CORRIDOR_FIELDS, allow_range=False)
+    clo, _ = _parse_table(path, "[corridor]", data["corridor"], CORRIDOR_FIELDS, allow_range=False)
     corridor = Corridor(
         length=float(clo["length"]), width=float(clo["width"]), height=float(clo["height"]),
         goal_y=float(clo["goal_y"]), start=tuple(float(v) for v in clo["start"]),
@@ -266,7 +277,7 @@ def loads(text: str, path: str = "<string>", *, drone_radius: float | None = Non
             )
         lo, hi = _parse_table(path, (i, kind), t, OBSTACLE_FIELDS[kind], True, skip=("kind",))
         obstacles.append(Obstacle(i, kind, lo, hi))
-    name = data.get("name", pathlib.Path(path).stem)
+    name = data.get("name", default_name or pathlib.Path(path).stem)
     if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", name):
         # It names the scene's figures and rows in eval.py's output, so it must be a file name.
         raise SceneError(f"{path}: field 'name': expected a non-empty name of letters, digits, '_', '-' or '.', "
@@ -592,6 +603,8 @@ def _check_kind(o: Obstacle, p: dict, c: Corridor, r: float) -> list[tuple[str, 
         for f in ("0", "1"):
             if not _point_in_section(c, p["x" + f], p["z" + f]):
                 bad.append(("x" + f, f"end point ({p['x' + f]:g}, {p['z' + f]:g}) is outside the section"))
+        if not bad and np.allclose((p["x0"], p["z0"]), (p["x1"], p["z1"])):
+            bad.append(("x1", f"both end points are ({p['x0']:g}, {p['z0']:g}): a bar needs two distinct ends"))
         free = _section_clearance(c, (p["x0"], p["z0"]), (p["x1"], p["z1"]), p["radius"])
         if not bad and (why := _narrow("the widest opening left beside the cylinder", 2 * free, r)):
             bad.append(("radius", why))
@@ -952,19 +965,21 @@ SCENES_DIR = pathlib.Path(__file__).resolve().parent.parent / "scenes"
 
 
 def scene_path(name_or_path) -> pathlib.Path:
-    """A scene file by path, or by bare name ('env1') from the repository's scenes/.
+    """A scene file by path (`.toml` may be left off), or by bare name ('env1') from the
+    repository's scenes/.
 
     A relative path that is not found from the working directory is looked up from the
     repository's root as well, so that the default `scenes/env1.toml` (and a checkpoint's
     config that names it) works from any directory."""
     p = pathlib.Path(name_or_path)
-    if p.exists():
-        return p
-    if not p.is_absolute() and (SCENES_DIR.parent / p).exists():
-        return SCENES_DIR.parent / p
-    if p.suffix == ".toml":
-        return p
-    return SCENES_DIR / f"{name_or_path}.toml"
+    if p.suffix != ".toml" and len(p.parts) == 1 and not p.exists():
+        return SCENES_DIR / f"{p}.toml"
+    for q in (p,) if p.suffix == ".toml" else (p, p.with_name(p.name + ".toml")):
+        if q.exists():
+            return q
+        if not q.is_absolute() and (SCENES_DIR.parent / q).exists():
+            return SCENES_DIR.parent / q
+    return p  # not found: the error names the path as given
 
 
 # ----------------------------------------------------------------------------- CLI
@@ -1003,6 +1018,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.samples < 0:
         ap.error(f"--samples {args.samples}: expected >= 0")
+    if args.samples and not args.png:
+        ap.error(f"--samples {args.samples}: the samples are drawn in the --png figure; give --png too")
+    if args.png and pathlib.Path(args.png).suffix.lower() not in (".png", ".pdf", ".svg", ".jpg", ".jpeg"):
+        ap.error(f"--png {args.png}: expected a file name ending in .png (or .pdf, .svg, .jpg)")
     try:
         world = load_world(scene_path(args.file))
     except SceneError as e:

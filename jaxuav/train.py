@@ -35,6 +35,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
+import pathlib
 import signal
 import sys
 import threading
@@ -106,18 +107,30 @@ def network_config(cfg: TrainConfig, env: Env) -> NetworkConfig:
     )
 
 
-def make_env(cfg: TrainConfig, scene_text: str | None = None):
-    """The corridor environment of a config (scene, observation mode, episode length, rewards).
+def load_scene(cfg: TrainConfig, scene_text: str | None = None):
+    """The run's scene, parsed and checked: the file `cfg.scene` names, or `scene_text`, the
+    TOML as a run saved it (checkpoint metadata), so that resuming or evaluating a run flies
+    its own corridor whatever became of that file. Raises SceneError naming which."""
+    from jaxuav import scene
 
-    `scene_text`: the scene's TOML as a run saved it (checkpoint metadata), so that resuming
-    or evaluating a run flies its own corridor whatever became of the file `cfg.scene` names."""
+    if scene_text is None:
+        return scene.load(cfg.scene)
+    # An error in the copy is the copy's, not the file's, which may have changed since.
+    return scene.loads(scene_text, f"{cfg.scene} (the copy saved with the run)",
+                       default_name=pathlib.Path(cfg.scene).stem)
+
+
+def make_env(cfg: TrainConfig, source=None):
+    """The corridor environment of a config (observation mode, episode length, rewards) in
+    its scene: `source` is a parsed `Scene`, or the TOML a run saved (or None) as
+    `load_scene` reads it."""
     from jaxuav import camera
     from jaxuav import env as E
     from jaxuav import scene
 
     cam = camera.Camera(height=cfg.image_hw[0], width=cfg.image_hw[1])
-    src = scene.scene_path(cfg.scene) if scene_text is None else scene.loads(scene_text, cfg.scene)
-    return E.CorridorEnv(src, E.EnvConfig(obs=cfg.obs, camera=cam, max_steps=cfg.max_episode_steps, rewards=cfg.rewards))
+    parsed = source if isinstance(source, scene.Scene) else load_scene(cfg, source)
+    return E.CorridorEnv(parsed, E.EnvConfig(obs=cfg.obs, camera=cam, max_steps=cfg.max_episode_steps, rewards=cfg.rewards))
 
 
 def make_train(config: TrainConfig, env: Env | None = None) -> Trainer:
@@ -328,7 +341,6 @@ def read_metrics(path) -> list[dict]:
     run killed while writing it) is dropped with a warning; any other bad line is refused with
     its file and line number."""
     import json
-    import pathlib
 
     path = pathlib.Path(path)
     if not path.exists():
@@ -372,7 +384,6 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
     TrainingDiverged on a non-finite loss, before that state is saved.
     """
     import json
-    import pathlib
 
     from jaxuav import checkpoint as ckpt
     from jaxuav import config as C
@@ -389,8 +400,11 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
         # The run keeps its scene's text (scene.toml, checkpoint metadata): an edited or moved
         # file changes nothing for its resume or its evaluation.
         if scene_text is None:
-            scene_text = scene.read_text(scene.scene_path(cfg.scene))
-        env = make_env(cfg, scene_text)
+            path = scene.scene_path(cfg.scene)
+            scene_text = scene.read_text(path)
+            env = make_env(cfg, scene.loads(scene_text, str(path)))
+        else:
+            env = make_env(cfg, scene_text)
     trainer = make_train(cfg, env)  # a bad scene or config fails here, before the run directory is touched
     try:
         out.mkdir(parents=True, exist_ok=True)

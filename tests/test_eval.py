@@ -105,7 +105,15 @@ def test_eval_flies_the_runs_own_scene_into_a_folder_per_choice(outputs, tmp_pat
         assert ev.main([str(run), "--episodes", "2", "--no-gif"]) == 0
     finally:
         moved.rename(scene)
-    assert json.loads((run / "eval" / f"best-{step}" / "summary.json").read_text())["scenes"]["short"]["episodes"] == 2
+    row = json.loads((run / "eval" / f"best-{step}" / "summary.json").read_text())["scenes"]["short"]
+    assert row["episodes"] == 2 and row["scene"].endswith("short.toml (the copy saved with the run)")
+    # A bad copy is blamed on the copy, not on the scene file of that name (which is fine).
+    from jaxuav import config as C
+    from jaxuav import scene as sc
+    from jaxuav import train as T
+
+    with pytest.raises(sc.SceneError, match=r"short.toml \(the copy saved with the run\): TOML syntax error"):
+        T.make_env(C.from_dict(ckpt.read_meta(run, "best")["config"]), "[corridor")
     # Another choice of scenes writes beside it, and two files of one name both get a row.
     assert ev.main([str(run / "checkpoints" / "best" / str(step)), "--episodes", "2", "--no-gif",
                     "--scene", str(scene), "--scene", str(scene)]) == 0
@@ -138,6 +146,14 @@ def test_eval_errors(tmp_path, outputs, capsys):
     blocker.write_text("x")
     assert ev.main(["--policy", "expert", "--out", str(blocker / "sub")]) == 2
     assert "cannot write" in capsys.readouterr().err
+    assert ev.main(["--policy", "expert", "--out", str(blocker)]) == 2
+    assert "is a file, not a directory" in capsys.readouterr().err
+    # A checkpoint beside --policy expert is refused, not ignored.
+    assert ev.main([str(outputs / "run"), "--policy", "expert", "--out", str(tmp_path / "x")]) == 2
+    assert "drop" in capsys.readouterr().err and not (tmp_path / "x").exists()
+    # A scene that cannot be read leaves no output directory behind.
+    assert ev.main(["--policy", "expert", "--scene", "no_such_scene", "--out", str(tmp_path / "y")]) == 2
+    assert "no_such_scene.toml: cannot read" in capsys.readouterr().err and not (tmp_path / "y").exists()
     # A scene whose observations the networks cannot read: multimodal-trained vs the sensor run.
     import shutil
 

@@ -199,6 +199,20 @@ def test_cli_reports_scene_error(tmp_path, capsys):
     assert "radius" in err and "bad.toml" in err and "Traceback" not in err
     assert scene.main(["env1", "--png", str(tmp_path / "no" / "such" / "dir.png")]) == 2
     assert "cannot write" in capsys.readouterr().err
+    # Refused before anything is drawn: a format matplotlib has no writer for (it raised), a
+    # name without a suffix (written as NAME.png while "wrote NAME" was printed), samples
+    # without a figure to draw them in (ignored).
+    for argv, message in ((["--png", "out.xyz"], "--png out.xyz: expected a file name ending in .png"),
+                          (["--png", str(tmp_path / "views")], "views: expected a file name ending in .png"),
+                          (["--samples", "3"], "--samples 3: the samples are drawn in the --png figure")):
+        with pytest.raises(SystemExit) as e:
+            scene.main(["env1", *argv])
+        assert e.value.code == 2 and message in capsys.readouterr().err
+    # A path keeps its directory when its `.toml` is left off, and is named as given when missing.
+    assert scene.scene_path("scenes/env1").resolve() == scene.scene_path("env1") == scene.SCENES_DIR / "env1.toml"
+    assert str(scene.scene_path("scenes/env9")) == "scenes/env9"
+    assert scene.main(["sub/env9"]) == 2
+    assert "sub/env9: cannot read" in capsys.readouterr().err
 
 
 BAD = {
@@ -221,6 +235,13 @@ BAD = {
     "kind not a string": (one('kind = ["cylinder"]\ny = 5.0\n'), ["obstacle[0]", "'kind'", "unknown kind"]),
     "capsule of one point": (
         one('kind = "capsule"\nfrom = [0.0, 8.0, 1.0]\nto = [0.0, 8.0, 1.0]\nradius = 0.3\n'), ["'to'", "same point"]),
+    "inclined cylinder of one point": (
+        one('kind = "inclined_cylinder"\ny = 8.0\nx0 = -1.0\nz0 = 1.0\nx1 = -1.0\nz1 = 1.0\nradius = 0.3\n'),
+        ["(inclined_cylinder)", "'x1'", "two distinct ends"]),
+    "integer beyond any float": (one('kind = "cylinder"\ny = 5.0\nx = 0.0\nradius = 1' + "0" * 400 + '\n'),
+                                 ["'radius'", "integer of 401 digits"]),
+    "unknown corridor field": (BASE.replace("[corridor]\n", "[corridor]\ncolour = 1\n"),
+                               ["bad.toml: [corridor]: field 'colour'", "unknown field"]),
     "name not a file name": ('name = "a/b"\n' + BASE, ["'name'", "'a/b'"]),
     "empty name": ('name = ""\n' + BASE, ["'name'", "non-empty"]),
     # Openings the drone (0.5 m across) cannot pass, with the field to change.

@@ -260,7 +260,9 @@ def test_config_overrides_and_errors():
                                 ("sac.tau=5", "sac.tau = 5.0: expected in (0, 1]"),
                                 ("sac.lr_decay_rate=0", "sac.lr_decay_rate = 0.0: expected in (0, 1]"),
                                 ("sac.max_grad_norm=-1", "sac.max_grad_norm = -1.0: expected >= 0"),
-                                ("sac.burn_in=-1", "sac.burn_in = -1: expected >= 0")):
+                                ("sac.burn_in=-1", "sac.burn_in = -1: expected >= 0"),
+                                ("num_heads=5", "d_model = 48, num_heads = 5: d_model must be a multiple"),
+                                ("dtype=float64x", "dtype = 'float64x': expected 'float32' or 'bfloat16'")):
         with pytest.raises(ValueError) as e:
             C.override(cfg, [assignment])
         assert message in str(e.value), (assignment, str(e.value))
