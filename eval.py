@@ -6,10 +6,11 @@
 
 Restores the checkpoint (best, or --which last) with its saved config and scene, runs N
 deterministic episodes per scene in parallel (start jitter, fresh layouts for families) and
-writes into --out (default <run>/eval/best-<env steps>, with -all-scenes or -<scene names>
-when those are chosen): summary.json, trajectories.npz, and per scene <scene>_views.png (top and side with
-every trajectory), <scene>_position.png, <scene>_velocity.png, <scene>_attitude.png and
-<scene>_episode.gif (camera frames beside the moving top view).
+writes into --out (default <run>/eval/best-<env steps>, with -all-scenes or -<scene names>,
+-<N>ep, -seed<S> and -<M>steps when those are chosen): summary.json, trajectories.npz, and
+per scene <scene>_views.png (top and side with every trajectory), <scene>_position.png,
+<scene>_velocity.png, <scene>_attitude.png and <scene>_episode.gif (camera frames beside the
+moving top view).
 """
 
 from __future__ import annotations
@@ -25,6 +26,9 @@ SUMMARY_COLUMNS = (("success_rate", "success", "{:.2f}"), ("collision_rate", "co
                    ("obstacles_passed_mean", "passed", "{:.2f}"))
 
 
+DEFAULTS = {"episodes": 32, "seed": 0}
+
+
 def parse(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("checkpoint", nargs="?", help="run dir, checkpoints/{best,last} dir or a step dir")
@@ -32,8 +36,8 @@ def parse(argv=None):
     ap.add_argument("--which", choices=["best", "last"], default="best")
     ap.add_argument("--scene", action="append", default=[], help="scene file or name (repeatable)")
     ap.add_argument("--all-scenes", action="store_true", help="every scene in scenes/")
-    ap.add_argument("--episodes", type=int, default=32)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--episodes", type=int, default=DEFAULTS["episodes"])
+    ap.add_argument("--seed", type=int, default=DEFAULTS["seed"])
     ap.add_argument("--out", default=None, help="output dir (default <run>/eval/<best|last>-<env steps>[-<scenes>], "
                                                 "or eval/expert[-<scenes>])")
     ap.add_argument("--max-steps", type=int, default=None, help="decisions per episode (default: the checkpoint's, or 200)")
@@ -74,12 +78,18 @@ def _load_agent(args):
 
 
 def _default_out(args, scenes_named: str) -> pathlib.Path:
-    """<run>/eval/<best|last>-<env steps>[-<scenes>] beside the checkpoints (never inside a step
+    """<run>/eval/<best|last>-<env steps>[-<scenes>][-<N>ep][-seed<S>][-<M>steps] beside the checkpoints (never inside a step
     directory, which rotation deletes), or eval/expert[-<scenes>]; one folder per choice of
-    checkpoint and scenes, so that one evaluation does not overwrite another."""
+    checkpoint, scenes, episodes, seed and episode length, so that one evaluation does not
+    overwrite another."""
     from jaxuav import checkpoint as ckpt
 
-    suffix = f"-{scenes_named}" if scenes_named else ""
+    # Episodes, seed and episode length away from their defaults are in the name as well.
+    parts = [scenes_named] if scenes_named else []
+    parts += [f"{args.episodes}ep"] if args.episodes != DEFAULTS["episodes"] else []
+    parts += [f"seed{args.seed}"] if args.seed != DEFAULTS["seed"] else []
+    parts += [f"{args.max_steps}steps"] if args.max_steps is not None else []
+    suffix = "".join(f"-{p}" for p in parts)
     if args.policy == "expert":
         return pathlib.Path("eval") / f"expert{suffix}"
     d, step = ckpt.resolve(args.checkpoint, args.which)

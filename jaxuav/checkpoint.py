@@ -175,6 +175,11 @@ def has_checkpoint(run_dir) -> bool:
     return bool(_steps(root / "last") or _steps(root / "best"))
 
 
+def checkpoint_steps(d) -> list[int]:
+    """The steps of a manager directory's finished checkpoints (`checkpoints/last`), ascending."""
+    return _steps(pathlib.Path(d))
+
+
 def _steps(d: pathlib.Path) -> list[int]:
     if not d.is_dir():
         return []

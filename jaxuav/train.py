@@ -416,7 +416,15 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
     metrics_path = out / "metrics.jsonl"
     rows = []
     if resume:
-        tree, _ = ckpt.restore(out, ckpt.abstract_target(cfg, ts), "last")
+        try:
+            tree, _ = ckpt.restore(out, ckpt.abstract_target(cfg, ts), "last")
+        except ckpt.CheckpointError as e:
+            d, step = ckpt.resolve(out, "last")
+            older = [s for s in ckpt.checkpoint_steps(d) if s < step]
+            if not older:
+                raise
+            raise ckpt.CheckpointError(f"{e}; to resume from the one before, move {d / str(step)} aside "
+                                       f"(the run then goes on from env step {older[-1]})") from None
         # Every leaf committed to the restored one's device: orbax leaves the empty arrays of
         # the MJX state uncommitted, and that mix made the second chunk compile run_chunk again.
         ts = jax.device_put(ts.replace(**tree), jax.tree.leaves(tree)[0].sharding)

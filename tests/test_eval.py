@@ -105,7 +105,7 @@ def test_eval_flies_the_runs_own_scene_into_a_folder_per_choice(outputs, tmp_pat
         assert ev.main([str(run), "--episodes", "2", "--no-gif"]) == 0
     finally:
         moved.rename(scene)
-    row = json.loads((run / "eval" / f"best-{step}" / "summary.json").read_text())["scenes"]["short"]
+    row = json.loads((run / "eval" / f"best-{step}-2ep" / "summary.json").read_text())["scenes"]["short"]
     assert row["episodes"] == 2 and row["scene"].endswith("short.toml (the copy saved with the run)")
     # A bad copy is blamed on the copy, not on the scene file of that name (which is fine).
     from jaxuav import config as C
@@ -117,8 +117,10 @@ def test_eval_flies_the_runs_own_scene_into_a_folder_per_choice(outputs, tmp_pat
     # Another choice of scenes writes beside it, and two files of one name both get a row.
     assert ev.main([str(run / "checkpoints" / "best" / str(step)), "--episodes", "2", "--no-gif",
                     "--scene", str(scene), "--scene", str(scene)]) == 0
-    s = json.loads((run / "eval" / f"best-{step}-short-short" / "summary.json").read_text())
+    s = json.loads((run / "eval" / f"best-{step}-short-short-2ep" / "summary.json").read_text())
     assert set(s["scenes"]) == {"short", "short-2"}
+    # Another seed or episode length is another folder too (they overwrote the default one).
+    assert ev._default_out(ev.parse([str(run), "--seed", "3", "--max-steps", "50"]), "") == run / "eval" / f"best-{step}-seed3-50steps"
     capsys.readouterr()
 
 

@@ -183,7 +183,7 @@ def test_mismatched_checkpoint_is_refused(tmp_path, capfd, caplog):
 
 @pytest.mark.filterwarnings("error::pytest.PytestUnraisableExceptionWarning")
 def test_corrupt_checkpoint_is_refused(tmp_path, capfd, caplog):
-    cfg = probe_cfg(total_steps=8 * 40 * 2)
+    cfg = probe_cfg(total_steps=8 * 40 * 4)  # two checkpoints: 640 and 1280
     T.fit(cfg, tmp_path / "r", env=OneStep())
     d, step = ckpt.resolve(tmp_path / "r", "last")
     files = [p for p in (d / str(step) / "state").rglob("*") if p.is_file() and p.stat().st_size > 64]
@@ -193,7 +193,7 @@ def test_corrupt_checkpoint_is_refused(tmp_path, capfd, caplog):
     _refused_in_one_line(capfd, caplog, str(step), lambda: ckpt.restore(tmp_path / "r", _abstract(cfg), "last"))
     # A refused resume writes nothing: config.json keeps the run's total, not the asked one.
     before = (tmp_path / "r/config.json").read_text()
-    with pytest.raises(ckpt.CheckpointError, match="corrupt"):
+    with pytest.raises(ckpt.CheckpointError, match=f"corrupt.*move .*last/{step} aside .*from env step {step // 2}"):
         T.fit(cfg, tmp_path / "r", resume=True, env=OneStep(), total_steps=cfg.total_steps * 2)
     assert (tmp_path / "r/config.json").read_text() == before
     blocker = tmp_path / "file"
