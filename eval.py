@@ -113,7 +113,8 @@ def run(args) -> int:
                          f"(and give the scene with --scene)")
     if args.policy == "agent":
         cfg, trainer, actor, meta = _load_agent(args)
-        scenes = [trainer.eval_env.world.scene]
+        # The run's own scene, with the text it was trained on (older checkpoints: none).
+        scenes = [(trainer.eval_env.world.scene, meta.get("scene_toml"))]
         env_cfg = dict(obs=cfg.obs, camera=camera.Camera(height=cfg.image_hw[0], width=cfg.image_hw[1]),
                        max_steps=cfg.max_episode_steps, rewards=cfg.rewards)
         info = {"checkpoint": str(pathlib.Path(args.checkpoint).absolute()), "which": args.which,
@@ -135,7 +136,7 @@ def run(args) -> int:
         scenes = [str(sc.scene_path(s)) for s in args.scene]
         named = "-".join(pathlib.Path(s).stem for s in scenes)
     # Every scene read and checked before the output directory exists: a bad one leaves none.
-    scenes = [src if isinstance(src, sc.Scene) else sc.load(src) for src in scenes]
+    scenes = [src if isinstance(src, tuple) else _read_scene(src) for src in scenes]
     out = pathlib.Path(args.out) if args.out else _default_out(args, named)
     if out.exists() and not out.is_dir():
         raise EvalError(f"--out {out}: is a file, not a directory")
@@ -150,7 +151,7 @@ def run(args) -> int:
     summary = {"meta": info, "scenes": {}}
     arrays = {}
     key = jax.random.PRNGKey(args.seed)
-    for src in scenes:
+    for src, text in scenes:
         env = E.CorridorEnv(src, E.EnvConfig(**env_cfg))
         path = env.world.scene.path
         name = env.world.scene.name
@@ -163,7 +164,10 @@ def run(args) -> int:
         else:
             policy = evaluate.expert_policy(env)
         rec = evaluate.rollout(env, policy, jax.random.fold_in(key, len(arrays)), args.episodes)
-        summary["scenes"][name] = {"scene": str(path), **evaluate.summarize(rec, env.decision_dt)}
+        # The scene's text too: the folder draws its corridor (plots.compare_trajectories)
+        # wherever the file has gone since.
+        row = {"scene": str(path), **evaluate.summarize(rec, env.decision_dt)}
+        summary["scenes"][name] = row if text is None else {**row, "scene_toml": text}
         arrays.update(evaluate.npz_arrays(name, rec))
         _figures(env, rec, name, out, gif=not args.no_gif)
     np.savez_compressed(out / "trajectories.npz", **arrays)
@@ -171,6 +175,15 @@ def run(args) -> int:
     _table(summary, info.get("policy", ""))
     print(f"wrote {out}/summary.json, trajectories.npz and figures")
     return 0
+
+
+def _read_scene(name_or_path):
+    """(Scene, its TOML text) of a scene file or name; SceneError naming the file."""
+    from jaxuav import scene as sc
+
+    path = sc.scene_path(name_or_path)
+    text = sc.read_text(path)
+    return sc.loads(text, str(path)), text
 
 
 def _check_compatible(trainer, actor, env, path):

@@ -309,8 +309,11 @@ def compare_trajectories(evals: dict, scene: str, world=None, path=None):
 
     plt = _plt()
     if world is None:
-        first = next(iter(evals.values()))
-        world = sc.load_world(first["summary"]["scenes"][scene]["scene"])
+        row = next(iter(evals.values()))["summary"]["scenes"][scene]
+        if "scene_toml" in row:  # the corridor as flown, wherever its file has gone
+            world = sc.compile(sc.loads(row["scene_toml"], row["scene"]))
+        else:
+            world = sc.load_world(row["scene"])
     lo, hi = world.bounds
     fig, axes = plt.subplots(2, 1, figsize=(min(16, 2 + (hi[1] - lo[1]) * 0.35), 5.5), constrained_layout=True)
     for ax, view in zip(axes, ("top", "side")):

@@ -107,6 +107,7 @@ def test_eval_flies_the_runs_own_scene_into_a_folder_per_choice(outputs, tmp_pat
         moved.rename(scene)
     row = json.loads((run / "eval" / f"best-{step}-2ep" / "summary.json").read_text())["scenes"]["short"]
     assert row["episodes"] == 2 and row["scene"].endswith("short.toml (the copy saved with the run)")
+    assert row["scene_toml"] == SHORT  # what compare_trajectories draws, with no file to find
     # A bad copy is blamed on the copy, not on the scene file of that name (which is fine).
     from jaxuav import config as C
     from jaxuav import scene as sc
