@@ -38,8 +38,8 @@ def parse(argv=None):
     ap.add_argument("--all-scenes", action="store_true", help="every scene in scenes/")
     ap.add_argument("--episodes", type=int, default=DEFAULTS["episodes"])
     ap.add_argument("--seed", type=int, default=DEFAULTS["seed"])
-    ap.add_argument("--out", default=None, help="output dir (default <run>/eval/<best|last>-<env steps>[-<scenes>], "
-                                                "or eval/expert[-<scenes>])")
+    ap.add_argument("--out", default=None, help="output dir (default <run>/eval/<best|last>-<env steps>, or "
+                                                "eval/expert, with -<scenes>, -<N>ep, -seed<S>, -<M>steps when chosen)")
     ap.add_argument("--max-steps", type=int, default=None, help="decisions per episode (default: the checkpoint's, or 200)")
     ap.add_argument("--no-gif", action="store_true")
     return ap.parse_args(argv)
@@ -78,10 +78,10 @@ def _load_agent(args):
 
 
 def _default_out(args, scenes_named: str) -> pathlib.Path:
-    """<run>/eval/<best|last>-<env steps>[-<scenes>][-<N>ep][-seed<S>][-<M>steps] beside the checkpoints (never inside a step
-    directory, which rotation deletes), or eval/expert[-<scenes>]; one folder per choice of
-    checkpoint, scenes, episodes, seed and episode length, so that one evaluation does not
-    overwrite another."""
+    """<run>/eval/<best|last>-<env steps><suffix> beside the checkpoints (never inside a step
+    directory, which rotation deletes), or eval/expert<suffix>; the suffix is
+    [-<scenes>][-<N>ep][-seed<S>][-<M>steps], so that there is one folder per choice of
+    checkpoint, scenes, episodes, seed and episode length and no evaluation overwrites another."""
     from jaxuav import checkpoint as ckpt
 
     # Episodes, seed and episode length away from their defaults are in the name as well.
@@ -136,7 +136,7 @@ def run(args) -> int:
         scenes = [str(sc.scene_path(s)) for s in args.scene]
         named = "-".join(pathlib.Path(s).stem for s in scenes)
     # Every scene read and checked before the output directory exists: a bad one leaves none.
-    scenes = [src if isinstance(src, tuple) else _read_scene(src) for src in scenes]
+    scenes = [src if isinstance(src, tuple) else sc.load_with_text(src) for src in scenes]
     out = pathlib.Path(args.out) if args.out else _default_out(args, named)
     if out.exists() and not out.is_dir():
         raise EvalError(f"--out {out}: is a file, not a directory")
@@ -175,15 +175,6 @@ def run(args) -> int:
     _table(summary, info.get("policy", ""))
     print(f"wrote {out}/summary.json, trajectories.npz and figures")
     return 0
-
-
-def _read_scene(name_or_path):
-    """(Scene, its TOML text) of a scene file or name; SceneError naming the file."""
-    from jaxuav import scene as sc
-
-    path = sc.scene_path(name_or_path)
-    text = sc.read_text(path)
-    return sc.loads(text, str(path)), text
 
 
 def _check_compatible(trainer, actor, env, path):

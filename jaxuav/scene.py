@@ -303,8 +303,14 @@ def load(path, *, drone_radius: float | None = None) -> Scene:
     `load_world("scenes/env1.toml")` works from any directory). Raises SceneError (file,
     obstacle index and kind, field) on bad input, including an opening or a start a drone
     sphere of `drone_radius` (default DEFAULT_DRONE_RADIUS) cannot clear."""
+    return load_with_text(path, drone_radius=drone_radius)[0]
+
+
+def load_with_text(path, *, drone_radius: float | None = None) -> tuple[Scene, str]:
+    """`load`, with the file's text: what a run or an evaluation keeps of its scene."""
     p = scene_path(path)
-    return loads(read_text(p), str(p), drone_radius=drone_radius)
+    text = read_text(p)
+    return loads(text, str(p), drone_radius=drone_radius), text
 
 
 # ----------------------------------------------------------------------------- geometry

@@ -400,9 +400,8 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
         # The run keeps its scene's text (scene.toml, checkpoint metadata): an edited or moved
         # file changes nothing for its resume or its evaluation.
         if scene_text is None:
-            path = scene.scene_path(cfg.scene)
-            scene_text = scene.read_text(path)
-            env = make_env(cfg, scene.loads(scene_text, str(path)))
+            parsed, scene_text = scene.load_with_text(cfg.scene)
+            env = make_env(cfg, parsed)
         else:
             env = make_env(cfg, scene_text)
     trainer = make_train(cfg, env)  # a bad scene or config fails here, before the run directory is touched
