@@ -291,13 +291,17 @@ def load_eval(eval_dir) -> dict:
 
 
 def load_metrics(path) -> list[dict]:
-    """A train metrics.jsonl (or its run dir) -> list of rows."""
-    import json
+    """A train metrics.jsonl (or its run dir) -> list of rows, read as a resume reads them
+    (`train.read_metrics`: a line cut off mid-write by a running or killed run is dropped)."""
     import pathlib
+
+    from jaxuav.train import read_metrics
 
     p = pathlib.Path(path)
     p = p / "metrics.jsonl" if p.is_dir() else p
-    return [json.loads(line) for line in p.read_text().splitlines() if line.strip()]
+    if not p.is_file():
+        raise FileNotFoundError(f"{p}: no metrics.jsonl there")
+    return read_metrics(p)
 
 
 def compare_trajectories(evals: dict, scene: str, world=None, path=None):

@@ -1,6 +1,10 @@
-"""plots: the GIF's shared palette keeps the camera's grays gray and the plot's colours true."""
+"""plots: the GIF's shared palette keeps the camera's grays gray and the plot's colours true;
+metrics of a run still writing are read."""
+
+import json
 
 import numpy as np
+import pytest
 
 from jaxuav import plots
 
@@ -28,3 +32,12 @@ def test_gif_frames_keep_grays_and_colours():
         assert np.ptp(back[gray], axis=-1).max() == 0  # no tint
         assert np.abs(back[gray] - a[gray]).max() <= 1  # 192 levels: within 255 / 191 / 2
         assert np.abs(back[~gray] - a[~gray].astype(int)).max() <= 2
+
+
+def test_metrics_of_a_run_still_writing_are_read(tmp_path, capsys):
+    rows = [{"chunk": 0, "env_steps": 8}, {"chunk": 1, "env_steps": 16}]
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows) + '{"chunk": 2, "env')
+    assert plots.load_metrics(tmp_path) == rows  # the line being written is left out
+    assert "cut off" in capsys.readouterr().err
+    with pytest.raises(FileNotFoundError, match="no metrics.jsonl"):
+        plots.load_metrics(tmp_path / "elsewhere")
