@@ -85,7 +85,7 @@ def main(argv=None) -> int:
                 return 0
         # The scene is read and checked before the banner: its errors are the user's input's,
         # not something that went wrong while compiling.
-        load_scene(cfg, meta.get("scene_toml") if args.resume else None)
+        scene = load_scene(cfg, meta.get("scene_toml") if args.resume else None)
         what = "resuming a run" if args.resume else f"{name} preset"
         print(f"jaxuav: {what} on {jax.default_backend()} ({jax.devices()[0].device_kind}); "
               f"{cfg.agent}-SAC, {cfg.obs}, {cfg.num_drones} drones, {cfg.total_steps} env steps -> {out}\n"
@@ -94,7 +94,7 @@ def main(argv=None) -> int:
         progress = _Progress(cfg, args.no_progress)
         try:
             _, rows = fit(cfg, out, resume=args.resume, progress=progress, time_limit_s=limit,
-                          total_steps=args.steps if args.resume else None)
+                          total_steps=args.steps if args.resume else None, scene=scene)
         finally:
             progress.close()
     except (SceneError, ValueError, CheckpointError, TrainingDiverged) as e:

@@ -108,16 +108,17 @@ def network_config(cfg: TrainConfig, env: Env) -> NetworkConfig:
 
 
 def load_scene(cfg: TrainConfig, scene_text: str | None = None):
-    """The run's scene, parsed and checked: the file `cfg.scene` names, or `scene_text`, the
-    TOML as a run saved it (checkpoint metadata), so that resuming or evaluating a run flies
-    its own corridor whatever became of that file. Raises SceneError naming which."""
+    """The run's scene, parsed and checked, with the TOML text the run keeps (scene.toml,
+    checkpoint metadata): from the file `cfg.scene` names, or from `scene_text`, the copy a run
+    saved, so that resuming or evaluating a run flies its own corridor whatever became of that
+    file. Raises SceneError naming which."""
     from jaxuav import scene
 
     if scene_text is None:
-        return scene.load(cfg.scene)
+        return scene.load_with_text(cfg.scene)
     # An error in the copy is the copy's, not the file's, which may have changed since.
     return scene.loads(scene_text, f"{cfg.scene} (the copy saved with the run)",
-                       default_name=pathlib.Path(cfg.scene).stem)
+                       default_name=pathlib.Path(cfg.scene).stem), scene_text
 
 
 def make_env(cfg: TrainConfig, source=None):
@@ -129,7 +130,7 @@ def make_env(cfg: TrainConfig, source=None):
     from jaxuav import scene
 
     cam = camera.Camera(height=cfg.image_hw[0], width=cfg.image_hw[1])
-    parsed = source if isinstance(source, scene.Scene) else load_scene(cfg, source)
+    parsed = source if isinstance(source, scene.Scene) else load_scene(cfg, source)[0]
     return E.CorridorEnv(parsed, E.EnvConfig(obs=cfg.obs, camera=cam, max_steps=cfg.max_episode_steps, rewards=cfg.rewards))
 
 
@@ -365,7 +366,7 @@ def read_metrics(path) -> list[dict]:
 
 
 def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None = None, env: Env | None = None,
-        time_limit_s: float | None = None, total_steps: int | None = None):
+        time_limit_s: float | None = None, total_steps: int | None = None, scene=None):
     """Train `cfg` into run directory `out` (config.json, metrics.jsonl, checkpoints, curves.png).
 
     With `resume`, the config and state come from the run's last checkpoint and training
@@ -382,12 +383,14 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
     finishes first, since a running XLA program cannot be stopped; a Ctrl-C after that raises
     KeyboardInterrupt, keeping the checkpoints saved so far). `resume` continues it. Raises
     TrainingDiverged on a non-finite loss, before that state is saved.
+
+    `scene` is the run's `(Scene, text)` as `load_scene` returns it, for a caller that has
+    read and checked it already (train.py does, before its banner); without `env`, fit reads it.
     """
     import json
 
     from jaxuav import checkpoint as ckpt
     from jaxuav import config as C
-    from jaxuav import scene
 
     out = pathlib.Path(out)
     start_chunk = 0
@@ -399,11 +402,8 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
     if env is None:
         # The run keeps its scene's text (scene.toml, checkpoint metadata): an edited or moved
         # file changes nothing for its resume or its evaluation.
-        if scene_text is None:
-            parsed, scene_text = scene.load_with_text(cfg.scene)
-            env = make_env(cfg, parsed)
-        else:
-            env = make_env(cfg, scene_text)
+        parsed, scene_text = scene if scene is not None else load_scene(cfg, scene_text)
+        env = make_env(cfg, parsed)
     trainer = make_train(cfg, env)  # a bad scene or config fails here, before the run directory is touched
     try:
         out.mkdir(parents=True, exist_ok=True)
