@@ -233,7 +233,9 @@ def make_train(config: TrainConfig, env: Env | None = None) -> Trainer:
               for k in EPISODE_KEYS}
         out = {
             "episodes": jnp.sum(ended.astype(jnp.float32)),
-            "reward": jnp.mean(nxt.reward),
+            # A step that only resets (AutoReset: reward 0, its action ignored) is not a flight step.
+            "flown": jnp.sum(1.0 - nxt.info["first"]),
+            "reward": jnp.sum(jnp.where(nxt.info["first"] > 0, 0.0, nxt.reward)),
             "learning": ready.astype(jnp.float32),
             **ep,
             **losses,
@@ -247,7 +249,7 @@ def make_train(config: TrainConfig, env: Env | None = None) -> Trainer:
         episodes = jnp.sum(outs["episodes"])
         m = {
             "chunk/episodes": episodes,
-            "chunk/reward_per_step": jnp.mean(outs["reward"]),
+            "chunk/reward_per_step": jnp.sum(outs["reward"]) / jnp.maximum(jnp.sum(outs["flown"]), 1.0),
             "chunk/learning_fraction": jnp.mean(outs["learning"]),
         }
         for k in EPISODE_KEYS:

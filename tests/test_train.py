@@ -375,6 +375,17 @@ def test_resume_without_the_replay_keeps_learning_state(tmp_path):
     assert resumed[1]["chunk/learning_fraction"] == pytest.approx(31 / 40)
 
 
+def test_chunk_reward_per_step_counts_flown_steps_only():
+    # OneStep: each flight step ends its episode and the next step only resets (reward 0), so
+    # half of the chunk's steps are resets; over the flown ones the mean reward is the mean
+    # episode return.
+    tr = T.make_train(probe_cfg(random_steps=8 * 400), env=OneStep())
+    _, m = jax.jit(tr.run_chunk)(tr.init(jax.random.PRNGKey(0)))
+    assert float(m["chunk/episodes"]) == 8 * 40 / 2
+    assert float(m["chunk/reward_per_step"]) == pytest.approx(float(m["episode/return"]), rel=1e-5)
+    assert float(m["episode/return"]) < 0.9  # random actions on [-1, 1]: far from the best return, 1
+
+
 def test_spread_starts_train_only():
     tr = T.make_train(C.preset("cpu", spread_starts=0.25))
     assert tr.env.env.config.spread_starts == 0.25
