@@ -2,7 +2,8 @@
 
 MJX prints "Failed to import warp: ..." on stdout at import when NVIDIA warp is not installed.
 jaxuav uses MJX's JAX backend only, so to a user the line reads as an error that is not one.
-Every jaxuav module takes `mjx` from here; other lines the import prints still reach stdout.
+The package imports it first (`jaxuav/__init__.py`) and every jaxuav module takes `mjx` from
+here; other lines the import prints still reach stdout.
 """
 
 import contextlib

@@ -318,6 +318,7 @@ def test_import_prints_no_warp_notice():
     import subprocess
     import sys
 
-    out = subprocess.run([sys.executable, "-c", "import jaxuav.flight, jaxuav.camera"], capture_output=True,
-                         text=True, check=True)
-    assert "warp" not in out.stdout + out.stderr
+    # Each first import: brax (env, train) imports mujoco.mjx itself, so the package must first.
+    for modules in ("jaxuav.flight, jaxuav.camera", "jaxuav.env", "jaxuav.train"):
+        out = subprocess.run([sys.executable, "-c", f"import {modules}"], capture_output=True, text=True, check=True)
+        assert "warp" not in out.stdout + out.stderr, modules
