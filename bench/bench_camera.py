@@ -5,7 +5,7 @@ drones, same run, with the static floor of the kernel and the fraction of it ach
     python bench/bench_camera.py                 # GPU: 144x256, 64/256/1024 drones, env1, env3
     python bench/bench_camera.py --quick         # CPU smoke run at tiny sizes
 
-On the offline GPU machine (see shared/gpu/README.md), from the repository root:
+On the offline GPU machine, from the repository root:
     python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site \
         .whl/*.whl && export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 && python3 bench/bench_camera.py
 

@@ -9,7 +9,7 @@ and limit checks, rewards, and in multimodal mode a 144 x 256 depth render + gra
 Baselines, same scene, same drones, same card:
   * bare `mjx.step` x K on the World's contact-free physics model with the same integrator
     (the physics floor of an env step), and with contacts on (MJX's own collision pipeline,
-    the design baseline of shared/gpu/README.md);
+    the design's baseline, docs/DESIGN.md);
   * vmapped `mjx.ray` at 144 x 256 (the rendering baseline), at the drone counts it fits.
 Batches that do not fit are reported as such; the largest batch tried that fits is listed.
 Writes $OUT/bench_env.json when $OUT is set.

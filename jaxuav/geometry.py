@@ -1,8 +1,9 @@
 """Quaternion helpers and signed distances to the world's primitives.
 
-Everything here is elementwise `jnp` (no `@`/einsum): on GPUs float32 matmuls run on
-reduced-precision units by default, which moved ray directions by ~1e-3 relative
-(see shared/gpu/README.md), so geometry never goes through a matrix unit.
+Everything here is elementwise `jnp` (no `@`/einsum): on GPUs XLA runs float32 matmuls on
+TF32 units by default (10-bit mantissa, ~1e-3 relative), enough to move a grazing ray's hit
+by metres (`mjx.ray` on the GPU, bench/BENCHMARKS.md), so geometry never goes through a
+matrix unit.
 
 Quaternions are (w, x, y, z), MuJoCo's order. Geom types are MuJoCo's `mjtGeom` integers.
 """

@@ -769,9 +769,9 @@ class World:
 
     `mjx_model` keeps MuJoCo's contacts (drone vs world only). `physics_model` is the same
     model with contacts off: episodes end at the first touch, and the environment detects it
-    exactly from signed distances (`geometry.sdf_all`), so MJX's contact pipeline (about 3x
-    the cost of the free-body dynamics, shared/gpu/README.md) would only compute forces for
-    states that end the episode.
+    exactly from signed distances (`geometry.sdf_all`), so MJX's contact pipeline (3.2x the
+    cost of the free-body dynamics at 65,536 drones on an H100, bench/BENCHMARKS.md, issue 3)
+    would only compute forces for states that end the episode.
     """
 
     scene: Scene

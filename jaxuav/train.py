@@ -22,7 +22,7 @@ Jit nesting (the one place it is written down):
     evaluate  = jit(vmap over episodes of reset, scan over max_episode_steps of the
                 deterministic policy)
     Python: a loop over chunks only, for logging, evaluation, NaN checks and checkpoints
-    (`train`); nothing inside a chunk returns to Python.
+    (`fit`); nothing inside a chunk returns to Python.
 
 The trainer accepts any brax `Env` whose observation is an array (taken as 'state') or a
 dict of arrays; `AutoReset` adds the deferred reset that keeps each episode's last
