@@ -157,13 +157,13 @@ def resolve(path, which: str = "best") -> tuple[pathlib.Path, int]:
         order = [which, "last"] if which != "last" else ["last"]
         for name in order:
             d = p / name
-            steps = _steps(d)
+            steps = checkpoint_steps(d)
             if steps:
                 return d, steps[-1]
         raise CheckpointError(f"{path}: the run directory holds no finished checkpoint")
     if p.name.isdigit() and (p / "meta").exists():
         return p.parent, int(p.name)
-    steps = _steps(p)
+    steps = checkpoint_steps(p)
     if steps:
         return p, steps[-1]
     raise CheckpointError(f"{path}: not a jaxuav checkpoint (expected a run dir, checkpoints/last|best, or a step dir)")
@@ -172,15 +172,12 @@ def resolve(path, which: str = "best") -> tuple[pathlib.Path, int]:
 def has_checkpoint(run_dir) -> bool:
     """Whether `run_dir` holds at least one finished checkpoint."""
     root = pathlib.Path(run_dir) / "checkpoints"
-    return bool(_steps(root / "last") or _steps(root / "best"))
+    return bool(checkpoint_steps(root / "last") or checkpoint_steps(root / "best"))
 
 
 def checkpoint_steps(d) -> list[int]:
     """The steps of a manager directory's finished checkpoints (`checkpoints/last`), ascending."""
-    return _steps(pathlib.Path(d))
-
-
-def _steps(d: pathlib.Path) -> list[int]:
+    d = pathlib.Path(d)
     if not d.is_dir():
         return []
     return sorted(int(c.name) for c in d.iterdir() if c.name.isdigit() and (c / "meta").exists() and (c / "state").exists())
