@@ -60,7 +60,7 @@ class TrainConfig:
     obs: str = "sensor"  # or "multimodal"
     image_hw: tuple = (144, 256)
     num_drones: int = 16
-    total_steps: int = 40_000  # environment steps, all drones together
+    total_steps: int = 32_000  # environment steps, all drones together
     random_steps: int = 1_000  # random actions, and replay fill before learning (Table 4's training start)
     replay_size: int = 100_000  # transitions, all drones together (Table 4)
     max_episode_steps: int = 200  # Table 3
@@ -173,8 +173,11 @@ PRESETS: dict[str, dict[str, Any]] = {
     # reward_scale 10 as in the gpu recipe: at 1, `python train.py` ended passing env1's first
     # obstacle in 0 of 16 eval episodes (hovering to the time limit); at 10, in 16 of 16 in
     # two seeds of two (bench/BENCHMARKS.md, 2026-12-16).
+    # 32,000 steps, not 40,000: the 2-core CPU took 9 min 50-54 s for 40,000 on its slower
+    # days (the 10-minute budget of the README's main job); the policy passes the first
+    # obstacle in 16 of 16 evaluation episodes at 32,000 as at 40,000. The replay holds every step.
     "cpu": dict(
-        num_drones=16, total_steps=40_000, random_steps=1_000, replay_size=40_000,
+        num_drones=16, total_steps=32_000, random_steps=1_000, replay_size=40_000,
         iters_per_chunk=50, eval_every=5, eval_episodes=16,
         sac=dict(batch_size=64, window=8, grad_updates_per_step=1, learning_rate=6e-4, reward_scale=10.0),
     ),
