@@ -1,8 +1,7 @@
 #!/bin/bash
 # The GPU measurements that BENCHMARKS.md lists under "Not yet measured", one after the other
-# (never two on the card at once, so each wall-clock is a lone run's): issue 5's compile-only
-# memory plans and the timing of the largest size that fits first (minutes, and they settle
-# that issue), then issue 7's runs in BENCHMARKS' order.
+# (never two on the card at once, so each wall-clock is a lone run's): issue 7's runs in
+# BENCHMARKS' order, then the compile, CNN and network follow-ups.
 #
 #     bash bench/pending.sh [RESULTS_DIR]     # default runs/pending-<UTC date>
 #     bash bench/pending.sh --dry-run         # print the commands, run nothing
@@ -29,32 +28,10 @@ step() {  # step NAME SECONDS COMMAND...
     OUT="$R/$name" timeout "$limit" "$@" > "$R/$name/log.txt" 2>&1
     log "end $name rc $?"
 }
-largest_fitting() {  # the largest multimodal batch whose memory plan fits, from the mem step's log
-    [ $dry = 1 ] && { echo N; return; }
-    python3 - "$R/mem/log.txt" <<'EOF'
-import json, re, sys
-ok = [int(m.group(1)) for line in open(sys.argv[1])
-      if (m := re.match(r"memory plan +(\d+) drones: (.*)", line)) and json.loads(m.group(2)).get("fits")]
-print(max(ok) if ok else "")
-EOF
-}
-
 [ $dry = 1 ] || nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv >> "$R/queue.log" 2>&1
 
-# Issue 5: whether batches above 262,144 fit, and why 131,072 did not (compile only). On an
-# 80 GB card (65,536 fit an H100 on 2026-12-14) the sizes between that and the H200's 262,144.
-MIB=$( [ $dry = 1 ] || nvidia-smi --query-gpu=memory.total --format=csv,noheader,nounits 2>/dev/null | head -n 1)
-if [ "${MIB:-0}" -gt 100000 ] || [ $dry = 1 ]; then MM="393216 524288 262144 131072"; else MM="131072 98304 262144 65536"; fi
-step mem 300 python3 bench/bench_env.py --memory --mm-counts $MM --steps 4
-N=$(largest_fitting)
-log "largest multimodal batch whose plan fits: ${N:-none}"
-[ -n "$N" ] && step mm_time 300 python3 bench/bench_env.py --counts --mm-counts "$N" --ray-counts 1024 --steps 4 --reps 2
-# The sensor env after the episode-end change, against the same run's bare mjx.step (a minute).
-step env_sensor 240 python3 bench/bench_env.py --counts 65536 --mm-counts --ray-counts
-# Issue 7: GTrXL-SAC seeds 0, 1 and 2, alone on the card for the wall-clock (seed 0 again: the
-# PID cascade changed on 2026-12-16 after its run); seeds 1 and 2 compile from the cache.
-step gtrxl_s0 540 python3 bench/bench_train.py corridor --agent gtrxl --minutes 5 --seeds 0
-step gtrxl_s1 540 python3 bench/bench_train.py corridor --agent gtrxl --minutes 5 --seeds 1
+# Issue 7: GTrXL-SAC seed 2, alone on the card for the wall-clock (seeds 0 and 1 reached 90%
+# on 2026-12-17; seed 2 ran 126 s of its 5 minutes before the device time ran out).
 step gtrxl_s2 540 python3 bench/bench_train.py corridor --agent gtrxl --minutes 5 --seeds 2
 step mlp 480 python3 bench/bench_train.py corridor --agent mlp --seeds 0 1 2 --parallel --minutes 5
 step mm_train 900 python3 train.py --obs multimodal --out "$R/mm_train/run" --minutes 10 --no-progress
