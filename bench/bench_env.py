@@ -32,7 +32,7 @@ if str(ROOT) not in sys.path:
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
-from mujoco import mjx  # noqa: E402
+from jaxuav._mjx import mjx  # noqa: E402  (without MJX's warp notice)
 
 from jaxuav import camera as C  # noqa: E402
 from jaxuav import env as E  # noqa: E402

@@ -33,7 +33,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
-from mujoco import mjx  # noqa: E402
+from jaxuav._mjx import mjx  # noqa: E402  (without MJX's warp notice)
 
 from jaxuav import flight as F  # noqa: E402
 from jaxuav import scene  # noqa: E402
