@@ -64,17 +64,18 @@ def _load_agent(args):
     import jax
 
     from jaxuav import checkpoint as ckpt
-    from jaxuav.train import make_env, make_train
+    from jaxuav.train import load_scene, make_env, make_train
 
     if not args.checkpoint:
         raise ValueError("a CHECKPOINT is needed unless --policy expert")
     cfg, meta = ckpt.read_config(args.checkpoint, args.which)
-    text = meta.get("scene_toml")  # the run's own scene (older checkpoints: the file cfg.scene names)
-    trainer = make_train(cfg, None if text is None else make_env(cfg, text))
+    # The run's own scene and its text (older checkpoints hold none: the file cfg.scene names).
+    scene = load_scene(cfg, meta.get("scene_toml"))
+    trainer = make_train(cfg, make_env(cfg, scene[0]))
     key = jax.random.PRNGKey(0)
     abstract = ckpt.abstract_target(cfg, jax.eval_shape(trainer.init, key))
     tree, meta = ckpt.restore(args.checkpoint, abstract, args.which)
-    return cfg, trainer, tree["sac"].actor, meta
+    return cfg, trainer, tree["sac"].actor, meta, scene
 
 
 def _default_out(args, scenes_named: str) -> pathlib.Path:
@@ -112,9 +113,8 @@ def run(args) -> int:
         raise ValueError(f"--policy expert flies the scripted expert, not a checkpoint: drop {args.checkpoint} "
                          f"(and give the scene with --scene)")
     if args.policy == "agent":
-        cfg, trainer, actor, meta = _load_agent(args)
-        # The run's own scene, with the text it was trained on (older checkpoints: none).
-        scenes = [(trainer.eval_env.world.scene, meta.get("scene_toml"))]
+        cfg, trainer, actor, meta, scene = _load_agent(args)
+        scenes = [scene]  # the run's own, with its text
         env_cfg = dict(obs=cfg.obs, camera=camera.Camera(height=cfg.image_hw[0], width=cfg.image_hw[1]),
                        max_steps=cfg.max_episode_steps, rewards=cfg.rewards)
         info = {"checkpoint": str(pathlib.Path(args.checkpoint).absolute()), "which": args.which,
@@ -167,7 +167,7 @@ def run(args) -> int:
         # The scene's text too: the folder draws its corridor (plots.compare_trajectories)
         # wherever the file has gone since.
         row = {"scene": str(path), **evaluate.summarize(rec, env.decision_dt)}
-        summary["scenes"][name] = row if text is None else {**row, "scene_toml": text}
+        summary["scenes"][name] = {**row, "scene_toml": text}
         arrays.update(evaluate.npz_arrays(name, rec))
         _figures(env, rec, name, out, gif=not args.no_gif)
     np.savez_compressed(out / "trajectories.npz", **arrays)
