@@ -103,15 +103,18 @@ class Checkpointer:
         steps = self.best.all_steps()
         self.best_score = -float("inf")
         if steps:
-            meta_file = root / "best" / str(steps[-1]) / "meta" / "metadata"
+            step_dir = root / "best" / str(steps[-1])
+            aside = f"; move {step_dir} aside to go on (the last checkpoints are not affected)"
             try:
-                score = json.loads(meta_file.read_text()).get("score")
+                score = _meta_at(step_dir).get("score")
                 self.best_score = -float("inf") if score is None else float(score)
-            except (OSError, AttributeError, TypeError, ValueError) as e:
+            except CheckpointError as e:
                 self.close()
-                raise CheckpointError(f"{meta_file}: the best checkpoint's metadata is unreadable ({e}); move "
-                                      f"{meta_file.parent.parent} aside to go on (the last checkpoints are not "
-                                      f"affected)") from None
+                raise CheckpointError(f"{e}{aside}") from None
+            except (TypeError, ValueError):
+                self.close()
+                raise CheckpointError(f"{step_dir / 'meta' / 'metadata'}: field 'score': expected a number, "
+                                      f"got {score!r}{aside}") from None
 
     def beats_best(self, score: float | None) -> bool:
         """Whether a checkpoint of this score would be saved to `best`. Ties go to the later
@@ -183,12 +186,22 @@ def checkpoint_steps(d) -> list[int]:
     return sorted(int(c.name) for c in d.iterdir() if c.name.isdigit() and (c / "meta").exists() and (c / "state").exists())
 
 
-def read_meta(path, which: str = "best") -> dict:
-    d, step = resolve(path, which)
+def _meta_at(step_dir: pathlib.Path) -> dict:
+    """The JSON metadata of one step directory, or CheckpointError naming it."""
+    file = step_dir / "meta" / "metadata"
     try:
-        return json.loads((d / str(step) / "meta" / "metadata").read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise CheckpointError(f"{d / str(step)}: unreadable checkpoint metadata ({e})") from None
+        meta = json.loads(file.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"{file}: unreadable checkpoint metadata ({e})") from None
+    if not isinstance(meta, dict):
+        raise CheckpointError(f"{file}: checkpoint metadata is a JSON {type(meta).__name__}, not an object")
+    return meta
+
+
+def read_meta(path, which: str = "best") -> dict:
+    """The metadata (config, score, counters) of the checkpoint `resolve` picks."""
+    d, step = resolve(path, which)
+    return _meta_at(d / str(step))
 
 
 def read_config(path, which: str = "best"):

@@ -140,6 +140,13 @@ def test_checkpoint_keeps_last_and_best_and_config(tmp_path):
     (tmp_path / "r/checkpoints/best" / str(last[-1]) / "meta/metadata").write_text("garbage")
     with pytest.raises(ckpt.CheckpointError, match=f"best/{last[-1]}/meta/metadata: .*unreadable.*aside"):
         ckpt.Checkpointer(tmp_path / "r")
+    best_meta = tmp_path / "r/checkpoints/best" / str(last[-1]) / "meta/metadata"
+    best_meta.write_text('{"score": "high"}')
+    with pytest.raises(ckpt.CheckpointError, match="field 'score': expected a number, got 'high'; move .*aside"):
+        ckpt.Checkpointer(tmp_path / "r")
+    best_meta.write_text("[1, 2]")
+    with pytest.raises(ckpt.CheckpointError, match="metadata is a JSON list, not an object"):
+        ckpt.read_meta(tmp_path / "r", "best")
 
 
 def test_metrics_file_cut_mid_write_loses_only_its_last_line(tmp_path, capsys):
