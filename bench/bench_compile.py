@@ -4,6 +4,9 @@
     python bench/bench_compile.py --agents gtrxl --layouts unrolled   # GTrXL layers one way only
     XLA_FLAGS=--xla_gpu_autotune_level=0 python bench/bench_compile.py ...   # autotuning off
     python bench/bench_compile.py --quick                                    # CPU smoke run
+    python bench/bench_compile.py --agents gtrxl --layouts unrolled --obs multimodal --preset gpu_images \
+        --drones 256 --chunks 2 --no-eval --set random_steps=0 --set iters_per_chunk=20 --set cnn_chunk=0
+                      # what a multimodal chunk costs with the CNN all at once (env steps/s of the last chunk)
 
 A cold `python train.py` waits for `init`, `run_chunk` and `evaluate` to compile before it
 learns anything; on the GPU that was most of the first chunk (157 s of a 273 s run to 90%
@@ -67,6 +70,10 @@ def measure(agent: str, layout: str | None, args) -> dict:
         times.append(dt)
     row["chunk_run_s"] = times
     row["learning_fraction_last_chunk"] = float(m["chunk/learning_fraction"])
+    row["env_steps_per_s_last_chunk"] = round(cfg.num_drones * cfg.iters_per_chunk / times[-1], 1)
+    if args.no_eval:
+        row["compile_total_s"] = round(row["chunk_lower_s"] + row["chunk_compile_s"], 2)
+        return row
     lowered_e, row["eval_lower_s"] = _timed(lambda: tr.evaluate.lower(ts.sac.actor, key))
     ev, row["eval_compile_s"] = _timed(lambda: lowered_e.compile())
     _, row["eval_run_s"] = _timed(lambda: ev(ts.sac.actor, key))
@@ -88,6 +95,8 @@ def main(argv=None):
     ap.add_argument("--eval-episodes", type=int, default=64)
     ap.add_argument("--chunks", type=int, default=3, help="timed runs of the compiled chunk")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="config overrides")
+    ap.add_argument("--no-eval", action="store_true",
+                    help="time the training chunk only (compile_total_s then leaves out the evaluation)")
     args = ap.parse_args(argv)
     if args.quick:
         args.drones, args.eval_episodes, args.chunks, args.preset = 4, 2, 1, "cpu"

@@ -30,16 +30,42 @@ step() {  # step NAME SECONDS COMMAND...
 }
 [ $dry = 1 ] || nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv >> "$R/queue.log" 2>&1
 
-# Issue 7: GTrXL-SAC seed 2, alone on the card for the wall-clock (seeds 0 and 1 reached 90%
-# on 2026-12-17; seed 2 ran 126 s of its 5 minutes before the device time ran out).
-step gtrxl_s2 540 python3 bench/bench_train.py corridor --agent gtrxl --minutes 5 --seeds 2
-step mlp 480 python3 bench/bench_train.py corridor --agent mlp --seeds 0 1 2 --parallel --minutes 5
-step mm_train 900 python3 train.py --obs multimodal --out "$R/mm_train/run" --minutes 10 --no-progress
+# Issue 7, multimodal. The gpu_images 10-minute run of 2026-12-17 (H100) trained at 421 env
+# steps/s, the update's CNN nearly all of it, and was cut at 476 s by the device time. First
+# which CNN chunking makes that chunk fastest (cnn_chunk 1 is the preset's: 17 rematerialised
+# steps of 32 images; 0 runs the 544 images of a batch at once), then the 10-minute run with
+# the fastest one that learned in its timed chunk.
+for c in 1 4 0; do
+    step mm_chunk$c 240 python3 bench/bench_compile.py --agents gtrxl --layouts unrolled --obs multimodal \
+        --preset gpu_images --drones 256 --chunks 2 --no-eval --set random_steps=0 --set iters_per_chunk=20 \
+        --set cnn_chunk=$c
+done
+best=1
+[ $dry = 1 ] || best=$(python3 - "$R" <<'EOF_PY'
+import json, pathlib, sys
+rows = []
+for f in pathlib.Path(sys.argv[1]).glob("mm_chunk*/bench_compile.json"):
+    for r in json.loads(f.read_text())["rows"]:
+        if r.get("learning_fraction_last_chunk") == 1.0:
+            rows.append((r["env_steps_per_s_last_chunk"], int(f.parent.name[len("mm_chunk"):])))
+print(max(rows)[1] if rows else 1)
+EOF_PY
+)
+log "mm_train cnn_chunk $best"
+# Where the CNN's time goes (its forward + backward was 64x the TF32 floor on 2026-12-14).
+step cnn 300 python3 bench/bench_cnn.py
+step mm_train 900 python3 train.py --obs multimodal --out "$R/mm_train/run" --minutes 10 --no-progress \
+    --set cnn_chunk=$best
+# Issue 7, sensor: seed 2 stayed at 2 obstacles for 3.3M steps (H100, 2026-12-17) where seeds 0
+# and 1 reached 90% at 1.1-1.3M. Twice the drones for the same updates: twice the episodes,
+# so twice the successful ones, an update sees.
+step gtrxl_s2_2048 480 python3 bench/bench_train.py corridor --agent gtrxl --minutes 5 --seeds 2 --drones 2048
+# MLP-SAC alone on the card (the three seeds of 2026-12-17 shared it; none passed the window).
+step mlp_s0 420 python3 bench/bench_train.py corridor --agent mlp --minutes 5 --seeds 0
 # Compile times from cold: without the cache the steps above filled.
 step compile 600 env -u JAX_COMPILATION_CACHE_DIR python3 bench/bench_compile.py --agents gtrxl mlp --drones 1024 --chunks 3
 step compile_noautotune 600 env -u JAX_COMPILATION_CACHE_DIR XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_autotune_level=0" \
     python3 bench/bench_compile.py --agents gtrxl mlp --drones 1024 --chunks 3
-step cnn 300 python3 bench/bench_cnn.py
 step networks 300 python3 bench/bench_networks.py --agents gtrxl --dtypes float32 \
     --cases actor_fwd,actor_fwd_bwd,critic_fwd,critic_fwd_bwd --iters 10
 log "all done"
