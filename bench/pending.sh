@@ -32,10 +32,10 @@ step() {  # step NAME SECONDS COMMAND...
 
 # Issue 7, multimodal. The gpu_images 10-minute run of 2026-12-17 (H100) trained at 421 env
 # steps/s, the update's CNN nearly all of it, and was cut at 476 s by the device time. First
-# which CNN chunking makes that chunk fastest (cnn_chunk 1 is the preset's: 17 rematerialised
-# steps of 32 images; 0 runs the 544 images of a batch at once), then the 10-minute run with
-# the fastest one that learned in its timed chunk.
-for c in 1 4 0; do
+# whether the CNN all at once makes that chunk faster (cnn_chunk 1 is the preset's: 17
+# rematerialised steps of 32 images; 0 runs the 544 images of a batch at once, if they fit),
+# then the 10-minute run with the faster one that learned in its timed chunk.
+for c in 1 0; do
     step mm_chunk$c 240 python3 bench/bench_compile.py --agents gtrxl --layouts unrolled --obs multimodal \
         --preset gpu_images --drones 256 --chunks 2 --no-eval --set random_steps=0 --set iters_per_chunk=20 \
         --set cnn_chunk=$c
@@ -52,8 +52,6 @@ print(max(rows)[1] if rows else 1)
 EOF_PY
 )
 log "mm_train cnn_chunk $best"
-# Where the CNN's time goes (its forward + backward was 64x the TF32 floor on 2026-12-14).
-step cnn 300 python3 bench/bench_cnn.py
 step mm_train 900 python3 train.py --obs multimodal --out "$R/mm_train/run" --minutes 10 --no-progress \
     --set cnn_chunk=$best
 # Issue 7, sensor: seed 2 stayed at 2 obstacles for 3.3M steps (H100, 2026-12-17) where seeds 0
@@ -62,6 +60,8 @@ step mm_train 900 python3 train.py --obs multimodal --out "$R/mm_train/run" --mi
 step gtrxl_s2_2048 480 python3 bench/bench_train.py corridor --agent gtrxl --minutes 5 --seeds 2 --drones 2048
 # MLP-SAC alone on the card (the three seeds of 2026-12-17 shared it; none passed the window).
 step mlp_s0 420 python3 bench/bench_train.py corridor --agent mlp --minutes 5 --seeds 0
+# Where the CNN's time goes (its forward + backward was 64x the TF32 floor on 2026-12-14).
+step cnn 300 python3 bench/bench_cnn.py
 # Compile times from cold: without the cache the steps above filled.
 step compile 600 env -u JAX_COMPILATION_CACHE_DIR python3 bench/bench_compile.py --agents gtrxl mlp --drones 1024 --chunks 3
 step compile_noautotune 600 env -u JAX_COMPILATION_CACHE_DIR XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_autotune_level=0" \
