@@ -14,7 +14,9 @@ are deterministic-policy eval returns at the same env steps.
 
 corridor: our trainer on a corridor scene until `--minutes` of wall-clock or 90% eval
 success; reports wall-clock and env steps to 90% (compile included, as a user waits it), and
-the time spent in init and in compiling the chunk and the evaluation apart.
+the time spent in init and in compiling the chunk and the evaluation apart. With $OUT set,
+each seed's final deterministic policy then flies 16 episodes more, drawn to
+traj_<agent>_<obs>_seed<s>.png (with .npz), so that a stalled run shows where it stops.
 Writes $OUT/bench_train_pendulum.json or bench_train_corridor_<agent>_<obs>_<preset>_<drones>.json
 when $OUT is set ('default' where the preset or the drone count is left to the defaults).
 """
@@ -148,7 +150,33 @@ def corridor(agent, obs, minutes, seed, scene, drones, image_hw, preset=None, as
                 break
     return {"agent": agent, "obs": obs, "seed": seed, "drones": cfg.num_drones, "config": C.to_dict(cfg),
             "init_s": init_s, "compile_s": compile_s, "first_chunk_s": first_chunk_s, "reached_90": reached, "history": history,
-            "final": history[-1] if history else None}
+            "final": history[-1] if history else None,
+            "final_policy": _final_rollout(cfg, tr, ts.sac.actor, f"{agent}_{obs}_seed{seed}")}
+
+
+def _final_rollout(cfg, tr, actor, tag, episodes: int = 16):
+    """Where the final deterministic policy flies (after the timed run, so not in its
+    wall-clock): with $OUT set, `traj_<tag>.png` (the corridor from above and the side with
+    the episodes' paths) and `traj_<tag>.npz` (eval.py's trajectories.npz fields), so that a
+    run that stalls shows where; returns eval.py's summary of those episodes."""
+    out = os.environ.get("OUT")
+    if not out:
+        return None
+    from jaxuav import evaluate, plots
+
+    env = T.make_env(cfg)
+    rec = evaluate.rollout(env, evaluate.agent_policy(tr.nets, actor, env.v_max), jax.random.PRNGKey(7), episodes)
+    paths = evaluate.trajectories(rec)["pos"]
+    plots.corridor_figure(env.world, trajectories=list(paths), path=pathlib.Path(out, f"traj_{tag}.png"),
+                          title=f"{tag}: final policy, {episodes} episodes")
+    np.savez_compressed(pathlib.Path(out, f"traj_{tag}.npz"), **evaluate.npz_arrays(tag, rec))
+    summary = evaluate.summarize(rec, env.decision_dt)
+    ended = np.argmax(rec["done"] > 0, axis=1)
+    # Where each episode ended: the obstacle it stopped at is the one to look at.
+    summary["end_positions"] = [[round(float(v), 2) for v in rec["pos"][i, t]] for i, t in enumerate(ended)]
+    print(f"  final policy {tag}: {summary['success_rate']:.2f} success, "
+          f"{summary['obstacles_passed_mean']:.2f} obstacles", flush=True)
+    return summary
 
 
 def main(argv=None):

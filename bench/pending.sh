@@ -58,11 +58,12 @@ step mm_train 900 python3 train.py --obs multimodal --out "$R/mm_train/run" --mi
 # and 1 reached 90% at 1.1-1.3M. Twice the drones for the same updates: twice the episodes,
 # so twice the successful ones, an update sees. All three seeds at once (one GTrXL run left
 # the card partly idle: three MLP runs together went 2.5x one GTrXL run's env steps/s), so
-# their wall-clocks are upper bounds of lone runs' and their env steps are the same.
-step gtrxl_2048 480 python3 bench/bench_train.py corridor --agent gtrxl --minutes 5 --seeds 0 1 2 --parallel \
+# their wall-clocks are upper bounds of lone runs' and their env steps are the same. Each
+# seed's final policy is drawn to traj_*.png, to see where a stalled one crashes.
+step gtrxl_2048 560 python3 bench/bench_train.py corridor --agent gtrxl --minutes 5 --seeds 0 1 2 --parallel \
     --drones 2048
 # MLP-SAC alone on the card (the three seeds of 2026-12-17 shared it; none passed the window).
-step mlp_s0 420 python3 bench/bench_train.py corridor --agent mlp --minutes 5 --seeds 0
+step mlp_s0 480 python3 bench/bench_train.py corridor --agent mlp --minutes 5 --seeds 0
 # Where the CNN's time goes (its forward + backward was 64x the TF32 floor on 2026-12-14).
 step cnn 300 python3 bench/bench_cnn.py
 # Compile times from cold: without the cache the steps above filled.
