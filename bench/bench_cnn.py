@@ -7,7 +7,9 @@ bench_networks.py puts the multimodal actor's forward + backward at 64x its TF32
 (2026-12-14, H100). This splits the CNN (paper Table 1: conv 3x3 + ELU, max-pool 4 or 3 with
 stride 2, VALID) into its layers and times, for each, on the input shape that layer sees:
 
-    conv           the 3x3 convolution alone
+    conv           the 3x3 convolution alone (`lax.conv_general_dilated`, NHWC as the network runs it)
+    conv_patches   the same as a matmul over 3x3 patches (im2col), its backward two matmuls
+    conv_nchw      the same in NCHW layout, transposed in and out
     layer          conv + ELU + pool (`networks.max_pool`), as the network runs it (one jit)
     pool           the pool alone on the conv output: `reduce_window` (flax `nn.max_pool`), whose
                    gradient is XLA's `select_and_scatter` (what the network ran until 2026-12-14)
@@ -57,6 +59,41 @@ def conv(x, kernel):
     return jax.lax.conv_general_dilated(x, kernel, (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"))
 
 
+def conv_patches(x, kernel):
+    """The same convolution as one matmul over 3 x 3 patches (im2col): [N Ho Wo, 9 Cin] @
+    [9 Cin, Cout], so that its backward is two matmuls instead of cuDNN's data and filter
+    gradients, which can be slow at a few channels on large maps."""
+    patches = jax.lax.conv_general_dilated_patches(x, (3, 3), (1, 1), "VALID",
+                                                   dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    # The patch features come channel-major (Cin, then the 3 x 3 window): the kernel to match.
+    k = jnp.transpose(kernel, (2, 0, 1, 3)).reshape(-1, kernel.shape[-1])
+    return jnp.einsum("nhwk,kc->nhwc", patches, k)
+
+
+def conv_nchw(x, kernel):
+    """The same convolution in NCHW / OIHW layout, transposed in and out, to see whether the
+    layout XLA gives the NHWC one costs time."""
+    y = jax.lax.conv_general_dilated(jnp.transpose(x, (0, 3, 1, 2)), jnp.transpose(kernel, (3, 2, 0, 1)), (1, 1),
+                                     "VALID", dimension_numbers=("NCHW", "OIHW", "NCHW"))
+    return jnp.transpose(y, (0, 2, 3, 1))
+
+
+def check_convs(tolerance: float = 1e-2):
+    """The conv variants agree with `conv` in values and gradients on a small random case (to
+    TF32's precision on a GPU); a variant that does not is a bug, not a timing."""
+    k_x, k_k, k_g = jax.random.split(jax.random.PRNGKey(0), 3)
+    x, kernel = jax.random.normal(k_x, (2, 9, 11, 3)), jax.random.normal(k_k, (3, 3, 3, 5))
+    y = conv(x, kernel)
+    g = jax.random.normal(k_g, y.shape)
+    ref = (y,) + _fwd_bwd(conv, 2)(g, x, kernel)
+    for f in (conv_patches, conv_nchw):
+        got = (f(x, kernel),) + _fwd_bwd(f, 2)(g, x, kernel)
+        for what, a, b in zip(("output", "input gradient", "kernel gradient"), got, ref):
+            err = float(jnp.max(jnp.abs(a - b)) / jnp.max(jnp.abs(b)))
+            if not err <= tolerance:
+                raise AssertionError(f"{f.__name__}: {what} differs from conv's by {err:.2e} (relative)")
+
+
 def _time(fn, args, warmup, iters):
     return time_compiled(jax.jit(fn), args, warmup, iters)
 
@@ -80,9 +117,9 @@ def layer_cases(n, height, width, dtype, key):
         size = jnp.dtype(dtype).itemsize
         conv_in, conv_out = n * h * w * c_in * size, n * ho * wo * c_out * size
         flop = 2 * n * ho * wo * c_out * 9 * c_in
-        cases.append(("conv", index, conv, (x, kernel), 2, (x.shape, (ho, wo, c_out)),
-                      dict(gflop=flop / 1e9, fwd_gb=(conv_in + conv_out) / 1e9,
-                           bwd_gb=(3 * conv_in + 2 * conv_out) / 1e9)))
+        conv_floor = dict(gflop=flop / 1e9, fwd_gb=(conv_in + conv_out) / 1e9, bwd_gb=(3 * conv_in + 2 * conv_out) / 1e9)
+        for name, fn in (("conv", conv), ("conv_patches", conv_patches), ("conv_nchw", conv_nchw)):
+            cases.append((name, index, fn, (x, kernel), 2, (x.shape, (ho, wo, c_out)), conv_floor))
         if pool is None:
             out_bytes = conv_out
             layer = lambda x, k: jax.nn.elu(conv(x, k))  # noqa: E731
@@ -122,6 +159,7 @@ def main(argv=None):
     header = {"device": f"{dev.platform}:{dev.device_kind}", "jax": jax.__version__,
               "image_hw": [args.height, args.width], "iters": args.iters}
     print(f"device {header['device']}  image {args.height}x{args.width}  ({args.iters} timed iters)")
+    check_convs()
     print(f"{'images':>6} {'dtype':8} {'layer':>5} {'stage':12} {'pass':8} {'median ms':>10} {'GB floor':>9} "
           f"{'GB/s':>8} {'GFLOP':>8} {'TFLOP/s':>8}", flush=True)
     rows = []

@@ -65,7 +65,7 @@ step gtrxl_2048 560 python3 bench/bench_train.py corridor --agent gtrxl --minute
 # MLP-SAC alone on the card (the three seeds of 2026-12-17 shared it; none passed the window).
 step mlp_s0 480 python3 bench/bench_train.py corridor --agent mlp --minutes 5 --seeds 0
 # Where the CNN's time goes (its forward + backward was 64x the TF32 floor on 2026-12-14).
-step cnn 300 python3 bench/bench_cnn.py
+step cnn 420 python3 bench/bench_cnn.py
 # Compile times from cold: without the cache the steps above filled.
 step compile 600 env -u JAX_COMPILATION_CACHE_DIR python3 bench/bench_compile.py --agents gtrxl mlp --drones 1024 --chunks 3
 step compile_noautotune 600 env -u JAX_COMPILATION_CACHE_DIR XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_autotune_level=0" \
