@@ -166,7 +166,8 @@ def run(args) -> int:
         rec = evaluate.rollout(env, policy, jax.random.fold_in(key, len(arrays)), args.episodes)
         # The scene's text too: the folder draws its corridor (plots.compare_trajectories)
         # wherever the file has gone since.
-        row = {"scene": str(path), **evaluate.summarize(rec, env.decision_dt)}
+        row = {"scene": str(path), **evaluate.summarize(rec, env.decision_dt),
+               "endings": evaluate.endings(rec, env.world.scene)}
         summary["scenes"][name] = {**row, "scene_toml": text}
         arrays.update(evaluate.npz_arrays(name, rec))
         _figures(env, rec, name, out, gif=not args.no_gif)
@@ -232,6 +233,15 @@ def _table(summary, policy):
     for name, s in summary["scenes"].items():
         cells = "".join(f"{(c[2].format(s[c[0]]) if s[c[0]] is not None else '-'):>10}" for c in cols)
         print(f"{name:<{w}}{cells}")
+    # Where the failures ended, so that a policy stuck at one obstacle says which and how.
+    for name, s in summary["scenes"].items():
+        for e in s["endings"]:
+            if e["outcome"] != "success":
+                where = (f"before obstacle {e['next_obstacle']} ({e['next_kind']})" if e["next_obstacle"]
+                         else "after the last obstacle")
+                x, y, z = e["end_mean"]
+                print(f"{name}: {e['episodes']} of {s['episodes']} ended in a {e['outcome']} {where}, "
+                      f"at x {x:.2f}, y {y:.2f}, z {z:.2f} on average")
 
 
 if __name__ == "__main__":

@@ -170,10 +170,8 @@ def _final_rollout(cfg, tr, actor, tag, episodes: int = 16):
     plots.corridor_figure(env.world, trajectories=list(paths), path=pathlib.Path(out, f"traj_{tag}.png"),
                           title=f"{tag}: final policy, {episodes} episodes")
     np.savez_compressed(pathlib.Path(out, f"traj_{tag}.npz"), **evaluate.npz_arrays(tag, rec))
-    summary = evaluate.summarize(rec, env.decision_dt)
-    ended = np.argmax(rec["done"] > 0, axis=1)
-    # Where each episode ended: the obstacle it stopped at is the one to look at.
-    summary["end_positions"] = [[round(float(v), 2) for v in rec["pos"][i, t]] for i, t in enumerate(ended)]
+    summary = {**evaluate.summarize(rec, env.decision_dt),
+               "endings": evaluate.endings(rec, env.world.scene)}
     print(f"  final policy {tag}: {summary['success_rate']:.2f} success, "
           f"{summary['obstacles_passed_mean']:.2f} obstacles", flush=True)
     return summary

@@ -149,6 +149,35 @@ def summarize(rec, decision_dt: float) -> dict:
     }
 
 
+def endings(rec, scene) -> list[dict]:
+    """Where the episodes ended, one row per (outcome, next obstacle): how many, and the mean
+    and range of their final positions [x, y, z]. The next obstacle is the first one not
+    passed (they count in the order their far edges are crossed, eq. 25), 1-based with its
+    kind, so a collision row says which obstacle the drones were flying at; None (and kind
+    None) once every obstacle is behind. `scene` is the `scene.Scene` flown. Rows run from
+    the most episodes to the fewest."""
+    f = rec["final"]
+    outcome = np.where(f["episode/success"] > 0, "success",
+                       np.where(f["episode/collision"] > 0, "collision",
+                                np.where(f["episode/timeout"] > 0, "timeout", "other")))
+    passed = np.asarray(f["episode/obstacles_passed"]).round().astype(int)
+    ended = rec["done"] > 0
+    last = np.where(ended.any(axis=1), np.argmax(ended, axis=1), ended.shape[1] - 1)
+    end = rec["pos"][np.arange(last.size), last]
+    n_obstacles = len(scene.obstacles)
+    rows = []
+    for o, k in sorted(set(zip(outcome.tolist(), passed.tolist()))):
+        sel = (outcome == o) & (passed == k)
+        e = end[sel]
+        rows.append({"outcome": o, "episodes": int(sel.sum()),
+                     "next_obstacle": k + 1 if k < n_obstacles else None,
+                     "next_kind": scene.obstacles[k].kind if k < n_obstacles else None,
+                     "end_mean": [round(float(v), 3) for v in e.mean(axis=0)],
+                     "end_min": [round(float(v), 3) for v in e.min(axis=0)],
+                     "end_max": [round(float(v), 3) for v in e.max(axis=0)]})
+    return sorted(rows, key=lambda r: -r["episodes"])
+
+
 def npz_arrays(name: str, rec) -> dict:
     """trajectories.npz entries of one scene, keys '<scene>.<field>'."""
     tr = trajectories(rec)

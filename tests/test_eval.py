@@ -53,6 +53,32 @@ def outputs(tmp_path_factory):
     return tmp
 
 
+def test_endings_group_episodes_by_outcome_and_next_obstacle():
+    """Four hand-made episodes on env1 (cylinder, beam, window, S-curve): two collide after the
+    beam (so before obstacle 3, the window), one reaches the goal, one times out after the
+    cylinder; each row has the mean and range of its episodes' positions at their first end."""
+    from jaxuav import evaluate
+    from jaxuav import scene as sc
+
+    pos = np.zeros((4, 3, 3), np.float32)
+    pos[0, 1] = [0.1, 23.7, 2.5]
+    pos[1, 2] = [0.0, 23.8, 2.4]
+    pos[2, 2] = [-1.0, 35.1, 1.0]
+    pos[3, 2] = [1.0, 15.0, 1.0]
+    done = np.zeros((4, 3), np.float32)
+    done[0, 1:] = 1  # a frozen episode stays done; its first end counts
+    done[1:, 2] = 1
+    final = {"episode/success": np.array([0, 0, 1, 0.0]), "episode/collision": np.array([1, 1, 0, 0.0]),
+             "episode/timeout": np.array([0, 0, 0, 1.0]), "episode/obstacles_passed": np.array([2, 2, 4, 1.0])}
+    rows = evaluate.endings({"pos": pos, "done": done, "final": final}, sc.load("scenes/env1.toml"))
+    assert rows[0] == {"outcome": "collision", "episodes": 2, "next_obstacle": 3, "next_kind": "window",
+                       "end_mean": [0.05, 23.75, 2.45], "end_min": [0.0, 23.7, 2.4], "end_max": [0.1, 23.8, 2.5]}
+    assert rows[1] == {"outcome": "success", "episodes": 1, "next_obstacle": None, "next_kind": None,
+                       "end_mean": [-1.0, 35.1, 1.0], "end_min": [-1.0, 35.1, 1.0], "end_max": [-1.0, 35.1, 1.0]}
+    assert rows[2]["outcome"] == "timeout" and rows[2]["next_obstacle"] == 2 and rows[2]["next_kind"] == "beam"
+    assert rows[2]["end_mean"] == [1.0, 15.0, 1.0]
+
+
 @pytest.mark.parametrize("which", ["agent", "expert"])
 def test_eval_writes_every_file(outputs, which):
     d = outputs / which
@@ -79,6 +105,18 @@ def test_eval_writes_every_file(outputs, which):
         assert s["meta"]["config"]["agent"] == "gtrxl" and s["meta"]["which"] == "best"
     else:
         assert row["success_rate"] == 1.0
+    # Every episode in exactly one endings row, ending where its recorded path ends.
+    assert sum(e["episodes"] for e in row["endings"]) == 3
+    ends = np.array([p[np.isfinite(p[:, 0])][-1] for p in z["short.pos"]])
+    for e in row["endings"]:
+        assert np.all(np.array(e["end_min"]) <= np.array(e["end_mean"]) + 1e-6)
+        assert np.all(np.array(e["end_mean"]) <= np.array(e["end_max"]) + 1e-6)
+    # The rows part the episodes, so their ranges together span the recorded ends.
+    np.testing.assert_allclose(np.min([e["end_min"] for e in row["endings"]], axis=0), ends.min(axis=0), atol=1e-3)
+    np.testing.assert_allclose(np.max([e["end_max"] for e in row["endings"]], axis=0), ends.max(axis=0), atol=1e-3)
+    if which == "expert":
+        assert row["endings"] == [{**row["endings"][0], "outcome": "success", "episodes": 3, "next_obstacle": None,
+                                   "next_kind": None}]
     # path length over the successful episodes, from the recorded positions
     ok = z["short.success"] > 0
     steps_len = np.nansum(np.linalg.norm(np.diff(z["short.pos"], axis=1), axis=-1), axis=1)
