@@ -30,6 +30,14 @@ step() {  # step NAME SECONDS COMMAND...
 }
 [ $dry = 1 ] || nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv >> "$R/queue.log" 2>&1
 
+# Issue 7, sensor: seed 2 stayed at 2 obstacles for 3.3M steps (H100, 2026-12-17) where seeds 0
+# and 1 reached 90% at 1.1-1.3M. Twice the drones for the same updates: twice the episodes,
+# so twice the successful ones, an update sees. All three seeds at once (one GTrXL run left
+# the card partly idle: three MLP runs together went 2.5x one GTrXL run's env steps/s), so
+# their wall-clocks are upper bounds of lone runs' and their env steps are the same. Each
+# seed's final policy is drawn to traj_*.png, to see where a stalled one crashes.
+step gtrxl_2048 560 python3 bench/bench_train.py corridor --agent gtrxl --minutes 5 --seeds 0 1 2 --parallel \
+    --drones 2048
 # Issue 7, multimodal. The gpu_images 10-minute run of 2026-12-17 (H100) trained at 421 env
 # steps/s, the update's CNN nearly all of it, and was cut at 476 s by the device time. First
 # whether the CNN all at once makes that chunk faster (cnn_chunk 1 is the preset's: 17
@@ -54,14 +62,6 @@ EOF_PY
 log "mm_train cnn_chunk $best"
 step mm_train 900 python3 train.py --obs multimodal --out "$R/mm_train/run" --minutes 10 --no-progress \
     --set cnn_chunk=$best
-# Issue 7, sensor: seed 2 stayed at 2 obstacles for 3.3M steps (H100, 2026-12-17) where seeds 0
-# and 1 reached 90% at 1.1-1.3M. Twice the drones for the same updates: twice the episodes,
-# so twice the successful ones, an update sees. All three seeds at once (one GTrXL run left
-# the card partly idle: three MLP runs together went 2.5x one GTrXL run's env steps/s), so
-# their wall-clocks are upper bounds of lone runs' and their env steps are the same. Each
-# seed's final policy is drawn to traj_*.png, to see where a stalled one crashes.
-step gtrxl_2048 560 python3 bench/bench_train.py corridor --agent gtrxl --minutes 5 --seeds 0 1 2 --parallel \
-    --drones 2048
 # MLP-SAC alone on the card (the three seeds of 2026-12-17 shared it; none passed the window).
 step mlp_s0 480 python3 bench/bench_train.py corridor --agent mlp --minutes 5 --seeds 0
 # Where the CNN's time goes (its forward + backward was 64x the TF32 floor on 2026-12-14).
