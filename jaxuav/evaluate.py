@@ -54,7 +54,8 @@ def expert_policy(env: CorridorEnv, config: X.ExpertConfig = X.ExpertConfig()):
 
 
 def rollout(env: CorridorEnv, policy, key, episodes: int):
-    """-> dict of numpy arrays; per-step arrays [E, T] / [E, T, k], T = max_steps."""
+    """-> dict of numpy arrays; per-step arrays [E, T] / [E, T, k], T = max_steps; `final` the
+    episode metrics at `end_step` [E], each episode's first done step (T - 1 if none)."""
     init, act = policy
     steps = env.config.max_steps
 
@@ -85,10 +86,11 @@ def rollout(env: CorridorEnv, policy, key, episodes: int):
         final = jax.tree.map(lambda m: m[first_end], metrics)
         start = {"pos0": flight.position(s0.pipeline_state), "vel0": flight.velocity(s0.pipeline_state),
                  "quat0": flight.quaternion(s0.pipeline_state)}
-        return recs, final, start, s0.info["layout"]
+        return recs, final, start, s0.info["layout"], first_end
 
-    recs, final, start, layouts = jax.jit(jax.vmap(one))(jax.random.split(key, episodes))
+    recs, final, start, layouts, end_step = jax.jit(jax.vmap(one))(jax.random.split(key, episodes))
     out = {k: np.asarray(v) for k, v in recs.items()}
+    out["end_step"] = np.asarray(end_step)
     out.update({k: np.asarray(v) for k, v in start.items()})
     out["final"] = {k: np.asarray(v) for k, v in final.items()}
     out["layouts"] = jax.tree.map(np.asarray, layouts)
@@ -161,9 +163,7 @@ def endings(rec, scene) -> list[dict]:
                        np.where(f["episode/collision"] > 0, "collision",
                                 np.where(f["episode/timeout"] > 0, "timeout", "other")))
     passed = np.asarray(f["episode/obstacles_passed"]).round().astype(int)
-    ended = rec["done"] > 0
-    last = np.where(ended.any(axis=1), np.argmax(ended, axis=1), ended.shape[1] - 1)
-    end = rec["pos"][np.arange(last.size), last]
+    end = rec["pos"][np.arange(passed.size), rec["end_step"]]
     n_obstacles = len(scene.obstacles)
     rows = []
     for o, k in sorted(set(zip(outcome.tolist(), passed.tolist()))):

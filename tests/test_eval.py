@@ -56,7 +56,7 @@ def outputs(tmp_path_factory):
 def test_endings_group_episodes_by_outcome_and_next_obstacle():
     """Four hand-made episodes on env1 (cylinder, beam, window, S-curve): two collide after the
     beam (so before obstacle 3, the window), one reaches the goal, one times out after the
-    cylinder; each row has the mean and range of its episodes' positions at their first end."""
+    cylinder; each row has the mean and range of its episodes' positions at their end step."""
     from jaxuav import evaluate
     from jaxuav import scene as sc
 
@@ -65,12 +65,10 @@ def test_endings_group_episodes_by_outcome_and_next_obstacle():
     pos[1, 2] = [0.0, 23.8, 2.4]
     pos[2, 2] = [-1.0, 35.1, 1.0]
     pos[3, 2] = [1.0, 15.0, 1.0]
-    done = np.zeros((4, 3), np.float32)
-    done[0, 1:] = 1  # a frozen episode stays done; its first end counts
-    done[1:, 2] = 1
+    end_step = np.array([1, 2, 2, 2])  # episode 0 ended a step early, frozen at t = 1 after that
     final = {"episode/success": np.array([0, 0, 1, 0.0]), "episode/collision": np.array([1, 1, 0, 0.0]),
              "episode/timeout": np.array([0, 0, 0, 1.0]), "episode/obstacles_passed": np.array([2, 2, 4, 1.0])}
-    rows = evaluate.endings({"pos": pos, "done": done, "final": final}, sc.load("scenes/env1.toml"))
+    rows = evaluate.endings({"pos": pos, "end_step": end_step, "final": final}, sc.load("scenes/env1.toml"))
     assert rows[0] == {"outcome": "collision", "episodes": 2, "next_obstacle": 3, "next_kind": "window",
                        "end_mean": [0.05, 23.75, 2.45], "end_min": [0.0, 23.7, 2.4], "end_max": [0.1, 23.8, 2.5]}
     assert rows[1] == {"outcome": "success", "episodes": 1, "next_obstacle": None, "next_kind": None,
