@@ -166,8 +166,7 @@ def run(args) -> int:
         rec = evaluate.rollout(env, policy, jax.random.fold_in(key, len(arrays)), args.episodes)
         # The scene's text too: the folder draws its corridor (plots.compare_trajectories)
         # wherever the file has gone since.
-        row = {"scene": str(path), **evaluate.summarize(rec, env.decision_dt),
-               "endings": evaluate.endings(rec, env.world.scene)}
+        row = {"scene": str(path), **evaluate.summarize(rec, env)}
         summary["scenes"][name] = {**row, "scene_toml": text}
         arrays.update(evaluate.npz_arrays(name, rec))
         _figures(env, rec, name, out, gif=not args.no_gif)

@@ -170,8 +170,7 @@ def _final_rollout(cfg, tr, actor, tag, episodes: int = 16):
     plots.corridor_figure(env.world, trajectories=list(paths), path=pathlib.Path(out, f"traj_{tag}.png"),
                           title=f"{tag}: final policy, {episodes} episodes")
     np.savez_compressed(pathlib.Path(out, f"traj_{tag}.npz"), **evaluate.npz_arrays(tag, rec))
-    summary = {**evaluate.summarize(rec, env.decision_dt),
-               "endings": evaluate.endings(rec, env.world.scene)}
+    summary = evaluate.summarize(rec, env)
     print(f"  final policy {tag}: {summary['success_rate']:.2f} success, "
           f"{summary['obstacles_passed_mean']:.2f} obstacles", flush=True)
     return summary

@@ -111,8 +111,10 @@ def trajectories(rec) -> dict:
             "euler": full(euler0, euler)}
 
 
-def summarize(rec, decision_dt: float) -> dict:
-    """The paper's test statistics over the episodes of one scene."""
+def summarize(rec, env: CorridorEnv) -> dict:
+    """The paper's test statistics over the episodes of one scene flown in `env`, with their
+    `endings`."""
+    decision_dt = env.decision_dt
     f = rec["final"]
     success = f["episode/success"] > 0
     collision = f["episode/collision"] > 0
@@ -148,6 +150,7 @@ def summarize(rec, decision_dt: float) -> dict:
         "pitch_std_deg": stat(np.nanstd(np.rad2deg(euler[..., 1]), axis=1)),
         "obstacles_passed_mean": float(f["episode/obstacles_passed"].mean()),
         "return_mean": float(f["episode/return"].mean()),
+        "endings": endings(rec, env.world.scene),
     }
 
 
