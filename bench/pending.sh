@@ -30,6 +30,27 @@ step() {  # step NAME SECONDS COMMAND...
 }
 [ $dry = 1 ] || nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv >> "$R/queue.log" 2>&1
 
+# Issue 7, multimodal, first: its 10-minute figure is the one still not measured. The
+# gpu_images run of 2026-12-17 (H100) trained at 421 env steps/s, the update's CNN nearly all
+# of it, and was cut at 476 s by the device time. First whether the CNN all at once
+# (cnn_chunk 0: the 544 images of a batch, no rematerialised 17-step scan) fits and learns in
+# its timed chunk; the 10-minute run takes it if so, else the preset's cnn_chunk 1 (17
+# rematerialised steps of 32 images). cnn_chunk 1's own chunk runs after the sensor runs, so
+# the sweep's two rows still come from one run on one card.
+step mm_chunk0 240 python3 bench/bench_compile.py --agents gtrxl --layouts unrolled --obs multimodal \
+    --preset gpu_images --drones 256 --chunks 2 --no-eval --set random_steps=0 --set iters_per_chunk=20 \
+    --set cnn_chunk=0
+best=1
+[ $dry = 1 ] || best=$(python3 - "$R" <<'EOF_PY'
+import json, pathlib, sys
+f = pathlib.Path(sys.argv[1]) / "mm_chunk0" / "bench_compile.json"
+rows = json.loads(f.read_text())["rows"] if f.exists() else []
+print(0 if any(r.get("learning_fraction_last_chunk") == 1.0 for r in rows) else 1)
+EOF_PY
+)
+log "mm_train cnn_chunk $best"
+step mm_train 900 python3 train.py --obs multimodal --out "$R/mm_train/run" --minutes 10 --no-progress \
+    --set cnn_chunk=$best
 # Issue 7, sensor: seed 2 stayed at 2 obstacles for 3.3M steps (H100, 2026-12-17) where seeds 0
 # and 1 reached 90% at 1.1-1.3M. Twice the drones for the same updates: twice the episodes,
 # so twice the successful ones, an update sees. All three seeds at once (one GTrXL run left
@@ -38,30 +59,10 @@ step() {  # step NAME SECONDS COMMAND...
 # seed's final policy is drawn to traj_*.png, to see where a stalled one crashes.
 step gtrxl_2048 560 python3 bench/bench_train.py corridor --agent gtrxl --minutes 5 --seeds 0 1 2 --parallel \
     --drones 2048
-# Issue 7, multimodal. The gpu_images 10-minute run of 2026-12-17 (H100) trained at 421 env
-# steps/s, the update's CNN nearly all of it, and was cut at 476 s by the device time. First
-# whether the CNN all at once makes that chunk faster (cnn_chunk 1 is the preset's: 17
-# rematerialised steps of 32 images; 0 runs the 544 images of a batch at once, if they fit),
-# then the 10-minute run with the faster one that learned in its timed chunk.
-for c in 1 0; do
-    step mm_chunk$c 240 python3 bench/bench_compile.py --agents gtrxl --layouts unrolled --obs multimodal \
-        --preset gpu_images --drones 256 --chunks 2 --no-eval --set random_steps=0 --set iters_per_chunk=20 \
-        --set cnn_chunk=$c
-done
-best=1
-[ $dry = 1 ] || best=$(python3 - "$R" <<'EOF_PY'
-import json, pathlib, sys
-rows = []
-for f in pathlib.Path(sys.argv[1]).glob("mm_chunk*/bench_compile.json"):
-    for r in json.loads(f.read_text())["rows"]:
-        if r.get("learning_fraction_last_chunk") == 1.0:
-            rows.append((r["env_steps_per_s_last_chunk"], int(f.parent.name[len("mm_chunk"):])))
-print(max(rows)[1] if rows else 1)
-EOF_PY
-)
-log "mm_train cnn_chunk $best"
-step mm_train 900 python3 train.py --obs multimodal --out "$R/mm_train/run" --minutes 10 --no-progress \
-    --set cnn_chunk=$best
+# The sweep's baseline row: the preset's cnn_chunk 1, the same chunk as mm_chunk0 above.
+step mm_chunk1 240 python3 bench/bench_compile.py --agents gtrxl --layouts unrolled --obs multimodal \
+    --preset gpu_images --drones 256 --chunks 2 --no-eval --set random_steps=0 --set iters_per_chunk=20 \
+    --set cnn_chunk=1
 # MLP-SAC alone on the card (the three seeds of 2026-12-17 shared it; none passed the window).
 step mlp_s0 480 python3 bench/bench_train.py corridor --agent mlp --minutes 5 --seeds 0
 # Where the CNN's time goes (its forward + backward was 64x the TF32 floor on 2026-12-14).
