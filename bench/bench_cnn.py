@@ -8,7 +8,8 @@ bench_networks.py puts the multimodal actor's forward + backward at 64x its TF32
 stride 2, VALID) into its layers and times, for each, on the input shape that layer sees:
 
     conv           the 3x3 convolution alone (`lax.conv_general_dilated`, NHWC as the network runs it)
-    conv_patches   the same as a matmul over 3x3 patches (im2col), its backward two matmuls
+    conv_patches   the same as a matmul over 3x3 patches (im2col; `networks.patch_conv`, the
+                   network's `cnn_conv='patches'`), its backward a matmul and slice gradients
     conv_nchw      the same in NCHW layout, transposed in and out
     layer          conv + ELU + pool (`networks.max_pool`), as the network runs it (one jit)
     pool           the pool alone on the conv output: `reduce_window` (flax `nn.max_pool`), whose
@@ -60,14 +61,11 @@ def conv(x, kernel):
 
 
 def conv_patches(x, kernel):
-    """The same convolution as one matmul over 3 x 3 patches (im2col): [N Ho Wo, 9 Cin] @
-    [9 Cin, Cout], so that its backward is two matmuls instead of cuDNN's data and filter
-    gradients, which can be slow at a few channels on large maps."""
-    patches = jax.lax.conv_general_dilated_patches(x, (3, 3), (1, 1), "VALID",
-                                                   dimension_numbers=("NHWC", "HWIO", "NHWC"))
-    # The patch features come channel-major (Cin, then the 3 x 3 window): the kernel to match.
-    k = jnp.transpose(kernel, (2, 0, 1, 3)).reshape(-1, kernel.shape[-1])
-    return jnp.einsum("nhwk,kc->nhwc", patches, k)
+    """The same convolution as `networks.patch_conv` runs it (`cnn_conv='patches'`): one matmul
+    over the 3 x 3 shifted slices (im2col), [N Ho Wo, 9 Cin] @ [9 Cin, Cout], so that its
+    backward is a matmul and slice gradients instead of cuDNN's data and filter gradients,
+    which can be slow at a few channels on large maps."""
+    return N.patch_conv(x, kernel, (1, 1), "VALID")
 
 
 def conv_nchw(x, kernel):

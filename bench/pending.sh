@@ -34,23 +34,31 @@ step() {  # step NAME SECONDS COMMAND...
 # gpu_images run of 2026-12-17 (H100) trained at 421 env steps/s, the update's CNN nearly all
 # of it, and was cut at 476 s by the device time. First whether the CNN all at once
 # (cnn_chunk 0: the 544 images of a batch, no rematerialised 17-step scan) fits and learns in
-# its timed chunk; the 10-minute run takes it if so, else the preset's cnn_chunk 1 (17
+# its timed chunk, with lax's convolutions and with patch_conv's matmuls (cnn_conv); the
+# 10-minute run takes the faster of those that did, else the preset's cnn_chunk 1 (17
 # rematerialised steps of 32 images). cnn_chunk 1's own chunk runs after the sensor runs, so
-# the sweep's two rows still come from one run on one card.
-step mm_chunk0 240 python3 bench/bench_compile.py --agents gtrxl --layouts unrolled --obs multimodal \
-    --preset gpu_images --drones 256 --chunks 2 --no-eval --set random_steps=0 --set iters_per_chunk=20 \
-    --set cnn_chunk=0
-best=1
+# the sweep's rows still come from one run on one card.
+for v in 0:xla 0:patches; do
+    step mm_chunk${v%%:*}_${v#*:} 240 python3 bench/bench_compile.py --agents gtrxl --layouts unrolled \
+        --obs multimodal --preset gpu_images --drones 256 --chunks 2 --no-eval --set random_steps=0 \
+        --set iters_per_chunk=20 --set cnn_chunk=${v%%:*} --set cnn_conv=${v#*:}
+done
+best="1 xla"
 [ $dry = 1 ] || best=$(python3 - "$R" <<'EOF_PY'
 import json, pathlib, sys
-f = pathlib.Path(sys.argv[1]) / "mm_chunk0" / "bench_compile.json"
-rows = json.loads(f.read_text())["rows"] if f.exists() else []
-print(0 if any(r.get("learning_fraction_last_chunk") == 1.0 for r in rows) else 1)
+rows = []
+for f in pathlib.Path(sys.argv[1]).glob("mm_chunk*/bench_compile.json"):
+    chunk, conv = f.parent.name[len("mm_chunk"):].split("_")
+    for r in json.loads(f.read_text())["rows"]:
+        if r.get("learning_fraction_last_chunk") == 1.0:
+            rows.append((r["env_steps_per_s_last_chunk"], chunk, conv))
+print(*max(rows)[1:] if rows else ("1", "xla"))
 EOF_PY
 )
-log "mm_train cnn_chunk $best"
+log "mm_train cnn_chunk cnn_conv: $best"
+set -- $best
 step mm_train 900 python3 train.py --obs multimodal --out "$R/mm_train/run" --minutes 10 --no-progress \
-    --set cnn_chunk=$best
+    --set cnn_chunk=$1 --set cnn_conv=$2
 # Issue 7, sensor: seed 2 stayed at 2 obstacles for 3.3M steps (H100, 2026-12-17) where seeds 0
 # and 1 reached 90% at 1.1-1.3M. Twice the drones for the same updates: twice the episodes,
 # so twice the successful ones, an update sees. All three seeds at once (one GTrXL run left
@@ -60,9 +68,9 @@ step mm_train 900 python3 train.py --obs multimodal --out "$R/mm_train/run" --mi
 step gtrxl_2048 560 python3 bench/bench_train.py corridor --agent gtrxl --minutes 5 --seeds 0 1 2 --parallel \
     --drones 2048
 # The sweep's baseline row: the preset's cnn_chunk 1, the same chunk as mm_chunk0 above.
-step mm_chunk1 240 python3 bench/bench_compile.py --agents gtrxl --layouts unrolled --obs multimodal \
+step mm_chunk1_xla 240 python3 bench/bench_compile.py --agents gtrxl --layouts unrolled --obs multimodal \
     --preset gpu_images --drones 256 --chunks 2 --no-eval --set random_steps=0 --set iters_per_chunk=20 \
-    --set cnn_chunk=1
+    --set cnn_chunk=1 --set cnn_conv=xla
 # MLP-SAC alone on the card (the three seeds of 2026-12-17 shared it; none passed the window).
 step mlp_s0 480 python3 bench/bench_train.py corridor --agent mlp --minutes 5 --seeds 0
 # Where the CNN's time goes (its forward + backward was 64x the TF32 floor on 2026-12-14).

@@ -23,7 +23,7 @@ import math
 from dataclasses import dataclass, field, fields
 from typing import Any
 
-from jaxuav.networks import NetworkConfig
+from jaxuav.networks import CNN_CONVS, NetworkConfig
 from jaxuav.rewards import RewardParams
 
 
@@ -78,6 +78,7 @@ class TrainConfig:
     dtype: str = NetworkConfig.dtype
     scan_layers: bool = NetworkConfig.scan_layers  # GTrXL layers as one lax.scan (default: unrolled)
     cnn_chunk: int = NetworkConfig.cnn_chunk  # images per rematerialised CNN step; 0: all at once
+    cnn_conv: str = NetworkConfig.cnn_conv  # the CNN's convolutions: 'xla' or 'patches' (networks.py)
     sac: SACConfig = field(default_factory=SACConfig)
     rewards: RewardParams = field(default_factory=RewardParams)  # eqs. 25-30; defaults are the paper's
 
@@ -97,6 +98,8 @@ class TrainConfig:
         if self.agent == "gtrxl" and self.d_model % max(self.num_heads, 1):
             problems.append(f"d_model = {self.d_model}, num_heads = {self.num_heads}: d_model must be a "
                             f"multiple of num_heads")
+        if self.cnn_conv not in CNN_CONVS:
+            problems.append(f"cnn_conv = {self.cnn_conv!r}: expected {' or '.join(map(repr, CNN_CONVS))}")
         if self.dtype not in ("float32", "bfloat16"):
             problems.append(f"dtype = {self.dtype!r}: expected 'float32' or 'bfloat16'")
         if min(self.image_hw) < 1:

@@ -150,6 +150,10 @@ class NetworkConfig:
         recomputed in the backward pass instead of kept.
     scan_layers: the GTrXL's layers as one lax.scan (compiled once) or, by default, unrolled;
         the same parameters and numbers either way (gtrxl.GTrXLConfig).
+    cnn_conv: how the CNN's 3 x 3 convolutions run: 'xla' (`lax.conv_general_dilated`, cuDNN
+        on a GPU) or 'patches' (`patch_conv`: one matmul over the 9 shifted slices, so the
+        backward pass is a matmul and slice gradients instead of cuDNN's data and filter
+        gradients). The same parameters and values either way (to matmul precision).
     """
 
     agent: str = "gtrxl"
@@ -167,6 +171,7 @@ class NetworkConfig:
     dtype: str = "float32"
     cnn_chunk: int = 1
     scan_layers: bool = gtrxl.GTrXLConfig.scan_layers
+    cnn_conv: str = "xla"
 
     def __post_init__(self):
         if self.agent not in ("gtrxl", "mlp"):
@@ -187,6 +192,9 @@ class NetworkConfig:
             raise ValueError("NetworkConfig.log_std_min must be < log_std_max")
         if self.cnn_chunk < 0:
             raise ValueError(f"NetworkConfig.cnn_chunk must be >= 0 (0: no chunking), got {self.cnn_chunk}")
+        if self.cnn_conv not in CNN_CONVS:
+            raise ValueError(f"NetworkConfig.cnn_conv must be one of {', '.join(map(repr, CNN_CONVS))}, "
+                             f"got {self.cnn_conv!r}")
         self.gtrxl_config()
 
     def gtrxl_config(self) -> gtrxl.GTrXLConfig:
@@ -221,6 +229,32 @@ def max_pool(x, window: int, stride: int = _POOL_STRIDE):
     return functools.reduce(jnp.maximum, [rows[:, :, j:j + stride * (ow - 1) + 1:stride] for j in range(window)])
 
 
+def patch_conv(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None,
+               dimension_numbers=None, feature_group_count=1, precision=None):
+    """`lax.conv_general_dilated` for the CNN's case (NHWC input, HWIO kernel, stride 1, VALID,
+    no dilation or groups) as one matmul: the kh x kw shifted slices of the input side by
+    side, [N, Ho, Wo, kh kw Cin] @ [kh kw Cin, Cout].
+
+    Its gradients are a matmul each and the slices' (pads and adds, which XLA fuses), where
+    `lax.conv`'s are cuDNN's data and filter gradients, which can be slow at a few channels
+    on large maps (bench/bench_cnn.py times both). The signature is lax's, so `nn.Conv`
+    takes it as `conv_general_dilated` and keeps its parameters.
+    """
+    del dimension_numbers  # nn.Conv passes NHWC / HWIO / NHWC for a 4-d input, checked below
+    unit = (1,) * (lhs.ndim - 2)
+    if (lhs.ndim != 4 or tuple(window_strides) != unit or padding != "VALID" or feature_group_count != 1
+            or tuple(lhs_dilation or unit) != unit or tuple(rhs_dilation or unit) != unit):
+        raise ValueError("patch_conv runs only 2-d, stride 1, VALID convolutions without dilation or groups")
+    kh, kw, cin, cout = rhs.shape
+    ho, wo = lhs.shape[1] - kh + 1, lhs.shape[2] - kw + 1
+    patches = jnp.concatenate([lhs[:, i:i + ho, j:j + wo, :] for i in range(kh) for j in range(kw)], axis=-1)
+    # The concatenation's order (i, j, then the input channel) is HWIO's, so the kernel is a reshape.
+    return jnp.einsum("nhwk,kc->nhwc", patches, rhs.reshape(kh * kw * cin, cout), precision=precision)
+
+
+CNN_CONVS = {"xla": None, "patches": patch_conv}  # NetworkConfig.cnn_conv -> nn.Conv's conv_general_dilated
+
+
 class _ConvStack(nn.Module):
     """The layers of Table 1 on uint8 [N, H, W] -> [N, F]; a scan body (carry untouched)."""
 
@@ -231,7 +265,8 @@ class _ConvStack(nn.Module):
         dtype = self.config.compute_dtype
         x = (image.astype(jnp.float32) / 255.0)[..., None]
         for channels, pool in CNN_LAYERS:
-            x = nn.elu(nn.Conv(channels, (_CONV_KERNEL,) * 2, padding="VALID", dtype=dtype)(x))
+            x = nn.elu(nn.Conv(channels, (_CONV_KERNEL,) * 2, padding="VALID", dtype=dtype,
+                               conv_general_dilated=CNN_CONVS[self.config.cnn_conv])(x))
             if pool is not None:
                 x = max_pool(x, pool)
         return carry, x.reshape(x.shape[0], -1)

@@ -178,6 +178,52 @@ def test_chunked_cnn_matches_all_at_once():
         N.NetworkConfig(obs="multimodal", cnn_chunk=-1)
 
 
+def test_patch_conv_matches_lax_conv_values_and_gradients():
+    k_x, k_k, k_g = jax.random.split(jax.random.key(0), 3)
+    x, kernel = jax.random.normal(k_x, (2, 9, 11, 3)), jax.random.normal(k_k, (3, 3, 3, 5))
+
+    def lax_conv(x, k):
+        return jax.lax.conv_general_dilated(x, k, (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+    def patches(x, k):
+        return N.patch_conv(x, k, (1, 1), "VALID")
+
+    ref, got = lax_conv(x, kernel), patches(x, kernel)
+    assert got.shape == ref.shape == (2, 7, 9, 5)
+    np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-5)
+    # One output by hand: the 3 x 3 x 3 window at (1, 2) of image 1 against output channel 4.
+    np.testing.assert_allclose(got[1, 1, 2, 4], jnp.sum(x[1, 1:4, 2:5, :] * kernel[..., 4]), rtol=1e-5)
+    g = jax.random.normal(k_g, ref.shape)
+    grads = [jax.grad(lambda x, k, f=f: jnp.sum(f(x, k) * g), argnums=(0, 1))(x, kernel) for f in (lax_conv, patches)]
+    for a, b in zip(*grads):
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match="stride 1, VALID"):
+        N.patch_conv(x, kernel, (2, 2), "VALID")
+    with pytest.raises(ValueError, match="stride 1, VALID"):
+        N.patch_conv(x, kernel, (1, 1), "SAME")
+
+
+def test_cnn_with_patch_convs_has_the_same_parameters_values_and_gradients():
+    hw = (128, 128)
+    image = jax.random.randint(jax.random.key(0), (2, 3) + hw, 0, 256).astype(jnp.uint8)
+    xla = N.CNN(N.NetworkConfig(obs="multimodal", image_hw=hw, cnn_chunk=4))
+    patches = N.CNN(N.NetworkConfig(obs="multimodal", image_hw=hw, cnn_chunk=4, cnn_conv="patches"))
+    variables = jax.jit(xla.init)(jax.random.key(1), image)
+    # A checkpoint of either runs in the other: the same tree of the same shapes.
+    assert (jax.tree.map(jnp.shape, variables)
+            == jax.tree.map(jnp.shape, jax.eval_shape(patches.init, jax.random.key(1), image)))
+
+    def loss(module):
+        return lambda v: jnp.sum(jnp.sin(module.apply(v, image)))
+
+    (l0, g0), (l1, g1) = (jax.jit(jax.value_and_grad(loss(m)))(variables) for m in (xla, patches))
+    np.testing.assert_allclose(l1, l0, rtol=1e-5)
+    for a, b in zip(jax.tree.leaves(g0), jax.tree.leaves(g1)):
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-6)
+    with pytest.raises(ValueError, match="cnn_conv must be one of 'xla', 'patches', got 'fft'"):
+        N.NetworkConfig(obs="multimodal", cnn_conv="fft")
+
+
 @pytest.mark.parametrize("window,hw", [(4, (13, 22)), (3, (9, 14)), (4, (10, 10))])
 def test_max_pool_matches_reduce_window_values_and_gradient(window, hw):
     import flax.linen as nn

@@ -261,6 +261,7 @@ def test_config_overrides_and_errors():
                                 ("image_hw=[-5, 10]", "image_hw = [-5, 10]: expected a positive"),
                                 ("mlp_hidden=0", "mlp_hidden = 0: expected >= 1"),
                                 ("cnn_chunk=-1", "cnn_chunk = -1: expected >= 0"),
+                                ("cnn_conv=fft", "cnn_conv = 'fft': expected 'xla' or 'patches'"),
                                 ("sac.init_alpha=-1", "sac.init_alpha = -1.0: expected > 0"),
                                 ("sac.learning_rate=0", "sac.learning_rate = 0.0: expected > 0"),
                                 ("sac.gamma=1", "sac.gamma = 1.0: expected in [0, 1)"),
@@ -277,6 +278,7 @@ def test_config_overrides_and_errors():
         C.override(cfg, ["sac.burn_in=4", "agent=mlp"])
     assert C.override(cfg, ["sac.burn_in=4"]).sequence_length == 4 + 8 + 1  # the cpu preset's window is 8
     assert C.override(cfg, ["cnn_chunk=0"]).cnn_chunk == 0
+    assert C.override(cfg, ["cnn_conv=patches"]).cnn_conv == "patches"
     assert C.override(cfg, ["sac.target_entropy=null"]).sac.target_entropy is None
     assert C.override(cfg, ["sac.target_entropy=-2"]).sac.target_entropy == -2.0
     # A whole section sets the fields it names and keeps the preset's others (it replaced them
