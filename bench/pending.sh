@@ -5,14 +5,17 @@
 #
 #     bash bench/pending.sh [RESULTS_DIR]     # default runs/pending-<UTC date>
 #     bash bench/pending.sh --dry-run         # print the commands, run nothing
+#     bash bench/pending.sh [--dry-run] --skip a,b [DIR]  # leave out steps a and b (when the
+#                                             # device time left cannot hold them all)
 #
 # Each step writes RESULTS_DIR/<step>/ (its log.txt and, where the bench writes one, its JSON)
 # under a time limit, so that a step that hangs or runs out of memory does not stop the rest;
 # RESULTS_DIR/queue.log says when each step started and ended and its exit status. It ends
 # with "all done". Run it under `setsid` to have it outlive the shell that started it.
 set -u
-dry=0
+dry=0 skip=,
 [ "${1:-}" = "--dry-run" ] && { dry=1; shift; }
+[ "${1:-}" = "--skip" ] && { skip=,$2,; shift 2; }
 cd "$(dirname "$0")/.."
 R=${1:-runs/pending-$(date -u +%Y%m%d)}
 [[ $R = /* ]] || R=$PWD/$R
@@ -22,6 +25,7 @@ export PYTHONUNBUFFERED=1 JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:
 log() { [ $dry = 1 ] || echo "[$(date -u +%H:%M:%S)] $*" >> "$R/queue.log"; }
 step() {  # step NAME SECONDS COMMAND...
     local name=$1 limit=$2; shift 2
+    if [[ $skip = *,$name,* ]]; then [ $dry = 1 ] && echo "$name: skipped"; log "skip $name"; return; fi
     if [ $dry = 1 ]; then echo "$name (<= ${limit} s): $*"; return; fi
     log "start $name: $*"
     mkdir -p "$R/$name"
