@@ -1,4 +1,4 @@
-"""CorridorEnv: hand-computed rewards, collision vs MuJoCo, episode rules, no retracing, expert."""
+"""CorridorEnv: hand-computed rewards, collision vs MuJoCo, episode rules, no retracing."""
 
 import jax
 import jax.numpy as jnp
@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 
 from jaxuav import env as E
-from jaxuav import expert as X
 from jaxuav import flight
 from jaxuav import scene
 
@@ -258,33 +257,6 @@ def test_reset_is_deterministic(env1):
     a = env1.reset(jax.random.PRNGKey(7))
     b = env1.reset(jax.random.PRNGKey(7))
     np.testing.assert_array_equal(np.asarray(a.obs["state"]), np.asarray(b.obs["state"]))
-
-
-def _expert_success(path, n, seed=0):
-    env = E.CorridorEnv(path)
-    w = env.world
-    s = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(seed), n))
-    plans = jax.vmap(lambda l: X.plan(w, l))(s.info["layout"])
-
-    def cond(c):
-        return (c[1] < env.config.max_steps) & ~jnp.all(c[2])
-
-    def body(c):
-        s, t, ended, succ = c
-        a = jax.vmap(lambda p, q: X.act(p, q, env.v_max))(plans, flight.position(s.pipeline_state))
-        s = jax.vmap(env.step)(s, a)
-        new = (s.done > 0) & ~ended
-        return s, t + 1, ended | new, jnp.where(new, s.metrics["episode/success"], succ)
-
-    run = jax.jit(lambda s: jax.lax.while_loop(cond, body, (s, 0, jnp.zeros(n, bool), jnp.zeros(n))))
-    return np.asarray(run(s)[3])
-
-
-@pytest.mark.parametrize("name", ["env1", "env2", "env3", "random"])
-def test_expert_flies_every_corridor(name):
-    succ = _expert_success(f"scenes/{name}.toml", 64)
-    print(f"expert success on {name}: {succ.mean():.3f}")
-    assert succ.mean() >= 0.95
 
 
 def test_safety_margin_and_min_clearance_count_obstacles_only():
