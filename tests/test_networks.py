@@ -157,6 +157,19 @@ def test_feature_count_formula_matches_cnn(hw):
     assert jax.eval_shape(cnn.apply, variables, image).shape == (3, N.cnn_feature_count(*hw))
 
 
+def _assert_same_loss_and_gradients(a, b, variables, image):
+    """Two CNN modules agree on one set of parameters: a loss over their features and its
+    gradients with respect to every parameter."""
+
+    def loss(module):
+        return lambda v: jnp.sum(jnp.sin(module.apply(v, image)))
+
+    (l0, g0), (l1, g1) = (jax.jit(jax.value_and_grad(loss(m)))(variables) for m in (a, b))
+    np.testing.assert_allclose(l1, l0, rtol=1e-5)
+    for x, y in zip(jax.tree.leaves(g0), jax.tree.leaves(g1)):
+        np.testing.assert_allclose(y, x, rtol=1e-4, atol=1e-6)
+
+
 def test_chunked_cnn_matches_all_at_once():
     # 2 x 3 images in chunks of 4: two scan steps, the second padded by 2 images.
     hw = (128, 128)
@@ -166,14 +179,7 @@ def test_chunked_cnn_matches_all_at_once():
     variables = jax.jit(whole.init)(jax.random.key(1), image)
     assert jax.tree.structure(variables) == jax.tree.structure(jax.eval_shape(chunked.init, jax.random.key(1), image))
     assert jax.eval_shape(chunked.apply, variables, image).shape == (2, 3, 4)
-
-    def loss(module):
-        return lambda v: jnp.sum(jnp.sin(module.apply(v, image)))
-
-    (l0, g0), (l1, g1) = (jax.jit(jax.value_and_grad(loss(m)))(variables) for m in (whole, chunked))
-    np.testing.assert_allclose(l1, l0, rtol=1e-5)
-    for a, b in zip(jax.tree.leaves(g0), jax.tree.leaves(g1)):
-        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-6)
+    _assert_same_loss_and_gradients(whole, chunked, variables, image)
     with pytest.raises(ValueError, match="cnn_chunk"):
         N.NetworkConfig(obs="multimodal", cnn_chunk=-1)
 
@@ -212,14 +218,7 @@ def test_cnn_with_patch_convs_has_the_same_parameters_values_and_gradients():
     # A checkpoint of either runs in the other: the same tree of the same shapes.
     assert (jax.tree.map(jnp.shape, variables)
             == jax.tree.map(jnp.shape, jax.eval_shape(patches.init, jax.random.key(1), image)))
-
-    def loss(module):
-        return lambda v: jnp.sum(jnp.sin(module.apply(v, image)))
-
-    (l0, g0), (l1, g1) = (jax.jit(jax.value_and_grad(loss(m)))(variables) for m in (xla, patches))
-    np.testing.assert_allclose(l1, l0, rtol=1e-5)
-    for a, b in zip(jax.tree.leaves(g0), jax.tree.leaves(g1)):
-        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-6)
+    _assert_same_loss_and_gradients(xla, patches, variables, image)
     with pytest.raises(ValueError, match="cnn_conv must be one of 'xla', 'patches', got 'fft'"):
         N.NetworkConfig(obs="multimodal", cnn_conv="fft")
 
