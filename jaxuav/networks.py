@@ -240,7 +240,7 @@ def patch_conv(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilatio
     on large maps (bench/bench_cnn.py times both). The signature is lax's, so `nn.Conv`
     takes it as `conv_general_dilated` and keeps its parameters.
     """
-    del dimension_numbers  # nn.Conv passes NHWC / HWIO / NHWC for a 4-d input, checked below
+    del dimension_numbers  # nn.Conv is channels-last: NHWC / HWIO / NHWC, the layout assumed here
     unit = (1,) * (lhs.ndim - 2)
     if (lhs.ndim != 4 or tuple(window_strides) != unit or padding != "VALID" or feature_group_count != 1
             or tuple(lhs_dilation or unit) != unit or tuple(rhs_dilation or unit) != unit):
