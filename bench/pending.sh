@@ -42,11 +42,13 @@ step() {  # step NAME SECONDS COMMAND...
 # 10-minute run takes the faster of those that did, else the preset's cnn_chunk 1 (17
 # rematerialised steps of 32 images). cnn_chunk 1's own chunk runs after the sensor runs, so
 # the sweep's rows still come from one run on one card.
-for v in 0:xla 0:patches; do
-    step mm_chunk${v%%:*}_${v#*:} 240 python3 bench/bench_compile.py --agents gtrxl --layouts unrolled \
-        --obs multimodal --preset gpu_images --drones 256 --chunks 2 --no-eval --set random_steps=0 \
-        --set iters_per_chunk=20 --set cnn_chunk=${v%%:*} --set cnn_conv=${v#*:}
-done
+mm_chunk() {  # mm_chunk CNN_CHUNK CNN_CONV: one timed multimodal chunk, step mm_chunk<CHUNK>_<CONV>
+    step mm_chunk$1_$2 240 python3 bench/bench_compile.py --agents gtrxl --layouts unrolled --obs multimodal \
+        --preset gpu_images --drones 256 --chunks 2 --no-eval --set random_steps=0 --set iters_per_chunk=20 \
+        --set cnn_chunk=$1 --set cnn_conv=$2
+}
+mm_chunk 0 xla
+mm_chunk 0 patches
 best="1 xla"
 [ $dry = 1 ] || best=$(python3 - "$R" <<'EOF_PY'
 import json, pathlib, sys
@@ -72,9 +74,7 @@ step mm_train 900 python3 train.py --obs multimodal --out "$R/mm_train/run" --mi
 step gtrxl_2048 560 python3 bench/bench_train.py corridor --agent gtrxl --minutes 5 --seeds 0 1 2 --parallel \
     --drones 2048
 # The sweep's baseline row: the preset's cnn_chunk 1, the same chunk as mm_chunk0 above.
-step mm_chunk1_xla 240 python3 bench/bench_compile.py --agents gtrxl --layouts unrolled --obs multimodal \
-    --preset gpu_images --drones 256 --chunks 2 --no-eval --set random_steps=0 --set iters_per_chunk=20 \
-    --set cnn_chunk=1 --set cnn_conv=xla
+mm_chunk 1 xla
 # MLP-SAC alone on the card (the three seeds of 2026-12-17 shared it; none passed the window).
 step mlp_s0 480 python3 bench/bench_train.py corridor --agent mlp --minutes 5 --seeds 0
 # Where the CNN's time goes (its forward + backward was 64x the TF32 floor on 2026-12-14).

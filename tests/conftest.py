@@ -3,8 +3,9 @@
 pyproject runs `-n 2 --dist loadfile`: each file goes whole to one of two workers, handed out
 in collection order as workers free up. Collected alphabetically, test_train.py (about 5
 minutes on the 2-core CI) came last, so a run could end with one worker busy on it and the
-other idle. Longest first, the last files handed out are the short ones. The costs are worker seconds on the 2-core CPU (`pytest
---durations=0`, 2026-12-17); a file not listed keeps its place after them.
+other idle. Longest first, the last files handed out are the short ones. The costs are
+worker seconds on the 2-core CPU (`pytest --durations=0`, 2026-12-17); a file not listed
+keeps its place after them.
 """
 
 FILE_SECONDS = {
