@@ -116,7 +116,32 @@ def main(argv=None) -> int:
     print(f"\ndone: {rows[-1]['env_steps'] if rows else 0} env steps; eval success {last_eval.get('eval/success_rate', float('nan')):.2f}, "
           f"first obstacle passed in {last_eval.get('eval/first_obstacle_rate', float('nan')):.0%} of eval episodes; "
           f"checkpoints in {out / 'checkpoints'}, curves in {out / 'curves.png'}")
+    best = _best_line(out, last_eval)
+    if best:
+        print(best)
     return 130 if stopped == "interrupt" else 0
+
+
+def _best_line(out: pathlib.Path, last_eval: dict) -> str:
+    """The best checkpoint's evaluation, when it is not the last one's: a policy can pass the
+    corridor at one evaluation and lose it by the next (bench/BENCHMARKS.md, 2026-12-17, sixth
+    session), and the run's final line alone would then read as a failure."""
+    from jaxuav import checkpoint as ckpt
+
+    best_dir = out / "checkpoints" / "best"
+    steps = ckpt.checkpoint_steps(best_dir)
+    if not steps:
+        return ""
+    try:
+        meta = ckpt.read_meta(best_dir / str(steps[-1]))
+    except ckpt.CheckpointError:
+        return ""
+    e = meta.get("eval") or {}
+    if "eval/success_rate" not in e or meta.get("env_steps") == last_eval.get("env_steps"):
+        return ""
+    return (f"best: eval success {e['eval/success_rate']:.2f}, first obstacle passed in "
+            f"{e.get('eval/first_obstacle_rate', float('nan')):.0%} of eval episodes, at {meta.get('env_steps')} "
+            f"env steps; kept in {best_dir}, which eval.py flies by default")
 
 
 def _scene_name(path: pathlib.Path) -> str:

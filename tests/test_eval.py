@@ -53,6 +53,25 @@ def outputs(tmp_path_factory):
     return tmp
 
 
+def test_train_cli_names_the_best_checkpoint_when_it_is_not_the_last(outputs):
+    """train.py's closing lines name the best evaluation when a later one is the run's last,
+    and say nothing more when the last is the best."""
+    from jaxuav import checkpoint as ckpt
+
+    run = outputs / "run"
+    meta = ckpt.read_meta(run, "best")
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    best_row = next(r for r in rows if r["env_steps"] == meta["env_steps"])
+    assert best_row["eval/success_rate"] == meta["eval"]["eval/success_rate"]
+    best_line = _cli("train")._best_line
+    assert best_line(run, best_row) == ""
+    line = best_line(run, {**best_row, "env_steps": meta["env_steps"] + 160})
+    assert line.startswith(f"best: eval success {best_row['eval/success_rate']:.2f}, first obstacle passed in "
+                           f"{best_row['eval/first_obstacle_rate']:.0%}")
+    assert f"at {meta['env_steps']} env steps; kept in {run / 'checkpoints' / 'best'}" in line
+    assert best_line(outputs / "no_such_run", best_row) == ""
+
+
 def test_endings_group_episodes_by_outcome_and_next_obstacle():
     """Four hand-made episodes on env1 (cylinder, beam, window, S-curve): two collide after the
     beam (so before obstacle 3, the window), one reaches the goal, one times out after the
