@@ -7,10 +7,15 @@
 Restores the checkpoint (best, or --which last) with its saved config and scene, runs N
 deterministic episodes per scene in parallel (start jitter, fresh layouts for families) and
 writes into --out (default <run>/eval/best-<env steps>, with -all-scenes or -<scene names>,
--<N>ep, -seed<S> and -<M>steps when those are chosen): summary.json, trajectories.npz, and
-per scene <scene>_views.png (top and side with every trajectory), <scene>_position.png,
-<scene>_velocity.png, <scene>_attitude.png and <scene>_episode.gif (camera frames beside the
-moving top view).
+-<N>ep, -seed<S>, -<M>steps and -spread<F> when those are chosen): summary.json,
+trajectories.npz, and per scene <scene>_views.png (top and side with every trajectory),
+<scene>_position.png, <scene>_velocity.png, <scene>_attitude.png and <scene>_episode.gif
+(camera frames beside the moving top view).
+
+    python eval.py runs/env1-gtrxl-sensor-s0 --which last --spread-starts 1
+
+flies from starts drawn along the corridor instead of the paper's start: where a stalled
+policy fails from each part of the corridor, which the paper's start alone does not show.
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ SUMMARY_COLUMNS = (("success_rate", "success", "{:.2f}"), ("collision_rate", "co
                    ("obstacles_passed_mean", "passed", "{:.2f}"))
 
 
-DEFAULTS = {"episodes": 32, "seed": 0}
+DEFAULTS = {"episodes": 32, "seed": 0, "spread_starts": 0.0}
 
 
 def parse(argv=None):
@@ -41,6 +46,10 @@ def parse(argv=None):
     ap.add_argument("--out", default=None, help="output dir (default <run>/eval/<best|last>-<env steps>, or "
                                                 "eval/expert, with -<scenes>, -<N>ep, -seed<S>, -<M>steps when chosen)")
     ap.add_argument("--max-steps", type=int, default=None, help="decisions per episode (default: the checkpoint's, or 200)")
+    ap.add_argument("--spread-starts", type=float, default=DEFAULTS["spread_starts"], metavar="F",
+                    help="fraction of episodes started at rest at a random clear point between the scene's "
+                         "start and its goal (the training aid spread_starts); 1 shows where the policy fails "
+                         "from anywhere along the corridor (default 0: the paper's start)")
     ap.add_argument("--no-gif", action="store_true")
     return ap.parse_args(argv)
 
@@ -81,15 +90,17 @@ def _load_agent(args):
 def _default_out(args, scenes_named: str) -> pathlib.Path:
     """<run>/eval/<best|last>-<env steps><suffix> beside the checkpoints (never inside a step
     directory, which rotation deletes), or eval/expert<suffix>; the suffix is
-    [-<scenes>][-<N>ep][-seed<S>][-<M>steps], so that there is one folder per choice of
-    checkpoint, scenes, episodes, seed and episode length and no evaluation overwrites another."""
+    [-<scenes>][-<N>ep][-seed<S>][-<M>steps][-spread<F>], so that there is one folder per choice
+    of checkpoint, scenes, episodes, seed, episode length and starts, and no evaluation
+    overwrites another."""
     from jaxuav import checkpoint as ckpt
 
-    # Episodes, seed and episode length away from their defaults are in the name as well.
+    # Episodes, seed, episode length and starts away from their defaults are in the name as well.
     parts = [scenes_named] if scenes_named else []
     parts += [f"{args.episodes}ep"] if args.episodes != DEFAULTS["episodes"] else []
     parts += [f"seed{args.seed}"] if args.seed != DEFAULTS["seed"] else []
     parts += [f"{args.max_steps}steps"] if args.max_steps is not None else []
+    parts += [f"spread{args.spread_starts:g}"] if args.spread_starts != DEFAULTS["spread_starts"] else []
     suffix = "".join(f"-{p}" for p in parts)
     if args.policy == "expert":
         return pathlib.Path("eval") / f"expert{suffix}"
@@ -109,6 +120,8 @@ def run(args) -> int:
 
     if args.episodes < 1:
         raise ValueError(f"--episodes {args.episodes}: expected >= 1")
+    if not 0.0 <= args.spread_starts <= 1.0:
+        raise ValueError(f"--spread-starts {args.spread_starts:g}: expected a fraction in [0, 1]")
     if args.policy == "expert" and args.checkpoint:
         raise ValueError(f"--policy expert flies the scripted expert, not a checkpoint: drop {args.checkpoint} "
                          f"(and give the scene with --scene)")
@@ -128,6 +141,8 @@ def run(args) -> int:
         if args.max_steps < 1:
             raise ValueError(f"--max-steps {args.max_steps}: expected >= 1")
         env_cfg["max_steps"] = args.max_steps
+    env_cfg["spread_starts"] = args.spread_starts
+    info["spread_starts"] = args.spread_starts
     named = ""
     if args.all_scenes:
         scenes = [str(p) for p in sorted(sc.SCENES_DIR.glob("*.toml"))]

@@ -180,6 +180,26 @@ def test_eval_flies_the_runs_own_scene_into_a_folder_per_choice(outputs, tmp_pat
     capsys.readouterr()
 
 
+def test_eval_spread_starts_fly_from_along_the_corridor(outputs, capsys):
+    """--spread-starts 1: every episode starts at rest at a clear point between the scene's
+    start and its goal (SHORT: start y 0 +- 0.3, goal y 7), into its own folder, and the
+    summary says so; the paper's start is the default."""
+    from jaxuav import checkpoint as ckpt
+
+    run = outputs / "run"
+    step = ckpt.read_meta(run, "best")["env_steps"]
+    ev = _cli("eval")
+    assert ev.main([str(run), "--episodes", "4", "--no-gif", "--spread-starts", "1"]) == 0
+    out = run / "eval" / f"best-{step}-4ep-spread1"
+    assert json.loads((out / "summary.json").read_text())["meta"]["spread_starts"] == 1.0
+    start = np.load(out / "trajectories.npz")["short.pos"][:, 0]
+    assert np.all(start[:, 1] <= 7.0 - 0.3) and np.all(np.abs(start[:, 0]) <= 2.0 - 0.3)
+    assert np.max(start[:, 1]) > 0.3  # beyond the start box: drawn along the corridor
+    assert ev._default_out(ev.parse([str(run)]), "") == run / "eval" / f"best-{step}"
+    assert ev._default_out(ev.parse([str(run), "--spread-starts", "0.5"]), "") == run / "eval" / f"best-{step}-spread0.5"
+    capsys.readouterr()
+
+
 def test_notebooks_execute(outputs, monkeypatch):
     import nbformat
     from nbclient import NotebookClient
@@ -209,6 +229,9 @@ def test_eval_errors(tmp_path, outputs, capsys):
     # A checkpoint beside --policy expert is refused, not ignored.
     assert ev.main([str(outputs / "run"), "--policy", "expert", "--out", str(tmp_path / "x")]) == 2
     assert "drop" in capsys.readouterr().err and not (tmp_path / "x").exists()
+    assert ev.main([str(outputs / "run"), "--spread-starts", "1.5", "--out", str(tmp_path / "s")]) == 2
+    assert "--spread-starts 1.5: expected a fraction in [0, 1]" in capsys.readouterr().err
+    assert not (tmp_path / "s").exists()
     # A scene that cannot be read leaves no output directory behind.
     assert ev.main(["--policy", "expert", "--scene", "no_such_scene", "--out", str(tmp_path / "y")]) == 2
     assert "no_such_scene.toml: cannot read" in capsys.readouterr().err and not (tmp_path / "y").exists()
