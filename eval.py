@@ -247,15 +247,13 @@ def _table(summary, policy):
     for name, s in summary["scenes"].items():
         cells = "".join(f"{(c[2].format(s[c[0]]) if s[c[0]] is not None else '-'):>10}" for c in cols)
         print(f"{name:<{w}}{cells}")
+    from jaxuav.evaluate import ending_line
+
     # Where the failures ended, so that a policy stuck at one obstacle says which and how.
     for name, s in summary["scenes"].items():
         for e in s["endings"]:
             if e["outcome"] != "success":
-                where = (f"before obstacle {e['next_obstacle']} ({e['next_kind']})" if e["next_obstacle"]
-                         else "after the last obstacle")
-                x, y, z = e["end_mean"]
-                print(f"{name}: {e['episodes']} of {s['episodes']} ended in a {e['outcome']} {where}, "
-                      f"at x {x:.2f}, y {y:.2f}, z {z:.2f} on average")
+                print(ending_line(name, e, s["episodes"]))
 
 
 if __name__ == "__main__":

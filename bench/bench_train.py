@@ -24,6 +24,7 @@ when $OUT is set ('default' where the preset or the drone count is left to the d
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import pathlib
@@ -158,14 +159,18 @@ def _final_rollout(cfg, tr, actor, tag, episodes: int = 16):
     """Where the final deterministic policy flies (after the timed run, so not in its
     wall-clock): with $OUT set, `traj_<tag>.png` (the corridor from above and the side with
     the episodes' paths) and `traj_<tag>.npz` (eval.py's trajectories.npz fields), so that a
-    run that stalls shows where; returns eval.py's summary of those episodes."""
+    run that stalls shows where; returns eval.py's summary of those episodes, with the
+    summary of 4 x `episodes` more from starts drawn along the corridor (eval.py
+    --spread-starts 1) under 'spread_starts': where it fails from past the obstacle it stalls at."""
     out = os.environ.get("OUT")
     if not out:
         return None
     from jaxuav import evaluate, plots
+    from jaxuav.env import CorridorEnv
 
     env = T.make_env(cfg)
-    rec = evaluate.rollout(env, evaluate.agent_policy(tr.nets, actor, env.v_max), jax.random.PRNGKey(7), episodes)
+    policy = evaluate.agent_policy(tr.nets, actor, env.v_max)
+    rec = evaluate.rollout(env, policy, jax.random.PRNGKey(7), episodes)
     paths = evaluate.trajectories(rec)["pos"]
     plots.corridor_figure(env.world, trajectories=list(paths), path=pathlib.Path(out, f"traj_{tag}.png"),
                           title=f"{tag}: final policy, {episodes} episodes")
@@ -173,7 +178,11 @@ def _final_rollout(cfg, tr, actor, tag, episodes: int = 16):
     summary = evaluate.summarize(rec, env)
     print(f"  final policy {tag}: {summary['success_rate']:.2f} success, "
           f"{summary['obstacles_passed_mean']:.2f} obstacles", flush=True)
-    return summary
+    spread_env = CorridorEnv(env.world, dataclasses.replace(env.config, spread_starts=1.0))
+    spread = evaluate.summarize(evaluate.rollout(spread_env, policy, jax.random.PRNGKey(8), 4 * episodes), spread_env)
+    for e in spread["endings"]:
+        print("  " + evaluate.ending_line(f"final policy {tag}, starts along the corridor", e, 4 * episodes), flush=True)
+    return {**summary, "spread_starts": spread}
 
 
 def main(argv=None):

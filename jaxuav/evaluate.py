@@ -181,6 +181,16 @@ def endings(rec, scene) -> list[dict]:
     return sorted(rows, key=lambda r: -r["episodes"])
 
 
+def ending_line(name: str, row: dict, episodes: int) -> str:
+    """One `endings` row in words, e.g. 'env1: 32 of 32 ended in a collision before obstacle 3
+    (window), at x 0.05, y 23.76, z 2.50 on average'."""
+    where = (f"before obstacle {row['next_obstacle']} ({row['next_kind']})" if row["next_obstacle"]
+             else "after the last obstacle")
+    x, y, z = row["end_mean"]
+    return (f"{name}: {row['episodes']} of {episodes} ended in a {row['outcome']} {where}, "
+            f"at x {x:.2f}, y {y:.2f}, z {z:.2f} on average")
+
+
 def npz_arrays(name: str, rec) -> dict:
     """trajectories.npz entries of one scene, keys '<scene>.<field>'."""
     tr = trajectories(rec)

@@ -94,6 +94,9 @@ def test_endings_group_episodes_by_outcome_and_next_obstacle():
                        "end_mean": [-1.0, 35.1, 1.0], "end_min": [-1.0, 35.1, 1.0], "end_max": [-1.0, 35.1, 1.0]}
     assert rows[2]["outcome"] == "timeout" and rows[2]["next_obstacle"] == 2 and rows[2]["next_kind"] == "beam"
     assert rows[2]["end_mean"] == [1.0, 15.0, 1.0]
+    assert evaluate.ending_line("env1", rows[0], 4) == (
+        "env1: 2 of 4 ended in a collision before obstacle 3 (window), at x 0.05, y 23.75, z 2.45 on average")
+    assert evaluate.ending_line("env1", rows[1], 4).startswith("env1: 1 of 4 ended in a success after the last obstacle")
 
 
 @pytest.mark.parametrize("which", ["agent", "expert"])
