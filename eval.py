@@ -44,7 +44,7 @@ def parse(argv=None):
     ap.add_argument("--episodes", type=int, default=DEFAULTS["episodes"])
     ap.add_argument("--seed", type=int, default=DEFAULTS["seed"])
     ap.add_argument("--out", default=None, help="output dir (default <run>/eval/<best|last>-<env steps>, or "
-                                                "eval/expert, with -<scenes>, -<N>ep, -seed<S>, -<M>steps when chosen)")
+                                                "eval/expert, with -<scenes>, -<N>ep, -seed<S>, -<M>steps, -spread<F> when chosen)")
     ap.add_argument("--max-steps", type=int, default=None, help="decisions per episode (default: the checkpoint's, or 200)")
     ap.add_argument("--spread-starts", type=float, default=DEFAULTS["spread_starts"], metavar="F",
                     help="fraction of episodes started at rest at a random clear point between the scene's "
@@ -239,6 +239,8 @@ def _figures(env, rec, name, out, gif: bool):
 
 
 def _table(summary, policy):
+    from jaxuav.evaluate import ending_line
+
     cols = SUMMARY_COLUMNS
     w = max(10, 1 + max(len(n) for n in summary["scenes"]))
     head = f"{'scene':<{w}}" + "".join(f"{c[1]:>10}" for c in cols)
@@ -247,8 +249,6 @@ def _table(summary, policy):
     for name, s in summary["scenes"].items():
         cells = "".join(f"{(c[2].format(s[c[0]]) if s[c[0]] is not None else '-'):>10}" for c in cols)
         print(f"{name:<{w}}{cells}")
-    from jaxuav.evaluate import ending_line
-
     # Where the failures ended, so that a policy stuck at one obstacle says which and how.
     for name, s in summary["scenes"].items():
         for e in s["endings"]:

@@ -72,7 +72,7 @@ step mm_train 900 python3 train.py --obs multimodal --out "$R/mm_train/run" --mi
 # their wall-clocks are upper bounds of lone runs' and their env steps are the same. Each
 # seed's final policy is drawn to traj_*.png, to see where a stalled one crashes, and flies 64
 # episodes from starts along the corridor, whose endings (in the log and the JSON) say whether
-# it fails past the window too, in the S-curve, as the CPU's env1 run did (2026-12-17, sixth).
+# it fails past the window too, in the S-curve, as the CPU's env1 run did (BENCHMARKS.md, sixth session).
 step gtrxl_2048 560 python3 bench/bench_train.py corridor --agent gtrxl --minutes 5 --seeds 0 1 2 --parallel \
     --drones 2048
 # The sweep's baseline row: the preset's cnn_chunk 1, the same chunk as mm_chunk0 above.
