@@ -174,32 +174,20 @@ def test_eval_flies_the_runs_own_scene_into_a_folder_per_choice(outputs, tmp_pat
     with pytest.raises(sc.SceneError, match=r"short.toml \(the copy saved with the run\): TOML syntax error"):
         T.make_env(C.from_dict(ckpt.read_meta(run, "best")["config"]), "[corridor")
     # Another choice of scenes writes beside it, and two files of one name both get a row.
+    # With --spread-starts 1 every episode starts at rest at a clear point between the start
+    # and the goal (SHORT: start y 0 +- 0.3, goal y 7, margin 0.3), and the summary says so.
     assert ev.main([str(run / "checkpoints" / "best" / str(step)), "--episodes", "2", "--no-gif",
-                    "--scene", str(scene), "--scene", str(scene)]) == 0
-    s = json.loads((run / "eval" / f"best-{step}-short-short-2ep" / "summary.json").read_text())
-    assert set(s["scenes"]) == {"short", "short-2"}
-    # Another seed or episode length is another folder too (they overwrote the default one).
-    assert ev._default_out(ev.parse([str(run), "--seed", "3", "--max-steps", "50"]), "") == run / "eval" / f"best-{step}-seed3-50steps"
-    capsys.readouterr()
-
-
-def test_eval_spread_starts_fly_from_along_the_corridor(outputs, capsys):
-    """--spread-starts 1: every episode starts at rest at a clear point between the scene's
-    start and its goal (SHORT: start y 0 +- 0.3, goal y 7), into its own folder, and the
-    summary says so; the paper's start is the default."""
-    from jaxuav import checkpoint as ckpt
-
-    run = outputs / "run"
-    step = ckpt.read_meta(run, "best")["env_steps"]
-    ev = _cli("eval")
-    assert ev.main([str(run), "--episodes", "4", "--no-gif", "--spread-starts", "1"]) == 0
-    out = run / "eval" / f"best-{step}-4ep-spread1"
-    assert json.loads((out / "summary.json").read_text())["meta"]["spread_starts"] == 1.0
-    start = np.load(out / "trajectories.npz")["short.pos"][:, 0]
+                    "--scene", str(scene), "--scene", str(scene), "--spread-starts", "1"]) == 0
+    folder = run / "eval" / f"best-{step}-short-short-2ep-spread1"
+    s = json.loads((folder / "summary.json").read_text())
+    assert set(s["scenes"]) == {"short", "short-2"} and s["meta"]["spread_starts"] == 1.0
+    z = np.load(folder / "trajectories.npz")
+    start = np.concatenate([z["short.pos"][:, 0], z["short-2.pos"][:, 0]])
     assert np.all(start[:, 1] <= 7.0 - 0.3) and np.all(np.abs(start[:, 0]) <= 2.0 - 0.3)
     assert np.max(start[:, 1]) > 0.3  # beyond the start box: drawn along the corridor
-    assert ev._default_out(ev.parse([str(run)]), "") == run / "eval" / f"best-{step}"
     assert ev._default_out(ev.parse([str(run), "--spread-starts", "0.5"]), "") == run / "eval" / f"best-{step}-spread0.5"
+    # Another seed or episode length is another folder too (they overwrote the default one).
+    assert ev._default_out(ev.parse([str(run), "--seed", "3", "--max-steps", "50"]), "") == run / "eval" / f"best-{step}-seed3-50steps"
     capsys.readouterr()
 
 
