@@ -129,11 +129,8 @@ def _best_line(out: pathlib.Path, last_eval: dict) -> str:
     from jaxuav import checkpoint as ckpt
 
     best_dir = out / "checkpoints" / "best"
-    steps = ckpt.checkpoint_steps(best_dir)
-    if not steps:
-        return ""
-    try:
-        meta = ckpt.read_meta(best_dir / str(steps[-1]))
+    try:  # the manager directory itself, so that a run without a best never falls back to last
+        meta = ckpt.read_meta(best_dir)
     except ckpt.CheckpointError:
         return ""
     e = meta.get("eval") or {}
