@@ -49,6 +49,8 @@ class SACConfig:
     # no loss is taken at them, so a fitted position's attention (eta back per layer) reaches
     # before the window as acting's memory does (GTrXL only; sac.py, DESIGN "Windows and burn-in").
     burn_in: int = 0
+    # Steps the critic's target looks ahead (n-step return, sac.py); 1 is the paper's eq. 13.
+    n_step: int = 1
     grad_updates_per_step: int = 1  # per vectorised env step (all drones)
     max_grad_norm: float = 10.0  # global-norm gradient clipping; 0 turns it off
 
@@ -132,8 +134,9 @@ class TrainConfig:
 
     @property
     def sequence_length(self) -> int:
-        """Consecutive records per replayed sample: the burn-in, then the window's eta + 1."""
-        return self.sac.burn_in + self.window + 1
+        """Consecutive records per replayed sample: the burn-in, the window's eta, and the
+        n_step records its last fitted position looks ahead to (eta + 1 at n_step 1)."""
+        return self.sac.burn_in + self.window + self.sac.n_step
 
     @property
     def replay_capacity(self) -> int:
@@ -158,6 +161,7 @@ def _sac_problems(sac: SACConfig) -> list[str]:
         ("batch_size", sac.batch_size >= 1, ">= 1"),
         ("window", sac.window >= 1, ">= 1"),
         ("burn_in", sac.burn_in >= 0, ">= 0"),
+        ("n_step", sac.n_step >= 1, ">= 1"),
         ("grad_updates_per_step", sac.grad_updates_per_step >= 0, ">= 0"),
         ("gamma", 0.0 <= sac.gamma < 1.0, "in [0, 1)"),
         ("tau", 0.0 < sac.tau <= 1.0, "in (0, 1]"),

@@ -11,7 +11,7 @@ A record at time t holds what the agent saw and did there and what followed:
     obs_t, first_t (obs_t starts an episode), last_t (obs_t ended one: its action is void),
     action_t, reward_t, terminated_t, truncated_t (of the step from obs_t to obs_{t+1})
 
-`sample` draws windows of `length` consecutive records (burn_in + eta + 1 for GTrXL-SAC)
+`sample` draws windows of `length` consecutive records (burn_in + eta + n_step for GTrXL-SAC)
 that never wrap past the write pointer. Windows may span an episode boundary: the agent's
 attention is masked at `first`, and a transition t -> t+1 counts only where `last_t` is 0.
 The obs at a `last` record is the episode's true final observation (the environment resets

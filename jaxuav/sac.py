@@ -27,6 +27,18 @@ t with the new action. E[.] is a mean over the batch's fitted positions, so each
 weighs the same whichever window holds it (a window cut short by an episode's end, or one
 with no transition at all, is not weighed as a whole one).
 Targets are updated softly with tau after every gradient step (Table 4: frequency 1).
+
+With `SACConfig.n_step` = n > 1 the critic's target looks n replayed steps ahead (the n-step
+return of Ape-X and R2D2; the paper's eq. 13 is n = 1):
+
+    y_t = c sum_{k<m} gamma^k r_{t+k} + gamma^m (1 - terminated_{t+m-1}) V(s_{t+m}),
+
+m = n, or fewer where the episode ends first (a termination: no bootstrap; a truncation:
+V of its final observation). A sample is then burn_in + eta + n records and the critic fits
+positions burn_in <= t < burn_in + eta, each with its full n steps. The intermediate
+rewards are the replayed behaviour's, without an off-policy correction, and the entropy
+bonus is taken at the bootstrap state only, as in common n-step SAC. It carries a pass's or
+a collision's reward n steps back in one update instead of n.
 """
 
 from __future__ import annotations
@@ -90,22 +102,47 @@ def _position_weights(last, burn_in: int):
     return n / jnp.maximum(jnp.sum(n), 1.0)
 
 
+def n_step_targets(reward, terminated, last, value, gamma, n_step: int, scale):
+    """[L - n_step] critic targets y_t of eq. 13 (n_step = 1) or its n-step form (module
+    docstring) for positions t < L - n_step of one sequence of L records; `value` [L] is
+    V(s_j) = min_i Qbar_i(s_j, a'_j) - alpha log pi(a'_j | s_j) at every record.
+
+    Selects, not products, so a non-finite V at a record no target reaches (the final
+    observation after a termination, a void record past an episode's end) stays out.
+    """
+    fitted = reward.shape[0] - n_step
+    t = jnp.arange(fitted)
+    ret = jnp.zeros(fitted, jnp.float32)
+    y = jnp.zeros(fitted, jnp.float32)
+    going = jnp.ones(fitted, bool)
+    for k in range(n_step):
+        j = t + k  # the step from record j to j + 1; j + 1 <= L - 1 for every k < n_step
+        ret = ret + jnp.where(going, gamma**k * reward[j], 0.0)
+        ended = terminated[j] > 0
+        stop = going & (ended | (last[j + 1] > 0) | (k == n_step - 1))
+        bootstrap = jnp.where(ended, 0.0, gamma ** (k + 1) * value[j + 1])
+        y = jnp.where(stop, scale * ret + bootstrap, y)
+        going = going & ~stop
+    return y
+
+
 def critic_loss(nets: Networks, cfg: SACConfig, v_max, critic, target, actor, log_alpha, window, key):
-    """Eq. 12-13 on one window, fitted at positions burn_in <= t < L-1; returns (loss, aux)."""
+    """Eq. 12-13 on one window, fitted at positions burn_in <= t < L - n_step; returns
+    (loss, aux)."""
     obs, act, first = window["obs"], window["action"], window["first"]
     mean, log_std = nets.actor_window(actor, obs, first)
     a_next, logp_next = nets.sample_action(key, mean, log_std, v_max)
     q_next = nets.critic_two_stream(target, obs, act, a_next, first)  # [2, L]
     alpha = jnp.exp(log_alpha)
     v_next = jnp.min(q_next, axis=0) - alpha * logp_next
-    bootstrap = jnp.where(window["terminated"][:-1] > 0, 0.0, cfg.gamma * v_next[1:])
-    y = cfg.reward_scale * window["reward"][:-1] + bootstrap
+    y = n_step_targets(window["reward"], window["terminated"], window["last"], v_next, cfg.gamma,
+                       cfg.n_step, cfg.reward_scale)
     y = jax.lax.stop_gradient(y)
     q = nets.critic_window(critic, obs, act, first)  # [2, L]
-    valid = _fitted(window["last"][:-1], cfg.burn_in)
-    err = q[:, :-1] - y[None]
+    valid = _fitted(window["last"][:-cfg.n_step], cfg.burn_in)
+    err = q[:, :-cfg.n_step] - y[None]
     loss = 0.5 * jnp.sum(jax.vmap(lambda e: _masked_mean(e * e, valid))(err))
-    return loss, {"q": _masked_mean(jnp.mean(q[:, :-1], axis=0), valid), "target_q": _masked_mean(y, valid)}
+    return loss, {"q": _masked_mean(jnp.mean(q[:, :-cfg.n_step], axis=0), valid), "target_q": _masked_mean(y, valid)}
 
 
 def actor_loss(nets: Networks, v_max, actor, critic, log_alpha, window, key, burn_in: int = 0):
@@ -160,7 +197,7 @@ def make_sac(nets: Networks, cfg: SACConfig, action_dim: int, v_max):
         losses, aux = jax.vmap(
             lambda w, k: critic_loss(nets, cfg, v_max, critic, target, actor, log_alpha, w, k)
         )(batch, keys)
-        w = _position_weights(batch["last"][:, :-1], cfg.burn_in)
+        w = _position_weights(batch["last"][:, :-cfg.n_step], cfg.burn_in)
         return jnp.sum(w * losses), jax.tree.map(lambda x: jnp.sum(w * x), aux)
 
     def batched_actor_loss(actor, critic, log_alpha, batch, keys):

@@ -16,7 +16,7 @@ Jit nesting (the one place it is written down):
                       store:  replay.add of the record for all drones;
                       learn:  lax.cond(ready: past random_steps and the replay
                               holding as many, scan over G gradient updates of
-                              { replay.sample (burn_in + eta + 1 records per window)
+                              { replay.sample (burn_in + eta + n_step records per window)
                                 -> vmap over windows of the SAC losses
                                 -> optax steps -> soft target update }) }
     evaluate  = jit(vmap over episodes of reset, scan over max_episode_steps of the

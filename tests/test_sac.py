@@ -137,6 +137,37 @@ def test_batch_losses_weigh_every_fitted_position_alike():
     assert float(m["train/entropy"]) == pytest.approx(-(2 * a[0][1] + 2 * a[1][1]) / 4, rel=1e-6)
 
 
+def test_n_step_targets_by_hand():
+    """5 records, n = 2, gamma 0.5, V(s_j) = 10 (j + 1): targets at t = 0, 1, 2."""
+    r = jnp.array([1.0, 2.0, 3.0, 4.0, 5.0])
+    v = jnp.array([10.0, 20.0, 30.0, 40.0, 50.0])
+    none, no_last = jnp.zeros(5), jnp.zeros(5, bool)
+    y = S.n_step_targets(r, none, no_last, v, 0.5, 2, 1.0)
+    np.testing.assert_allclose(y, [1 + 0.5 * 2 + 0.25 * 30, 2 + 0.5 * 3 + 0.25 * 40, 3 + 0.5 * 4 + 0.25 * 50])
+    # The step from record 1 terminates (record 2 is its last obs, record 3 a new episode's
+    # first): no bootstrap, and nothing of the next episode; V there may be NaN.
+    term, last = jnp.array([0.0, 1.0, 0.0, 0.0, 0.0]), jnp.array([False, False, True, False, False])
+    y = S.n_step_targets(r, term, last, v.at[2].set(jnp.nan), 0.5, 2, 10.0)
+    np.testing.assert_allclose(y[:2], [10 * (1 + 0.5 * 2), 10 * 2.0])
+    # Truncated instead, with record 1 the final obs: t = 0 bootstraps from it after one step.
+    last = jnp.array([False, True, False, False, False])
+    y = S.n_step_targets(r, none, last, v, 0.5, 2, 1.0)
+    np.testing.assert_allclose(np.asarray(y)[[0, 2]], [1 + 0.5 * 20, 3 + 0.5 * 4 + 0.25 * 50])
+    # n = 1 is eq. 13: r_t + gamma V(s_{t+1}) at all L - 1 positions.
+    np.testing.assert_allclose(S.n_step_targets(r, none, no_last, v, 0.5, 1, 1.0), r[:-1] + 0.5 * v[1:])
+
+
+def test_n_step_critic_fits_the_positions_with_their_full_lookahead():
+    """n_step = 2 on WINDOW (3 records): only t = 0 is fitted, y_0 = r_0 + gamma r_1 (the
+    step from t = 1 terminates)."""
+    cfg = C.SACConfig(gamma=0.9, n_step=2)
+    critic, target = {"w": jnp.array([1.0, 2.0])}, {"w": jnp.array([0.5, 0.25])}
+    loss, aux = S.critic_loss(fake_nets(), cfg, 1.0, critic, target, {"scale": 1.0}, jnp.log(0.5), WINDOW, None)
+    y0 = 1.0 + 0.9 * 2.0
+    assert float(aux["target_q"]) == pytest.approx(y0, rel=1e-6)
+    assert float(loss) == pytest.approx(0.5 * ((1.0 - y0) ** 2 + (2.0 - y0) ** 2), rel=1e-6)
+
+
 def test_burn_in_positions_are_context_only():
     """burn_in = 1 on WINDOW: the critic fits t = 1 only (t = 0 is burn-in, t = 2 the last),
     the actor t = 1 only; rewards at burn-in positions change nothing."""
@@ -203,10 +234,13 @@ def _probe_config(agent, **kw):
     return C.preset("cpu", **base)
 
 
-@pytest.mark.parametrize("agent", ["mlp", "gtrxl"])
-def test_learns_one_step_problem(agent):
-    """Q -> r (known) and the deterministic policy -> 0.5 c on the OneStep probe."""
-    cfg = _probe_config(agent)
+@pytest.mark.parametrize("agent, n_step", [("mlp", 1), ("gtrxl", 1), ("mlp", 3)])
+def test_learns_one_step_problem(agent, n_step):
+    """Q -> r (known) and the deterministic policy -> 0.5 c on the OneStep probe. With
+    n_step 3 every replayed sequence of 4 records crosses episode ends, so a target that
+    summed rewards past a termination would put Q near 1 + gamma + gamma^2, not 1."""
+    cfg = C.override(_probe_config(agent), [f"sac.n_step={n_step}"])
+    assert cfg.sequence_length == cfg.window + n_step
     tr = T.make_train(cfg, OneStep())
     ts = tr.init(jax.random.PRNGKey(0))
     for _ in range(3):

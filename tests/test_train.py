@@ -269,6 +269,7 @@ def test_config_overrides_and_errors():
                                 ("sac.lr_decay_rate=0", "sac.lr_decay_rate = 0.0: expected in (0, 1]"),
                                 ("sac.max_grad_norm=-1", "sac.max_grad_norm = -1.0: expected >= 0"),
                                 ("sac.burn_in=-1", "sac.burn_in = -1: expected >= 0"),
+                                ("sac.n_step=0", "sac.n_step = 0: expected >= 1"),
                                 ("num_heads=5", "d_model = 48, num_heads = 5: d_model must be a multiple"),
                                 ("dtype=float64x", "dtype = 'float64x': expected 'float32' or 'bfloat16'")):
         with pytest.raises(ValueError) as e:
@@ -277,6 +278,7 @@ def test_config_overrides_and_errors():
     with pytest.raises(ValueError, match="sac.burn_in = 4: only the GTrXL agent has a history"):
         C.override(cfg, ["sac.burn_in=4", "agent=mlp"])
     assert C.override(cfg, ["sac.burn_in=4"]).sequence_length == 4 + 8 + 1  # the cpu preset's window is 8
+    assert C.override(cfg, ["sac.n_step=5", "agent=mlp"]).sequence_length == 1 + 5
     assert C.override(cfg, ["cnn_chunk=0"]).cnn_chunk == 0
     assert C.override(cfg, ["cnn_conv=patches"]).cnn_conv == "patches"
     assert C.override(cfg, ["sac.target_entropy=null"]).sac.target_entropy is None
