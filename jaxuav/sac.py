@@ -35,7 +35,8 @@ return of Ape-X and R2D2; the paper's eq. 13 is n = 1):
 
 m = n, or fewer where the episode ends first (a termination: no bootstrap; a truncation:
 V of its final observation). A sample is then burn_in + eta + n records and the critic fits
-positions burn_in <= t < burn_in + eta, each with its full n steps. The intermediate
+positions burn_in <= t < burn_in + eta, each with its full n steps; the actor's loss keeps
+its positions burn_in <= t <= burn_in + eta, so n adds target work only. The intermediate
 rewards are the replayed behaviour's, without an off-policy correction, and the entropy
 bonus is taken at the bootstrap state only, as in common n-step SAC. It carries a pass's or
 a collision's reward n steps back in one update instead of n.
@@ -90,6 +91,11 @@ def _masked_mean(x, valid):
     return jnp.sum(jnp.where(valid, x, 0.0)) / jnp.maximum(jnp.sum(valid), 1)
 
 
+def _head(tree, n: int):
+    """The first n records of every leaf of a window."""
+    return jax.tree.map(lambda x: x[:n], tree)
+
+
 def _fitted(last, burn_in: int):
     """Positions a loss is taken at: not an episode's void `last` record, not burn-in."""
     return (last == 0) & (jnp.arange(last.shape[0]) >= burn_in)
@@ -138,16 +144,20 @@ def critic_loss(nets: Networks, cfg: SACConfig, v_max, critic, target, actor, lo
     y = n_step_targets(window["reward"], window["terminated"], window["last"], v_next, cfg.gamma,
                        cfg.n_step, cfg.reward_scale)
     y = jax.lax.stop_gradient(y)
-    q = nets.critic_window(critic, obs, act, first)  # [2, L]
-    valid = _fitted(window["last"][:-cfg.n_step], cfg.burn_in)
-    err = q[:, :-cfg.n_step] - y[None]
+    # The networks are causal, so Q at the fitted positions needs only the records up to them.
+    fitted = y.shape[0]
+    q = nets.critic_window(critic, _head(obs, fitted), act[:fitted], first[:fitted])  # [2, L - n_step]
+    valid = _fitted(window["last"][:fitted], cfg.burn_in)
+    err = q - y[None]
     loss = 0.5 * jnp.sum(jax.vmap(lambda e: _masked_mean(e * e, valid))(err))
-    return loss, {"q": _masked_mean(jnp.mean(q[:, :-cfg.n_step], axis=0), valid), "target_q": _masked_mean(y, valid)}
+    return loss, {"q": _masked_mean(jnp.mean(q, axis=0), valid), "target_q": _masked_mean(y, valid)}
 
 
-def actor_loss(nets: Networks, v_max, actor, critic, log_alpha, window, key, burn_in: int = 0):
-    """Eq. 14 on one window, over positions t >= `burn_in`; returns (loss, mean log-prob for
-    the alpha loss)."""
+def actor_loss(nets: Networks, v_max, actor, critic, log_alpha, window, key, burn_in: int = 0, n_step: int = 1):
+    """Eq. 14 on one window, over positions burn_in <= t <= L - n_step (the critic's fitted
+    positions and the one after, as at n_step 1: the records past them are the target's
+    lookahead only); returns (loss, mean log-prob for the alpha loss)."""
+    window = _head(window, jax.tree.leaves(window)[0].shape[0] - n_step + 1)
     obs, act, first = window["obs"], window["action"], window["first"]
     mean, log_std = nets.actor_window(actor, obs, first)
     a, logp = nets.sample_action(key, mean, log_std, v_max)
@@ -201,8 +211,9 @@ def make_sac(nets: Networks, cfg: SACConfig, action_dim: int, v_max):
         return jnp.sum(w * losses), jax.tree.map(lambda x: jnp.sum(w * x), aux)
 
     def batched_actor_loss(actor, critic, log_alpha, batch, keys):
-        losses, logp = jax.vmap(lambda w, k: actor_loss(nets, v_max, actor, critic, log_alpha, w, k, cfg.burn_in))(batch, keys)
-        w = _position_weights(batch["last"], cfg.burn_in)
+        losses, logp = jax.vmap(
+            lambda w, k: actor_loss(nets, v_max, actor, critic, log_alpha, w, k, cfg.burn_in, cfg.n_step))(batch, keys)
+        w = _position_weights(batch["last"][:, :batch["last"].shape[1] - cfg.n_step + 1], cfg.burn_in)
         return jnp.sum(w * losses), jnp.sum(w * logp)
 
     def update(state: SACState, batch, key):

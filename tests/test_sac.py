@@ -166,6 +166,14 @@ def test_n_step_critic_fits_the_positions_with_their_full_lookahead():
     y0 = 1.0 + 0.9 * 2.0
     assert float(aux["target_q"]) == pytest.approx(y0, rel=1e-6)
     assert float(loss) == pytest.approx(0.5 * ((1.0 - y0) ** 2 + (2.0 - y0) ** 2), rel=1e-6)
+    # The actor's loss is taken at t = 0, 1 (fitted, and the one after, as at n_step 1): a
+    # record 2 that is no episode's end is lookahead only.
+    args = (fake_nets(), 1.0, {"scale": 1.0}, critic, jnp.log(0.5))
+    open_end = dict(WINDOW, last=jnp.array([False, False, False]))
+    two = jax.tree.map(lambda x: x[:2], open_end)
+    n2 = S.actor_loss(*args, open_end, None, n_step=2)
+    np.testing.assert_allclose(n2, S.actor_loss(*args, two, None), rtol=1e-6)
+    assert float(n2[0]) != pytest.approx(float(S.actor_loss(*args, open_end, None)[0]))
 
 
 def test_burn_in_positions_are_context_only():
