@@ -75,12 +75,12 @@ step mm_train 900 python3 train.py --obs multimodal --out "$R/mm_train/run" --mi
 # it fails past the window too, in the S-curve, as the CPU's env1 run did (BENCHMARKS.md, sixth session).
 step gtrxl_2048 560 python3 bench/bench_train.py corridor --agent gtrxl --minutes 5 --seeds 0 1 2 --parallel \
     --drones 2048
-# n-step targets (sac.n_step 5; BENCHMARKS.md, 2026-12-18 CPU): on the 2-core CPU MLP-SAC with
-# them passed env1's window, where every earlier recipe stopped, and kept the beam-and-window
-# corridor once found. Whether they get MLP-SAC's seeds, and GTrXL-SAC's seed 2, to 90% on
-# the GPU: three seeds of each at once, the gpu preset otherwise.
-step mlp_n5 480 python3 bench/bench_train.py corridor --agent mlp --minutes 5 --seeds 0 1 2 --parallel --set sac.n_step=5
-step gtrxl_n5 560 python3 bench/bench_train.py corridor --agent gtrxl --minutes 5 --seeds 0 1 2 --parallel --set sac.n_step=5
+# n-step targets (BENCHMARKS.md, 2026-12-18 CPU): on the 2-core CPU MLP-SAC with n_step 5
+# passed env1's window, where every one-step recipe stopped, and with n_step 10 reached the
+# goal (100% eval, seed 0). Whether they get MLP-SAC's seeds, and GTrXL-SAC's seed 2, to 90%
+# on the GPU: three seeds of each at once, the gpu preset otherwise.
+step mlp_n10 480 python3 bench/bench_train.py corridor --agent mlp --minutes 5 --seeds 0 1 2 --parallel --set sac.n_step=10
+step gtrxl_n10 560 python3 bench/bench_train.py corridor --agent gtrxl --minutes 5 --seeds 0 1 2 --parallel --set sac.n_step=10
 # The sweep's baseline row: the preset's cnn_chunk 1, the same chunk as mm_chunk0 above.
 mm_chunk 1 xla
 # MLP-SAC alone on the card (the three seeds of 2026-12-17 shared it; none passed the window).
