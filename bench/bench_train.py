@@ -24,7 +24,6 @@ when $OUT is set ('default' where the preset or the drone count is left to the d
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import pathlib
@@ -166,7 +165,6 @@ def _final_rollout(cfg, tr, actor, tag, episodes: int = 16):
     if not out:
         return None
     from jaxuav import evaluate, plots
-    from jaxuav.env import CorridorEnv
 
     env = T.make_env(cfg)
     policy = evaluate.agent_policy(tr.nets, actor, env.v_max)
@@ -178,7 +176,7 @@ def _final_rollout(cfg, tr, actor, tag, episodes: int = 16):
     summary = evaluate.summarize(rec, env)
     print(f"  final policy {tag}: {summary['success_rate']:.2f} success, "
           f"{summary['obstacles_passed_mean']:.2f} obstacles", flush=True)
-    spread_env = CorridorEnv(env.world, dataclasses.replace(env.config, spread_starts=1.0))
+    spread_env = env.replace_config(spread_starts=1.0)
     spread = evaluate.summarize(evaluate.rollout(spread_env, policy, jax.random.PRNGKey(8), 4 * episodes), spread_env)
     for e in spread["endings"]:
         print("  " + evaluate.ending_line(f"final policy {tag}, starts along the corridor", e, 4 * episodes), flush=True)

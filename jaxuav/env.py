@@ -147,6 +147,11 @@ class CorridorEnv(Env):
         self.goal = np.array([0.0, c.goal_y, c.start[2]], np.float32)  # d of eq. 26
         self.decision_dt = float(config.flight.decision_dt)
 
+    def replace_config(self, **changes) -> "CorridorEnv":
+        """The same compiled world under an `EnvConfig` with `changes` (e.g. the training
+        aid `spread_starts`), without compiling the scene again."""
+        return CorridorEnv(self.world, dataclasses.replace(self.config, **changes))
+
     # ------------------------------------------------------------------ brax Env API
 
     @property

@@ -913,10 +913,14 @@ def compile(
     than DEFAULT_DRONE_RADIUS, the one `load` checks openings and the start against by
     default, checks the scene again for it.
     """
-    from jaxuav._mjx import mjx
-
     if drone_radius != DEFAULT_DRONE_RADIUS:
         _validate(scene, drone_radius)
+    return _compile_checked(scene, drone_radius, airframe, sim_dt, integrator)
+
+
+def _compile_checked(scene: Scene, drone_radius, airframe, sim_dt, integrator) -> World:
+    """`compile` for a scene already checked against `drone_radius`."""
+    from jaxuav._mjx import mjx
 
     airframe = Airframe() if airframe is None else airframe
     prims, spans, obstacle_y = _expand_scene(scene.obstacles, scene.corridor, [
@@ -962,9 +966,11 @@ def compile(
     return world
 
 
-def load_world(path, **kwargs) -> World:
-    """`compile(load(path), **kwargs)`; a `drone_radius` is the one `load` checks against."""
-    return compile(load(path, drone_radius=kwargs.get("drone_radius")), **kwargs)
+def load_world(path, *, drone_radius: float = DEFAULT_DRONE_RADIUS, airframe: Airframe | None = None,
+               sim_dt: float = 0.01, integrator: str = "Euler") -> World:
+    """`compile(load(path), ...)`, the scene checked once, by `load`, against `drone_radius`."""
+    scene = load(path, drone_radius=drone_radius)
+    return _compile_checked(scene, drone_radius, airframe, sim_dt, integrator)
 
 
 SCENES_DIR = pathlib.Path(__file__).resolve().parent.parent / "scenes"

@@ -150,7 +150,7 @@ def make_train(config: TrainConfig, env: Env | None = None) -> Trainer:
         if not isinstance(base, CorridorEnv):
             raise ValueError(f"spread_starts = {cfg.spread_starts}: only a CorridorEnv can start along its corridor")
         # Training episodes may start along the corridor; evaluation keeps the paper's start.
-        train_env = AutoReset(CorridorEnv(base.world, dataclasses.replace(base.config, spread_starts=cfg.spread_starts)))
+        train_env = AutoReset(base.replace_config(spread_starts=cfg.spread_starts))
     nets = make_networks(network_config(cfg, base))
     init_sac, update = S.make_sac(nets, cfg.sac, base.action_size, v_max)
     n = cfg.num_drones

@@ -219,7 +219,8 @@ def test_step_does_not_retrace_across_events():
 def test_spread_starts_clear_inside_and_credited():
     # The family scene: a fresh layout per reset, so clearance is checked against each draw.
     base = E.CorridorEnv("scenes/random.toml")
-    env = E.CorridorEnv(base.world, E.EnvConfig(spread_starts=0.5))
+    env = base.replace_config(spread_starts=0.5)
+    assert env.world is base.world and env.config.camera == base.config.camera
     n = 256
     s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(3), n))
     p = np.asarray(flight.position(s.pipeline_state))

@@ -1,6 +1,7 @@
 """Scene loading, validation and compilation into MJX worlds."""
 
 import pathlib
+import re
 
 import jax
 import jax.numpy as jnp
@@ -363,3 +364,11 @@ def test_openings_and_start_are_checked_for_the_drone_radius():
     with pytest.raises(scene.SceneError, match=r"b.toml: obstacle\[0\] \(sphere\): field 'pos': the start .* "
                                                r"radius 0.6 m of this obstacle"):
         scene.compile(ball, drone_radius=0.6)
+
+
+def test_load_world_checks_the_file_for_its_drone_radius(tmp_path):
+    f = tmp_path / "g.toml"
+    f.write_text(one('kind = "s_curve"\ny = 8.0\nlength = 3.0\ngap = 0.6\n'))
+    with pytest.raises(scene.SceneError, match=re.escape(str(f)) + r": obstacle\[0\] \(s_curve\): field 'gap': the gap is 0.6 m"):
+        scene.load_world(f, drone_radius=0.35)
+    assert scene.load_world(f, drone_radius=0.25).drone_radius == 0.25
