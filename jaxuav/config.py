@@ -183,10 +183,14 @@ PRESETS: dict[str, dict[str, Any]] = {
     # 32,000 steps, not 40,000: the 2-core CPU took 9 min 50-54 s for 40,000 on its slower
     # days (the 10-minute budget of the README's main job); the policy passes the first
     # obstacle in 16 of 16 evaluation episodes at 32,000 as at 40,000. The replay holds every step.
+    # n_step 10, not the paper's one-step target (eq. 13): over seeds 0-2 the final policy passed
+    # the first obstacle in 16 of 16 episodes and two obstacles in each seed; at n_step 1, seed 1
+    # ended passing it in 1 of 16, seed 2 passed one obstacle (bench/BENCHMARKS.md, 2026-12-18).
     "cpu": dict(
         num_drones=16, total_steps=32_000, random_steps=1_000, replay_size=40_000,
         iters_per_chunk=50, eval_every=5, eval_episodes=16,
-        sac=dict(batch_size=64, window=8, grad_updates_per_step=1, learning_rate=6e-4, reward_scale=10.0),
+        sac=dict(batch_size=64, window=8, grad_updates_per_step=1, learning_rate=6e-4, reward_scale=10.0,
+                 n_step=10),
     ),
     # The sizes and aids that reached 90% eval success on env1 on one GPU (bench/BENCHMARKS.md;
     # docs/DESIGN.md "The gpu preset is the measured recipe").

@@ -237,8 +237,9 @@ def _probe_config(agent, **kw):
                 iters_per_chunk=100, eval_every=1, eval_episodes=16, max_episode_steps=2,
                 mlp_hidden=64, d_model=16, num_layers=1, num_heads=2, checkpoint_replay=True,
                 sac=dict(batch_size=64, window=2, grad_updates_per_step=1, learning_rate=3e-3, init_alpha=0.05,
-                         reward_scale=1.0))
-    base.update(kw)
+                         reward_scale=1.0, n_step=1))
+    # A given `sac` adds to the probe's (its one-step target among them), not to the cpu preset's.
+    base.update(kw, sac={**base["sac"], **kw.get("sac", {})})
     return C.preset("cpu", **base)
 
 

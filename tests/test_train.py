@@ -21,8 +21,9 @@ from probe_envs import OneStep, Recall
 def probe_cfg(**kw):
     base = dict(agent="mlp", num_drones=8, total_steps=8 * 40 * 4, random_steps=8 * 10, replay_size=8 * 64,
                 iters_per_chunk=40, eval_every=2, eval_episodes=8, max_episode_steps=2, mlp_hidden=32,
-                checkpoint_replay=True, sac=dict(batch_size=32, window=2, grad_updates_per_step=1))
-    base.update(kw)
+                checkpoint_replay=True, sac=dict(batch_size=32, window=2, grad_updates_per_step=1, n_step=1))
+    # A given `sac` adds to the probe's (its one-step target among them), not to the cpu preset's.
+    base.update(kw, sac={**base["sac"], **kw.get("sac", {})})
     return C.preset("cpu", **base)
 
 
@@ -277,7 +278,7 @@ def test_config_overrides_and_errors():
         assert message in str(e.value), (assignment, str(e.value))
     with pytest.raises(ValueError, match="sac.burn_in = 4: only the GTrXL agent has a history"):
         C.override(cfg, ["sac.burn_in=4", "agent=mlp"])
-    assert C.override(cfg, ["sac.burn_in=4"]).sequence_length == 4 + 8 + 1  # the cpu preset's window is 8
+    assert C.override(cfg, ["sac.burn_in=4"]).sequence_length == 4 + 8 + 10  # the cpu preset: window 8, n_step 10
     assert C.override(cfg, ["sac.n_step=5", "agent=mlp"]).sequence_length == 1 + 5
     assert C.override(cfg, ["cnn_chunk=0"]).cnn_chunk == 0
     assert C.override(cfg, ["cnn_conv=patches"]).cnn_conv == "patches"
