@@ -134,6 +134,7 @@ class Scene:
     name: str
     corridor: Corridor
     obstacles: tuple
+    checked_radius: float | None = None  # the drone radius `loads` checked the scene for
 
     @property
     def is_family(self) -> bool:
@@ -282,8 +283,9 @@ def loads(text: str, path: str = "<string>", *, drone_radius: float | None = Non
         # It names the scene's figures and rows in eval.py's output, so it must be a file name.
         raise SceneError(f"{path}: field 'name': expected a non-empty name of letters, digits, '_', '-' or '.', "
                          f"got {name!r}")
-    scene = Scene(path=str(path), name=name, corridor=corridor, obstacles=tuple(obstacles))
-    _validate(scene, drone_radius)
+    scene = Scene(path=str(path), name=name, corridor=corridor, obstacles=tuple(obstacles),
+                  checked_radius=DEFAULT_DRONE_RADIUS if drone_radius is None else float(drone_radius))
+    _validate(scene, scene.checked_radius)
     return scene
 
 
@@ -910,17 +912,13 @@ def compile(
     The drone is a free body (mass and inertia from `airframe`) with a sphere collision geom
     of `drone_radius` in geom group 1 that collides only with the world (contype 1,
     conaffinity 0 vs the world's 0/1: static-static pairs are never checked). A radius other
-    than DEFAULT_DRONE_RADIUS, the one `load` checks openings and the start against by
-    default, checks the scene again for it.
+    than the one `load` checked the scene's openings and start against (`checked_radius`,
+    DEFAULT_DRONE_RADIUS by default) checks the scene again for it.
     """
-    if drone_radius != DEFAULT_DRONE_RADIUS:
-        _validate(scene, drone_radius)
-    return _compile_checked(scene, drone_radius, airframe, sim_dt, integrator)
-
-
-def _compile_checked(scene: Scene, drone_radius, airframe, sim_dt, integrator) -> World:
-    """`compile` for a scene already checked against `drone_radius`."""
     from jaxuav._mjx import mjx
+
+    if drone_radius != scene.checked_radius:
+        _validate(scene, drone_radius)
 
     airframe = Airframe() if airframe is None else airframe
     prims, spans, obstacle_y = _expand_scene(scene.obstacles, scene.corridor, [
@@ -966,11 +964,10 @@ def _compile_checked(scene: Scene, drone_radius, airframe, sim_dt, integrator) -
     return world
 
 
-def load_world(path, *, drone_radius: float = DEFAULT_DRONE_RADIUS, airframe: Airframe | None = None,
-               sim_dt: float = 0.01, integrator: str = "Euler") -> World:
-    """`compile(load(path), ...)`, the scene checked once, by `load`, against `drone_radius`."""
-    scene = load(path, drone_radius=drone_radius)
-    return _compile_checked(scene, drone_radius, airframe, sim_dt, integrator)
+def load_world(path, **kwargs) -> World:
+    """`compile(load(path), **kwargs)`; `load` checks the scene against the `drone_radius`
+    given, so `compile` does not check it again."""
+    return compile(load(path, drone_radius=kwargs.get("drone_radius")), **kwargs)
 
 
 SCENES_DIR = pathlib.Path(__file__).resolve().parent.parent / "scenes"

@@ -4,6 +4,14 @@ import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State
 
+from jaxuav import config as C
+
+
+def probe_config(base: dict, **kw):
+    """The cpu preset under a probe test's sizes `base`, changed by `kw`; a `sac` in `kw` adds to
+    the probe's own (its one-step target among them), not to the cpu preset's."""
+    return C.preset("cpu", **{**base, **kw, "sac": {**base["sac"], **kw.get("sac", {})}})
+
 
 class OneStep(Env):
     """Every episode is one step; the context c = +-1 is observed.

@@ -13,7 +13,7 @@ from jaxuav import sac as S
 from jaxuav import train as T
 from jaxuav.networks import Networks
 
-from probe_envs import ArrayObs, OneStep, Recall
+from probe_envs import ArrayObs, OneStep, Recall, probe_config
 
 
 def fake_nets():
@@ -238,9 +238,7 @@ def _probe_config(agent, **kw):
                 mlp_hidden=64, d_model=16, num_layers=1, num_heads=2, checkpoint_replay=True,
                 sac=dict(batch_size=64, window=2, grad_updates_per_step=1, learning_rate=3e-3, init_alpha=0.05,
                          reward_scale=1.0, n_step=1))
-    # A given `sac` adds to the probe's (its one-step target among them), not to the cpu preset's.
-    base.update(kw, sac={**base["sac"], **kw.get("sac", {})})
-    return C.preset("cpu", **base)
+    return probe_config(base, **kw)
 
 
 @pytest.mark.parametrize("agent, n_step", [("mlp", 1), ("gtrxl", 1), ("mlp", 3)])

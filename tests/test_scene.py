@@ -372,3 +372,4 @@ def test_load_world_checks_the_file_for_its_drone_radius(tmp_path):
     with pytest.raises(scene.SceneError, match=re.escape(str(f)) + r": obstacle\[0\] \(s_curve\): field 'gap': the gap is 0.6 m"):
         scene.load_world(f, drone_radius=0.35)
     assert scene.load_world(f, drone_radius=0.25).drone_radius == 0.25
+    assert scene.load(f, drone_radius=0.3).checked_radius == 0.3 and scene.load(f).checked_radius == 0.25

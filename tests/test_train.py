@@ -15,16 +15,14 @@ from jaxuav import checkpoint as ckpt
 from jaxuav import config as C
 from jaxuav import train as T
 
-from probe_envs import OneStep, Recall
+from probe_envs import OneStep, Recall, probe_config
 
 
 def probe_cfg(**kw):
     base = dict(agent="mlp", num_drones=8, total_steps=8 * 40 * 4, random_steps=8 * 10, replay_size=8 * 64,
                 iters_per_chunk=40, eval_every=2, eval_episodes=8, max_episode_steps=2, mlp_hidden=32,
                 checkpoint_replay=True, sac=dict(batch_size=32, window=2, grad_updates_per_step=1, n_step=1))
-    # A given `sac` adds to the probe's (its one-step target among them), not to the cpu preset's.
-    base.update(kw, sac={**base["sac"], **kw.get("sac", {})})
-    return C.preset("cpu", **base)
+    return probe_config(base, **kw)
 
 
 class Stop(Exception):
