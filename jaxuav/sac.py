@@ -101,6 +101,18 @@ def _fitted(last, burn_in: int):
     return (last == 0) & (jnp.arange(last.shape[0]) >= burn_in)
 
 
+def critic_positions(length: int, n_step: int) -> int:
+    """How many leading records of an L-record window the critic fits: t < L - n_step, the
+    rest being the n-step target's lookahead."""
+    return length - n_step
+
+
+def actor_positions(length: int, n_step: int) -> int:
+    """How many leading records the actor loss covers: the critic's fitted positions and the
+    one after (at n_step 1 the whole window)."""
+    return length - n_step + 1
+
+
 def _position_weights(last, burn_in: int):
     """[B] weights that turn the windows' own means into one mean over all fitted positions:
     each window's share of them."""
@@ -116,7 +128,7 @@ def n_step_targets(reward, terminated, last, value, gamma, n_step: int, scale):
     Selects, not products, so a non-finite V at a record no target reaches (the final
     observation after a termination, a void record past an episode's end) stays out.
     """
-    fitted = reward.shape[0] - n_step
+    fitted = critic_positions(reward.shape[0], n_step)
     t = jnp.arange(fitted)
     ret = jnp.zeros(fitted, jnp.float32)
     y = jnp.zeros(fitted, jnp.float32)
@@ -157,7 +169,7 @@ def actor_loss(nets: Networks, v_max, actor, critic, log_alpha, window, key, bur
     """Eq. 14 on one window, over positions burn_in <= t <= L - n_step (the critic's fitted
     positions and the one after, as at n_step 1: the records past them are the target's
     lookahead only); returns (loss, mean log-prob for the alpha loss)."""
-    window = _head(window, jax.tree.leaves(window)[0].shape[0] - n_step + 1)
+    window = _head(window, actor_positions(jax.tree.leaves(window)[0].shape[0], n_step))
     obs, act, first = window["obs"], window["action"], window["first"]
     mean, log_std = nets.actor_window(actor, obs, first)
     a, logp = nets.sample_action(key, mean, log_std, v_max)
@@ -207,13 +219,13 @@ def make_sac(nets: Networks, cfg: SACConfig, action_dim: int, v_max):
         losses, aux = jax.vmap(
             lambda w, k: critic_loss(nets, cfg, v_max, critic, target, actor, log_alpha, w, k)
         )(batch, keys)
-        w = _position_weights(batch["last"][:, :-cfg.n_step], cfg.burn_in)
+        w = _position_weights(batch["last"][:, :critic_positions(batch["last"].shape[1], cfg.n_step)], cfg.burn_in)
         return jnp.sum(w * losses), jax.tree.map(lambda x: jnp.sum(w * x), aux)
 
     def batched_actor_loss(actor, critic, log_alpha, batch, keys):
         losses, logp = jax.vmap(
             lambda w, k: actor_loss(nets, v_max, actor, critic, log_alpha, w, k, cfg.burn_in, cfg.n_step))(batch, keys)
-        w = _position_weights(batch["last"][:, :batch["last"].shape[1] - cfg.n_step + 1], cfg.burn_in)
+        w = _position_weights(batch["last"][:, :actor_positions(batch["last"].shape[1], cfg.n_step)], cfg.burn_in)
         return jnp.sum(w * losses), jnp.sum(w * logp)
 
     def update(state: SACState, batch, key):
