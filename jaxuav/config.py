@@ -199,9 +199,10 @@ PRESETS: dict[str, dict[str, Any]] = {
         iters_per_chunk=50, eval_every=2, eval_episodes=64, spread_starts=0.5,
         sac=dict(batch_size=512, window=16, grad_updates_per_step=4, reward_scale=10.0),
     ),
-    # The gpu recipe with the camera, cut to fit one card (not yet run on one): 300,000 uint8
-    # frames of 144 x 256 are 10.3 GiB of replay; an update of 32 windows of 17 frames is
-    # about 90 ms if it scales down linearly from the 0.73 s measured at 256 (bench/BENCHMARKS.md).
+    # The gpu recipe with the camera, cut to fit one card: 300,000 uint8 frames of 144 x 256 are
+    # 10.3 GiB of replay. On an H100 an update of 32 windows of 17 frames took about 150 ms
+    # (421 env steps/s); its 10-minute success is not yet measured (bench/BENCHMARKS.md,
+    # 2026-12-17, fourth session: 476 s ran, 3 obstacles at 179k env steps).
     "gpu_images": dict(
         obs="multimodal", num_drones=256, total_steps=4_000_000, random_steps=20_480, replay_size=300_000,
         iters_per_chunk=50, eval_every=2, eval_episodes=64, spread_starts=0.5,
