@@ -90,6 +90,12 @@ def _unpack(abstract, packed: dict):
     return jax.tree_util.tree_unflatten(treedef, leaves)
 
 
+def eval_score(e: dict) -> tuple[float, float]:
+    """The best checkpoint's order: eval success rate first; obstacles passed only between equal
+    rates (a weighted sum would let more obstacles outrank more successes)."""
+    return float(e.get("eval/success_rate", 0.0)), float(e.get("eval/obstacles_passed", 0.0))
+
+
 class Checkpointer:
     """Keeps the last `keep` checkpoints and the best by eval success; saves asynchronously."""
 
@@ -101,35 +107,38 @@ class Checkpointer:
         self.best = ocp.CheckpointManager(root / "best", options=ocp.CheckpointManagerOptions(max_to_keep=1, **opts),
                                           item_names=("state", "meta"))
         steps = self.best.all_steps()
-        self.best_score = -float("inf")
+        self.best_score: tuple[float, float] | None = None
         if steps:
             step_dir = root / "best" / str(steps[-1])
             aside = f"; move {step_dir} aside to go on (the last checkpoints are not affected)"
             try:
-                score = _meta_at(step_dir).get("score")
-                self.best_score = -float("inf") if score is None else float(score)
-            except CheckpointError as e:
+                e = _meta_at(step_dir).get("eval")
+                # The best's rank comes from its evaluation, not a stored number, so runs saved
+                # under an earlier scoring rule rank by this one too.
+                self.best_score = eval_score(e)
+            except CheckpointError as err:
                 self.close()
-                raise CheckpointError(f"{e}{aside}") from None
-            except (TypeError, ValueError):
+                raise CheckpointError(f"{err}{aside}") from None
+            except (AttributeError, TypeError, ValueError):
                 self.close()
-                raise CheckpointError(f"{step_dir / 'meta' / 'metadata'}: field 'score': expected a number, "
-                                      f"got {score!r}{aside}") from None
+                raise CheckpointError(f"{step_dir / 'meta' / 'metadata'}: field 'eval': expected the evaluation's "
+                                      f"metrics (eval/success_rate, eval/obstacles_passed), got {e!r}{aside}") from None
 
-    def beats_best(self, score: float | None) -> bool:
-        """Whether a checkpoint of this score would be saved to `best`. Ties go to the later
-        checkpoint: the same score after more training."""
-        return score is not None and score >= self.best_score
+    def beats_best(self, score: tuple[float, float] | None) -> bool:
+        """Whether a checkpoint of this score (`eval_score`) would be saved to `best`. Ties go
+        to the later checkpoint: the same score after more training."""
+        return score is not None and (self.best_score is None or tuple(score) >= self.best_score)
 
-    def save(self, step: int, tree: dict, meta: dict, score: float | None = None) -> bool:
-        """Save to `last`; also to `best` when `score` beats the best so far. Returns is-best."""
-        meta = {**meta, "format_version": FORMAT_VERSION, "score": score}
+    def save(self, step: int, tree: dict, meta: dict, score: tuple[float, float] | None = None) -> bool:
+        """Save to `last`; also to `best` when `score` (`eval_score`) beats the best so far.
+        Returns is-best."""
+        meta = {**meta, "format_version": FORMAT_VERSION, "score": None if score is None else list(score)}
         tree = _pack(tree)
         args = ocp.args.Composite(state=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta))
         self.last.save(step, args=args, force=True)
         is_best = self.beats_best(score)
         if is_best:
-            self.best_score = score
+            self.best_score = tuple(score)
             self.best.wait_until_finished()
             # A run resumed from an older `last` (the newest one moved aside) can reach the
             # step of the best again, or beat a best saved at a later step: the new one replaces it.
@@ -208,11 +217,18 @@ def read_config(path, which: str = "best"):
     """The TrainConfig saved in a checkpoint's metadata (with its metadata), or CheckpointError."""
     from jaxuav import config as C
 
-    meta = read_meta(path, which)
+    d, step = resolve(path, which)
+    meta = _meta_at(d / str(step))
+    file = d / str(step) / "meta" / "metadata"
+    for key in ("config", "env_steps"):
+        if key not in meta:
+            raise CheckpointError(f"{file}: field {key!r} is missing")
+    if not isinstance(meta["env_steps"], int) or isinstance(meta["env_steps"], bool) or meta["env_steps"] < 0:
+        raise CheckpointError(f"{file}: field 'env_steps' = {meta['env_steps']!r}: expected a count of env steps")
     try:
         return C.from_dict(meta["config"]), meta
     except (KeyError, TypeError, ValueError) as e:
-        raise CheckpointError(f"{path}: checkpoint metadata holds no usable config ({e})") from None
+        raise CheckpointError(f"{file}: field 'config' holds no usable config ({e})") from None
 
 
 @contextlib.contextmanager

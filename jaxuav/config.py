@@ -23,7 +23,7 @@ import math
 from dataclasses import dataclass, field, fields
 from typing import Any
 
-from jaxuav.networks import CNN_CONVS, NetworkConfig
+from jaxuav.networks import CNN_CONVS, CNN_MIN_SIDE, NetworkConfig
 from jaxuav.rewards import RewardParams
 
 
@@ -106,6 +106,9 @@ class TrainConfig:
             problems.append(f"dtype = {self.dtype!r}: expected 'float32' or 'bfloat16'")
         if min(self.image_hw) < 1:
             problems.append(f"image_hw = {list(self.image_hw)}: expected a positive height and width")
+        elif self.obs == "multimodal" and min(self.image_hw) < CNN_MIN_SIDE:
+            problems.append(f"image_hw = {list(self.image_hw)}: too small for the paper's CNN (Table 1), which "
+                            f"needs a height and width of at least {CNN_MIN_SIDE}")
         if self.sac.burn_in > 0 and self.agent != "gtrxl":
             problems.append(f"sac.burn_in = {self.sac.burn_in}: only the GTrXL agent has a history to burn in "
                             f"(agent = {self.agent!r}); use 0")

@@ -980,6 +980,8 @@ def scene_path(name_or_path) -> pathlib.Path:
     A relative path that is not found from the working directory is looked up from the
     repository's root as well, so that the default `scenes/env1.toml` (and a checkpoint's
     config that names it) works from any directory."""
+    if not str(name_or_path).strip():
+        raise SceneError(f"scene {str(name_or_path)!r}: empty name (expected a .toml path or a name such as 'env1')")
     p = pathlib.Path(name_or_path)
     if p.suffix != ".toml" and len(p.parts) == 1 and not p.exists():
         return SCENES_DIR / f"{p}.toml"

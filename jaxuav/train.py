@@ -322,11 +322,6 @@ def _eval_key(cfg: TrainConfig, chunk: int):
     return jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 1_000_003), chunk)
 
 
-def score_of(row: dict) -> float:
-    """Best-checkpoint score: eval success rate, ties broken by obstacles passed."""
-    return float(row.get("eval/success_rate", 0.0)) * 10.0 + float(row.get("eval/obstacles_passed", 0.0))
-
-
 def resume_config(out, total_steps: int | None = None) -> tuple[TrainConfig, dict]:
     """The config and metadata a resume of the run in `out` continues from (its last
     checkpoint's), with `total_steps` when given: no fewer than the run has done."""
@@ -468,7 +463,7 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
                             "replay": with_replay}
                     if scene_text is not None:
                         meta["scene_toml"] = scene_text
-                    row["best"] = saver.beats_best(score_of(row))
+                    row["best"] = saver.beats_best(ckpt.eval_score(e))
                 if stopped and c < n_chunks - 1:
                     row["stopped"] = stopped
                 rows.append(row)
@@ -478,7 +473,7 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
                 with metrics_path.open("a") as f:
                     f.write(json.dumps(row) + "\n")
                 if meta is not None:
-                    saver.save(env_steps, ckpt.state_tree(ts, with_replay), meta, score_of(row))
+                    saver.save(env_steps, ckpt.state_tree(ts, with_replay), meta, ckpt.eval_score(e))
                 if writer is not None:
                     for k, v in row.items():
                         if isinstance(v, float) and "/" in k:

@@ -140,12 +140,38 @@ def test_checkpoint_keeps_last_and_best_and_config(tmp_path):
     with pytest.raises(ckpt.CheckpointError, match=f"best/{last[-1]}/meta/metadata: .*unreadable.*aside"):
         ckpt.Checkpointer(tmp_path / "r")
     best_meta = tmp_path / "r/checkpoints/best" / str(last[-1]) / "meta/metadata"
-    best_meta.write_text('{"score": "high"}')
-    with pytest.raises(ckpt.CheckpointError, match="field 'score': expected a number, got 'high'; move .*aside"):
+    best_meta.write_text('{"eval": {"eval/success_rate": "high"}}')
+    with pytest.raises(ckpt.CheckpointError, match="field 'eval': expected the evaluation's metrics .*'high'.*; move .*aside"):
         ckpt.Checkpointer(tmp_path / "r")
     best_meta.write_text("[1, 2]")
     with pytest.raises(ckpt.CheckpointError, match="metadata is a JSON list, not an object"):
         ckpt.read_meta(tmp_path / "r", "best")
+    # A config or count missing or damaged is refused by field, in the file that holds it.
+    for text, message in (('{"env_steps": 5}', "field 'config' is missing"),
+                          (json.dumps({"config": meta["config"]}), "field 'env_steps' is missing"),
+                          (json.dumps({**meta, "env_steps": "many"}), "field 'env_steps' = 'many': expected a count"),
+                          (json.dumps({**meta, "config": {"num_drones": 0}}), "field 'config' holds no usable config")):
+        best_meta.write_text(text)
+        with pytest.raises(ckpt.CheckpointError, match=f"best/{last[-1]}/meta/metadata: {message}"):
+            ckpt.read_config(tmp_path / "r", "best")
+
+
+def test_best_checkpoint_ranks_success_before_obstacles(tmp_path):
+    """9 of 16 successes (4 obstacles each, the other 7 crash at the first) outrank 8 of 16
+    whose failures pass 3: a success-weighted sum (10 x rate + obstacles) ranked them 7.875
+    against 8.5. The rank survives a restart, read back from the best's evaluation."""
+    a = {"eval/success_rate": 9 / 16, "eval/obstacles_passed": (9 * 4 + 7 * 0) / 16}
+    b = {"eval/success_rate": 8 / 16, "eval/obstacles_passed": (8 * 4 + 8 * 3) / 16}
+    tree = {"w": np.arange(3.0)}
+    saver = ckpt.Checkpointer(tmp_path)
+    assert saver.save(1, tree, {"eval": a}, ckpt.eval_score(a))
+    assert not saver.save(2, tree, {"eval": b}, ckpt.eval_score(b))
+    assert saver.save(3, tree, {"eval": a}, ckpt.eval_score(a))  # a tie goes to the later one
+    saver.close()
+    again = ckpt.Checkpointer(tmp_path)
+    assert again.best_score == (9 / 16, 2.25) and not again.beats_best(ckpt.eval_score(b))
+    again.close()
+    assert ckpt.resolve(tmp_path, "best")[1] == 3 and ckpt.read_meta(tmp_path, "best")["score"] == [9 / 16, 2.25]
 
 
 def test_metrics_file_cut_mid_write_loses_only_its_last_line(tmp_path, capsys):
@@ -258,6 +284,7 @@ def test_config_overrides_and_errors():
                                 ("keep_checkpoints=0", "keep_checkpoints = 0: expected >= 1"),
                                 ("random_steps=-5", "random_steps = -5: expected >= 0"),
                                 ("image_hw=[-5, 10]", "image_hw = [-5, 10]: expected a positive"),
+                                ("obs=multimodal", "image_hw = [72, 128]: too small for the paper's CNN (Table 1)"),
                                 ("mlp_hidden=0", "mlp_hidden = 0: expected >= 1"),
                                 ("cnn_chunk=-1", "cnn_chunk = -1: expected >= 0"),
                                 ("cnn_conv=fft", "cnn_conv = 'fft': expected 'xla' or 'patches'"),
@@ -320,6 +347,8 @@ def test_cli_refuses_bad_scene(tmp_path, capsys):
     assert not (tmp_path / "o").exists()  # a run that cannot start leaves no run directory behind
     assert cli.main(["--set", "sac.batch_size=abc", "--out", str(tmp_path / "o")]) == 2
     assert "'sac.batch_size' = 'abc'" in capsys.readouterr().err
+    assert cli.main(["--scene", "", "--out", str(tmp_path / "o")]) == 2
+    assert "scene '': empty name" in capsys.readouterr().err
     assert cli.main(["--minutes", "0", "--out", str(tmp_path / "o")]) == 2
     assert "--minutes 0" in capsys.readouterr().err
     assert cli.main(["--resume", "--out", str(tmp_path / "never")]) == 2
