@@ -34,18 +34,28 @@ step() {  # step NAME SECONDS COMMAND...
 }
 [ $dry = 1 ] || nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv >> "$R/queue.log" 2>&1
 
-# Issue 7, multimodal, first: its 10-minute figure is the one still not measured. The
+# Issue 7, first the run with a written prediction that can meet a target outright. n-step
+# targets (BENCHMARKS.md, 2026-12-18 CPU): on the 2-core CPU the gpu recipe's MLP-SAC with
+# n_step 10 reached 100% eval success on env1 in 3 seeds of 3 within the 3.4M env steps each
+# one-step seed ran in its 5 GPU minutes, where every one-step recipe stopped at the window.
+# Whether the GPU does it in 5 minutes: three seeds at once, the gpu preset otherwise.
+step mlp_n10 480 python3 bench/bench_train.py corridor --agent mlp --minutes 5 --seeds 0 1 2 --parallel --set sac.n_step=10
+# Issue 7, multimodal: its 10-minute figure is the one still not measured. The
 # gpu_images run of 2026-12-17 (H100) trained at 421 env steps/s, the update's CNN nearly all
 # of it, and was cut at 476 s by the device time. First whether the CNN all at once
 # (cnn_chunk 0: the 544 images of a batch, no rematerialised 17-step scan) fits and learns in
 # its timed chunk, with lax's convolutions and with patch_conv's matmuls (cnn_conv); the
 # 10-minute run takes the faster of those that did, else the preset's cnn_chunk 1 (17
 # rematerialised steps of 32 images). cnn_chunk 1's own chunk runs after the sensor runs, so
-# the sweep's rows still come from one run on one card.
+# the sweep's rows still come from one run on one card. All of it at n_step 10, the camera
+# agent's first recipe: the same GTrXL-SAC learned env1 further at 10 than at 1 on the CPU
+# (the cpu preset, BENCHMARKS.md 2026-12-18), and the one-step run of 2026-12-17 (0% and 3
+# obstacles at 476 s) is the comparison. A sequence is then 26 records, so the timed chunk is
+# the third of 20 iterations (the second still waits for a full one).
 mm_chunk() {  # mm_chunk CNN_CHUNK CNN_CONV: one timed multimodal chunk, step mm_chunk<CHUNK>_<CONV>
     step mm_chunk$1_$2 240 python3 bench/bench_compile.py --agents gtrxl --layouts unrolled --obs multimodal \
-        --preset gpu_images --drones 256 --chunks 2 --no-eval --set random_steps=0 --set iters_per_chunk=20 \
-        --set cnn_chunk=$1 --set cnn_conv=$2
+        --preset gpu_images --drones 256 --chunks 3 --no-eval --set random_steps=0 --set iters_per_chunk=20 \
+        --set cnn_chunk=$1 --set cnn_conv=$2 --set sac.n_step=10
 }
 mm_chunk 0 xla
 mm_chunk 0 patches
@@ -64,7 +74,7 @@ EOF_PY
 log "mm_train cnn_chunk cnn_conv: $best"
 set -- $best
 step mm_train 900 python3 train.py --obs multimodal --out "$R/mm_train/run" --minutes 10 --no-progress \
-    --set cnn_chunk=$1 --set cnn_conv=$2
+    --set cnn_chunk=$1 --set cnn_conv=$2 --set sac.n_step=10
 # Issue 7, sensor: seed 2 stayed at 2 obstacles for 3.3M steps (H100, 2026-12-17) where seeds 0
 # and 1 reached 90% at 1.1-1.3M. Twice the drones for the same updates: twice the episodes,
 # so twice the successful ones, an update sees. All three seeds at once (one GTrXL run left
@@ -75,11 +85,7 @@ step mm_train 900 python3 train.py --obs multimodal --out "$R/mm_train/run" --mi
 # it fails past the window too, in the S-curve, as the CPU's env1 run did (BENCHMARKS.md, sixth session).
 step gtrxl_2048 560 python3 bench/bench_train.py corridor --agent gtrxl --minutes 5 --seeds 0 1 2 --parallel \
     --drones 2048
-# n-step targets (BENCHMARKS.md, 2026-12-18 CPU): on the 2-core CPU MLP-SAC with n_step 5
-# passed env1's window, where every one-step recipe stopped, and with n_step 10 reached the
-# goal (100% eval, seed 0). Whether they get MLP-SAC's seeds, and GTrXL-SAC's seed 2, to 90%
-# on the GPU: three seeds of each at once, the gpu preset otherwise.
-step mlp_n10 480 python3 bench/bench_train.py corridor --agent mlp --minutes 5 --seeds 0 1 2 --parallel --set sac.n_step=10
+# GTrXL-SAC's seed 2 at n_step 10 (see mlp_n10 at the top).
 step gtrxl_n10 560 python3 bench/bench_train.py corridor --agent gtrxl --minutes 5 --seeds 0 1 2 --parallel --set sac.n_step=10
 # The sweep's baseline row: the preset's cnn_chunk 1, the same chunk as mm_chunk0 above.
 mm_chunk 1 xla
