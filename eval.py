@@ -87,6 +87,16 @@ def _load_agent(args):
     return cfg, trainer, tree["sac"].actor, meta, scene
 
 
+def restored_checkpoint(checkpoint, which: str) -> tuple[str, pathlib.Path]:
+    """(best | last, step directory) of the checkpoint `_load_agent` restores, which is not
+    always --which's: a checkpoints/best, checkpoints/last or step directory names its own,
+    and a run with no best yet falls back to its last."""
+    from jaxuav import checkpoint as ckpt
+
+    d, step = ckpt.resolve(checkpoint, which)
+    return (d.name if d.name in ("best", "last") else which), d / str(step)
+
+
 def _default_out(args, scenes_named: str) -> pathlib.Path:
     """<run>/eval/<best|last>-<env steps><suffix> beside the checkpoints (never inside a step
     directory, which rotation deletes), or eval/expert<suffix>; the suffix is
@@ -130,8 +140,12 @@ def run(args) -> int:
         scenes = [scene]  # the run's own, with its text
         env_cfg = dict(obs=cfg.obs, camera=camera.Camera(height=cfg.image_hw[0], width=cfg.image_hw[1]),
                        max_steps=cfg.max_episode_steps, rewards=cfg.rewards)
-        info = {"checkpoint": str(pathlib.Path(args.checkpoint).absolute()), "which": args.which,
-                "env_steps": meta.get("env_steps"), "config": meta.get("config"), "policy": f"{cfg.agent}_sac"}
+        which, restored = restored_checkpoint(args.checkpoint, args.which)
+        if which != args.which:
+            print(f"note: --which {args.which}: restoring {restored}", file=sys.stderr)
+        info = {"checkpoint": str(pathlib.Path(args.checkpoint).absolute()), "which": which,
+                "restored": str(restored), "env_steps": meta.get("env_steps"), "config": meta.get("config"),
+                "policy": f"{cfg.agent}_sac"}
     else:
         cfg = trainer = actor = None
         scenes = ["scenes/env1.toml"]

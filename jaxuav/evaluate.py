@@ -155,26 +155,33 @@ def summarize(rec, env: CorridorEnv) -> dict:
 
 
 def endings(rec, scene) -> list[dict]:
-    """Where the episodes ended, one row per (outcome, next obstacle): how many, and the mean
-    and range of their final positions [x, y, z]. The next obstacle is the first one not
-    passed (they count in the order their far edges are crossed, eq. 25), 1-based with its
-    kind, so a collision row says which obstacle the drones were flying at; None (and kind
-    None) once every obstacle is behind. `scene` is the `scene.Scene` flown. Rows run from
-    the most episodes to the fewest."""
+    """Where the episodes ended, one row per (outcome, obstacles passed, next obstacle): how
+    many, and the mean and range of their final positions [x, y, z]. Obstacles count in the
+    order their far edges are crossed (eq. 25), which is not always the scene file's (a file
+    need not list them by y; a family's ranges can reorder them), so the next obstacle is
+    found per episode from its own layout: the first one by far edge not yet passed, named by
+    its 1-based place in the file and its kind, so a collision row says which obstacle the
+    drones were flying at; None (and kind None) once every obstacle is behind. `scene` is the
+    `scene.Scene` flown, `rec["layouts"]` the episodes' layouts. Rows run from the most
+    episodes to the fewest."""
     f = rec["final"]
     outcome = np.where(f["episode/success"] > 0, "success",
                        np.where(f["episode/collision"] > 0, "collision",
                                 np.where(f["episode/timeout"] > 0, "timeout", "other")))
     passed = np.asarray(f["episode/obstacles_passed"]).round().astype(int)
     end = rec["pos"][np.arange(passed.size), rec["end_step"]]
-    n_obstacles = len(scene.obstacles)
+    far = np.asarray(rec["layouts"].obstacle_y)[..., 1].reshape(passed.size, -1)  # [episodes, N_b], file order
+    by_far = np.argsort(far, axis=1, kind="stable")
+    nxt = np.full(passed.size, -1)  # -1: every obstacle behind
+    ahead = passed < far.shape[1]
+    nxt[ahead] = by_far[ahead, passed[ahead]]
     rows = []
-    for o, k in sorted(set(zip(outcome.tolist(), passed.tolist()))):
-        sel = (outcome == o) & (passed == k)
+    for o, k, i in sorted(set(zip(outcome.tolist(), passed.tolist(), nxt.tolist()))):
+        sel = (outcome == o) & (passed == k) & (nxt == i)
         e = end[sel]
-        rows.append({"outcome": o, "episodes": int(sel.sum()),
-                     "next_obstacle": k + 1 if k < n_obstacles else None,
-                     "next_kind": scene.obstacles[k].kind if k < n_obstacles else None,
+        rows.append({"outcome": o, "episodes": int(sel.sum()), "obstacles_passed": k,
+                     "next_obstacle": i + 1 if i >= 0 else None,
+                     "next_kind": scene.obstacles[i].kind if i >= 0 else None,
                      "end_mean": [round(float(v), 3) for v in e.mean(axis=0)],
                      "end_min": [round(float(v), 3) for v in e.min(axis=0)],
                      "end_max": [round(float(v), 3) for v in e.max(axis=0)]})
@@ -202,6 +209,11 @@ def npz_arrays(name: str, rec) -> dict:
         "clearance": rec["clearance"].astype(np.float32),
         "success": rec["final"]["episode/success"].astype(np.float32),
         "collision": rec["final"]["episode/collision"].astype(np.float32),
+        # Each episode's obstacles as flown (a family draws new ones per episode), to draw
+        # the trajectories over (`plots.compare_trajectories`).
+        "layout_geom_pos": np.asarray(rec["layouts"].geom_pos, np.float32),
+        "layout_geom_quat": np.asarray(rec["layouts"].geom_quat, np.float32),
+        "layout_geom_size": np.asarray(rec["layouts"].geom_size, np.float32),
     }
     return {f"{name}.{k}": v for k, v in d.items()}
 

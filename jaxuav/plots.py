@@ -157,17 +157,22 @@ def training_curves(runs, path=None, labels=None, groups=None):
             series = [s for s in series if len(s[0])]
             if not series:
                 continue
-            grid = series[0][0]
-            ys = np.stack([np.interp(grid, x, y) for x, y in series])
-            (line,) = ax.plot(grid, ys.mean(0), marker="o" if len(grid) < 3 else None,  # one eval is a point
+            # Every seed's points, each seed drawn only over the steps it ran: a seed that stopped
+            # early is neither held at its last value nor cuts the others short.
+            grid = np.unique(np.concatenate([x for x, _ in series]))
+            ys = np.stack([np.where((grid >= x[0]) & (grid <= x[-1]), np.interp(grid, x, y), np.nan)
+                           for x, y in series])
+            (line,) = ax.plot(grid, np.nanmean(ys, 0), marker="o" if len(grid) < 3 else None,  # one eval is a point
                               label=f"{g}" + (f" ({len(series)} seeds)" if len(series) > 1 else ""))
             if len(series) > 1:
-                ax.fill_between(grid, ys.min(0), ys.max(0), color=line.get_color(), alpha=0.2)
+                ax.fill_between(grid, np.nanmin(ys, 0), np.nanmax(ys, 0), color=line.get_color(), alpha=0.2)
         ax.set_title(title, fontsize=10)
         ax.set_xlabel("env steps")
         ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 3))
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
+    drawn = [ax for ax in axes if ax.lines]  # the legend goes on the first panel with a curve
+    if drawn:
+        drawn[0].legend(fontsize=8)
     if path is not None:
         fig.savefig(path, dpi=110)
         plt.close(fig)
@@ -285,7 +290,7 @@ def load_eval(eval_dir) -> dict:
     arrays = {}
     with np.load(d / "trajectories.npz") as z:
         for k in z.files:
-            scene, field = k.split(".", 1)
+            scene, field = k.rsplit(".", 1)  # a scene's name may hold dots; a field's never does
             arrays.setdefault(scene, {})[field] = z[k]
     return {"summary": summary, "arrays": arrays}
 
@@ -307,8 +312,12 @@ def load_metrics(path) -> list[dict]:
 def compare_trajectories(evals: dict, scene: str, world=None, path=None):
     """Top/side views with every policy's trajectories in its own colour (paper Figs. 13, 17).
 
-    `evals`: label -> load_eval(...) result.
+    `evals`: label -> load_eval(...) result. A family's trajectories are drawn over the
+    layouts the first policy's episodes flew (translucent, one per episode; the same draws
+    for every policy evaluated with the same --seed), not over its nominal corridor.
     """
+    import types
+
     from jaxuav import scene as sc
 
     plt = _plt()
@@ -319,9 +328,15 @@ def compare_trajectories(evals: dict, scene: str, world=None, path=None):
         else:
             world = sc.load_world(row["scene"])
     lo, hi = world.bounds
+    first = next(iter(evals.values()))["arrays"][scene]
+    layouts = [None]
+    if world.scene.is_family and "layout_geom_pos" in first:
+        layouts = [types.SimpleNamespace(geom_pos=p, geom_quat=q, geom_size=z) for p, q, z in
+                   zip(first["layout_geom_pos"], first["layout_geom_quat"], first["layout_geom_size"])]
     fig, axes = plt.subplots(2, 1, figsize=(min(16, 2 + (hi[1] - lo[1]) * 0.35), 5.5), constrained_layout=True)
     for ax, view in zip(axes, ("top", "side")):
-        draw_corridor(ax, world, None, view)
+        for i, layout in enumerate(layouts):
+            draw_corridor(ax, world, layout, view, alpha=max(0.08, 0.6 / len(layouts)), bounds=i == 0)
         h, v = _VIEWS[view][:2]
         for i, (label, ev) in enumerate(evals.items()):
             pos = ev["arrays"][scene]["pos"]

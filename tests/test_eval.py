@@ -53,6 +53,23 @@ def outputs(tmp_path_factory):
     return tmp
 
 
+def test_eval_records_the_checkpoint_it_restored(outputs):
+    """A checkpoints/best or step directory names its own checkpoint whatever --which says, and
+    the summary records that one; a run directory takes --which's."""
+    from jaxuav import checkpoint as ckpt
+
+    restored = _cli("eval").restored_checkpoint
+    run = outputs / "run"
+    best = ckpt.resolve(run, "best")
+    last = ckpt.resolve(run, "last")
+    assert restored(run, "best") == ("best", best[0] / str(best[1]))
+    assert restored(run, "last") == ("last", last[0] / str(last[1]))
+    assert restored(run / "checkpoints" / "best", "last") == ("best", best[0] / str(best[1]))
+    assert restored(last[0] / str(last[1]), "best") == ("last", last[0] / str(last[1]))
+    s = json.loads((outputs / "agent" / "summary.json").read_text())
+    assert s["meta"]["which"] == "best" and s["meta"]["restored"] == str(best[0] / str(best[1]))
+
+
 def test_train_cli_names_the_best_checkpoint_when_it_is_not_the_last(outputs):
     """train.py's closing lines name the best evaluation when a later one is the run's last,
     and say nothing more when the last is the best."""
@@ -75,7 +92,12 @@ def test_train_cli_names_the_best_checkpoint_when_it_is_not_the_last(outputs):
 def test_endings_group_episodes_by_outcome_and_next_obstacle():
     """Four hand-made episodes on env1 (cylinder, beam, window, S-curve): two collide after the
     beam (so before obstacle 3, the window), one reaches the goal, one times out after the
-    cylinder; each row has the mean and range of its episodes' positions at their end step."""
+    cylinder; each row has the mean and range of its episodes' positions at their end step.
+    The same scene listed in reverse names the same obstacles by their new places in the file:
+    obstacles count by far edge, not by the file's order."""
+    import dataclasses
+    import types
+
     from jaxuav import evaluate
     from jaxuav import scene as sc
 
@@ -87,13 +109,24 @@ def test_endings_group_episodes_by_outcome_and_next_obstacle():
     end_step = np.array([1, 2, 2, 2])  # episode 0 ended a step early, frozen at t = 1 after that
     final = {"episode/success": np.array([0, 0, 1, 0.0]), "episode/collision": np.array([1, 1, 0, 0.0]),
              "episode/timeout": np.array([0, 0, 0, 1.0]), "episode/obstacles_passed": np.array([2, 2, 4, 1.0])}
-    rows = evaluate.endings({"pos": pos, "end_step": end_step, "final": final}, sc.load("scenes/env1.toml"))
-    assert rows[0] == {"outcome": "collision", "episodes": 2, "next_obstacle": 3, "next_kind": "window",
-                       "end_mean": [0.05, 23.75, 2.45], "end_min": [0.0, 23.7, 2.4], "end_max": [0.1, 23.8, 2.5]}
-    assert rows[1] == {"outcome": "success", "episodes": 1, "next_obstacle": None, "next_kind": None,
-                       "end_mean": [-1.0, 35.1, 1.0], "end_min": [-1.0, 35.1, 1.0], "end_max": [-1.0, 35.1, 1.0]}
+    env1 = sc.load("scenes/env1.toml")
+    obstacle_y = np.asarray(sc.compile(env1).nominal.obstacle_y)
+    assert np.all(np.diff(obstacle_y[:, 1]) > 0)  # env1 lists its obstacles by y
+    layouts = types.SimpleNamespace(obstacle_y=np.broadcast_to(obstacle_y, (4,) + obstacle_y.shape))
+    rec = {"pos": pos, "end_step": end_step, "final": final, "layouts": layouts}
+    rows = evaluate.endings(rec, env1)
+    assert rows[0] == {"outcome": "collision", "episodes": 2, "obstacles_passed": 2, "next_obstacle": 3,
+                       "next_kind": "window", "end_mean": [0.05, 23.75, 2.45], "end_min": [0.0, 23.7, 2.4],
+                       "end_max": [0.1, 23.8, 2.5]}
+    assert rows[1] == {"outcome": "success", "episodes": 1, "obstacles_passed": 4, "next_obstacle": None,
+                       "next_kind": None, "end_mean": [-1.0, 35.1, 1.0], "end_min": [-1.0, 35.1, 1.0],
+                       "end_max": [-1.0, 35.1, 1.0]}
     assert rows[2]["outcome"] == "timeout" and rows[2]["next_obstacle"] == 2 and rows[2]["next_kind"] == "beam"
     assert rows[2]["end_mean"] == [1.0, 15.0, 1.0]
+    reversed_scene = dataclasses.replace(env1, obstacles=env1.obstacles[::-1])
+    rev = {**rec, "layouts": types.SimpleNamespace(obstacle_y=layouts.obstacle_y[:, ::-1])}
+    by_place = {(r["outcome"], r["next_obstacle"], r["next_kind"]) for r in evaluate.endings(rev, reversed_scene)}
+    assert by_place == {("collision", 2, "window"), ("success", None, None), ("timeout", 3, "beam")}
     assert evaluate.ending_line("env1", rows[0], 4) == (
         "env1: 2 of 4 ended in a collision before obstacle 3 (window), at x 0.05, y 23.75, z 2.45 on average")
     assert evaluate.ending_line("env1", rows[1], 4).startswith("env1: 1 of 4 ended in a success after the last obstacle")
@@ -118,6 +151,7 @@ def test_eval_writes_every_file(outputs, which):
     assert z["short.pos"].shape == (3, steps + 1, 3) and z["short.euler"].shape == (3, steps + 1, 3)
     assert z["short.command"].shape == (3, steps, 3) and z["short.reward_terms"].shape == (3, steps, 5)
     assert z["short.done"].shape == (3, steps)
+    assert z["short.layout_geom_pos"].shape[:1] == z["short.layout_geom_size"].shape[:1] == (3,)
     if which == "agent":
         from jaxuav import checkpoint as ckpt
 

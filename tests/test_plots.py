@@ -41,3 +41,51 @@ def test_metrics_of_a_run_still_writing_are_read(tmp_path, capsys):
     assert "cut off" in capsys.readouterr().err
     with pytest.raises(FileNotFoundError, match="no metrics.jsonl"):
         plots.load_metrics(tmp_path / "elsewhere")
+
+
+def test_seed_curves_cover_each_seed_only_over_the_steps_it_ran():
+    """Seed a evaluates 0 at steps 1-4, seed b 0 then 1 at steps 1-2 and stops: their mean is
+    0, 0.5, 0, 0 in either order (b is neither held at 1 past its end nor cuts a short)."""
+    a = [{"env_steps": s, "eval/success_rate": 0.0} for s in (1, 2, 3, 4)]
+    b = [{"env_steps": s, "eval/success_rate": v} for s, v in ((1, 0.0), (2, 1.0))]
+    import matplotlib.pyplot as plt
+
+    axis = [k for k, _ in plots.CURVES].index("eval/success_rate")
+    for runs in ([a, b], [b, a]):
+        fig = plots.training_curves(runs, groups=["g", "g"])
+        line = fig.axes[axis].lines[0]
+        np.testing.assert_array_equal(line.get_xdata(), [1, 2, 3, 4])
+        np.testing.assert_array_equal(line.get_ydata(), [0, 0.5, 0, 0])
+        band = fig.axes[axis].collections[0].get_paths()[0].vertices[:, 1]
+        assert band.max() == 1.0  # the band spans b's 1 at step 2 and no further
+        plt.close(fig)
+
+
+def test_eval_arrays_of_a_scene_named_with_dots(tmp_path):
+    (tmp_path / "summary.json").write_text("{}")
+    np.savez(tmp_path / "trajectories.npz", **{"cyl.v2.pos": np.zeros((1, 2, 3)), "env1.pos": np.ones((1, 2, 3))})
+    arrays = plots.load_eval(tmp_path)["arrays"]
+    assert sorted(arrays) == ["cyl.v2", "env1"] and arrays["cyl.v2"]["pos"].shape == (1, 2, 3)
+
+
+def test_family_trajectories_are_drawn_over_the_layouts_flown():
+    import jax
+    import matplotlib.pyplot as plt
+
+    from jaxuav import scene as sc
+
+    world = sc.load_world("scenes/random.toml")
+    assert world.scene.is_family
+    layouts = jax.vmap(world.sample_layout)(jax.random.split(jax.random.PRNGKey(0), 2))
+    arrays = {"pos": np.zeros((2, 3, 3)), **{f"layout_{k}": np.asarray(getattr(layouts, k))
+                                               for k in ("geom_pos", "geom_quat", "geom_size")}}
+    fig = plots.compare_trajectories({"p": {"arrays": {"random": arrays}}}, "random", world=world)
+    drawn = [p.get_xy() for p in fig.axes[0].patches]
+    want_ax = plt.figure().add_subplot()
+    for i in range(2):
+        plots.draw_corridor(want_ax, world, jax.tree.map(lambda a: a[i], layouts), "top")
+    want = [p.get_xy() for p in want_ax.patches]
+    assert len(drawn) == len(want) > 0
+    for a, b in zip(drawn, want):
+        np.testing.assert_allclose(a, b, atol=1e-6)
+    plt.close("all")
