@@ -75,7 +75,8 @@ def rollout(env: CorridorEnv, policy, key, episodes: int):
                 "done": s2.done, "truncation": s2.info["truncation"], "clearance": s2.info["clearance"],
                 "valid": alive,
             }
-            # After an episode ends the drone stays frozen at its final state.
+            # After an episode ends its state before the last step is stepped again, so the
+            # records past `valid` are not the episode's (npz_arrays blanks them).
             s_next = jax.tree.map(lambda x, y: jnp.where(alive & (s2.done == 0), x, y), s2, s)
             s_next = s_next.replace(info={**s_next.info, "first": jnp.float32(0.0)})
             return (s_next, carry, alive & (s2.done == 0)), (rec, s2.metrics)
@@ -122,7 +123,13 @@ def summarize(rec, env: CorridorEnv) -> dict:
     tr = trajectories(rec)
     vel = tr["vel"]
     speed = np.linalg.norm(vel, axis=-1)
-    acc = np.diff(vel, axis=1) / decision_dt
+    # A terminated episode's last step ends at its event's substep, a fraction of a decision:
+    # its velocity change is no decision's acceleration, so acceleration and jerk leave it out.
+    vel_full = vel.copy()
+    ended = rec["done"][np.arange(success.size), rec["end_step"]] > 0
+    terminated = ended & (rec["truncation"][np.arange(success.size), rec["end_step"]] == 0)
+    vel_full[terminated, rec["end_step"][terminated] + 1] = np.nan
+    acc = np.diff(vel_full, axis=1) / decision_dt
     jerk = np.linalg.norm(np.diff(acc, axis=1) / decision_dt, axis=-1)
     euler = tr["euler"]
     ttg = f["episode/time_to_goal"][success]
@@ -199,14 +206,22 @@ def ending_line(name: str, row: dict, episodes: int) -> str:
 
 
 def npz_arrays(name: str, rec) -> dict:
-    """trajectories.npz entries of one scene, keys '<scene>.<field>'."""
+    """trajectories.npz entries of one scene, keys '<scene>.<field>'; per-step fields [E, T]
+    past an episode's end are NaN (done and truncation 0), like `trajectories`' positions."""
     tr = trajectories(rec)
+    valid = rec["valid"].astype(bool)
+
+    def blank(x, fill):  # steps past an episode's end are not its own (`rollout`)
+        x = np.array(x, np.float32)
+        x[~valid] = fill
+        return x
+
     d = {
         "pos": tr["pos"], "vel": tr["vel"], "euler": tr["euler"],
-        "command": rec["command"].astype(np.float32), "reward": rec["reward"].astype(np.float32),
-        "reward_terms": rec["reward_terms"].astype(np.float32), "done": rec["done"].astype(np.float32),
-        "truncation": rec["truncation"].astype(np.float32), "valid": rec["valid"].astype(bool),
-        "clearance": rec["clearance"].astype(np.float32),
+        "command": blank(rec["command"], np.nan), "reward": blank(rec["reward"], np.nan),
+        "reward_terms": blank(rec["reward_terms"], np.nan), "done": blank(rec["done"], 0.0),
+        "truncation": blank(rec["truncation"], 0.0), "valid": valid,
+        "clearance": blank(rec["clearance"], np.nan),
         "success": rec["final"]["episode/success"].astype(np.float32),
         "collision": rec["final"]["episode/collision"].astype(np.float32),
         # Each episode's obstacles as flown (a family draws new ones per episode), to draw

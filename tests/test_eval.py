@@ -1,6 +1,7 @@
 """eval.py end to end (expert and a tiny trained checkpoint), its errors, and the notebooks."""
 
 import importlib.util
+import dataclasses
 import json
 import pathlib
 
@@ -132,6 +133,35 @@ def test_endings_group_episodes_by_outcome_and_next_obstacle():
     assert evaluate.ending_line("env1", rows[1], 4).startswith("env1: 1 of 4 ended in a success after the last obstacle")
 
 
+def test_jerk_leaves_out_the_partial_last_step_of_a_terminated_episode():
+    """Constant acceleration 1 m/s^2 along y, decisions of 0.2 s, the goal crossed a quarter of
+    the way into the third: 0, 0.2, 0.4, then 0.45 m/s. Over whole decisions the jerk is 0;
+    the last change taken as a decision's would add |0.25 - 1| / 0.2 = 3.75 m/s^3."""
+    import types
+
+    from jaxuav import evaluate
+    from jaxuav import scene as sc
+
+    vy = np.array([0.2, 0.4, 0.45, 7.0], np.float32)  # the fourth step is past the end
+    vel = np.zeros((1, 4, 3), np.float32)
+    vel[0, :, 1] = vy
+    quat = np.tile(np.array([1, 0, 0, 0], np.float32), (1, 4, 1))
+    one = lambda v: np.array([v], np.float32)  # noqa: E731
+    rec = {"pos": np.zeros((1, 4, 3), np.float32), "vel": vel, "quat": quat, "pos0": np.zeros((1, 3), np.float32),
+           "vel0": np.zeros((1, 3), np.float32), "quat0": quat[:, 0], "valid": np.array([[1, 1, 1, 0]], bool),
+           "done": np.array([[0, 0, 1, 1]], np.float32), "truncation": np.zeros((1, 4), np.float32),
+           "end_step": np.array([2]),
+           "final": {"episode/success": one(1), "episode/collision": one(0), "episode/timeout": one(0),
+                     "episode/time_to_goal": one(0.45), "episode/path_length": one(0.1),
+                     "episode/min_clearance": one(1.0), "episode/obstacles_passed": one(0), "episode/return": one(1)},
+           "layouts": types.SimpleNamespace(obstacle_y=np.zeros((1, 0, 2), np.float32))}
+    env1 = dataclasses.replace(sc.load("scenes/env1.toml"), obstacles=())
+    env = types.SimpleNamespace(decision_dt=0.2, world=types.SimpleNamespace(scene=env1))
+    assert evaluate.summarize(rec, env)["mean_jerk_mps3"] == pytest.approx(0.0, abs=1e-4)
+    truncated = {**rec, "truncation": np.array([[0, 0, 1, 0]], np.float32)}  # a whole last decision
+    assert evaluate.summarize(truncated, env)["mean_jerk_mps3"] == pytest.approx(3.75 / 2, rel=1e-4)
+
+
 @pytest.mark.parametrize("which", ["agent", "expert"])
 def test_eval_writes_every_file(outputs, which):
     d = outputs / which
@@ -151,6 +181,11 @@ def test_eval_writes_every_file(outputs, which):
     assert z["short.pos"].shape == (3, steps + 1, 3) and z["short.euler"].shape == (3, steps + 1, 3)
     assert z["short.command"].shape == (3, steps, 3) and z["short.reward_terms"].shape == (3, steps, 5)
     assert z["short.done"].shape == (3, steps)
+    # Steps past an episode's end are blank, and each episode is done exactly once.
+    valid = z["short.valid"]
+    for f in ("command", "reward", "reward_terms", "clearance"):
+        assert np.all(np.isnan(z[f"short.{f}"][~valid])) and np.all(np.isfinite(z[f"short.{f}"][valid])), f
+    assert np.all(z["short.done"][~valid] == 0) and np.all(z["short.done"].sum(axis=1) <= 1)
     assert z["short.layout_geom_pos"].shape[:1] == z["short.layout_geom_size"].shape[:1] == (3,)
     if which == "agent":
         from jaxuav import checkpoint as ckpt
