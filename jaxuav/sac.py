@@ -239,6 +239,8 @@ def make_sac(nets: Networks, cfg: SACConfig, action_dim: int, v_max):
         c_upd, critic_opt = opt.update(c_grad, state.critic_opt, state.critic)
         critic = optax.apply_updates(state.critic, c_upd)
 
+        # Against the critic just stepped, not the one Algorithm 1's losses all read (brax's
+        # too): stable-baselines3's order, which every measured run used (docs/DESIGN.md).
         (a_loss, mean_logp), a_grad = jax.value_and_grad(batched_actor_loss, has_aux=True)(
             state.actor, critic, state.log_alpha, batch, ak)
         a_upd, actor_opt = opt.update(a_grad, state.actor_opt, state.actor)
