@@ -697,13 +697,6 @@ def _validate(scene: Scene, r: float | None = None) -> None:
                     f"y [{lo[1]:.3g}, {hi[1]:.3g}], z [{lo[2]:.3g}, {hi[2]:.3g}], outside the corridor "
                     f"(x within +-{c.width / 2:g}, y in [{c.back_y:g}, {c.length:g}], z in [0, {c.height:g}]){label}"
                 )
-            if hi[1] > c.goal_y + 1e-4:  # an episode ends at the goal, before this edge is behind it
-                field = "y" if "y" in vals else ("pos" if "pos" in vals else "from")
-                raise SceneError(
-                    f"{_where(path, where_o, field)}: the obstacle's far edge, y {hi[1]:.4g}, lies beyond "
-                    f"the goal, y {c.goal_y:g}: it could never be passed (eq. 25 counts an obstacle once "
-                    f"its far edge is behind the drone), so no success would pass every obstacle{label}"
-                )
     # The start (and the corners of its jitter box) must be clear of every obstacle; for a
     # family, `compile` checks sampled layouts too.
     prims, spans, _ = _expand_scene(scene.obstacles, c, [o.nominal() for o in scene.obstacles])

@@ -224,10 +224,6 @@ BAD = {
     "negative size": (one('kind = "cylinder"\ny = 5.0\nx = 0.0\nradius = -0.5\n'), ["radius", "> 0"]),
     "outside the corridor": (one('kind = "cylinder"\ny = 5.0\nx = 3.0\nradius = 0.5\n'), ["(cylinder)", "'x'", "outside"]),
     "beyond the length": (one('kind = "sphere"\npos = [0.0, 50.0, 1.0]\nradius = 0.5\n'), ["(sphere)", "outside the corridor"]),
-    "beyond the goal": (one('kind = "cylinder"\ny = 36.0\nx = 0.0\nradius = 0.5\n'),
-                        ["obstacle[0] (cylinder)", "'y'", "far edge, y 36.5", "beyond the goal, y 35", "never be passed"]),
-    "range beyond the goal": (one('kind = "cylinder"\ny = { uniform = [30.0, 35.0] }\nx = 0.0\nradius = 0.5\n'),
-                              ["'y'", "beyond the goal", "high end of its ranges"]),
     "opening larger than the section": (
         one('kind = "window"\ny = 25.0\ncenter = [0.0, 1.5]\nsize = [4.5, 1.0]\ndepth = 1.0\n'), ["(window)", "'size'", "section"]),
     "opening leaves the section": (
