@@ -39,8 +39,9 @@ def parse(argv=None):
     ap.add_argument("checkpoint", nargs="?", help="run dir, checkpoints/{best,last} dir or a step dir")
     ap.add_argument("--policy", choices=["agent", "expert"], default="agent")
     ap.add_argument("--which", choices=["best", "last"], default="best")
-    ap.add_argument("--scene", action="append", default=[], help="scene file or name (repeatable)")
-    ap.add_argument("--all-scenes", action="store_true", help="every scene in scenes/")
+    scenes = ap.add_mutually_exclusive_group()
+    scenes.add_argument("--scene", action="append", default=[], help="scene file or name (repeatable)")
+    scenes.add_argument("--all-scenes", action="store_true", help="every scene in scenes/")
     ap.add_argument("--episodes", type=int, default=DEFAULTS["episodes"])
     ap.add_argument("--seed", type=int, default=DEFAULTS["seed"])
     ap.add_argument("--out", default=None, help="output dir (default <run>/eval/<best|last>-<env steps>, or "

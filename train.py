@@ -83,6 +83,9 @@ def main(argv=None) -> int:
                 print(f"{out}: the run is complete ({meta['env_steps']} env steps); "
                       f"train it on with --resume --steps N (N > {meta['env_steps']})")
                 return 0
+        if cfg.random_steps >= cfg.total_steps:
+            print(f"note: random_steps = {cfg.random_steps} >= {cfg.total_steps} env steps: the whole run takes "
+                  f"random actions and never updates the networks", file=sys.stderr)
         # The scene is read and checked before the banner: its errors are the user's input's,
         # not something that went wrong while compiling.
         scene = load_scene(cfg, meta.get("scene_toml") if args.resume else None)

@@ -100,6 +100,7 @@ class Checkpointer:
     """Keeps the last `keep` checkpoints and the best by eval success; saves asynchronously."""
 
     def __init__(self, run_dir, keep: int = 3):
+        check_finished(run_dir)
         root = pathlib.Path(run_dir).absolute() / "checkpoints"
         opts = dict(enable_async_checkpointing=True, create=True)
         self.last = ocp.CheckpointManager(root / "last", options=ocp.CheckpointManagerOptions(max_to_keep=keep, **opts),
@@ -178,6 +179,10 @@ def resolve(path, which: str = "best") -> tuple[pathlib.Path, int]:
     steps = checkpoint_steps(p)
     if steps:
         return p, steps[-1]
+    if p.name.isdigit() and p.parent.name in ("last", "best"):
+        raise CheckpointError(f"{path}: an unfinished checkpoint (no 'meta'): nothing to restore")
+    if p.name in ("last", "best") and p.parent.name == "checkpoints":
+        raise CheckpointError(f"{path}: holds no finished checkpoint")
     raise CheckpointError(f"{path}: not a jaxuav checkpoint (expected a run dir, checkpoints/last|best, or a step dir)")
 
 
@@ -185,6 +190,30 @@ def has_checkpoint(run_dir) -> bool:
     """Whether `run_dir` holds at least one finished checkpoint."""
     root = pathlib.Path(run_dir) / "checkpoints"
     return bool(checkpoint_steps(root / "last") or checkpoint_steps(root / "best"))
+
+
+def _unfinished(d: pathlib.Path) -> list[pathlib.Path]:
+    """Step directories of a manager directory that hold no finished checkpoint (no `meta`
+    or `state`): orbax writes a step elsewhere and renames it when done, so one of these was
+    left by hand or a copy cut short, and orbax refuses to save that step again."""
+    if not d.is_dir():
+        return []
+    done = set(checkpoint_steps(d))
+    return sorted((c for c in d.iterdir() if c.name.isdigit() and c.is_dir() and int(c.name) not in done),
+                  key=lambda c: int(c.name))
+
+
+def check_finished(run_dir):
+    """CheckpointError naming the first unfinished step directory of the run's checkpoints,
+    before a run or resume writes anything (saving that step would fail only after training
+    up to it)."""
+    root = pathlib.Path(run_dir).absolute() / "checkpoints"
+    for name in ("last", "best"):
+        bad = _unfinished(root / name)
+        if bad:
+            missing = " and ".join(f"'{f}'" for f in ("meta", "state") if not (bad[0] / f).exists())
+            raise CheckpointError(f"{bad[0]}: an unfinished checkpoint (no {missing}), which would block saving "
+                                  f"step {bad[0].name}; move it aside or delete it to go on")
 
 
 def checkpoint_steps(d) -> list[int]:
@@ -273,9 +302,11 @@ def restore(path, abstract_tree: dict, which: str = "best") -> tuple[dict, dict]
 
 
 def _first_words(e: Exception, limit: int = 300) -> str:
-    """An orbax error as one short line: TensorStore appends its whole spec, and a structure
-    mismatch every key of the checkpoint (tens of kilobytes)."""
+    """An orbax error as one short line: TensorStore appends its whole spec, a structure
+    mismatch every key of the checkpoint (tens of kilobytes), and a shape mismatch advice on
+    orbax's restore arguments, which a user of train.py or eval.py cannot pass."""
     text = f"{type(e).__name__}: {e}".split(" See full TensorStore details")[0].split(" Metadata keys:")[0]
+    text = text.split("Truncating/padding is disabled")[0]
     text = " ".join(text.split())
     return text if len(text) <= limit else text[:limit] + " ..."
 

@@ -117,6 +117,12 @@ class TrainConfig:
                 f"replay_size = {self.replay_size}: holds {self.replay_size // max(self.num_drones, 1)} steps per "
                 f"drone, fewer than a sampled sequence of {self.sequence_length} plus one"
             )
+        if self.window > self.max_episode_steps:
+            problems.append(f"sac.window = {self.window}: longer than an episode (max_episode_steps = "
+                            f"{self.max_episode_steps}), so every window would span episodes it cannot attend across")
+        if self.sac.batch_size > self.replay_size:
+            problems.append(f"sac.batch_size = {self.sac.batch_size}: more windows than the replay holds "
+                            f"transitions (replay_size = {self.replay_size})")
         if not 0.0 <= self.spread_starts <= 1.0:
             problems.append(f"spread_starts = {self.spread_starts}: expected a fraction in [0, 1]")
         if self.sac.lr_schedule not in ("constant", "exponential"):

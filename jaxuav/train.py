@@ -328,6 +328,7 @@ def resume_config(out, total_steps: int | None = None) -> tuple[TrainConfig, dic
     from jaxuav import checkpoint as ckpt
 
     cfg, meta = ckpt.read_config(out, "last")
+    ckpt.check_finished(out)
     if total_steps is None:
         return cfg, meta
     if total_steps < int(meta["env_steps"]):

@@ -292,6 +292,9 @@ def test_eval_errors(tmp_path, outputs, capsys):
     assert ev.main([str(outputs / "run"), "--spread-starts", "1.5", "--out", str(tmp_path / "s")]) == 2
     assert "--spread-starts 1.5: expected a fraction in [0, 1]" in capsys.readouterr().err
     assert not (tmp_path / "s").exists()
+    with pytest.raises(SystemExit) as e:  # argparse's refusal of the pair
+        ev.main(["--policy", "expert", "--all-scenes", "--scene", "env2"])
+    assert e.value.code == 2 and "not allowed with argument" in capsys.readouterr().err
     # A scene that cannot be read leaves no output directory behind.
     assert ev.main(["--policy", "expert", "--scene", "no_such_scene", "--out", str(tmp_path / "y")]) == 2
     assert "no_such_scene.toml: cannot read" in capsys.readouterr().err and not (tmp_path / "y").exists()

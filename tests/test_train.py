@@ -202,6 +202,7 @@ def _refused_in_one_line(capfd, caplog, match, restore):
     err = capfd.readouterr().err
     assert "Traceback" not in err and "Event loop is closed" not in err, err[:2000]
     assert not [r for r in caplog.records if "never retrieved" in r.getMessage()]
+    return str(e.value)
 
 
 @pytest.mark.filterwarnings("error::pytest.PytestUnraisableExceptionWarning")
@@ -209,8 +210,9 @@ def test_mismatched_checkpoint_is_refused(tmp_path, capfd, caplog):
     cfg = probe_cfg(total_steps=8 * 40 * 2)
     T.fit(cfg, tmp_path / "r", env=OneStep())
     other = probe_cfg(total_steps=8 * 40 * 2, mlp_hidden=48)
-    _refused_in_one_line(capfd, caplog, "does not match|expected",
-                         lambda: ckpt.restore(tmp_path / "r", _abstract(other), "last"))
+    message = _refused_in_one_line(capfd, caplog, "does not match|expected",
+                                   lambda: ckpt.restore(tmp_path / "r", _abstract(other), "last"))
+    assert "strict" not in message, message  # orbax's advice on arguments no user of the CLIs can pass
 
 
 @pytest.mark.filterwarnings("error::pytest.PytestUnraisableExceptionWarning")
@@ -234,6 +236,30 @@ def test_corrupt_checkpoint_is_refused(tmp_path, capfd, caplog):
         T.fit(cfg, blocker / "run", env=OneStep())
     with pytest.raises(ckpt.CheckpointError, match="no such"):
         ckpt.resolve(tmp_path / "nothing")
+
+
+def test_an_unfinished_step_directory_is_refused_before_anything_is_written(tmp_path):
+    """An empty checkpoints/last/<step> (left by hand or a copy cut short) made orbax refuse
+    to save that step only after training up to it, with a metrics row already written."""
+    cfg = probe_cfg(total_steps=8 * 40 * 2)
+    T.fit(cfg, tmp_path / "r", env=OneStep())
+    run = tmp_path / "r"
+    stray = run / "checkpoints/last/960"
+    stray.mkdir()
+    before = {f: (run / f).read_text() for f in ("config.json", "metrics.jsonl")}
+    with pytest.raises(ckpt.CheckpointError, match="last/960: an unfinished checkpoint .no 'meta' and 'state'.*move it aside"):
+        T.resume_config(run, cfg.total_steps * 2)
+    with pytest.raises(ckpt.CheckpointError, match="last/960: an unfinished checkpoint"):
+        T.fit(cfg, run, resume=True, env=OneStep(), total_steps=cfg.total_steps * 2)
+    assert {f: (run / f).read_text() for f in before} == before
+    with pytest.raises(ckpt.CheckpointError, match="last/960: an unfinished checkpoint .no 'meta'.: nothing to restore"):
+        ckpt.resolve(stray)
+    for d in (run / "checkpoints/best").iterdir():
+        shutil.rmtree(d)
+    with pytest.raises(ckpt.CheckpointError, match="checkpoints/best: holds no finished checkpoint"):
+        ckpt.resolve(run / "checkpoints/best")
+    stray.rmdir()
+    assert ckpt.resolve(run, "best")[0].name == "last"  # a run with no best falls back to its last
 
 
 def test_nan_stops_training_and_keeps_last_good_checkpoint(tmp_path, caplog):
@@ -297,7 +323,9 @@ def test_config_overrides_and_errors():
                                 ("sac.burn_in=-1", "sac.burn_in = -1: expected >= 0"),
                                 ("sac.n_step=0", "sac.n_step = 0: expected >= 1"),
                                 ("num_heads=5", "d_model = 48, num_heads = 5: d_model must be a multiple"),
-                                ("dtype=float64x", "dtype = 'float64x': expected 'float32' or 'bfloat16'")):
+                                ("dtype=float64x", "dtype = 'float64x': expected 'float32' or 'bfloat16'"),
+                                ("max_episode_steps=5", "sac.window = 8: longer than an episode (max_episode_steps = 5)"),
+                                ("sac.batch_size=50000", "sac.batch_size = 50000: more windows than the replay holds")):
         with pytest.raises(ValueError) as e:
             C.override(cfg, [assignment])
         assert message in str(e.value), (assignment, str(e.value))
@@ -345,6 +373,8 @@ def test_cli_refuses_bad_scene(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "bad.toml" in err and "missing required field" in err and "Traceback" not in err
     assert not (tmp_path / "o").exists()  # a run that cannot start leaves no run directory behind
+    assert cli.main(["--scene", str(bad), "--set", "random_steps=5000", "--steps", "4000", "--out", str(tmp_path / "o")]) == 2
+    assert "note: random_steps = 5000 >= 4000 env steps: the whole run takes random actions" in capsys.readouterr().err
     assert cli.main(["--set", "sac.batch_size=abc", "--out", str(tmp_path / "o")]) == 2
     assert "'sac.batch_size' = 'abc'" in capsys.readouterr().err
     assert cli.main(["--scene", "", "--out", str(tmp_path / "o")]) == 2
