@@ -141,7 +141,9 @@ class NetworkConfig:
     mlp_hidden: hidden width of the MLP baselines; the paper does not give it, 256 is the SAC
         default (Haarnoja et al. 2018).
     log_std_min, log_std_max: range of the actor's log standard deviation.
-    dtype: compute dtype, 'float32' or 'bfloat16' (parameters and outputs stay float32).
+    dtype: compute dtype, 'float32' or 'bfloat16'. Parameters stay float32, and so do the
+        output heads' matmuls (HEAD_DTYPE): a bfloat16 Q keeps 8 significant bits, so a Q of
+        100.3 would read 100.5, coarser than the scaled rewards the TD error is made of.
     cnn_chunk: images per rematerialised CNN step when one call holds more images (a window
         of L images, under vmap over B windows: B x cnn_chunk images a step); 0 runs them
         all at once. At the paper's batch (256 windows x 16 images of 144 x 256, float32)
@@ -251,6 +253,10 @@ def patch_conv(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilatio
     # The concatenation's order (i, j, then the input channel) is HWIO's, so the kernel is a reshape.
     return jnp.einsum("nhwk,kc->nhwc", patches, rhs.reshape(kh * kw * cin, cout), precision=precision)
 
+
+# The heads that give Q and the Gaussian's mean and log-std compute in float32 whatever
+# NetworkConfig.dtype is: a bfloat16 Q of 100.3 reads 100.5, coarser than the TD errors.
+HEAD_DTYPE = jnp.float32
 
 CNN_CONVS = {"xla": None, "patches": patch_conv}  # NetworkConfig.cnn_conv -> nn.Conv's conv_general_dilated
 
@@ -378,7 +384,7 @@ class GTrXLActor(nn.Module):
         cfg = self.config
         self.encoder = ActorEncoder(cfg)
         self.core = gtrxl.GTrXL(cfg.gtrxl_config())
-        self.head = nn.Dense(2 * cfg.action_dim, dtype=cfg.compute_dtype)
+        self.head = nn.Dense(2 * cfg.action_dim, dtype=HEAD_DTYPE)
 
     def __call__(self, obs, first):
         return _gaussian_head(self.config, self.head(self.core(self.encoder(obs), first)))
@@ -398,7 +404,7 @@ class GTrXLCritic(nn.Module):
         self.obs_encoder = CriticObsEncoder(cfg)
         self.token = CriticToken(cfg)
         self.core = gtrxl.GTrXL(cfg.gtrxl_config())
-        self.head = nn.Dense(1, dtype=cfg.compute_dtype)
+        self.head = nn.Dense(1, dtype=HEAD_DTYPE)
 
     def __call__(self, obs, action, first):
         y = self.core(self.token(self.obs_encoder(obs), action), first)
@@ -434,7 +440,7 @@ class MLPActor(nn.Module):
         x = _mlp_features(cfg, obs)
         for index in range(4):
             x = nn.relu(nn.Dense(cfg.mlp_hidden, dtype=cfg.compute_dtype, name=f"fc_{index}")(x))
-        raw = nn.Dense(2 * cfg.action_dim, dtype=cfg.compute_dtype, name="head")(x)
+        raw = nn.Dense(2 * cfg.action_dim, dtype=HEAD_DTYPE, name="head")(x)
         return _gaussian_head(cfg, raw)
 
     def step(self, obs, first, memory):
@@ -454,7 +460,7 @@ class MLPCritic(nn.Module):
         x = jnp.concatenate([_mlp_features(cfg, obs), action.astype(cfg.compute_dtype)], -1)
         for index in range(3):
             x = nn.relu(nn.Dense(cfg.mlp_hidden, dtype=cfg.compute_dtype, name=f"fc_{index}")(x))
-        return nn.Dense(1, dtype=cfg.compute_dtype, name="head")(x)[..., 0].astype(jnp.float32)
+        return nn.Dense(1, dtype=HEAD_DTYPE, name="head")(x)[..., 0]
 
     def two_stream(self, obs, action, policy_action, first):
         del action

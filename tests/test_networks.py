@@ -458,6 +458,21 @@ def test_bfloat16_runs_and_keeps_step_vs_window():
     assert vs_f32 < 0.1
 
 
+@pytest.mark.parametrize("agent", ["gtrxl", "mlp"])
+def test_bfloat16_heads_keep_float32_precision(agent):
+    """With dtype bfloat16 the Q and Gaussian heads still compute in float32: a bfloat16 head
+    gave float32-typed values of 8 significant bits (every one equal to its bfloat16 rounding)."""
+    _, actor_params, critic_params = _setup(agent, "sensor")
+    nets16 = N.make_networks(_config(agent, "sensor", num_layers=SHALLOW, dtype="bfloat16"))
+    obs, act, first = _obs(jax.random.key(3), "sensor"), _actions(jax.random.key(4)), _first()
+    q = np.asarray(_jit(nets16.critic_window)(critic_params, obs, act, first))
+    mean, log_std = (np.asarray(x) for x in _jit(nets16.actor_window)(actor_params, obs, first))
+    for x in (q, mean, log_std):
+        assert x.dtype == np.float32
+        as_bf16 = np.asarray(jnp.asarray(x).astype(jnp.bfloat16).astype(jnp.float32))
+        assert np.mean(x != as_bf16) > 0.5
+
+
 def test_sample_action_log_prob_includes_tanh_and_scale_jacobian():
     key = jax.random.key(15)
     mean = jnp.array([[0.3, -1.0, 2.0], [0.0, 0.5, -0.2]])
