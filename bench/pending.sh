@@ -11,7 +11,9 @@
 # Each step writes RESULTS_DIR/<step>/ (its log.txt and, where the bench writes one, its JSON)
 # under a time limit, so that a step that hangs or runs out of memory does not stop the rest;
 # RESULTS_DIR/queue.log says when each step started and ended and its exit status. It ends
-# with "all done". Run it under `setsid` to have it outlive the shell that started it.
+# with "all done". Run it under `setsid` to have it outlive the shell that started it, and
+# follow it from that call and later ones with `bash bench/collect.sh SECONDS MARKER`, e.g.
+#     setsid nohup bash bench/pending.sh > /dev/null 2>&1 < /dev/null & sleep 2; bash bench/collect.sh 540 "end mlp_n10"
 set -u
 dry=0 skip=,
 [ "${1:-}" = "--dry-run" ] && { dry=1; shift; }
