@@ -142,8 +142,7 @@ class NetworkConfig:
         default (Haarnoja et al. 2018).
     log_std_min, log_std_max: range of the actor's log standard deviation.
     dtype: compute dtype, 'float32' or 'bfloat16'. Parameters stay float32, and so do the
-        output heads' matmuls (HEAD_DTYPE): a bfloat16 Q keeps 8 significant bits, so a Q of
-        100.3 would read 100.5, coarser than the scaled rewards the TD error is made of.
+        output heads (HEAD_DTYPE).
     cnn_chunk: images per rematerialised CNN step when one call holds more images (a window
         of L images, under vmap over B windows: B x cnn_chunk images a step); 0 runs them
         all at once. At the paper's batch (256 windows x 16 images of 144 x 256, float32)
