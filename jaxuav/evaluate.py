@@ -125,10 +125,9 @@ def summarize(rec, env: CorridorEnv) -> dict:
     speed = np.linalg.norm(vel, axis=-1)
     # A terminated episode's last step ends at its event's substep, a fraction of a decision:
     # its velocity change is no decision's acceleration, so acceleration and jerk leave it out.
+    # Every episode ends by max_steps (the rollout's length), so all but the timeouts terminated.
     vel_full = vel.copy()
-    ended = rec["done"][np.arange(success.size), rec["end_step"]] > 0
-    terminated = ended & (rec["truncation"][np.arange(success.size), rec["end_step"]] == 0)
-    vel_full[terminated, rec["end_step"][terminated] + 1] = np.nan
+    vel_full[~timeout, rec["end_step"][~timeout] + 1] = np.nan
     acc = np.diff(vel_full, axis=1) / decision_dt
     jerk = np.linalg.norm(np.diff(acc, axis=1) / decision_dt, axis=-1)
     euler = tr["euler"]

@@ -158,7 +158,8 @@ def test_jerk_leaves_out_the_partial_last_step_of_a_terminated_episode():
     env1 = dataclasses.replace(sc.load("scenes/env1.toml"), obstacles=())
     env = types.SimpleNamespace(decision_dt=0.2, world=types.SimpleNamespace(scene=env1))
     assert evaluate.summarize(rec, env)["mean_jerk_mps3"] == pytest.approx(0.0, abs=1e-4)
-    truncated = {**rec, "truncation": np.array([[0, 0, 1, 0]], np.float32)}  # a whole last decision
+    truncated = {**rec, "truncation": np.array([[0, 0, 1, 0]], np.float32),  # a whole last decision
+                 "final": {**rec["final"], "episode/success": one(0), "episode/timeout": one(1)}}
     assert evaluate.summarize(truncated, env)["mean_jerk_mps3"] == pytest.approx(3.75 / 2, rel=1e-4)
 
 
