@@ -70,21 +70,22 @@ def main(argv=None) -> int:
         return 2
 
 
-def _load_agent(args):
+def _load_agent(step_dir: pathlib.Path):
+    """(config, trainer, actor, meta, scene) of the checkpoint in `step_dir`: one step
+    directory, resolved once, so that a run still training (and saving) cannot have the
+    config, the weights and the summary's name read from different steps."""
     import jax
 
     from jaxuav import checkpoint as ckpt
     from jaxuav.train import load_scene, make_env, make_train
 
-    if not args.checkpoint:
-        raise ValueError("a CHECKPOINT is needed unless --policy expert")
-    cfg, meta = ckpt.read_config(args.checkpoint, args.which)
+    cfg, meta = ckpt.read_config(step_dir)
     # The run's own scene and its text (older checkpoints hold none: the file cfg.scene names).
     scene = load_scene(cfg, meta.get("scene_toml"))
     trainer = make_train(cfg, make_env(cfg, scene[0]))
     key = jax.random.PRNGKey(0)
     abstract = ckpt.abstract_target(cfg, jax.eval_shape(trainer.init, key))
-    tree, meta = ckpt.restore(args.checkpoint, abstract, args.which)
+    tree, meta = ckpt.restore(step_dir, abstract)
     return cfg, trainer, tree["sac"].actor, meta, scene
 
 
@@ -98,14 +99,13 @@ def restored_checkpoint(checkpoint, which: str) -> tuple[str, pathlib.Path]:
     return (d.name if d.name in ("best", "last") else which), d / str(step)
 
 
-def _default_out(args, scenes_named: str) -> pathlib.Path:
+def _default_out(args, scenes_named: str, restored: pathlib.Path | None = None) -> pathlib.Path:
     """<run>/eval/<best|last>-<env steps><suffix> beside the checkpoints (never inside a step
     directory, which rotation deletes), or eval/expert<suffix>; the suffix is
     [-<scenes>][-<N>ep][-seed<S>][-<M>steps][-spread<F>], so that there is one folder per choice
     of checkpoint, scenes, episodes, seed, episode length and starts, and no evaluation
-    overwrites another."""
-    from jaxuav import checkpoint as ckpt
-
+    overwrites another. `restored` is the step directory `restored_checkpoint` picked (looked
+    up here when not given)."""
     # Episodes, seed, episode length and starts away from their defaults are in the name as well.
     parts = [scenes_named] if scenes_named else []
     parts += [f"{args.episodes}ep"] if args.episodes != DEFAULTS["episodes"] else []
@@ -115,8 +115,10 @@ def _default_out(args, scenes_named: str) -> pathlib.Path:
     suffix = "".join(f"-{p}" for p in parts)
     if args.policy == "expert":
         return pathlib.Path("eval") / f"expert{suffix}"
-    d, step = ckpt.resolve(args.checkpoint, args.which)
-    name = f"{d.name}-{step}{suffix}"
+    if restored is None:
+        restored = restored_checkpoint(args.checkpoint, args.which)[1]
+    d = restored.parent
+    name = f"{d.name}-{restored.name}{suffix}"
     return d.parent.parent / "eval" / name if d.parent.name == "checkpoints" else pathlib.Path("eval") / name
 
 
@@ -136,12 +138,15 @@ def run(args) -> int:
     if args.policy == "expert" and args.checkpoint:
         raise ValueError(f"--policy expert flies the scripted expert, not a checkpoint: drop {args.checkpoint} "
                          f"(and give the scene with --scene)")
+    restored = None
     if args.policy == "agent":
-        cfg, trainer, actor, meta, scene = _load_agent(args)
+        if not args.checkpoint:
+            raise ValueError("a CHECKPOINT is needed unless --policy expert")
+        which, restored = restored_checkpoint(args.checkpoint, args.which)
+        cfg, trainer, actor, meta, scene = _load_agent(restored)
         scenes = [scene]  # the run's own, with its text
         env_cfg = dict(obs=cfg.obs, camera=camera.Camera(height=cfg.image_hw[0], width=cfg.image_hw[1]),
                        max_steps=cfg.max_episode_steps, rewards=cfg.rewards)
-        which, restored = restored_checkpoint(args.checkpoint, args.which)
         if which != args.which:
             print(f"note: --which {args.which}: restoring {restored}", file=sys.stderr)
         info = {"checkpoint": str(pathlib.Path(args.checkpoint).absolute()), "which": which,
@@ -167,7 +172,7 @@ def run(args) -> int:
         named = "-".join(pathlib.Path(s).stem for s in scenes)
     # Every scene read and checked before the output directory exists: a bad one leaves none.
     scenes = [src if isinstance(src, tuple) else sc.load_with_text(src) for src in scenes]
-    out = pathlib.Path(args.out) if args.out else _default_out(args, named)
+    out = pathlib.Path(args.out) if args.out else _default_out(args, named, restored)
     if out.exists() and not out.is_dir():
         raise EvalError(f"--out {out}: is a file, not a directory")
     try:

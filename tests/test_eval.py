@@ -71,6 +71,22 @@ def test_eval_records_the_checkpoint_it_restored(outputs):
     assert s["meta"]["which"] == "best" and s["meta"]["restored"] == str(best[0] / str(best[1]))
 
 
+def test_eval_resolves_the_checkpoint_once(outputs, monkeypatch):
+    """The run directory is looked up once; the config, the weights and the output folder's
+    name all come from that one step directory (a run still saving could otherwise have them
+    read from two steps)."""
+    from jaxuav import checkpoint as ckpt
+
+    seen = []
+    resolve = ckpt.resolve
+    monkeypatch.setattr(ckpt, "resolve", lambda path, which="best": seen.append(pathlib.Path(path)) or resolve(path, which))
+    run = outputs / "run"
+    d, step = resolve(run, "last")
+    assert _cli("eval").main([str(run), "--which", "last", "--episodes", "1", "--no-gif", "--max-steps", "5"]) == 0
+    assert seen[0] == run and set(seen[1:]) == {d / str(step)} and len(seen) > 1
+    assert (run / "eval" / f"last-{step}-1ep-5steps" / "summary.json").exists()
+
+
 def test_train_cli_names_the_best_checkpoint_when_it_is_not_the_last(outputs):
     """train.py's closing lines name the best evaluation when a later one is the run's last,
     and say nothing more when the last is the best."""
