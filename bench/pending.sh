@@ -7,6 +7,8 @@
 #     bash bench/pending.sh --dry-run         # print the commands, run nothing
 #     bash bench/pending.sh [--dry-run] --skip a,b [DIR]  # leave out steps a and b (when the
 #                                             # device time left cannot hold them all)
+#     bash bench/pending.sh [--dry-run] --only a,b [DIR]  # run steps a and b alone (in this
+#                                             # file's order)
 #
 # Each step writes RESULTS_DIR/<step>/ (its log.txt and, where the bench writes one, its JSON)
 # under a time limit, so that a step that hangs or runs out of memory does not stop the rest;
@@ -15,9 +17,10 @@
 # follow it from that call and later ones with `bash bench/collect.sh SECONDS MARKER`, e.g.
 #     setsid nohup bash bench/pending.sh > /dev/null 2>&1 < /dev/null & sleep 2; bash bench/collect.sh 540 "end mlp_n10"
 set -u
-dry=0 skip=,
+dry=0 skip=, only=
 [ "${1:-}" = "--dry-run" ] && { dry=1; shift; }
 [ "${1:-}" = "--skip" ] && { skip=,$2,; shift 2; }
+[ "${1:-}" = "--only" ] && { only=,$2,; shift 2; }
 cd "$(dirname "$0")/.."
 R=${1:-runs/pending-$(date -u +%Y%m%d)}
 [[ $R = /* ]] || R=$PWD/$R
@@ -27,7 +30,7 @@ export PYTHONUNBUFFERED=1 JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:
 log() { [ $dry = 1 ] || echo "[$(date -u +%H:%M:%S)] $*" >> "$R/queue.log"; }
 step() {  # step NAME SECONDS COMMAND...
     local name=$1 limit=$2; shift 2
-    if [[ $skip = *,$name,* ]]; then [ $dry = 1 ] && echo "$name: skipped"; log "skip $name"; return; fi
+    if [[ $skip = *,$name,* || ( -n $only && $only != *,$name,* ) ]]; then [ $dry = 1 ] && echo "$name: skipped"; log "skip $name"; return; fi
     if [ $dry = 1 ]; then echo "$name (<= ${limit} s): $*"; return; fi
     log "start $name: $*"
     mkdir -p "$R/$name"
