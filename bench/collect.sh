@@ -4,7 +4,7 @@
 # until MARKER appears in queue.log or SECONDS have passed, then copy the finished results
 # under $OUT (when set), so a call cut off by its time limit still returns what was done.
 #
-#     bash bench/collect.sh SECONDS "end mlp_n10" [RESULTS_DIR]   # default runs/pending-<UTC date>
+#     bash bench/collect.sh SECONDS "end mm_train" [RESULTS_DIR]   # default runs/pending-<UTC date>
 #
 # A device call is limited to 10 minutes and its output to its last 12,000 characters: the
 # queue runs under `setsid` (pending.sh's header), and each call of the warm machine runs this
@@ -12,7 +12,7 @@
 # counts are kept in RESULTS_DIR/.seen/).
 set -u
 wait_s=${1:?seconds to follow}
-marker=${2:?a queue.log marker to stop at, e.g. "end mlp_n10" or "all done"}
+marker=${2:?a queue.log marker to stop at, e.g. "end mm_train" or "all done"}
 cd "$(dirname "$0")/.."
 R=${3:-runs/pending-$(date -u +%Y%m%d)}
 mkdir -p "$R/.seen"

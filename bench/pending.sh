@@ -15,7 +15,7 @@
 # RESULTS_DIR/queue.log says when each step started and ended and its exit status. It ends
 # with "all done". Run it under `setsid` to have it outlive the shell that started it, and
 # follow it from that call and later ones with `bash bench/collect.sh SECONDS MARKER`, e.g.
-#     setsid nohup bash bench/pending.sh > /dev/null 2>&1 < /dev/null & sleep 2; bash bench/collect.sh 540 "end mlp_n10"
+#     setsid nohup bash bench/pending.sh > /dev/null 2>&1 < /dev/null & sleep 2; bash bench/collect.sh 540 "end mm_train"
 set -u
 dry=0 skip=, only=
 [ "${1:-}" = "--dry-run" ] && { dry=1; shift; }
@@ -39,12 +39,6 @@ step() {  # step NAME SECONDS COMMAND...
 }
 [ $dry = 1 ] || nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv >> "$R/queue.log" 2>&1
 
-# Issue 7, first the run with a written prediction that can meet a target outright. n-step
-# targets (BENCHMARKS.md, 2026-12-18 CPU): on the 2-core CPU the gpu recipe's MLP-SAC with
-# n_step 10 reached 100% eval success on env1 in 3 seeds of 3 within the 3.4M env steps each
-# one-step seed ran in its 5 GPU minutes, where every one-step recipe stopped at the window.
-# Whether the GPU does it in 5 minutes: three seeds at once, the gpu preset otherwise.
-step mlp_n10 480 python3 bench/bench_train.py corridor --agent mlp --minutes 5 --seeds 0 1 2 --parallel --set sac.n_step=10
 # Issue 7, multimodal: its 10-minute figure is the one still not measured. The
 # gpu_images run of 2026-12-17 (H100) trained at 421 env steps/s, the update's CNN nearly all
 # of it, and was cut at 476 s by the device time. First whether the CNN all at once
@@ -90,12 +84,14 @@ step mm_train 900 python3 train.py --obs multimodal --out "$R/mm_train/run" --mi
 # it fails past the window too, in the S-curve, as the CPU's env1 run did (BENCHMARKS.md, sixth session).
 step gtrxl_2048 560 python3 bench/bench_train.py corridor --agent gtrxl --minutes 5 --seeds 0 1 2 --parallel \
     --drones 2048
-# GTrXL-SAC's seed 2 at n_step 10 (see mlp_n10 at the top).
+# GTrXL-SAC's seed 2 at n_step 10: the gpu recipe's MLP-SAC with n_step 10 reached 100% in
+# 5 minutes in 2 seeds of 3 on an H100, where at 1 it reached it in none (BENCHMARKS.md, 2026-12-21).
 step gtrxl_n10 560 python3 bench/bench_train.py corridor --agent gtrxl --minutes 5 --seeds 0 1 2 --parallel --set sac.n_step=10
 # The sweep's baseline row: the preset's cnn_chunk 1, the same chunk as mm_chunk0 above.
 mm_chunk 1 xla
-# MLP-SAC alone on the card (the three seeds of 2026-12-17 shared it; none passed the window).
-step mlp_s0 480 python3 bench/bench_train.py corridor --agent mlp --minutes 5 --seeds 0
+# MLP-SAC at n_step 10 alone on the card: a lone run's wall-clock (three shared the card on
+# 2026-12-21), for seed 2, the one that stayed at the S-curve for 2.8M env steps there.
+step mlp_n10_s2 480 python3 bench/bench_train.py corridor --agent mlp --minutes 5 --seeds 2 --set sac.n_step=10
 # Where the CNN's time goes (its forward + backward was 64x the TF32 floor on 2026-12-14).
 step cnn 420 python3 bench/bench_cnn.py
 # Compile times from cold: without the cache the steps above filled.
