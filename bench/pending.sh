@@ -39,22 +39,27 @@ step() {  # step NAME SECONDS COMMAND...
 }
 [ $dry = 1 ] || nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv >> "$R/queue.log" 2>&1
 
-# Issue 7, multimodal: its 10-minute figure is the one still not measured. The
-# gpu_images run of 2026-12-17 (H100) trained at 421 env steps/s, the update's CNN nearly all
-# of it, and was cut at 476 s by the device time. First whether the CNN all at once
-# (cnn_chunk 0: the 544 images of a batch, no rematerialised 17-step scan) fits and learns in
-# its timed chunk, with lax's convolutions and with patch_conv's matmuls (cnn_conv); the
-# 10-minute run takes the faster of those that did, else the preset's cnn_chunk 1 (17
-# rematerialised steps of 32 images). cnn_chunk 1's own chunk runs after the sensor runs, so
-# the sweep's rows still come from one run on one card. All of it at n_step 10, the camera
-# agent's first recipe: the same GTrXL-SAC learned env1 further at 10 than at 1 on the CPU
-# (the cpu preset, BENCHMARKS.md 2026-12-18), and the one-step run of 2026-12-17 (0% and 3
-# obstacles at 476 s) is the comparison. A sequence is then 26 records, so the timed chunk is
-# the third of 20 iterations (the second still waits for a full one).
+# Issue 7, sensor: GTrXL-SAC at n_step 10, the three seeds one after the other in one process
+# (the compilation cache makes seeds 1 and 2 start in seconds), as the one-step seeds ran. At
+# n_step 10 all three seeds passed the window within 0.72M env steps, seed 2 too, which at 1
+# stayed there for 3.3M; but the three shared the card, and one GTrXL-SAC run keeps it busy,
+# so each got a third of it and 0.72-0.82M env steps in its 5 minutes, short of the 1.1-1.3M
+# at which the one-step seeds reached 90% (BENCHMARKS.md, 2026-12-21 nineteenth session).
+step gtrxl_n10 1050 python3 bench/bench_train.py corridor --agent gtrxl --minutes 5 --seeds 0 1 2 --set sac.n_step=10
+# Issue 7, multimodal: 90% in 10 minutes is the target. The gpu_images runs trained at 421
+# (H100, n_step 1, cut at 476 s) and 470 env steps/s (H200, n_step 10, 10 minutes, 0%), the
+# update's CNN nearly all of it. First whether the CNN all at once (cnn_chunk 0: the 544
+# images of a batch, no rematerialised 17-step scan) fits and learns in its timed chunk, with
+# lax's convolutions and with patch_conv's matmuls (cnn_conv); the 10-minute run takes the
+# faster of those that did, else the preset's cnn_chunk 1 (17 rematerialised steps of 32
+# images). cnn_chunk 1's own chunk runs after the sensor runs, so the sweep's rows still come
+# from one run on one card. All of it at the preset's n_step 1: the run at 10 passed at most
+# 0.27 obstacles in 230k env steps, where the one-step run passed 3 at 179k. The timed chunk
+# is the third of 20 iterations, when every update samples a full window.
 mm_chunk() {  # mm_chunk CNN_CHUNK CNN_CONV: one timed multimodal chunk, step mm_chunk<CHUNK>_<CONV>
     step mm_chunk$1_$2 240 python3 bench/bench_compile.py --agents gtrxl --layouts unrolled --obs multimodal \
         --preset gpu_images --drones 256 --chunks 3 --no-eval --set random_steps=0 --set iters_per_chunk=20 \
-        --set cnn_chunk=$1 --set cnn_conv=$2 --set sac.n_step=10
+        --set cnn_chunk=$1 --set cnn_conv=$2
 }
 mm_chunk 0 xla
 mm_chunk 0 patches
@@ -73,25 +78,17 @@ EOF_PY
 log "mm_train cnn_chunk cnn_conv: $best"
 set -- $best
 step mm_train 900 python3 train.py --obs multimodal --out "$R/mm_train/run" --minutes 10 --no-progress \
-    --set cnn_chunk=$1 --set cnn_conv=$2 --set sac.n_step=10
-# Issue 7, sensor: seed 2 stayed at 2 obstacles for 3.3M steps (H100, 2026-12-17) where seeds 0
-# and 1 reached 90% at 1.1-1.3M. Twice the drones for the same updates: twice the episodes,
-# so twice the successful ones, an update sees. All three seeds at once (one GTrXL run left
-# the card partly idle: three MLP runs together went 2.5x one GTrXL run's env steps/s), so
-# their wall-clocks are upper bounds of lone runs' and their env steps are the same. Each
-# seed's final policy is drawn to traj_*.png, to see where a stalled one crashes, and flies 64
-# episodes from starts along the corridor, whose endings (in the log and the JSON) say whether
-# it fails past the window too, in the S-curve, as the CPU's env1 run did (BENCHMARKS.md, sixth session).
-step gtrxl_2048 560 python3 bench/bench_train.py corridor --agent gtrxl --minutes 5 --seeds 0 1 2 --parallel \
-    --drones 2048
-# GTrXL-SAC's seed 2 at n_step 10: the gpu recipe's MLP-SAC with n_step 10 reached 100% in
-# 5 minutes in 2 seeds of 3 on an H100, where at 1 it reached it in none (BENCHMARKS.md, 2026-12-21).
-step gtrxl_n10 560 python3 bench/bench_train.py corridor --agent gtrxl --minutes 5 --seeds 0 1 2 --parallel --set sac.n_step=10
+    --set cnn_chunk=$1 --set cnn_conv=$2
+# Issue 7, sensor: GTrXL-SAC seed 2 stayed at 2 obstacles for 3.3M steps (H100, 2026-12-17)
+# where seeds 0 and 1 reached 90% at 1.1-1.3M. Twice the drones for the same updates: twice
+# the episodes, so twice the successful ones, an update sees. The seeds one after the other,
+# as gtrxl_n10's. Each seed's final policy is drawn to traj_*.png, to see where a stalled one
+# crashes, and flies 64 episodes from starts along the corridor, whose endings (in the log
+# and the JSON) say whether it fails past the window too, in the S-curve, as the four n_step
+# 10 seeds that stopped past the window did.
+step gtrxl_2048 1050 python3 bench/bench_train.py corridor --agent gtrxl --minutes 5 --seeds 0 1 2 --drones 2048
 # The sweep's baseline row: the preset's cnn_chunk 1, the same chunk as mm_chunk0 above.
 mm_chunk 1 xla
-# MLP-SAC at n_step 10 alone on the card: a lone run's wall-clock (three shared the card on
-# 2026-12-21), for seed 2, the one that stayed at the S-curve for 2.8M env steps there.
-step mlp_n10_s2 480 python3 bench/bench_train.py corridor --agent mlp --minutes 5 --seeds 2 --set sac.n_step=10
 # Where the CNN's time goes (its forward + backward was 64x the TF32 floor on 2026-12-14).
 step cnn 420 python3 bench/bench_cnn.py
 # Compile times from cold: without the cache the steps above filled.
