@@ -111,6 +111,7 @@ def main(argv=None):
             print(json.dumps(row), flush=True)
     out = os.environ.get("OUT")
     if out:
+        pathlib.Path(out).mkdir(parents=True, exist_ok=True)
         pathlib.Path(out, "bench_compile.json").write_text(json.dumps(res, indent=1))
     return res
 

@@ -220,6 +220,7 @@ def main(argv=None):
         attempt(f"vmapped mjx.ray {cam.height}x{cam.width}", lambda: mjx_ray_rate(world, cam, n, reps), n, frames=True)
     out = os.environ.get("OUT")
     if out:
+        pathlib.Path(out).mkdir(parents=True, exist_ok=True)
         pathlib.Path(out, "bench_env.json").write_text(json.dumps({"device": name, "substeps": k, "rows": rows}, indent=1))
 
 

@@ -166,6 +166,7 @@ def _final_rollout(cfg, tr, actor, tag, episodes: int = 16):
         return None
     from jaxuav import evaluate, plots
 
+    pathlib.Path(out).mkdir(parents=True, exist_ok=True)
     env = T.make_env(cfg)
     policy = evaluate.agent_policy(tr.nets, actor, env.v_max)
     rec = evaluate.rollout(env, policy, jax.random.PRNGKey(7), episodes)
@@ -271,6 +272,7 @@ def _write(args, res):
     if out:
         tag = args.mode if args.mode == "pendulum" else \
             f"corridor_{args.agent}_{args.obs}_{args.preset or 'default'}_{args.drones or 'default'}"
+        pathlib.Path(out).mkdir(parents=True, exist_ok=True)
         pathlib.Path(out, f"bench_train_{tag}.json").write_text(json.dumps(res, indent=1))
 
 

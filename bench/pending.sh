@@ -56,10 +56,11 @@ step gtrxl_n10 1050 python3 bench/bench_train.py corridor --agent gtrxl --minute
 # from one run on one card. All of it at the preset's n_step 1: the run at 10 passed at most
 # 0.27 obstacles in 230k env steps, where the one-step run passed 3 at 179k. The timed chunk
 # is the third of 20 iterations, when every update samples a full window.
-mm_chunk() {  # mm_chunk CNN_CHUNK CNN_CONV: one timed multimodal chunk, step mm_chunk<CHUNK>_<CONV>
-    step mm_chunk$1_$2 240 python3 bench/bench_compile.py --agents gtrxl --layouts unrolled --obs multimodal \
+mm_chunk() {  # mm_chunk CNN_CHUNK CNN_CONV [shared]: one timed multimodal chunk, step mm_chunk<CHUNK>_<CONV>[_shared]
+    local share=${3:+_$3}
+    step mm_chunk$1_$2$share 240 python3 bench/bench_compile.py --agents gtrxl --layouts unrolled --obs multimodal \
         --preset gpu_images --drones 256 --chunks 3 --no-eval --set random_steps=0 --set iters_per_chunk=20 \
-        --set cnn_chunk=$1 --set cnn_conv=$2
+        --set cnn_chunk=$1 --set cnn_conv=$2 ${3:+--set share_critic_cnn=true}
 }
 mm_chunk 0 xla
 mm_chunk 0 patches
@@ -68,7 +69,10 @@ best="1 xla"
 import json, pathlib, sys
 rows = []
 for f in pathlib.Path(sys.argv[1]).glob("mm_chunk*/bench_compile.json"):
-    chunk, conv = f.parent.name[len("mm_chunk"):].split("_")
+    parts = f.parent.name[len("mm_chunk"):].split("_")
+    if len(parts) != 2:  # a variant of the learner (mm_chunk1_xla_shared), not of how it runs
+        continue
+    chunk, conv = parts
     for r in json.loads(f.read_text())["rows"]:
         if r.get("learning_fraction_last_chunk") == 1.0:
             rows.append((r["env_steps_per_s_last_chunk"], chunk, conv))
@@ -87,8 +91,12 @@ step mm_train 900 python3 train.py --obs multimodal --out "$R/mm_train/run" --mi
 # and the JSON) say whether it fails past the window too, in the S-curve, as the four n_step
 # 10 seeds that stopped past the window did.
 step gtrxl_2048 1050 python3 bench/bench_train.py corridor --agent gtrxl --minutes 5 --seeds 0 1 2 --drones 2048
-# The sweep's baseline row: the preset's cnn_chunk 1, the same chunk as mm_chunk0 above.
+# The sweep's baseline row: the preset's cnn_chunk 1, the same chunk as mm_chunk0 above; then
+# the same with one CNN for both twin critics (share_critic_cnn; prediction in BENCHMARKS.md,
+# 2026-12-21 nineteenth session, CPU). Only its speed: the selection above leaves it out, as
+# it changes the learner, not only how it runs.
 mm_chunk 1 xla
+mm_chunk 1 xla shared
 # Where the CNN's time goes (its forward + backward was 64x the TF32 floor on 2026-12-14).
 step cnn 420 python3 bench/bench_cnn.py
 # Compile times from cold: without the cache the steps above filled.

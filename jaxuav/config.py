@@ -81,6 +81,7 @@ class TrainConfig:
     scan_layers: bool = NetworkConfig.scan_layers  # GTrXL layers as one lax.scan (default: unrolled)
     cnn_chunk: int = NetworkConfig.cnn_chunk  # images per rematerialised CNN step; 0: all at once
     cnn_conv: str = NetworkConfig.cnn_conv  # the CNN's convolutions: 'xla' or 'patches' (networks.py)
+    share_critic_cnn: bool = NetworkConfig.share_critic_cnn  # multimodal: one CNN for both twin critics
     sac: SACConfig = field(default_factory=SACConfig)
     rewards: RewardParams = field(default_factory=RewardParams)  # eqs. 25-30; defaults are the paper's
 
@@ -104,6 +105,9 @@ class TrainConfig:
             problems.append(f"cnn_conv = {self.cnn_conv!r}: expected {' or '.join(map(repr, CNN_CONVS))}")
         if self.dtype not in ("float32", "bfloat16"):
             problems.append(f"dtype = {self.dtype!r}: expected 'float32' or 'bfloat16'")
+        if self.share_critic_cnn and self.obs != "multimodal":
+            problems.append(f"share_critic_cnn = true with obs = {self.obs!r}: only the multimodal critics "
+                            f"have a CNN to share")
         if min(self.image_hw) < 1:
             problems.append(f"image_hw = {list(self.image_hw)}: expected a positive height and width")
         elif self.obs == "multimodal" and min(self.image_hw) < CNN_MIN_SIDE:

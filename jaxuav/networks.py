@@ -10,7 +10,8 @@ Build everything through one factory::
     actor_window(actor_params, obs_window, first) -> (mean [T, A], log_std [T, A])
     actor_step(actor_params, obs, first, memory) -> ((mean [A], log_std [A]), memory)
     actor_init_memory() -> memory
-    critic_init(key, obs_window, act_window) -> critic_params        (both twins, leading axis 2)
+    critic_init(key, obs_window, act_window) -> critic_params        (both twins, leading axis 2;
+        with share_critic_cnn, {'cnn': the shared CNN's, 'twin': the twins' with axis 2})
     critic_window(critic_params, obs_window, act_window, first) -> q [2, T]
     critic_two_stream(critic_params, obs_window, act_window, policy_act_window, first) -> q [2, T]
     sample_action(key, mean, log_std, v_max) -> (action [..., A], log_prob [...])
@@ -155,6 +156,11 @@ class NetworkConfig:
         on a GPU) or 'patches' (`patch_conv`: one matmul over the 9 shifted slices, so the
         backward pass is a matmul and slice gradients instead of cuDNN's data and filter
         gradients). The same parameters and values either way (to matmul precision).
+    share_critic_cnn: multimodal only (an error otherwise). False (the paper's Table 2): each twin critic has its
+        own CNN. True: the twins read one CNN's image features (DrQ's and SAC-AE's critic
+        encoder, Yarats et al.), trained by both critics' losses, with its own soft target.
+        An update then runs the CNN over a batch's images 9 times instead of 14, since the
+        critics' forward, backward and target passes each run once instead of twice.
     """
 
     agent: str = "gtrxl"
@@ -173,6 +179,7 @@ class NetworkConfig:
     cnn_chunk: int = 1
     scan_layers: bool = gtrxl.GTrXLConfig.scan_layers
     cnn_conv: str = "xla"
+    share_critic_cnn: bool = False
 
     def __post_init__(self):
         if self.agent not in ("gtrxl", "mlp"):
@@ -196,6 +203,9 @@ class NetworkConfig:
         if self.cnn_conv not in CNN_CONVS:
             raise ValueError(f"NetworkConfig.cnn_conv must be one of {', '.join(map(repr, CNN_CONVS))}, "
                              f"got {self.cnn_conv!r}")
+        if self.share_critic_cnn and self.obs != "multimodal":
+            raise ValueError("NetworkConfig.share_critic_cnn needs obs='multimodal': a sensor-only critic "
+                             "has no CNN")
         self.gtrxl_config()
 
     def gtrxl_config(self) -> gtrxl.GTrXLConfig:
@@ -316,6 +326,14 @@ def _image(obs: dict) -> jax.Array:
     return obs["image"]
 
 
+def _critic_image_features(cfg: NetworkConfig, obs: dict) -> jax.Array:
+    """A critic's image features: its own CNN's, or with `share_critic_cnn` the shared CNN's,
+    which make_networks computes once for both twins and passes as obs['image_features']."""
+    if "image_features" in obs:
+        return obs["image_features"]
+    return CNN(cfg, name="cnn")(_image(obs))
+
+
 class ActorEncoder(nn.Module):
     """Observation -> GTrXL token [..., d]: Table 1 (CNN ++ FC 10->48 tanh, FC 120->48 tanh) or
     5.1.1 (FC 10->48 tanh, FC 48->48 tanh)."""
@@ -345,7 +363,7 @@ class CriticObsEncoder(nn.Module):
         if cfg.obs == "sensor":
             return obs["state"].astype(dtype)
         state = jnp.tanh(nn.Dense(cfg.d_model // 2, dtype=dtype, name="state_fc")(obs["state"]))
-        return jnp.concatenate([CNN(cfg, name="cnn")(_image(obs)).astype(dtype), state], -1)
+        return jnp.concatenate([_critic_image_features(cfg, obs).astype(dtype), state], -1)
 
 
 class CriticToken(nn.Module):
@@ -418,12 +436,13 @@ class GTrXLCritic(nn.Module):
         return self.head(y)[..., 0].astype(jnp.float32)
 
 
-def _mlp_features(cfg: NetworkConfig, obs):
+def _mlp_features(cfg: NetworkConfig, obs, critic: bool = False):
     dtype = cfg.compute_dtype
     state = obs["state"].astype(dtype)
     if cfg.obs == "sensor":
         return state
-    return jnp.concatenate([CNN(cfg, name="cnn")(_image(obs)).astype(dtype), state], -1)
+    image = _critic_image_features(cfg, obs) if critic else CNN(cfg, name="cnn")(_image(obs))
+    return jnp.concatenate([image.astype(dtype), state], -1)
 
 
 class MLPActor(nn.Module):
@@ -456,7 +475,7 @@ class MLPCritic(nn.Module):
     def __call__(self, obs, action, first):
         del first
         cfg = self.config
-        x = jnp.concatenate([_mlp_features(cfg, obs), action.astype(cfg.compute_dtype)], -1)
+        x = jnp.concatenate([_mlp_features(cfg, obs, critic=True), action.astype(cfg.compute_dtype)], -1)
         for index in range(3):
             x = nn.relu(nn.Dense(cfg.mlp_hidden, dtype=cfg.compute_dtype, name=f"fc_{index}")(x))
         return nn.Dense(1, dtype=HEAD_DTYPE, name="head")(x)[..., 0]
@@ -538,22 +557,47 @@ def make_networks(config: NetworkConfig) -> Networks:
     def actor_step(params, obs, first, memory):
         return actor.apply(params, obs, jnp.asarray(first, bool), memory, method="step")
 
-    def critic_init(key, obs_window, act_window):
+    def twin_init(key, obs_window, act_window):
         first = _init_first(obs_window)
         keys = jax.random.split(key, NUM_CRITICS)
         return jax.vmap(lambda k: critic.init(k, obs_window, act_window, first))(keys)
 
-    def critic_window(params, obs_window, act_window, first):
+    def twin_window(params, obs_window, act_window, first):
         first = jnp.asarray(first, bool)
         return jax.vmap(lambda p: critic.apply(p, obs_window, act_window, first))(params)
 
-    def critic_two_stream(params, obs_window, act_window, policy_act_window, first):
+    def twin_two_stream(params, obs_window, act_window, policy_act_window, first):
         first = jnp.asarray(first, bool)
         return jax.vmap(
             lambda p: critic.apply(
                 p, obs_window, act_window, policy_act_window, first, method="two_stream"
             )
         )(params)
+
+    if config.share_critic_cnn:
+        # Parameters {"cnn": one CNN, "twin": the twins without theirs}; the features are
+        # computed outside the vmap over the twins, so once for both.
+        cnn = CNN(config)
+
+        def with_features(cnn_params, obs_window):
+            features = cnn.apply(cnn_params, _image(obs_window))
+            return {**{k: v for k, v in obs_window.items() if k != "image"}, "image_features": features}
+
+        def critic_init(key, obs_window, act_window):
+            k_cnn, k_twin = jax.random.split(key)
+            cnn_params = cnn.init(k_cnn, _image(obs_window))
+            return {"cnn": cnn_params,
+                    "twin": twin_init(k_twin, with_features(cnn_params, obs_window), act_window)}
+
+        def critic_window(params, obs_window, act_window, first):
+            return twin_window(params["twin"], with_features(params["cnn"], obs_window), act_window, first)
+
+        def critic_two_stream(params, obs_window, act_window, policy_act_window, first):
+            return twin_two_stream(params["twin"], with_features(params["cnn"], obs_window), act_window,
+                                   policy_act_window, first)
+
+    else:
+        critic_init, critic_window, critic_two_stream = twin_init, twin_window, twin_two_stream
 
     return Networks(
         config=config,

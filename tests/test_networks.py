@@ -411,6 +411,54 @@ def test_every_parameter_gets_a_gradient(agent, obs_mode):
         assert not _dead_leaves(member), (twin, _dead_leaves(member))
 
 
+def _with_cnn_in_each_twin(agent, shared):
+    """Separate-CNN twin parameters equal to ``shared`` ({'cnn', 'twin'}): the one CNN's
+    parameters copied into both twins, where each twin's own CNN lives."""
+    cnn = jax.tree.map(lambda x: jnp.stack([x] * N.NUM_CRITICS), shared["cnn"]["params"])
+    twin = jax.tree.map(lambda x: x, shared["twin"])
+    (twin["params"]["obs_encoder"] if agent == "gtrxl" else twin["params"])["cnn"] = cnn
+    return twin
+
+
+@pytest.mark.parametrize("agent", ["gtrxl", "mlp"])
+def test_shared_critic_cnn_equals_twins_with_equal_cnns(agent):
+    shared_nets = N.make_networks(_config(agent, "multimodal", num_layers=SHALLOW, share_critic_cnn=True))
+    own_nets, _, _ = _setup(agent, "multimodal")
+    obs, act = _obs(jax.random.key(0), "multimodal", lead=(T_GRAD,)), _actions(jax.random.key(1), lead=(T_GRAD,))
+    policy_act, first = _actions(jax.random.key(2), lead=(T_GRAD,)), _first((3,), T_GRAD)
+    shapes = jax.eval_shape(shared_nets.critic_init, jax.random.key(0), obs, act)
+    assert set(shapes) == {"cnn", "twin"}
+    assert not [p for p, _ in jax.tree_util.tree_leaves_with_path(shapes["twin"]) if "cnn" in jax.tree_util.keystr(p)]
+    assert all(leaf.shape[0] == N.NUM_CRITICS for leaf in jax.tree.leaves(shapes["twin"]))
+    shared = {"cnn": _random_like(shapes["cnn"], seed=3), "twin": _random_like(shapes["twin"], seed=1, ensemble=True)}
+    own = _with_cnn_in_each_twin(agent, shared)
+    assert jax.tree.structure(own) == jax.tree.structure(
+        jax.eval_shape(own_nets.critic_init, jax.random.key(0), obs, act))
+    # The CNN's own parameter count, once instead of twice.
+    assert _count(own) - _count(shared) == _count(shared["cnn"])
+
+    def q_sum(nets, params):
+        return jnp.sum(nets.critic_window(params, obs, act, first)) + jnp.sum(
+            jnp.sin(nets.critic_two_stream(params, obs, act, policy_act, first)))
+
+    assert jax.eval_shape(shared_nets.critic_window, shared, obs, act, first).shape == (N.NUM_CRITICS, T_GRAD)
+    q_shared, g_shared = _jit(jax.value_and_grad(lambda p: q_sum(shared_nets, p)))(shared)
+    q_own, g_own = _jit(jax.value_and_grad(lambda p: q_sum(own_nets, p)))(own)
+    np.testing.assert_allclose(q_shared, q_own, rtol=1e-5)
+    # The shared CNN learns from both twins: its gradient is the sum of the two own CNNs'.
+    own_cnn = (g_own["params"]["obs_encoder"] if agent == "gtrxl" else g_own["params"])["cnn"]
+    for a, b in zip(jax.tree.leaves(g_shared["cnn"]["params"]), jax.tree.leaves(own_cnn)):
+        np.testing.assert_allclose(a, b[0] + b[1], rtol=1e-4, atol=1e-6)
+    assert float(jnp.max(jnp.abs(jax.tree.leaves(g_shared["cnn"])[0]))) > 0
+    rest = jax.tree.map(lambda x: x, g_own)
+    del (rest["params"]["obs_encoder"] if agent == "gtrxl" else rest["params"])["cnn"]
+    assert jax.tree.structure(rest) == jax.tree.structure(g_shared["twin"])
+    for a, b in zip(jax.tree.leaves(g_shared["twin"]), jax.tree.leaves(rest)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+    with pytest.raises(ValueError, match="share_critic_cnn needs obs='multimodal'"):
+        _config(agent, "sensor", share_critic_cnn=True)
+
+
 def test_batched_acting_with_memory():
     nets, actor_params, _ = _setup("gtrxl", "sensor")
     drones = 5

@@ -11,7 +11,7 @@ from jaxuav import config as C
 from jaxuav.config import SACConfig
 from jaxuav import sac as S
 from jaxuav import train as T
-from jaxuav.networks import Networks
+from jaxuav.networks import CNN, NetworkConfig, Networks, make_networks
 
 from probe_envs import ArrayObs, OneStep, Recall, probe_config
 
@@ -280,3 +280,35 @@ def test_run_chunk_compiles_once():
     for _ in range(3):  # exploring, then learning: same program
         ts, _ = tr.run_chunk(ts)
     assert tr.run_chunk._cache_size() == 1
+
+
+def test_shared_critic_cnn_saves_one_twins_cnn_passes_in_an_update():
+    """XLA's count of one update's FLOPs (lowered, not compiled) with the twins' own CNNs and
+    with one shared CNN. Shared, the update runs the CNN once where the twins ran it twice:
+    the critics' forward + backward over the fitted positions (L - 1 images a window at
+    n_step 1), the target twins' forward over all L, and the critics' forward over all L in
+    the actor loss. The difference is exactly those three CNN costs, counted on their own."""
+    batch_size, length, hw = 2, 3, (128, 128)
+    flops = {}
+    for share in (False, True):
+        nets = make_networks(NetworkConfig(obs="multimodal", image_hw=hw, num_layers=1, mem_len=length - 1,
+                                           cnn_chunk=0, share_critic_cnn=share))
+        init, update = S.make_sac(nets, SACConfig(), 3, 2.0)
+        window = {"obs": {"state": jnp.zeros((length, 10)), "image": jnp.zeros((length,) + hw, jnp.uint8)},
+                  "action": jnp.zeros((length, 3)), "reward": jnp.zeros(length), "terminated": jnp.zeros(length),
+                  "last": jnp.zeros(length, bool), "first": jnp.zeros(length, bool).at[0].set(True)}
+        state = jax.eval_shape(init, jax.random.key(0), window)
+        batch = jax.tree.map(lambda x: jnp.zeros((batch_size,) + x.shape, x.dtype), window)
+        flops[share] = jax.jit(update).lower(state, batch, jax.random.key(1)).cost_analysis()["flops"]
+
+    cnn = CNN(NetworkConfig(obs="multimodal", image_hw=hw, cnn_chunk=0))
+    params = jax.eval_shape(cnn.init, jax.random.key(0), jnp.zeros((1,) + hw, jnp.uint8))
+
+    def cost(fn, images):
+        return jax.jit(fn).lower(params, jnp.zeros((images,) + hw, jnp.uint8)).cost_analysis()["flops"]
+
+    forward = lambda images: cost(cnn.apply, images)
+    forward_backward = lambda images: cost(jax.grad(lambda p, x: jnp.sum(cnn.apply(p, x))), images)
+    saved = forward_backward(batch_size * (length - 1)) + 2 * forward(batch_size * length)
+    assert flops[False] - flops[True] == pytest.approx(saved, rel=1e-3), (flops, saved)
+    assert flops[True] / flops[False] < 0.7

@@ -489,3 +489,8 @@ def test_network_sizes_follow_the_config():
     assert (net.d_model, net.num_heads, net.num_layers, net.ff_dim, net.mem_len) == (64, 8, 2, 256, 2)
     default = T.network_config(C.preset("cpu"), OneStep())
     assert (default.d_model, default.ff_dim) == (48, 192)  # paper 5.1: d = 48; ff 4 d
+    assert not default.share_critic_cnn  # Table 2: each critic its own CNN
+    shared = C.override(C.preset("cpu", obs="multimodal"), ["share_critic_cnn=true"])
+    assert T.network_config(shared, OneStep()).share_critic_cnn
+    with pytest.raises(ValueError, match="share_critic_cnn = true with obs = 'sensor'"):
+        C.override(C.preset("cpu"), ["share_critic_cnn=true"])
