@@ -156,9 +156,10 @@ class NetworkConfig:
         on a GPU) or 'patches' (`patch_conv`: one matmul over the 9 shifted slices, so the
         backward pass is a matmul and slice gradients instead of cuDNN's data and filter
         gradients). The same parameters and values either way (to matmul precision).
-    share_critic_cnn: multimodal only (an error otherwise). False (the paper's Table 2): each twin critic has its
-        own CNN. True: the twins read one CNN's image features (DrQ's and SAC-AE's critic
-        encoder, Yarats et al.), trained by both critics' losses, with its own soft target.
+    share_critic_cnn: multimodal only (an error otherwise). False (the paper's Table 2): each
+        twin critic has its own CNN. True: the twins read one CNN's image features (DrQ's and
+        SAC-AE's critic encoder, Yarats et al.), trained by both critics' losses, with its own
+        soft target.
         An update then runs the CNN over a batch's images 9 times instead of 14, since the
         critics' forward, backward and target passes each run once instead of twice.
     """
@@ -326,9 +327,9 @@ def _image(obs: dict) -> jax.Array:
     return obs["image"]
 
 
-def _critic_image_features(cfg: NetworkConfig, obs: dict) -> jax.Array:
-    """A critic's image features: its own CNN's, or with `share_critic_cnn` the shared CNN's,
-    which make_networks computes once for both twins and passes as obs['image_features']."""
+def _image_features(cfg: NetworkConfig, obs: dict) -> jax.Array:
+    """A network's image features: obs['image_features'] where given (the twins' shared CNN's,
+    which make_networks computes once for both with `share_critic_cnn`), else its own CNN's."""
     if "image_features" in obs:
         return obs["image_features"]
     return CNN(cfg, name="cnn")(_image(obs))
@@ -346,7 +347,7 @@ class ActorEncoder(nn.Module):
         dtype = cfg.compute_dtype
         state = jnp.tanh(nn.Dense(cfg.d_model, dtype=dtype, name="state_fc")(obs["state"]))
         if cfg.obs == "multimodal":
-            state = jnp.concatenate([CNN(cfg, name="cnn")(_image(obs)).astype(dtype), state], -1)
+            state = jnp.concatenate([_image_features(cfg, obs).astype(dtype), state], -1)
         return jnp.tanh(nn.Dense(cfg.d_model, dtype=dtype, name="joint_fc")(state))
 
 
@@ -363,7 +364,7 @@ class CriticObsEncoder(nn.Module):
         if cfg.obs == "sensor":
             return obs["state"].astype(dtype)
         state = jnp.tanh(nn.Dense(cfg.d_model // 2, dtype=dtype, name="state_fc")(obs["state"]))
-        return jnp.concatenate([_critic_image_features(cfg, obs).astype(dtype), state], -1)
+        return jnp.concatenate([_image_features(cfg, obs).astype(dtype), state], -1)
 
 
 class CriticToken(nn.Module):
@@ -436,13 +437,12 @@ class GTrXLCritic(nn.Module):
         return self.head(y)[..., 0].astype(jnp.float32)
 
 
-def _mlp_features(cfg: NetworkConfig, obs, critic: bool = False):
+def _mlp_features(cfg: NetworkConfig, obs):
     dtype = cfg.compute_dtype
     state = obs["state"].astype(dtype)
     if cfg.obs == "sensor":
         return state
-    image = _critic_image_features(cfg, obs) if critic else CNN(cfg, name="cnn")(_image(obs))
-    return jnp.concatenate([image.astype(dtype), state], -1)
+    return jnp.concatenate([_image_features(cfg, obs).astype(dtype), state], -1)
 
 
 class MLPActor(nn.Module):
@@ -475,7 +475,7 @@ class MLPCritic(nn.Module):
     def __call__(self, obs, action, first):
         del first
         cfg = self.config
-        x = jnp.concatenate([_mlp_features(cfg, obs, critic=True), action.astype(cfg.compute_dtype)], -1)
+        x = jnp.concatenate([_mlp_features(cfg, obs), action.astype(cfg.compute_dtype)], -1)
         for index in range(3):
             x = nn.relu(nn.Dense(cfg.mlp_hidden, dtype=cfg.compute_dtype, name=f"fc_{index}")(x))
         return nn.Dense(1, dtype=HEAD_DTYPE, name="head")(x)[..., 0]
