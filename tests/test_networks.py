@@ -411,12 +411,17 @@ def test_every_parameter_gets_a_gradient(agent, obs_mode):
         assert not _dead_leaves(member), (twin, _dead_leaves(member))
 
 
+def _cnn_parent(agent, tree):
+    """The dict that holds a critic's own CNN ('cnn') in its parameters or gradients."""
+    return tree["params"]["obs_encoder"] if agent == "gtrxl" else tree["params"]
+
+
 def _with_cnn_in_each_twin(agent, shared):
     """Separate-CNN twin parameters equal to ``shared`` ({'cnn', 'twin'}): the one CNN's
     parameters copied into both twins, where each twin's own CNN lives."""
     cnn = jax.tree.map(lambda x: jnp.stack([x] * N.NUM_CRITICS), shared["cnn"]["params"])
     twin = jax.tree.map(lambda x: x, shared["twin"])
-    (twin["params"]["obs_encoder"] if agent == "gtrxl" else twin["params"])["cnn"] = cnn
+    _cnn_parent(agent, twin)["cnn"] = cnn
     return twin
 
 
@@ -446,12 +451,12 @@ def test_shared_critic_cnn_equals_twins_with_equal_cnns(agent):
     q_own, g_own = _jit(jax.value_and_grad(lambda p: q_sum(own_nets, p)))(own)
     np.testing.assert_allclose(q_shared, q_own, rtol=1e-5)
     # The shared CNN learns from both twins: its gradient is the sum of the two own CNNs'.
-    own_cnn = (g_own["params"]["obs_encoder"] if agent == "gtrxl" else g_own["params"])["cnn"]
+    own_cnn = _cnn_parent(agent, g_own)["cnn"]
     for a, b in zip(jax.tree.leaves(g_shared["cnn"]["params"]), jax.tree.leaves(own_cnn)):
         np.testing.assert_allclose(a, b[0] + b[1], rtol=1e-4, atol=1e-6)
     assert float(jnp.max(jnp.abs(jax.tree.leaves(g_shared["cnn"])[0]))) > 0
     rest = jax.tree.map(lambda x: x, g_own)
-    del (rest["params"]["obs_encoder"] if agent == "gtrxl" else rest["params"])["cnn"]
+    del _cnn_parent(agent, rest)["cnn"]
     assert jax.tree.structure(rest) == jax.tree.structure(g_shared["twin"])
     for a, b in zip(jax.tree.leaves(g_shared["twin"]), jax.tree.leaves(rest)):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
