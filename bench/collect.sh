@@ -1,10 +1,13 @@
 #!/bin/bash
 # Follow a `bench/pending.sh` queue from a later call on the same machine: print what is new in
 # its results since the last call (queue events, every evaluation row, final policies, errors),
-# until MARKER appears in queue.log or SECONDS have passed, then copy the finished results
-# under $OUT (when set), so a call cut off by its time limit still returns what was done.
+# until MARKER appears in queue.log or SECONDS have passed, then copy the finished text results
+# into $OUT (when set), so a call cut off by its time limit still returns what was done.
 #
 #     bash bench/collect.sh SECONDS "end mm_train" [RESULTS_DIR]   # default runs/pending-<UTC date>
+#
+# Name RESULTS_DIR (here and to pending.sh) when the calls may straddle midnight UTC: the
+# default follows each call's own date.
 #
 # A device call is limited to 10 minutes and its output to its last 12,000 characters: the
 # queue runs under `setsid` (pending.sh's header), and each call of the warm machine runs this
@@ -46,7 +49,15 @@ while :; do
     sleep 10
 done
 if [ -n "${OUT:-}" ]; then
-    # The results, without the compilation cache (large, and of no use off the machine).
-    (cd "$R" && find . -path ./jaxcache -prune -o -path ./.seen -prune -o -type f -print0 |
-        xargs -0 -r cp --parents -t "$OUT")
+    # The text results only (queue.log, each step's log, JSON and metrics), flattened into
+    # $OUT as step_..._file: the device returns at most 8 files, two folders down, so the
+    # compilation cache, checkpoints and figures stay on the machine for a later call to fetch.
+    n=0
+    while IFS= read -r -d '' f; do
+        f=${f#./}
+        cp "$R/$f" "$OUT/$(echo "$f" | tr / _)"
+        n=$((n + 1))
+    done < <(cd "$R" && find . \( -path ./jaxcache -o -path ./.seen -o -name checkpoints -o -name tb \) -prune -o \
+                 -type f \( -name queue.log -o -name log.txt -o -name '*.json' -o -name metrics.jsonl \) -print0 | sort -z)
+    [ "$n" -le 8 ] || echo "[collect] $n result files in \$OUT; the device returns 8 of them: fetch the rest by name"
 fi

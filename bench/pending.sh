@@ -39,29 +39,31 @@ step() {  # step NAME SECONDS COMMAND...
 }
 [ $dry = 1 ] || nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv >> "$R/queue.log" 2>&1
 
-# Issue 7, sensor: GTrXL-SAC at n_step 10, the three seeds one after the other in one process
-# (the compilation cache makes seeds 1 and 2 start in seconds), as the one-step seeds ran. At
-# n_step 10 all three seeds passed the window within 0.72M env steps, seed 2 too, which at 1
-# stayed there for 3.3M; but the three shared the card, and one GTrXL-SAC run keeps it busy,
-# so each got a third of it and 0.72-0.82M env steps in its 5 minutes, short of the 1.1-1.3M
-# at which the one-step seeds reached 90% (BENCHMARKS.md, 2026-12-21 nineteenth session).
-step gtrxl_n10 1050 python3 bench/bench_train.py corridor --agent gtrxl --minutes 5 --seeds 0 1 2 --set sac.n_step=10
-# Issue 7, multimodal: 90% in 10 minutes is the target. The gpu_images runs trained at 421
-# (H100, n_step 1, cut at 476 s) and 470 env steps/s (H200, n_step 10, 10 minutes, 0%), the
-# update's CNN nearly all of it. First whether the CNN all at once (cnn_chunk 0: the 544
-# images of a batch, no rematerialised 17-step scan) fits and learns in its timed chunk, with
-# lax's convolutions and with patch_conv's matmuls (cnn_conv); the 10-minute run takes the
-# faster of those that did, else the preset's cnn_chunk 1 (17 rematerialised steps of 32
-# images). cnn_chunk 1's own chunk runs after the sensor runs, so the sweep's rows still come
-# from one run on one card. All of it at the preset's n_step 1: the run at 10 passed at most
-# 0.27 obstacles in 230k env steps, where the one-step run passed 3 at 179k. The timed chunk
+# Issue 7, sensor: MLP-SAC with 2,048 drones, the gpu preset's updates a step (n_step 10 is the
+# preset's now), seeds 0-2 one after the other in one process. At 1,024 seeds 0 and 1 reached
+# 90% within 5 minutes and seed 2 stopped at the S-curve, both sharing an H100 (3.9M env
+# steps) and alone on an H200 (7.5M); its final policy flies into the S-curve's first wall
+# on the left, where the gap is on the right (BENCHMARKS.md, 2026-12-21 eighteenth and
+# nineteenth sessions). Twice the drones for the same updates: twice the episodes, so twice
+# the S-curve attempts, that an update draws from, and each update's batch older by half as
+# many updates. GTrXL-SAC's seed 2 went through at n_step 10 (twentieth session).
+step mlp_2048 1050 python3 bench/bench_train.py corridor --agent mlp --minutes 5 --seeds 0 1 2 --drones 2048
+# Issue 7, multimodal: 90% in 10 minutes is the target. The gpu_images preset (one CNN for
+# both twin critics, n_step 1) reached 100% at one evaluation, 470 s into its 10 minutes, seed
+# 0, at 659 env steps/s on an H100, the update's CNN nearly all of it; its later evaluations
+# fell back to 0% (BENCHMARKS.md, 2026-12-21 twentieth session). First whether the CNN all at
+# once (cnn_chunk 0: the 544 images of a batch, no rematerialised 17-step scan) fits and learns
+# in its timed chunk, with lax's convolutions and with patch_conv's matmuls (cnn_conv), beside
+# the preset's cnn_chunk 1 (17 rematerialised steps of 32 images), so the sweep's rows come
+# from one run on one card. Then the 10-minute run with seed 1, with the fastest of those that
+# learned: whether a second seed also reaches 90%, and whether it keeps it. The timed chunk
 # is the third of 20 iterations, when every update samples a full window.
-mm_chunk() {  # mm_chunk CNN_CHUNK CNN_CONV [shared]: one timed multimodal chunk, step mm_chunk<CHUNK>_<CONV>[_shared]
-    local share=${3:+_$3}
-    step mm_chunk$1_$2$share 240 python3 bench/bench_compile.py --agents gtrxl --layouts unrolled --obs multimodal \
+mm_chunk() {  # mm_chunk CNN_CHUNK CNN_CONV: one timed multimodal chunk, step mm_chunk<CHUNK>_<CONV>
+    step mm_chunk$1_$2 240 python3 bench/bench_compile.py --agents gtrxl --layouts unrolled --obs multimodal \
         --preset gpu_images --drones 256 --chunks 3 --no-eval --set random_steps=0 --set iters_per_chunk=20 \
-        --set cnn_chunk=$1 --set cnn_conv=$2 ${3:+--set share_critic_cnn=true}
+        --set cnn_chunk=$1 --set cnn_conv=$2
 }
+mm_chunk 1 xla
 mm_chunk 0 xla
 mm_chunk 0 patches
 best="1 xla"
@@ -69,10 +71,7 @@ best="1 xla"
 import json, pathlib, sys
 rows = []
 for f in pathlib.Path(sys.argv[1]).glob("mm_chunk*/bench_compile.json"):
-    parts = f.parent.name[len("mm_chunk"):].split("_")
-    if len(parts) != 2:  # a variant of the learner (mm_chunk1_xla_shared), not of how it runs
-        continue
-    chunk, conv = parts
+    chunk, conv = f.parent.name[len("mm_chunk"):].split("_")
     for r in json.loads(f.read_text())["rows"]:
         if r.get("learning_fraction_last_chunk") == 1.0:
             rows.append((r["env_steps_per_s_last_chunk"], chunk, conv))
@@ -81,22 +80,8 @@ EOF_PY
 )
 log "mm_train cnn_chunk cnn_conv: $best"
 set -- $best
-step mm_train 900 python3 train.py --obs multimodal --out "$R/mm_train/run" --minutes 10 --no-progress \
+step mm_train 900 python3 train.py --obs multimodal --seed 1 --out "$R/mm_train/run" --minutes 10 --no-progress \
     --set cnn_chunk=$1 --set cnn_conv=$2
-# Issue 7, sensor: GTrXL-SAC seed 2 stayed at 2 obstacles for 3.3M steps (H100, 2026-12-17)
-# where seeds 0 and 1 reached 90% at 1.1-1.3M. Twice the drones for the same updates: twice
-# the episodes, so twice the successful ones, an update sees. The seeds one after the other,
-# as gtrxl_n10's. Each seed's final policy is drawn to traj_*.png, to see where a stalled one
-# crashes, and flies 64 episodes from starts along the corridor, whose endings (in the log
-# and the JSON) say whether it fails past the window too, in the S-curve, as the four n_step
-# 10 seeds that stopped past the window did.
-step gtrxl_2048 1050 python3 bench/bench_train.py corridor --agent gtrxl --minutes 5 --seeds 0 1 2 --drones 2048
-# The sweep's baseline row: the preset's cnn_chunk 1, the same chunk as mm_chunk0 above; then
-# the same with one CNN for both twin critics (share_critic_cnn; prediction in BENCHMARKS.md,
-# 2026-12-21 nineteenth session, CPU). Only its speed: the selection above leaves it out, as
-# it changes the learner, not only how it runs.
-mm_chunk 1 xla
-mm_chunk 1 xla shared
 # Where the CNN's time goes (its forward + backward was 64x the TF32 floor on 2026-12-14).
 step cnn 420 python3 bench/bench_cnn.py
 # Compile times from cold: without the cache the steps above filled.

@@ -7,10 +7,11 @@ config is never mutated, `override` returns a new one.
 Presets:
     cpu     the default of `python train.py`: sensor-only GTrXL-SAC on env1, sized to finish
             in minutes on a 2-core CPU
-    gpu     the recipe that reached 90% eval success on env1 on one GPU (one seed of two, before
-            the 2026-12-16 cascade and episode-end changes): 1,024 drones, batch 512 x 4
-            updates a step, the paper's window, reward scale 10, spread starts 0.5
-    gpu_images  the gpu recipe, multimodal 144 x 256: 256 drones, batch 32, replay 300,000
+    gpu     the recipe that reached 90% eval success on env1 within 5 minutes on one GPU in
+            three seeds of three (GTrXL-SAC): 1,024 drones, batch 512 x 4 updates a step, the
+            paper's window, n-step targets of 10, reward scale 10, spread starts 0.5
+    gpu_images  the gpu recipe, multimodal 144 x 256: 256 drones, batch 32, replay 300,000,
+            one-step targets, one CNN for both twin critics
     paper   Table 4 as written (lr 6e-4, replay 100,000, batch 256, 1,000 random steps)
     paper_images  multimodal 144 x 256; lr 1e-4 with exponential decay (paper 5.2)
 """
@@ -107,7 +108,7 @@ class TrainConfig:
             problems.append(f"dtype = {self.dtype!r}: expected 'float32' or 'bfloat16'")
         if self.share_critic_cnn and self.obs != "multimodal":
             problems.append(f"share_critic_cnn = true with obs = {self.obs!r}: only the multimodal critics "
-                            f"have a CNN to share")
+                            f"have a CNN to share (set share_critic_cnn = false)")
         if min(self.image_hw) < 1:
             problems.append(f"image_hw = {list(self.image_hw)}: expected a positive height and width")
         elif self.obs == "multimodal" and min(self.image_hw) < CNN_MIN_SIDE:
@@ -206,20 +207,24 @@ PRESETS: dict[str, dict[str, Any]] = {
                  n_step=10),
     ),
     # The sizes and aids that reached 90% eval success on env1 on one GPU (bench/BENCHMARKS.md;
-    # docs/DESIGN.md "The gpu preset is the measured recipe").
+    # docs/DESIGN.md "The gpu preset is the measured recipe"). n_step 10, not eq. 13's one step:
+    # GTrXL-SAC reached 90% within 5 minutes in seeds 0-2 at 10 (H100, 2026-12-21 twentieth
+    # session: 175, 100 and 100 s), in 2 of 3 at 1; MLP-SAC in 2 of 3 at 10, none at 1.
     "gpu": dict(
         num_drones=1024, total_steps=4_000_000, random_steps=20_480, replay_size=2_000_000,
         iters_per_chunk=50, eval_every=2, eval_episodes=64, spread_starts=0.5,
-        sac=dict(batch_size=512, window=16, grad_updates_per_step=4, reward_scale=10.0),
+        sac=dict(batch_size=512, window=16, grad_updates_per_step=4, reward_scale=10.0, n_step=10),
     ),
     # The gpu recipe with the camera, cut to fit one card: 300,000 uint8 frames of 144 x 256 are
-    # 10.3 GiB of replay. On an H100 an update of 32 windows of 17 frames took about 150 ms
-    # (421 env steps/s); its 10-minute success is not yet measured (bench/BENCHMARKS.md,
-    # 2026-12-17, fourth session: 476 s ran, 3 obstacles at 179k env steps).
+    # 10.3 GiB of replay. One CNN for both twin critics (DrQ's, not Table 2's one each): 1.52x the
+    # env steps a second (657 against 432 on an H100), and its 10-minute run reached 100% eval
+    # success at 470 s, where the twins' own CNNs passed at most 3 obstacles in their runs.
+    # n_step stays 1: at 10 the camera agent passed at most 0.27 obstacles in 10 minutes
+    # (bench/BENCHMARKS.md, 2026-12-21, nineteenth and twentieth sessions).
     "gpu_images": dict(
         obs="multimodal", num_drones=256, total_steps=4_000_000, random_steps=20_480, replay_size=300_000,
-        iters_per_chunk=50, eval_every=2, eval_episodes=64, spread_starts=0.5,
-        sac=dict(batch_size=32, window=16, grad_updates_per_step=4, reward_scale=10.0),
+        iters_per_chunk=50, eval_every=2, eval_episodes=64, spread_starts=0.5, share_critic_cnn=True,
+        sac=dict(batch_size=32, window=16, grad_updates_per_step=4, reward_scale=10.0, n_step=1),
     ),
     "paper": dict(
         num_drones=1, total_steps=200_000, random_steps=1_000, replay_size=100_000,
