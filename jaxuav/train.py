@@ -410,6 +410,7 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
         raise ValueError(f"{out}: cannot create the run directory ({e.strerror or e})") from None
     key = jax.random.PRNGKey(cfg.seed)
     ts = trainer.init(key)
+    (device,) = jax.tree.leaves(ts)[0].devices()  # where init put it: JAX's default device
     with_replay = ckpt.includes_replay(cfg, ts)
     metrics_path = out / "metrics.jsonl"
     rows = []
@@ -423,10 +424,14 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
                 raise
             raise ckpt.CheckpointError(f"{e}; to resume from the one before, move {d / str(step)} aside "
                                        f"(the run then goes on from env step {older[-1]})") from None
-        # Every leaf committed to the restored one's device: orbax leaves the empty arrays of
-        # the MJX state uncommitted, and that mix made the second chunk compile run_chunk again.
-        ts = jax.device_put(ts.replace(**tree), jax.tree.leaves(tree)[0].sharding)
+        ts = ts.replace(**tree)
         rows = [r for r in read_metrics(metrics_path) if r["chunk"] < start_chunk]
+    # Every leaf committed to one device, fresh or restored. Orbax commits what it restores
+    # but leaves the MJX state's empty arrays uncommitted, and that mix made the second chunk
+    # compile run_chunk again; and committed inputs lower to another program than the
+    # uncommitted ones of a fresh init, so a resume compiled run_chunk anew where the
+    # persistent cache holds the fresh run's (14 of a resume's 24 s on the 2-core CPU).
+    ts = jax.device_put(ts, device)
     saver = ckpt.Checkpointer(out, cfg.keep_checkpoints)
     # Only now, with the checkpoint restored and the run's files readable, is anything of the
     # run directory written: a refused resume leaves it as it was.

@@ -45,6 +45,21 @@ RESUME_CASES = {
 def test_resume_reproduces_uninterrupted_run(tmp_path, monkeypatch, case):
     kw, make_env = RESUME_CASES[case]
     cfg = probe_cfg(**kw)
+    trainers, first_inputs = [], []
+
+    def spied(*a, make=T.make_train, **k):
+        trainer = make(*a, **k)
+        trainers.append(trainer)
+        first_inputs.append(None)
+
+        def run_chunk(ts, i=len(first_inputs) - 1):
+            if first_inputs[i] is None:  # what the program is compiled for: types and placement
+                first_inputs[i] = [(str(jax.typeof(x)), x.committed) for x in jax.tree.leaves(ts)]
+            return trainer.run_chunk(ts)
+
+        return dataclasses.replace(trainer, run_chunk=run_chunk)
+
+    monkeypatch.setattr(T, "make_train", spied)
     _, full = T.fit(cfg, tmp_path / "full", env=make_env())
     assert len(full) == 4 and ckpt.has_checkpoint(tmp_path / "full")
 
@@ -54,11 +69,11 @@ def test_resume_reproduces_uninterrupted_run(tmp_path, monkeypatch, case):
 
     with pytest.raises(Stop):
         T.fit(cfg, tmp_path / "cut", env=make_env(), progress=stop_after_checkpoint)
-    trainers = []
-    monkeypatch.setattr(T, "make_train", lambda *a, make=T.make_train, **k: trainers.append(make(*a, **k)) or trainers[-1])
     _, resumed = T.fit(cfg, tmp_path / "cut", resume=True, env=make_env())
     assert [r["chunk"] for r in resumed] == [0, 1, 2, 3]
-    assert trainers[0].run_chunk._cache_size() == 1  # the restored state and its successors: one program
+    assert trainers[2].run_chunk._cache_size() == 1  # the restored state and its successors: one program
+    # ... and the fresh run's program, so a resume finds it in the persistent compilation cache.
+    assert first_inputs[2] == first_inputs[0]
     assert _strip(resumed) == _strip(full)
     lines = (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(l)["chunk"] for l in lines] == [0, 1, 2, 3]
