@@ -82,7 +82,7 @@ def ours_pendulum(steps, envs, grad, quick):
                    replay_size=1_000_000 if not quick else 10_000, iters_per_chunk=chunk, eval_every=10**9,
                    eval_episodes=16, max_episode_steps=1000, mlp_hidden=256, spread_starts=0.0,
                    sac=dict(batch_size=256 if not quick else 32, grad_updates_per_step=grad, learning_rate=6e-4,
-                            gamma=0.99, max_grad_norm=0.0, reward_scale=1.0))
+                            gamma=0.99, max_grad_norm=0.0, reward_scale=1.0, n_step=1))  # brax's one-step target
     tr = T.make_train(cfg, env)
     t0 = time.perf_counter()
     ts = tr.init(jax.random.PRNGKey(0))
