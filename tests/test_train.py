@@ -45,16 +45,15 @@ RESUME_CASES = {
 def test_resume_reproduces_uninterrupted_run(tmp_path, monkeypatch, case):
     kw, make_env = RESUME_CASES[case]
     cfg = probe_cfg(**kw)
-    trainers, first_inputs = [], []
+    trainers, inputs = [], []  # per fit: its trainer, and what each run_chunk call was given
 
     def spied(*a, make=T.make_train, **k):
-        trainer = make(*a, **k)
+        trainer, given = make(*a, **k), []
         trainers.append(trainer)
-        first_inputs.append(None)
+        inputs.append(given)
 
-        def run_chunk(ts, i=len(first_inputs) - 1):
-            if first_inputs[i] is None:  # what the program is compiled for: types and placement
-                first_inputs[i] = [(str(jax.typeof(x)), x.committed) for x in jax.tree.leaves(ts)]
+        def run_chunk(ts):
+            given.append([(str(jax.typeof(x)), x.committed) for x in jax.tree.leaves(ts)])  # types, placement
             return trainer.run_chunk(ts)
 
         return dataclasses.replace(trainer, run_chunk=run_chunk)
@@ -73,7 +72,7 @@ def test_resume_reproduces_uninterrupted_run(tmp_path, monkeypatch, case):
     assert [r["chunk"] for r in resumed] == [0, 1, 2, 3]
     assert trainers[2].run_chunk._cache_size() == 1  # the restored state and its successors: one program
     # ... and the fresh run's program, so a resume finds it in the persistent compilation cache.
-    assert first_inputs[2] == first_inputs[0]
+    assert inputs[2][0] == inputs[0][0]
     assert _strip(resumed) == _strip(full)
     lines = (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(l)["chunk"] for l in lines] == [0, 1, 2, 3]
