@@ -133,11 +133,14 @@ def corridor(agent, obs, minutes, seed, scene, drones, image_hw, preset=None, as
             first_chunk_s = time.perf_counter() - t0
             steps_at_first = int(ts.env_steps)
         if c % cfg.eval_every == 0:
+            jax.block_until_ready(ts.env_steps)
+            t_eval = time.perf_counter()
             e = jax.device_get(evaluate(ts.sac.actor, jax.random.PRNGKey(10_000 + c)))
             wall = time.perf_counter() - t0
             row = {"wall_s": round(wall, 1), "env_steps": int(ts.env_steps),
                    "steps_per_s_after_first_chunk": round((int(ts.env_steps) - steps_at_first)
                                                           / max(wall - first_chunk_s, 1e-9)),
+                   "eval_s": round(time.perf_counter() - t_eval, 3), "eval_decisions": int(e["eval/decisions"]),
                    "eval_success": float(e["eval/success_rate"]), "eval_obstacles": float(e["eval/obstacles_passed"]),
                    "eval_collision": float(e["eval/collision"]),
                    "train_success": float(m["episode/success"]), "train_obstacles": float(m["episode/obstacles_passed"]),

@@ -16,6 +16,7 @@ user as a `CheckpointError` naming the path.
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import gc
 import io
@@ -30,6 +31,7 @@ import warnings
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import orbax.checkpoint as ocp
 
 FORMAT_VERSION = 1
@@ -97,10 +99,19 @@ def eval_score(e: dict) -> tuple[float, float]:
 
 
 class Checkpointer:
-    """Keeps the last `keep` checkpoints and the best by eval success; saves asynchronously."""
+    """Keeps the last `keep` checkpoints and the best by eval success.
+
+    `save` returns once the state is copied; a background thread writes it (orbax's own
+    asynchronous save still spends 0.2-1 s of the caller's time a checkpoint on a 2-core CPU
+    in directory and metadata work, and a tie with the best writes two). One write is in
+    flight at a time: the next `save` waits for it. A write's error reaches the caller at the
+    next `save`, `wait` or `close`, so a failed write stops the run with the checkpoints
+    written before it kept."""
 
     def __init__(self, run_dir, keep: int = 3):
         check_finished(run_dir)
+        self._writer = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="jaxuav-checkpoint")
+        self._pending: concurrent.futures.Future | None = None
         root = pathlib.Path(run_dir).absolute() / "checkpoints"
         opts = dict(enable_async_checkpointing=True, create=True)
         self.last = ocp.CheckpointManager(root / "last", options=ocp.CheckpointManagerOptions(max_to_keep=keep, **opts),
@@ -132,14 +143,22 @@ class Checkpointer:
 
     def save(self, step: int, tree: dict, meta: dict, score: tuple[float, float] | None = None) -> bool:
         """Save to `last`; also to `best` when `score` (`eval_score`) beats the best so far.
-        Returns is-best."""
+        Returns is-best. The arrays are copied to host memory before this returns (the next
+        chunk donates the device buffers they came from; a device-side copy would compile a
+        program per leaf shape) and written in the background."""
+        self._finish_pending()
         meta = {**meta, "format_version": FORMAT_VERSION, "score": None if score is None else list(score)}
-        tree = _pack(tree)
-        args = ocp.args.Composite(state=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta))
-        self.last.save(step, args=args, force=True)
+        tree = {k: np.array(x) for k, x in _pack(tree).items()}
         is_best = self.beats_best(score)
         if is_best:
             self.best_score = tuple(score)
+        self._pending = self._writer.submit(self._write, step, tree, meta, is_best)
+        return is_best
+
+    def _write(self, step: int, tree: dict, meta: dict, is_best: bool):
+        args = ocp.args.Composite(state=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta))
+        self.last.save(step, args=args, force=True)
+        if is_best:
             self.best.wait_until_finished()
             # A run resumed from an older `last` (the newest one moved aside) can reach the
             # step of the best again, or beat a best saved at a later step: the new one replaces it.
@@ -147,16 +166,26 @@ class Checkpointer:
                 if old >= step:
                     self.best.delete(old)
             self.best.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta)), force=True)
-        return is_best
+        self.last.wait_until_finished()
+        self.best.wait_until_finished()
+
+    def _finish_pending(self):
+        pending, self._pending = self._pending, None
+        if pending is not None:
+            pending.result()
 
     def wait(self):
+        self._finish_pending()
         self.last.wait_until_finished()
         self.best.wait_until_finished()
 
     def close(self):
-        self.wait()
-        self.last.close()
-        self.best.close()
+        try:
+            self.wait()
+        finally:
+            self._writer.shutdown(wait=True)
+            self.last.close()
+            self.best.close()
 
 
 def resolve(path, which: str = "best") -> tuple[pathlib.Path, int]:

@@ -262,24 +262,33 @@ def make_train(config: TrainConfig, env: Env | None = None) -> Trainer:
         return ts, m
 
     def evaluate(actor, key):
-        """Deterministic policy, `eval_episodes` episodes in parallel, metrics at first done."""
+        """Deterministic policy, `eval_episodes` episodes in parallel, metrics at first done.
+
+        The rollout stops at the decision where the last of its episodes ends (at most
+        `max_episode_steps`): on the GPU a decision of 64 drones costs about what one of 2,048
+        does, so the evaluation's time is its number of decisions, and a corridor flown to the
+        goal or a crash ends well before the step limit."""
         e = cfg.eval_episodes
         s0 = jax.vmap(eval_env.reset)(jax.random.split(key, e))
         mem0 = batch_memory(nets.actor_init_memory(), e)
         first0 = jnp.ones(e, bool)
 
-        def body(c, _):
-            s, mem, first, ended, final, ret = c
+        def body(c):
+            t, s, mem, first, ended, final, ret = c
             a, mem = jax.vmap(lambda o, f, m: act(actor, o, f, m, None, True))(s.obs, first, mem)
             s2 = jax.vmap(eval_env.step)(s, a)
             ret = ret + jnp.where(ended, 0.0, s2.reward)
             new = (s2.done > 0) & ~ended
             final = jax.tree.map(lambda f, v: jnp.where(new, v, f), final, s2.metrics)
-            return (s2, mem, jnp.zeros(e, bool), ended | new, final, ret), None
+            return t + 1, s2, mem, jnp.zeros(e, bool), ended | new, final, ret
+
+        def running(c):
+            t, ended = c[0], c[4]
+            return (t < cfg.max_episode_steps) & ~jnp.all(ended)
 
         init_final = jax.tree.map(jnp.zeros_like, s0.metrics)
-        carry = (s0, mem0, first0, jnp.zeros(e, bool), init_final, jnp.zeros(e))
-        (s, _, _, ended, final, ret), _ = jax.lax.scan(body, carry, None, length=cfg.max_episode_steps)
+        carry = (jnp.int32(0), s0, mem0, first0, jnp.zeros(e, bool), init_final, jnp.zeros(e))
+        t, s, _, _, ended, final, ret = jax.lax.while_loop(running, body, carry)
         final = jax.tree.map(lambda f, v: jnp.where(ended, f, v), final, s.metrics)
         out = {f"eval/{k.split('/', 1)[1]}": jnp.mean(v) for k, v in final.items() if k.startswith("episode/")}
         # The return of the first episode, whatever metrics the env reports (brax envs too).
@@ -293,6 +302,7 @@ def make_train(config: TrainConfig, env: Env | None = None) -> Trainer:
             won = final["episode/success"]
             out["eval/time_to_goal"] = jnp.sum(final["episode/time_to_goal"] * won) / jnp.maximum(jnp.sum(won), 1.0)
         out["eval/ended_fraction"] = jnp.mean(ended.astype(jnp.float32))
+        out["eval/decisions"] = t.astype(jnp.float32)
         return out
 
     return Trainer(
@@ -374,7 +384,10 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
     `total_steps` with `resume` trains on to that many env steps instead of the run's own
     total (the one config field a resume may change: it shapes nothing). `wall_s` in the
     metrics counts on from the resumed run's last row, so it is the run's time over all its
-    sessions; `env_steps_per_s` is the chunk's own rate (its first chunk includes the compile).
+    sessions, up to the end of the row's evaluation; `env_steps_per_s` is the chunk's env steps
+    over the wall-clock since the previous row (its evaluation, checkpoint and logging
+    included; the first chunk's includes the compile). `time/chunk_s` and `time/eval_s` are
+    the training chunk's and the evaluation's own seconds, for where the time goes.
 
     Training stops early, with an evaluation and a checkpoint at the chunk where it stops and
     `stopped` in that chunk's row, at the first chunk that ends `time_limit_s` seconds into
@@ -447,6 +460,7 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
     try:
         with _interruptible() as interrupt:
             for c in range(start_chunk, n_chunks):
+                t_chunk = time.perf_counter()
                 ts, m = trainer.run_chunk(ts)
                 m = {k: float(v) for k, v in jax.device_get(m).items()}
                 check_finite(m, f"chunk {c} (env step {int(ts.env_steps)})")
@@ -454,17 +468,16 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
                     m = {k: v for k, v in m.items() if not k.startswith("train/")}
                 env_steps = int(ts.env_steps)
                 now = time.perf_counter()
-                wall = now - t0
-                stopped = ("time_limit" if time_limit_s is not None and wall >= time_limit_s
+                stopped = ("time_limit" if time_limit_s is not None and now - t0 >= time_limit_s
                            else "interrupt" if interrupt.requested else None)
-                row = {"chunk": c, "env_steps": env_steps, "wall_s": round(wall0 + wall, 3),
-                       "env_steps_per_s": cfg.env_steps_per_chunk / max(now - t_prev, 1e-9), **m}
+                row = {"chunk": c, "env_steps": env_steps, **m, "time/chunk_s": now - t_chunk}
                 meta = None
                 if (c + 1) % cfg.eval_every == 0 or c == n_chunks - 1 or stopped:
                     e = {k: float(v) for k, v in jax.device_get(trainer.evaluate(ts.sac.actor, _eval_key(cfg, c))).items()}
                     if e.get("eval/success_rate") == 0.0:
                         e.pop("eval/time_to_goal", None)
                     row.update(e)
+                    row["time/eval_s"] = time.perf_counter() - now
                     meta = {"config": C.to_dict(cfg), "chunk": c, "env_steps": env_steps, "eval": e,
                             "replay": with_replay}
                     if scene_text is not None:
@@ -472,6 +485,12 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
                     row["best"] = saver.beats_best(ckpt.eval_score(e))
                 if stopped and c < n_chunks - 1:
                     row["stopped"] = stopped
+                # The wall-clock after the evaluation, and the rate over everything since the
+                # previous row (its checkpoint and logging too): what a user waits for.
+                now = time.perf_counter()
+                row["wall_s"] = round(wall0 + now - t0, 3)
+                row["env_steps_per_s"] = cfg.env_steps_per_chunk / max(now - t_prev, 1e-9)
+                t_prev = now
                 rows.append(row)
                 # The row before its checkpoint: a run killed in between resumes from the
                 # previous checkpoint and drops this row, where the other order would leave a
@@ -488,7 +507,6 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
                     progress(row, n_chunks)
                 if stopped:
                     break
-                t_prev = time.perf_counter()
     finally:
         saver.close()
         if writer is not None:

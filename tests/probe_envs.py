@@ -110,3 +110,41 @@ class Recall(Env):
     @property
     def backend(self):
         return "probe"
+
+
+class Lasting(Env):
+    """Episodes of 1 to `longest` steps, the length L drawn at reset and observed (obs =
+    (L, t)); the reward of a step is 0.1 t + a_0, the return its sum, and the episode ends
+    at t = L. Steps after the end change nothing. For the evaluation's early stop: its
+    metrics must not depend on the decisions it skips."""
+
+    def __init__(self, longest: int = 3):
+        self.longest = longest
+
+    def reset(self, rng):
+        length = jax.random.randint(rng, (), 1, self.longest + 1).astype(jnp.float32)
+        return State(pipeline_state={}, obs={"state": jnp.stack([length, jnp.float32(0.0)])}, reward=jnp.float32(0.0),
+                     done=jnp.float32(0.0), metrics={"episode/return": jnp.float32(0.0), "episode/steps": jnp.float32(0.0)},
+                     info={})
+
+    def step(self, state, action):
+        length, t = state.obs["state"][0], state.obs["state"][1]
+        over = state.done > 0
+        t2 = jnp.where(over, t, t + 1.0)
+        r = jnp.where(over, 0.0, 0.1 * t2 + action[0])
+        m = state.metrics
+        return state.replace(obs={"state": jnp.stack([length, t2])}, reward=r.astype(jnp.float32),
+                             done=(t2 >= length).astype(jnp.float32),
+                             metrics={"episode/return": m["episode/return"] + r, "episode/steps": t2})
+
+    @property
+    def observation_size(self):
+        return {"state": (2,)}
+
+    @property
+    def action_size(self):
+        return 1
+
+    @property
+    def backend(self):
+        return "probe"

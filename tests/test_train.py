@@ -15,7 +15,7 @@ from jaxuav import checkpoint as ckpt
 from jaxuav import config as C
 from jaxuav import train as T
 
-from probe_envs import OneStep, Recall, probe_config
+from probe_envs import Lasting, OneStep, Recall, probe_config
 
 
 def probe_cfg(**kw):
@@ -30,7 +30,9 @@ class Stop(Exception):
 
 
 def _strip(rows):
-    return [{k: v for k, v in r.items() if k not in ("wall_s", "env_steps_per_s")} for r in rows]
+    """A row without its timings, which no two runs share."""
+    return [{k: v for k, v in r.items() if k not in ("wall_s", "env_steps_per_s") and not k.startswith("time/")}
+            for r in rows]
 
 
 RESUME_CASES = {
@@ -81,6 +83,13 @@ def test_resume_reproduces_uninterrupted_run(tmp_path, monkeypatch, case):
 def test_time_limit_stops_at_a_checkpoint_and_resume_finishes_the_same_run(tmp_path):
     cfg = probe_cfg()
     _, full = T.fit(cfg, tmp_path / "full", env=OneStep())
+    # Each row's rate covers the wall-clock since the row before (its evaluation and
+    # checkpoint too), and the chunk's and the evaluation's own seconds fit inside it.
+    walls = [0.0] + [r["wall_s"] for r in full]
+    for r, before in zip(full, walls):
+        assert cfg.env_steps_per_chunk / r["env_steps_per_s"] == pytest.approx(r["wall_s"] - before, abs=2e-3)
+        assert 0 < r["time/chunk_s"] + r.get("time/eval_s", 0.0) <= r["wall_s"] - before + 1e-3
+    assert ["time/eval_s" in r for r in full] == ["eval/return" in r for r in full] == [False, True, False, True]
     _, cut = T.fit(cfg, tmp_path / "cut", env=OneStep(), time_limit_s=0.0)
     # Past the limit after chunk 0: evaluated and checkpointed there, although eval_every is 2.
     assert [r["chunk"] for r in cut] == [0] and "eval/return" in cut[0] and cut[0]["stopped"] == "time_limit"
@@ -186,6 +195,37 @@ def test_best_checkpoint_ranks_success_before_obstacles(tmp_path):
     assert again.best_score == (9 / 16, 2.25) and not again.beats_best(ckpt.eval_score(b))
     again.close()
     assert ckpt.resolve(tmp_path, "best")[1] == 3 and ckpt.read_meta(tmp_path, "best")["score"] == [9 / 16, 2.25]
+
+
+def test_checkpoint_written_in_the_background_from_a_copy_and_its_errors_reach_the_caller(tmp_path):
+    """`save` copies the arrays before it returns: the next chunk donates their buffers. A
+    write that fails raises at the caller's next save or close, and what was written before
+    stays restorable."""
+    import jax.numpy as jnp
+
+    score = {"eval/success_rate": 0.0, "eval/obstacles_passed": 1.0}
+    saver = ckpt.Checkpointer(tmp_path)
+    w = jnp.arange(4.0)
+    saver.save(1, {"w": w}, {"eval": score}, ckpt.eval_score(score))
+    w.delete()  # what donating it to the next chunk does
+    saver.wait()
+    state, _ = ckpt.restore(tmp_path, {"w": jax.ShapeDtypeStruct((4,), jnp.float32)}, "last")
+    np.testing.assert_array_equal(np.asarray(state["w"]), np.arange(4.0))
+
+    real = saver.last.save
+
+    def full_disk(step, *a, **kw):
+        if step == 2:
+            raise OSError(28, "No space left on device")
+        return real(step, *a, **kw)
+
+    saver.last.save = full_disk
+    saver.save(2, {"w": jnp.ones(4)}, {"eval": score})  # returns: the write is in the background
+    with pytest.raises(OSError, match="No space left"):
+        saver.save(3, {"w": jnp.ones(4)}, {"eval": score})
+    saver.close()
+    assert ckpt.checkpoint_steps(tmp_path / "checkpoints" / "last") == [1]
+    assert ckpt.resolve(tmp_path, "last")[1] == 1
 
 
 def test_metrics_file_cut_mid_write_loses_only_its_last_line(tmp_path, capsys):
@@ -467,6 +507,39 @@ def test_chunk_reward_per_step_counts_flown_steps_only():
     assert float(m["chunk/episodes"]) == 8 * 40 / 2
     assert float(m["chunk/reward_per_step"]) == pytest.approx(float(m["episode/return"]), rel=1e-5)
     assert float(m["episode/return"]) < 0.9  # random actions on [-1, 1]: far from the best return, 1
+
+
+def test_evaluation_stops_when_its_last_episode_ends_with_the_full_rollouts_metrics():
+    # Episodes of 1-3 steps under a 12-step limit: the rollout stops at the longest one, and
+    # its metrics are those of a plain loop over all 12 decisions.
+    cfg = probe_cfg(max_episode_steps=12, eval_episodes=16)
+    tr = T.make_train(cfg, env=Lasting(3))
+    actor = tr.init(jax.random.PRNGKey(0)).sac.actor
+    key = jax.random.PRNGKey(5)
+    got = jax.device_get(tr.evaluate(actor, key))
+
+    e = cfg.eval_episodes
+    s = jax.vmap(tr.eval_env.reset)(jax.random.split(key, e))
+    lengths = np.asarray(s.obs["state"][:, 0])
+    mem = jax.tree.map(lambda x: np.broadcast_to(x, (e,) + x.shape), tr.nets.actor_init_memory())
+    decide = jax.jit(jax.vmap(lambda o, f, m: tr.act(actor, o, f, m, None, True)))
+    first, ended, ret = np.ones(e, bool), np.zeros(e, bool), np.zeros(e)
+    final = {}
+    for _ in range(cfg.max_episode_steps):
+        a, mem = decide(s.obs, first, mem)
+        s = jax.vmap(tr.eval_env.step)(s, a)
+        ret += np.where(ended, 0.0, np.asarray(s.reward))
+        new = (np.asarray(s.done) > 0) & ~ended
+        for k, v in s.metrics.items():
+            final[k] = np.where(new, np.asarray(v), final.get(k, np.zeros(e)))
+        ended |= new
+        first = np.zeros(e, bool)
+    assert ended.all() and lengths.max() == 3 and lengths.min() == 1
+    assert float(got["eval/decisions"]) == 3.0
+    np.testing.assert_allclose(float(got["eval/return"]), ret.mean(), rtol=1e-6)
+    np.testing.assert_allclose(float(got["eval/steps"]), final["episode/steps"].mean(), rtol=1e-6)
+    np.testing.assert_allclose(float(got["eval/steps"]), lengths.mean(), rtol=1e-6)
+    assert float(got["eval/ended_fraction"]) == 1.0
 
 
 def test_spread_starts_train_only():
