@@ -83,6 +83,7 @@ class TrainConfig:
     cnn_chunk: int = NetworkConfig.cnn_chunk  # images per rematerialised CNN step; 0: all at once
     cnn_conv: str = NetworkConfig.cnn_conv  # the CNN's convolutions: 'xla' or 'patches' (networks.py)
     share_critic_cnn: bool = NetworkConfig.share_critic_cnn  # multimodal: one CNN for both twin critics
+    actor_reads_critic_cnn: bool = NetworkConfig.actor_reads_critic_cnn  # and the actor reads it (DrQ)
     sac: SACConfig = field(default_factory=SACConfig)
     rewards: RewardParams = field(default_factory=RewardParams)  # eqs. 25-30; defaults are the paper's
 
@@ -109,6 +110,10 @@ class TrainConfig:
         if self.share_critic_cnn and self.obs != "multimodal":
             problems.append(f"share_critic_cnn = true with obs = {self.obs!r}: only the multimodal critics "
                             f"have a CNN to share (set share_critic_cnn = false)")
+        if self.actor_reads_critic_cnn and not self.share_critic_cnn:
+            problems.append("actor_reads_critic_cnn = true with share_critic_cnn = false: the actor reads the "
+                            "one CNN the twin critics share (set share_critic_cnn = true, or "
+                            "actor_reads_critic_cnn = false)")
         if min(self.image_hw) < 1:
             problems.append(f"image_hw = {list(self.image_hw)}: expected a positive height and width")
         elif self.obs == "multimodal" and min(self.image_hw) < CNN_MIN_SIDE:

@@ -16,6 +16,10 @@ Build everything through one factory::
     critic_two_stream(critic_params, obs_window, act_window, policy_act_window, first) -> q [2, T]
     sample_action(key, mean, log_std, v_max) -> (action [..., A], log_prob [...])
     deterministic_action(mean, v_max) -> action [..., A]
+    critic_features(critic_params, obs_window) -> obs_window with 'image_features' for 'image'
+        (share_critic_cnn only, else None; every actor and critic function takes either form)
+    sync_actor_cnn(actor_params, critic_params) -> actor_params with the critics' CNN
+        (actor_reads_critic_cnn only, else None)
 
 Shapes. An observation is a dict ``{'state': f32[10]}`` (``obs='sensor'``) or
 ``{'state': f32[10], 'image': uint8[H, W]}`` (``obs='multimodal'``; grayscale, scaled to [0, 1]
@@ -59,6 +63,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from collections.abc import Mapping
 from typing import Any, Callable
 
 import flax.linen as nn
@@ -162,6 +167,13 @@ class NetworkConfig:
         soft target.
         An update then runs the CNN over a batch's images 9 times instead of 14, since the
         critics' forward, backward and target passes each run once instead of twice.
+    actor_reads_critic_cnn: needs share_critic_cnn (an error otherwise). True: the actor's
+        losses read the shared critic CNN's features with the gradient stopped (DrQ's actor,
+        Yarats et al. 2021), and its own CNN slot holds a copy of the critic's, refreshed
+        after every update (`sync_actor_cnn`), so that acting runs the CNN the critics
+        trained. An update then runs the CNN 5 times instead of 9: the actor's forward in
+        the critic loss and its forward + backward in its own loss go. The paper's actor
+        (Table 1) trains its own CNN.
     """
 
     agent: str = "gtrxl"
@@ -181,6 +193,7 @@ class NetworkConfig:
     scan_layers: bool = gtrxl.GTrXLConfig.scan_layers
     cnn_conv: str = "xla"
     share_critic_cnn: bool = False
+    actor_reads_critic_cnn: bool = False
 
     def __post_init__(self):
         if self.agent not in ("gtrxl", "mlp"):
@@ -207,6 +220,9 @@ class NetworkConfig:
         if self.share_critic_cnn and self.obs != "multimodal":
             raise ValueError("NetworkConfig.share_critic_cnn needs obs='multimodal': a sensor-only critic "
                              "has no CNN")
+        if self.actor_reads_critic_cnn and not self.share_critic_cnn:
+            raise ValueError("NetworkConfig.actor_reads_critic_cnn needs share_critic_cnn: the actor reads "
+                             "the one CNN the twins share")
         self.gtrxl_config()
 
     def gtrxl_config(self) -> gtrxl.GTrXLConfig:
@@ -523,6 +539,12 @@ class Networks:
     critic_two_stream: Callable[..., Any]
     sample_action: Callable[..., Any]
     deterministic_action: Callable[..., Any]
+    # With share_critic_cnn: obs_window -> the same with 'image_features' (the critics' CNN's)
+    # in place of 'image'; every critic and actor function takes that form too, skipping its CNN.
+    critic_features: Callable[..., Any] | None = None
+    # With actor_reads_critic_cnn: (actor_params, critic_params) -> actor_params whose CNN is
+    # the critics'.
+    sync_actor_cnn: Callable[..., Any] | None = None
 
 
 NUM_CRITICS = 2
@@ -580,8 +602,13 @@ def make_networks(config: NetworkConfig) -> Networks:
         cnn = CNN(config)
 
         def with_features(cnn_params, obs_window):
+            if "image_features" in obs_window:
+                return obs_window
             features = cnn.apply(cnn_params, _image(obs_window))
             return {**{k: v for k, v in obs_window.items() if k != "image"}, "image_features": features}
+
+        def critic_features(params, obs_window):
+            return with_features(params["cnn"], obs_window)
 
         def critic_init(key, obs_window, act_window):
             k_cnn, k_twin = jax.random.split(key)
@@ -598,6 +625,10 @@ def make_networks(config: NetworkConfig) -> Networks:
 
     else:
         critic_init, critic_window, critic_two_stream = twin_init, twin_window, twin_two_stream
+        critic_features = None
+
+    def sync_actor_cnn(actor_params, critic_params):
+        return _replace_cnn(actor_params, critic_params["cnn"]["params"])
 
     return Networks(
         config=config,
@@ -610,7 +641,33 @@ def make_networks(config: NetworkConfig) -> Networks:
         critic_two_stream=critic_two_stream,
         sample_action=sample_action,
         deterministic_action=deterministic_action,
+        critic_features=critic_features,
+        sync_actor_cnn=sync_actor_cnn if config.actor_reads_critic_cnn else None,
     )
+
+
+def _replace_cnn(tree, cnn_params):
+    """`tree` with its one 'cnn' subtree (the actor's, wherever its module nests it) replaced."""
+    found = []
+
+    def walk(node):
+        if not isinstance(node, Mapping):
+            return node
+        out = {}
+        for k, v in node.items():
+            if k == "cnn":
+                if jax.tree.structure(v) != jax.tree.structure(cnn_params):
+                    raise ValueError("the actor's CNN and the critics' have different parameters")
+                found.append(k)
+                out[k] = cnn_params
+            else:
+                out[k] = walk(v)
+        return out
+
+    new = walk(tree)
+    if len(found) != 1:
+        raise ValueError(f"expected one 'cnn' in the actor's parameters, found {len(found)}")
+    return new
 
 
 __all__ = [

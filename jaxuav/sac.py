@@ -40,6 +40,11 @@ its positions burn_in <= t <= burn_in + eta, so n adds target work only. The int
 rewards are the replayed behaviour's, without an off-policy correction, and the entropy
 bonus is taken at the bootstrap state only, as in common n-step SAC. It carries a pass's or
 a collision's reward n steps back in one update instead of n.
+
+With `NetworkConfig.actor_reads_critic_cnn` (a departure from Table 1, off by default) pi
+above reads the online critics' CNN features, gradient stopped, in place of its own CNN's
+(DrQ's actor); after each update its CNN slot is set to the critics' (networks.py), so the
+actor acts on the features it was trained on.
 """
 
 from __future__ import annotations
@@ -148,9 +153,17 @@ def critic_loss(nets: Networks, cfg: SACConfig, v_max, critic, target, actor, lo
     """Eq. 12-13 on one window, fitted at positions burn_in <= t < L - n_step; returns
     (loss, aux)."""
     obs, act, first = window["obs"], window["action"], window["first"]
-    mean, log_std = nets.actor_window(actor, obs, first)
+    target_obs = obs
+    if nets.sync_actor_cnn is not None:  # actor_reads_critic_cnn
+        # The online CNN once over the window: the fitted positions train it, and the actor
+        # reads all of it with the gradient stopped (its next actions are target work).
+        obs = nets.critic_features(critic, obs)
+        actor_obs = jax.lax.stop_gradient(obs)
+    else:
+        actor_obs = obs
+    mean, log_std = nets.actor_window(actor, actor_obs, first)
     a_next, logp_next = nets.sample_action(key, mean, log_std, v_max)
-    q_next = nets.critic_two_stream(target, obs, act, a_next, first)  # [2, L]
+    q_next = nets.critic_two_stream(target, target_obs, act, a_next, first)  # [2, L]
     alpha = jnp.exp(log_alpha)
     v_next = jnp.min(q_next, axis=0) - alpha * logp_next
     y = n_step_targets(window["reward"], window["terminated"], window["last"], v_next, cfg.gamma,
@@ -171,6 +184,10 @@ def actor_loss(nets: Networks, v_max, actor, critic, log_alpha, window, key, bur
     lookahead only); returns (loss, mean log-prob for the alpha loss)."""
     window = _head(window, actor_positions(jax.tree.leaves(window)[0].shape[0], n_step))
     obs, act, first = window["obs"], window["action"], window["first"]
+    if nets.sync_actor_cnn is not None:  # actor_reads_critic_cnn
+        # One CNN pass for the actor and the critics here, and no gradient into it: the
+        # critics' losses alone train it (DrQ).
+        obs = jax.lax.stop_gradient(nets.critic_features(critic, obs))
     mean, log_std = nets.actor_window(actor, obs, first)
     a, logp = nets.sample_action(key, mean, log_std, v_max)
     q = jnp.min(nets.critic_two_stream(critic, obs, act, a, first), axis=0)
@@ -208,6 +225,8 @@ def make_sac(nets: Networks, cfg: SACConfig, action_dim: int, v_max):
         k_actor, k_critic = jax.random.split(key)
         actor = nets.actor_init(k_actor, example_window["obs"])
         critic = nets.critic_init(k_critic, example_window["obs"], example_window["action"])
+        if nets.sync_actor_cnn is not None:
+            actor = nets.sync_actor_cnn(actor, critic)
         log_alpha = jnp.log(jnp.float32(cfg.init_alpha))
         return SACState(
             actor=actor, critic=critic, target=critic, log_alpha=log_alpha,
@@ -245,6 +264,9 @@ def make_sac(nets: Networks, cfg: SACConfig, action_dim: int, v_max):
             state.actor, critic, state.log_alpha, batch, ak)
         a_upd, actor_opt = opt.update(a_grad, state.actor_opt, state.actor)
         actor = optax.apply_updates(state.actor, a_upd)
+        if nets.sync_actor_cnn is not None:
+            # Acting runs the actor's CNN: the one the critics' losses just stepped.
+            actor = nets.sync_actor_cnn(actor, critic)
 
         al_loss, al_grad = jax.value_and_grad(alpha_loss)(state.log_alpha, mean_logp, target_entropy)
         al_upd, alpha_opt_state = alpha_opt.update(al_grad, state.alpha_opt, state.log_alpha)

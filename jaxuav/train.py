@@ -104,7 +104,7 @@ def network_config(cfg: TrainConfig, env: Env) -> NetworkConfig:
         agent=cfg.agent, obs=cfg.obs, image_hw=hw, d_model=cfg.d_model, num_heads=cfg.num_heads,
         num_layers=cfg.num_layers, mem_len=cfg.window, ff_dim=4 * cfg.d_model, action_dim=env.action_size,
         mlp_hidden=cfg.mlp_hidden, dtype=cfg.dtype, scan_layers=cfg.scan_layers, cnn_chunk=cfg.cnn_chunk,
-        cnn_conv=cfg.cnn_conv, share_critic_cnn=cfg.share_critic_cnn,
+        cnn_conv=cfg.cnn_conv, share_critic_cnn=cfg.share_critic_cnn, actor_reads_critic_cnn=cfg.actor_reads_critic_cnn,
     )
 
 

@@ -1,5 +1,6 @@
 """SAC losses against hand-computed values, and learning on problems with known answers."""
 
+import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -312,3 +313,92 @@ def test_shared_critic_cnn_saves_one_twins_cnn_passes_in_an_update():
     saved = forward_backward(batch_size * (length - 1)) + 2 * forward(batch_size * length)
     assert flops[False] - flops[True] == pytest.approx(saved, rel=1e-3), (flops, saved)
     assert flops[True] / flops[False] < 0.7
+
+
+def _image_window(length, hw):
+    return {"obs": {"state": jnp.zeros((length, 10)), "image": jnp.zeros((length,) + hw, jnp.uint8)},
+            "action": jnp.zeros((length, 3)), "reward": jnp.zeros(length), "terminated": jnp.zeros(length),
+            "last": jnp.zeros(length, bool), "first": jnp.zeros(length, bool).at[0].set(True)}
+
+
+def test_actor_reading_the_critic_cnn_saves_its_cnn_passes_in_an_update():
+    """XLA's FLOPs of one update with the shared critic CNN, without and with the actor reading
+    it. Reading it, the actor's forward over all L images in the critic loss and its forward +
+    backward in its own loss go; the critics' forward + backward runs over all L images
+    instead of the L - 1 fitted ones (the actor reads the last one's features too), and the
+    critics' forward in the actor loss serves the actor as well. Difference: an actor forward
+    over L images and a forward + backward over L - 1."""
+    batch_size, length, hw = 2, 3, (128, 128)
+    flops = {}
+    for reads in (False, True):
+        nets = make_networks(NetworkConfig(obs="multimodal", image_hw=hw, num_layers=1, mem_len=length - 1,
+                                           cnn_chunk=0, share_critic_cnn=True, actor_reads_critic_cnn=reads))
+        init, update = S.make_sac(nets, SACConfig(), 3, 2.0)
+        window = _image_window(length, hw)
+        state = jax.eval_shape(init, jax.random.key(0), window)
+        batch = jax.tree.map(lambda x: jnp.zeros((batch_size,) + x.shape, x.dtype), window)
+        flops[reads] = jax.jit(update).lower(state, batch, jax.random.key(1)).cost_analysis()["flops"]
+
+    cnn = CNN(NetworkConfig(obs="multimodal", image_hw=hw, cnn_chunk=0))
+    params = jax.eval_shape(cnn.init, jax.random.key(0), jnp.zeros((1,) + hw, jnp.uint8))
+
+    def cost(fn, images):
+        return jax.jit(fn).lower(params, jnp.zeros((images,) + hw, jnp.uint8)).cost_analysis()["flops"]
+
+    forward = cost(cnn.apply, batch_size * length)
+    forward_backward = cost(jax.grad(lambda p, x: jnp.sum(cnn.apply(p, x))), batch_size * (length - 1))
+    assert flops[False] - flops[True] == pytest.approx(forward + forward_backward, rel=2e-3), (flops, forward)
+    assert flops[True] / flops[False] < 0.75
+
+
+def test_actor_reading_the_critic_cnn_acts_with_the_cnn_the_critics_trained():
+    """The actor's CNN slot is the critics' CNN after init and after every update; the actor's
+    loss puts no gradient into it; and the actor on raw images (acting) gives what it gives
+    on the critics' features (its losses). MLP-SAC in numbers; GTrXL-SAC, whose CNN nests
+    one module deeper, by the structure of its initial state (compiling its update here
+    would take 100 s on the 2-core CPU)."""
+    hw, length = (128, 128), 3
+
+    def sac(agent):
+        nets = make_networks(NetworkConfig(agent=agent, obs="multimodal", image_hw=hw, num_layers=1,
+                                           mem_len=length - 1, cnn_chunk=0, share_critic_cnn=True,
+                                           actor_reads_critic_cnn=True))
+        return (nets,) + S.make_sac(nets, SACConfig(), 3, 2.0)
+
+    window = _image_window(length, hw)
+    nets, init, _ = sac("gtrxl")
+    shapes = jax.eval_shape(init, jax.random.key(0), window)
+    plain = jax.eval_shape(make_networks(dataclasses.replace(nets.config, actor_reads_critic_cnn=False)).actor_init,
+                           jax.random.key(0), window["obs"])
+    assert jax.tree.structure(shapes.actor) == jax.tree.structure(plain)
+    nets, init, update = sac("mlp")
+    window["obs"]["image"] = jax.random.randint(jax.random.key(5), (length,) + hw, 0, 256).astype(jnp.uint8)
+    window["obs"]["state"] = jax.random.normal(jax.random.key(6), (length, 10))
+    window["action"] = jax.random.uniform(jax.random.key(7), (length, 3), minval=-1, maxval=1)
+    batch = jax.tree.map(lambda x: jnp.stack([x, x]), window)
+
+    def actor_cnn(actor):
+        return [v for p, v in jax.tree_util.tree_flatten_with_path(actor)[0] if "'cnn'" in jax.tree_util.keystr(p)]
+
+    def same_cnn(actor, critic):
+        mine, theirs = actor_cnn(actor), jax.tree.leaves(critic["cnn"])
+        assert len(mine) == len(theirs) > 0
+        for a, b in zip(mine, theirs):
+            np.testing.assert_array_equal(a, b)
+
+    state = jax.jit(init)(jax.random.key(0), window)
+    same_cnn(state.actor, state.critic)
+    before = actor_cnn(state.actor)
+    grads = jax.grad(lambda a: S.actor_loss(nets, 2.0, a, state.critic, state.log_alpha, window, jax.random.key(1))[0])(
+        state.actor)
+    assert all(float(jnp.max(jnp.abs(g))) == 0.0 for g in actor_cnn(grads))
+    assert max(float(jnp.max(jnp.abs(g))) for g in jax.tree.leaves(grads)) > 0
+    new, _ = jax.jit(update)(state, batch, jax.random.key(2))
+    same_cnn(new.actor, new.critic)
+    assert any(float(jnp.max(jnp.abs(a - b))) > 0 for a, b in zip(actor_cnn(new.actor), before))  # the critics' step
+    on_images = nets.actor_window(new.actor, window["obs"], window["first"])
+    on_features = nets.actor_window(new.actor, nets.critic_features(new.critic, window["obs"]), window["first"])
+    for a, b in zip(on_images, on_features):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="actor_reads_critic_cnn needs share_critic_cnn"):
+        NetworkConfig(obs="multimodal", image_hw=hw, actor_reads_critic_cnn=True)

@@ -581,3 +581,9 @@ def test_network_sizes_follow_the_config():
     assert T.network_config(shared, OneStep()).share_critic_cnn
     with pytest.raises(ValueError, match="share_critic_cnn = true with obs = 'sensor'"):
         C.override(C.preset("cpu"), ["share_critic_cnn=true"])
+    assert not default.actor_reads_critic_cnn  # Table 1: the actor trains its own CNN
+    reads = C.override(shared, ["actor_reads_critic_cnn=true"])
+    assert T.network_config(reads, OneStep()).actor_reads_critic_cnn
+    with pytest.raises(ValueError, match="actor_reads_critic_cnn = true with share_critic_cnn = false.*set "
+                                         "share_critic_cnn = true"):
+        C.override(C.preset("cpu", obs="multimodal"), ["actor_reads_critic_cnn=true"])
