@@ -39,15 +39,21 @@ step() {  # step NAME SECONDS COMMAND...
 }
 [ $dry = 1 ] || nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv >> "$R/queue.log" 2>&1
 
-# Issue 7, sensor: MLP-SAC with 2,048 drones, the gpu preset's updates a step (n_step 10 is the
-# preset's now), seeds 0-2 one after the other in one process. At 1,024 seeds 0 and 1 reached
-# 90% within 5 minutes and seed 2 stopped at the S-curve, both sharing an H100 (3.9M env
-# steps) and alone on an H200 (7.5M); its final policy flies into the S-curve's first wall
-# on the left, where the gap is on the right (BENCHMARKS.md, 2026-12-21 eighteenth and
-# nineteenth sessions). Twice the drones for the same updates: twice the episodes, so twice
-# the S-curve attempts, that an update draws from, and each update's batch older by half as
-# many updates. GTrXL-SAC's seed 2 went through at n_step 10 (twentieth session).
-step mlp_2048 1050 python3 bench/bench_train.py corridor --agent mlp --minutes 5 --seeds 0 1 2 --drones 2048
+# Issue 7, sensor: MLP-SAC with 16 updates of 512 a step (the gpu preset takes 4), seeds 0-2
+# one after the other in one process, at the preset's 1,024 drones and then at 2,048. At 4 a
+# step, 2 of 3 seeds reached 90% within 5 minutes both at 1,024 drones (H100, 2026-12-21)
+# and at 2,048 (H200, 2026-12-22), the stalled seed passing 3 obstacles at nearly every
+# evaluation. At 1,024 the seeds that got through needed 2.3-2.7M env steps (8.8-10.4k
+# updates; the CPU's three seeds 2.1-2.7M), at 2,048 12.9M and 20.5M (25k and 40k updates):
+# each transition replayed half as often cost 5-8x the env steps. On the H200 the chunk's
+# iteration is about 9 ms of env step at either size and 0.45 ms an update, so 16 updates a
+# step run about 990 updates/s where 4 ran 375 (BENCHMARKS.md, 2026-12-22, twenty-first
+# session): whether four times the replay of each transition, at about 1.5x the chunk's
+# time an env step (16 ms an iteration, not 10.7), takes all three seeds through.
+step mlp_g16 1050 python3 bench/bench_train.py corridor --agent mlp --minutes 5 --seeds 0 1 2 \
+    --set sac.grad_updates_per_step=16
+step mlp_2048_g16 1050 python3 bench/bench_train.py corridor --agent mlp --minutes 5 --seeds 0 1 2 --drones 2048 \
+    --set sac.grad_updates_per_step=16
 # Issue 7, multimodal: 90% in 10 minutes is the target. The gpu_images preset (one CNN for
 # both twin critics, n_step 1) reached 100% at one evaluation, 470 s into its 10 minutes, seed
 # 0, at 659 env steps/s on an H100, the update's CNN nearly all of it; its later evaluations
@@ -64,6 +70,11 @@ mm_chunk() {  # mm_chunk CNN_CHUNK CNN_CONV: one timed multimodal chunk, step mm
         --set cnn_chunk=$1 --set cnn_conv=$2
 }
 mm_chunk 1 xla
+# The actor on the critics' CNN with the gradient stopped (DrQ): 5 CNN passes an update
+# instead of 9 (tests/test_sac.py counts them); not yet in a preset, nor timed.
+step mm_chunk1_xla_actor 240 python3 bench/bench_compile.py --agents gtrxl --layouts unrolled --obs multimodal \
+    --preset gpu_images --drones 256 --chunks 3 --no-eval --set random_steps=0 --set iters_per_chunk=20 \
+    --set actor_reads_critic_cnn=true
 mm_chunk 0 xla
 mm_chunk 0 patches
 best="1 xla"
@@ -71,7 +82,10 @@ best="1 xla"
 import json, pathlib, sys
 rows = []
 for f in pathlib.Path(sys.argv[1]).glob("mm_chunk*/bench_compile.json"):
-    chunk, conv = f.parent.name[len("mm_chunk"):].split("_")
+    parts = f.parent.name[len("mm_chunk"):].split("_")
+    if len(parts) != 2:  # a variant beyond cnn_chunk and cnn_conv (mm_chunk1_xla_actor): not the preset's
+        continue
+    chunk, conv = parts
     for r in json.loads(f.read_text())["rows"]:
         if r.get("learning_fraction_last_chunk") == 1.0:
             rows.append((r["env_steps_per_s_last_chunk"], chunk, conv))
