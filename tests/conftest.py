@@ -10,10 +10,10 @@ keeps its place after them.
 
 FILE_SECONDS = {
     "test_eval.py": 290,
-    "test_train.py": 285,
+    "test_train.py": 305,
     "test_networks.py": 280,
     "test_env.py": 270,
-    "test_sac.py": 200,
+    "test_sac.py": 255,
     "test_expert.py": 200,
     "test_scene.py": 90,
     "test_flight.py": 70,
