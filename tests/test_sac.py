@@ -354,24 +354,22 @@ def test_actor_reading_the_critic_cnn_saves_its_cnn_passes_in_an_update():
 def test_actor_reading_the_critic_cnn_acts_with_the_cnn_the_critics_trained():
     """The actor's CNN slot is the critics' CNN after init and after every update; the actor's
     loss puts no gradient into it; and the actor on raw images (acting) gives what it gives
-    on the critics' features (its losses). MLP-SAC in numbers; GTrXL-SAC, whose CNN nests
-    one module deeper, by the structure of its initial state (compiling its update here
-    would take 100 s on the 2-core CPU)."""
+    on the critics' features (its losses). MLP-SAC in numbers; GTrXL-SAC's actor, whose CNN
+    nests one module deeper, takes the critics' CNN in its own structure (compiling its
+    update would take 100 s on the 2-core CPU)."""
     hw, length = (128, 128), 3
 
-    def sac(agent):
-        nets = make_networks(NetworkConfig(agent=agent, obs="multimodal", image_hw=hw, num_layers=1,
-                                           mem_len=length - 1, cnn_chunk=0, share_critic_cnn=True,
-                                           actor_reads_critic_cnn=True))
-        return (nets,) + S.make_sac(nets, SACConfig(), 3, 2.0)
+    def config(agent):
+        return NetworkConfig(agent=agent, obs="multimodal", image_hw=hw, num_layers=1, mem_len=length - 1,
+                             cnn_chunk=0, share_critic_cnn=True, actor_reads_critic_cnn=True)
 
     window = _image_window(length, hw)
-    nets, init, _ = sac("gtrxl")
-    shapes = jax.eval_shape(init, jax.random.key(0), window)
-    plain = jax.eval_shape(make_networks(dataclasses.replace(nets.config, actor_reads_critic_cnn=False)).actor_init,
-                           jax.random.key(0), window["obs"])
-    assert jax.tree.structure(shapes.actor) == jax.tree.structure(plain)
-    nets, init, update = sac("mlp")
+    gtrxl = make_networks(config("gtrxl"))
+    actor = jax.eval_shape(gtrxl.actor_init, jax.random.key(0), window["obs"])
+    critic = jax.eval_shape(gtrxl.critic_init, jax.random.key(1), window["obs"], window["action"])
+    assert jax.tree.structure(gtrxl.sync_actor_cnn(actor, critic)) == jax.tree.structure(actor)
+    nets = make_networks(config("mlp"))
+    init, update = S.make_sac(nets, SACConfig(), 3, 2.0)
     window["obs"]["image"] = jax.random.randint(jax.random.key(5), (length,) + hw, 0, 256).astype(jnp.uint8)
     window["obs"]["state"] = jax.random.normal(jax.random.key(6), (length, 10))
     window["action"] = jax.random.uniform(jax.random.key(7), (length, 3), minval=-1, maxval=1)
@@ -389,8 +387,8 @@ def test_actor_reading_the_critic_cnn_acts_with_the_cnn_the_critics_trained():
     state = jax.jit(init)(jax.random.key(0), window)
     same_cnn(state.actor, state.critic)
     before = actor_cnn(state.actor)
-    grads = jax.grad(lambda a: S.actor_loss(nets, 2.0, a, state.critic, state.log_alpha, window, jax.random.key(1))[0])(
-        state.actor)
+    grads = jax.jit(jax.grad(lambda a: S.actor_loss(nets, 2.0, a, state.critic, state.log_alpha, window,
+                                                    jax.random.key(1))[0]))(state.actor)
     assert all(float(jnp.max(jnp.abs(g))) == 0.0 for g in actor_cnn(grads))
     assert max(float(jnp.max(jnp.abs(g))) for g in jax.tree.leaves(grads)) > 0
     new, _ = jax.jit(update)(state, batch, jax.random.key(2))
