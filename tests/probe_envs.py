@@ -70,7 +70,23 @@ class ArrayObs(OneStep):
         return 2
 
 
-class Recall(Env):
+class _Probe(Env):
+    """A probe with a 2-vector state observation and one action."""
+
+    @property
+    def observation_size(self):
+        return {"state": (2,)}
+
+    @property
+    def action_size(self):
+        return 1
+
+    @property
+    def backend(self):
+        return "probe"
+
+
+class Recall(_Probe):
     """A cue c = +-1 is shown at the first step only; `delay` steps later comes the one step
     that pays: reward 1 - sum_i (a_i - 0.5 c)^2, then termination (every other reward is 0).
 
@@ -99,20 +115,9 @@ class Recall(Env):
         return state.replace(obs=self._obs(c, t + 1), reward=r, done=pays.astype(jnp.float32),
                              metrics={"episode/return": r}, info={**state.info, "t": t + 1})
 
-    @property
-    def observation_size(self):
-        return {"state": (2,)}
-
-    @property
-    def action_size(self):
-        return 1
-
-    @property
-    def backend(self):
-        return "probe"
 
 
-class Lasting(Env):
+class Lasting(_Probe):
     """Episodes of 1 to `longest` steps, the length L drawn at reset and observed (obs =
     (L, t)); the reward of a step is 0.1 t + a_0, the return its sum, and the episode ends
     at t = L. Steps after the end change nothing. For the evaluation's early stop: its
@@ -136,15 +141,3 @@ class Lasting(Env):
         return state.replace(obs={"state": jnp.stack([length, t2])}, reward=r.astype(jnp.float32),
                              done=(t2 >= length).astype(jnp.float32),
                              metrics={"episode/return": m["episode/return"] + r, "episode/steps": t2})
-
-    @property
-    def observation_size(self):
-        return {"state": (2,)}
-
-    @property
-    def action_size(self):
-        return 1
-
-    @property
-    def backend(self):
-        return "probe"

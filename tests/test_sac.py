@@ -282,24 +282,38 @@ def test_run_chunk_compiles_once():
     assert tr.run_chunk._cache_size() == 1
 
 
-def test_shared_critic_cnn_saves_one_twins_cnn_passes_in_an_update():
-    """XLA's count of one update's FLOPs (lowered, not compiled) with the twins' own CNNs and
-    with one shared CNN. Shared, the update runs the CNN once where the twins ran it twice:
-    the critics' forward + backward over the fitted positions (L - 1 images a window at
-    n_step 1), the target twins' forward over all L, and the critics' forward over all L in
-    the actor loss. The difference is exactly those three CNN costs, counted on their own."""
+def _image_window(length, hw):
+    return {"obs": {"state": jnp.zeros((length, 10)), "image": jnp.zeros((length,) + hw, jnp.uint8)},
+            "action": jnp.zeros((length, 3)), "reward": jnp.zeros(length), "terminated": jnp.zeros(length),
+            "last": jnp.zeros(length, bool), "first": jnp.zeros(length, bool).at[0].set(True)}
+
+
+def test_sharing_the_critic_cnn_saves_exactly_its_passes_in_an_update():
+    """XLA's count of one update's FLOPs (lowered, not compiled) with the twins' own CNNs, one
+    shared CNN, and the actor reading that one too, against the CNN's own costs.
+
+    Shared, the update runs the CNN once where the twins ran it twice: the critics' forward +
+    backward over the fitted positions (L - 1 images a window at n_step 1), the target twins'
+    forward over all L, and the critics' forward over all L in the actor loss.
+    The actor reading it: the actor's forward over all L images in the critic loss and its
+    forward + backward in its own loss go; the critics' forward + backward runs over all L
+    images instead of L - 1 (the actor reads the last one's features too), and the critics'
+    forward in the actor loss serves the actor as well. So an actor forward over L images and
+    a forward + backward over L - 1 go."""
     batch_size, length, hw = 2, 3, (128, 128)
-    flops = {}
-    for share in (False, True):
+    window = _image_window(length, hw)
+    batch = jax.tree.map(lambda x: jnp.zeros((batch_size,) + x.shape, x.dtype), window)
+
+    def update_flops(**net):
         nets = make_networks(NetworkConfig(obs="multimodal", image_hw=hw, num_layers=1, mem_len=length - 1,
-                                           cnn_chunk=0, share_critic_cnn=share))
+                                           cnn_chunk=0, **net))
         init, update = S.make_sac(nets, SACConfig(), 3, 2.0)
-        window = {"obs": {"state": jnp.zeros((length, 10)), "image": jnp.zeros((length,) + hw, jnp.uint8)},
-                  "action": jnp.zeros((length, 3)), "reward": jnp.zeros(length), "terminated": jnp.zeros(length),
-                  "last": jnp.zeros(length, bool), "first": jnp.zeros(length, bool).at[0].set(True)}
         state = jax.eval_shape(init, jax.random.key(0), window)
-        batch = jax.tree.map(lambda x: jnp.zeros((batch_size,) + x.shape, x.dtype), window)
-        flops[share] = jax.jit(update).lower(state, batch, jax.random.key(1)).cost_analysis()["flops"]
+        return jax.jit(update).lower(state, batch, jax.random.key(1)).cost_analysis()["flops"]
+
+    own = update_flops()
+    shared = update_flops(share_critic_cnn=True)
+    reads = update_flops(share_critic_cnn=True, actor_reads_critic_cnn=True)
 
     cnn = CNN(NetworkConfig(obs="multimodal", image_hw=hw, cnn_chunk=0))
     params = jax.eval_shape(cnn.init, jax.random.key(0), jnp.zeros((1,) + hw, jnp.uint8))
@@ -309,45 +323,11 @@ def test_shared_critic_cnn_saves_one_twins_cnn_passes_in_an_update():
 
     forward = lambda images: cost(cnn.apply, images)
     forward_backward = lambda images: cost(jax.grad(lambda p, x: jnp.sum(cnn.apply(p, x))), images)
-    saved = forward_backward(batch_size * (length - 1)) + 2 * forward(batch_size * length)
-    assert flops[False] - flops[True] == pytest.approx(saved, rel=1e-3), (flops, saved)
-    assert flops[True] / flops[False] < 0.7
-
-
-def _image_window(length, hw):
-    return {"obs": {"state": jnp.zeros((length, 10)), "image": jnp.zeros((length,) + hw, jnp.uint8)},
-            "action": jnp.zeros((length, 3)), "reward": jnp.zeros(length), "terminated": jnp.zeros(length),
-            "last": jnp.zeros(length, bool), "first": jnp.zeros(length, bool).at[0].set(True)}
-
-
-def test_actor_reading_the_critic_cnn_saves_its_cnn_passes_in_an_update():
-    """XLA's FLOPs of one update with the shared critic CNN, without and with the actor reading
-    it. Reading it, the actor's forward over all L images in the critic loss and its forward +
-    backward in its own loss go; the critics' forward + backward runs over all L images
-    instead of the L - 1 fitted ones (the actor reads the last one's features too), and the
-    critics' forward in the actor loss serves the actor as well. Difference: an actor forward
-    over L images and a forward + backward over L - 1."""
-    batch_size, length, hw = 2, 3, (128, 128)
-    flops = {}
-    for reads in (False, True):
-        nets = make_networks(NetworkConfig(obs="multimodal", image_hw=hw, num_layers=1, mem_len=length - 1,
-                                           cnn_chunk=0, share_critic_cnn=True, actor_reads_critic_cnn=reads))
-        init, update = S.make_sac(nets, SACConfig(), 3, 2.0)
-        window = _image_window(length, hw)
-        state = jax.eval_shape(init, jax.random.key(0), window)
-        batch = jax.tree.map(lambda x: jnp.zeros((batch_size,) + x.shape, x.dtype), window)
-        flops[reads] = jax.jit(update).lower(state, batch, jax.random.key(1)).cost_analysis()["flops"]
-
-    cnn = CNN(NetworkConfig(obs="multimodal", image_hw=hw, cnn_chunk=0))
-    params = jax.eval_shape(cnn.init, jax.random.key(0), jnp.zeros((1,) + hw, jnp.uint8))
-
-    def cost(fn, images):
-        return jax.jit(fn).lower(params, jnp.zeros((images,) + hw, jnp.uint8)).cost_analysis()["flops"]
-
-    forward = cost(cnn.apply, batch_size * length)
-    forward_backward = cost(jax.grad(lambda p, x: jnp.sum(cnn.apply(p, x))), batch_size * (length - 1))
-    assert flops[False] - flops[True] == pytest.approx(forward + forward_backward, rel=2e-3), (flops, forward)
-    assert flops[True] / flops[False] < 0.75
+    fb_fitted, f_all = forward_backward(batch_size * (length - 1)), forward(batch_size * length)
+    assert own - shared == pytest.approx(fb_fitted + 2 * f_all, rel=1e-3), (own, shared)
+    assert shared / own < 0.7
+    assert shared - reads == pytest.approx(f_all + fb_fitted, rel=2e-3), (shared, reads)
+    assert reads / shared < 0.75
 
 
 def test_actor_reading_the_critic_cnn_acts_with_the_cnn_the_critics_trained():
