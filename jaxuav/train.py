@@ -19,10 +19,11 @@ Jit nesting (the one place it is written down):
                               { replay.sample (burn_in + eta + n_step records per window)
                                 -> vmap over windows of the SAC losses
                                 -> optax steps -> soft target update }) }
-    evaluate  = jit(vmap over episodes of reset, scan over max_episode_steps of the
-                deterministic policy)
+    evaluate  = jit(vmap over episodes of reset, while_loop of the deterministic policy
+                until every episode has ended or max_episode_steps)
     Python: a loop over chunks only, for logging, evaluation, NaN checks and checkpoints
-    (`fit`); nothing inside a chunk returns to Python.
+    (`fit`; a checkpoint is written on a background thread); nothing inside a chunk returns
+    to Python.
 
 The trainer accepts any brax `Env` whose observation is an array (taken as 'state') or a
 dict of arrays; `AutoReset` adds the deferred reset that keeps each episode's last
