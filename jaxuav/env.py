@@ -268,7 +268,8 @@ class CorridorEnv(Env):
         v = flight.velocity(drone)
 
         ep = info["episode"]
-        terms, passed = reward_terms(rp, layout.obstacle_y, ep.passed, p_prev, p, v, collision, self.goal)
+        terms, passed = reward_terms(rp, layout.obstacle_y, ep.passed, p_prev, p, v, collision, self.goal,
+                                     world.drone_radius)
         safety = jnp.where(clear_obstacles < rp.d_safe, rp.safety_penalty, 0.0)
         reward = jnp.sum(terms) + safety
 

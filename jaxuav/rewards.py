@@ -39,16 +39,21 @@ class RewardParams:
     r2_progress: float = 0.0
 
 
-def reward_terms(rp: RewardParams, obstacle_y, passed_before, p_prev, p, v, collision, goal):
+def reward_terms(rp: RewardParams, obstacle_y, passed_before, p_prev, p, v, collision, goal, radius=0.0):
     """[r1, r2, r3, r4, r5] for one decision, and the new pass count.
 
     `obstacle_y` [N_b, 2] near/far y edges; `passed_before` obstacles already rewarded;
-    `goal` the point d of eq. 26. An obstacle counts as passed when its far edge lies behind
-    p without a collision this step; each is rewarded once, the k-th with 2 (1 + k / N_b).
+    `goal` the point d of eq. 26; `radius` the drone's. An obstacle counts as passed when its
+    far edge lies behind p; each is rewarded once, the k-th with 2 (1 + k / N_b). On a
+    collision step p is the point of contact, and only obstacles whose far edge lies more than
+    `radius` behind it count: the drone cannot be touching those, so an obstacle crossed
+    before a crash into a wall or the next obstacle in the same decision is still counted,
+    while the one the drone hits as its centre crosses the far edge is not.
     """
     n_b = obstacle_y.shape[0]
     behind = jnp.sum(obstacle_y[:, 1] < p[1]).astype(jnp.int32)
-    passed = jnp.maximum(passed_before, jnp.where(collision, passed_before, behind))
+    clear = jnp.sum(obstacle_y[:, 1] + radius < p[1]).astype(jnp.int32)
+    passed = jnp.maximum(passed_before, jnp.where(collision, clear, behind))
     k = jnp.arange(1, n_b + 1)
     newly = (k > passed_before) & (k <= passed)
     r1 = jnp.sum(jnp.where(newly, rp.pass_base * (1.0 + k / max(n_b, 1)), 0.0))

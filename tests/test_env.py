@@ -17,9 +17,12 @@ GOAL = np.array([0.0, 35.0, 1.0])  # d = (0, goal_y, start_z)
 GOAL_NORM = float(np.hypot(35.0, 1.0))  # ||d||
 
 
+R = scene.DEFAULT_DRONE_RADIUS  # 0.25 m
+
+
 def terms(passed_before, p_prev, p, v, collision=False):
     t, passed = E.reward_terms(RP, OY, jnp.int32(passed_before), jnp.array(p_prev), jnp.array(p),
-                               jnp.array(v), jnp.bool_(collision), GOAL)
+                               jnp.array(v), jnp.bool_(collision), GOAL, R)
     return np.asarray(t), int(passed)
 
 
@@ -35,10 +38,23 @@ def test_reward_passing_obstacle_2_of_4():
 
 
 def test_reward_collision():
-    # Flying into the cylinder: no pass reward even if the far edge would be behind.
+    # Touching the cylinder with the centre 0.1 m (< R) beyond its far edge (5.5): the drone
+    # may be touching that obstacle, so it is not passed.
     t, passed = terms(0, [0.0, 4.0, 1.0], [0.0, 5.6, 1.0], [0.3, 0.5, 0.0], collision=True)
     assert passed == 0
     np.testing.assert_allclose(t, [0.0, 1.6 / GOAL_NORM, 0.03 * 0.5, 0.0, -2.0], rtol=1e-6)
+    # Without a collision the same step passes it.
+    assert terms(0, [0.0, 4.0, 1.0], [0.0, 5.6, 1.0], [0.3, 0.5, 0.0])[1] == 1
+
+
+def test_reward_obstacle_crossed_before_a_crash_in_the_same_decision_counts():
+    # Out of the beam (far edge 20.2) and into the floor at y = 20.5, 0.3 m > R = 0.25 m beyond it: the
+    # beam was passed before the contact, so r1 pays it along with r5.
+    t, passed = terms(1, [0.0, 19.9, 0.4], [0.0, 20.5, 0.25], [0.0, 1.5, -1.0], collision=True)
+    assert passed == 2
+    assert t[0] == pytest.approx(2 * (1 + 2 / 4)) and t[4] == -2.0
+    # A crash never takes back a pass already counted.
+    assert terms(2, [0.0, 20.5, 1.0], [0.0, 20.3, 1.0], [0.0, -1.0, 0.0], collision=True)[1] == 2
 
 
 def test_reward_moving_backwards():
@@ -303,7 +319,9 @@ def test_episode_ends_at_the_first_event_substep():
     touching the sphere at y = 8.9 (contact at 8.15) later in the same decision succeeds; the
     drone climbing out of the altitude band (z <= 2) stops where it left it; the drone whose
     contact with the box (front face at y = 8.25, contact from y = 8) comes in the substep that
-    crosses the goal fails there."""
+    crosses the goal fails there; the drone that crosses the first sphere's far edge (y = 3.5)
+    and then touches the left wall (contact at x = -1.75) more than its radius beyond that edge
+    has passed the sphere."""
     text = """
 name = "events"
 [corridor]
@@ -337,15 +355,23 @@ size = [1.0, 0.5, 1.0]
         flown = flight.fly(env.world, s.info["layout"], drone, command, env.config.flight)
         return (flight.position(s.pipeline_state), flight.position(flown), s.done, s.info["truncation"],
                 s.metrics["episode/collision"], s.metrics["episode/success"], s.info["clearance"],
-                s.metrics["reward/r2"], s.metrics["episode/time_to_goal"])
+                s.metrics["reward/r2"], s.metrics["episode/time_to_goal"], s.metrics["episode/obstacles_passed"],
+                s.metrics["reward/r1"])
 
-    p0 = jnp.array([[0.0, 1.9, 1.0], [0.0, 7.6, 1.0], [0.0, 1.0, 1.85], [1.5, 7.6, 1.0]])
-    commands = jnp.array([[0.0, 3.0, 0.0], [0.0, 3.0, 0.0], [0.0, 0.0, 3.0], [0.0, 3.0, 0.0]])
-    p, p_flown, done, trunc, coll, succ, clear, r2, ttg = map(np.asarray, jax.jit(jax.vmap(one))(p0, commands))
-    np.testing.assert_array_equal(done, [1, 1, 1, 1])
-    np.testing.assert_array_equal(trunc, [0, 0, 0, 0])
-    np.testing.assert_array_equal(coll, [1, 0, 0, 1])
-    np.testing.assert_array_equal(succ, [0, 1, 0, 0])
+    p0 = jnp.array([[0.0, 1.9, 1.0], [0.0, 7.6, 1.0], [0.0, 1.0, 1.85], [1.5, 7.6, 1.0], [-1.45, 3.45, 1.0]])
+    commands = jnp.array([[0.0, 3.0, 0.0], [0.0, 3.0, 0.0], [0.0, 0.0, 3.0], [0.0, 3.0, 0.0], [-2.0, 3.0, 0.0]])
+    p, p_flown, done, trunc, coll, succ, clear, r2, ttg, passed, r1 = map(np.asarray, jax.jit(jax.vmap(one))(p0, commands))
+    np.testing.assert_array_equal(done, [1, 1, 1, 1, 1])
+    np.testing.assert_array_equal(trunc, [0, 0, 0, 0, 0])
+    np.testing.assert_array_equal(coll, [1, 0, 0, 1, 1])
+    np.testing.assert_array_equal(succ, [0, 1, 0, 0, 0])
+    # Drones 2 and 4 start beyond the first sphere without its credit (the state is set by
+    # hand), so their step counts it: at the goal, and at the box contact 4.5 m past its far
+    # edge. The second sphere lies beyond the goal and is never passed; the crash into the
+    # first sphere counts nothing; the wall crash counts the sphere it cleared on the way.
+    np.testing.assert_array_equal(passed, [0, 1, 0, 1, 1])
+    np.testing.assert_allclose(r1, [0.0, 2.0 * (1 + 1 / 3), 0.0, 2.0 * (1 + 1 / 3), 2.0 * (1 + 1 / 3)], rtol=1e-6)
+    assert p[4, 0] < -1.74 and p[4, 1] > 3.5 + env.world.drone_radius
     # Where the decision's end would have been.
     assert p_flown[0, 1] > 2.4 and p_flown[1, 1] > 8.15 and p_flown[2, 2] > 2.3
     # One substep (0.01 s) at ~3 m/s past the event, no more.
@@ -353,7 +379,7 @@ size = [1.0, 0.5, 1.0]
     np.testing.assert_allclose(np.linalg.norm(p[0] - [0.0, 3.0, 1.0]) - 0.75, clear[0], atol=1e-5)
     assert 8.0 <= p[1, 1] < 8.04 and clear[1] > 0.0
     # The goal at 0.4 m, 3 m/s: crossed in the 14th substep (0.14 s), not at the decision's end.
-    np.testing.assert_allclose(ttg, [0.0, 0.14, 0.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(ttg, [0.0, 0.14, 0.0, 0.0, 0.0], atol=1e-6)
     assert 2.0 < p[2, 2] < 2.04 and clear[2] > 0.0
     assert 8.0 <= p[3, 1] < 8.04 and -0.04 < clear[3] < 0.0
     # r2 scores the flight up to the event: |p_t - p_{t-1}| / ||d||, d = (0, 8, 1).
