@@ -339,6 +339,8 @@ def resume_config(out, total_steps: int | None = None) -> tuple[TrainConfig, dic
     from jaxuav import checkpoint as ckpt
 
     cfg, meta = ckpt.read_config(out, "last")
+    # Here so that a resume blocked by an unfinished step fails before minutes of compile;
+    # the Checkpointer checks again just before the first write, for fresh runs too.
     ckpt.check_finished(out)
     if total_steps is None:
         return cfg, meta
