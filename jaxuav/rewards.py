@@ -39,7 +39,7 @@ class RewardParams:
     r2_progress: float = 0.0
 
 
-def reward_terms(rp: RewardParams, obstacle_y, passed_before, p_prev, p, v, collision, goal, radius=0.0):
+def reward_terms(rp: RewardParams, obstacle_y, passed_before, p_prev, p, v, collision, goal, radius):
     """[r1, r2, r3, r4, r5] for one decision, and the new pass count.
 
     `obstacle_y` [N_b, 2] near/far y edges; `passed_before` obstacles already rewarded;

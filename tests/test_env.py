@@ -74,7 +74,7 @@ def test_reward_r2_progress():
 
     def r2(p_prev, p):
         t, _ = E.reward_terms(rp, OY, jnp.int32(0), jnp.array(p_prev), jnp.array(p), jnp.array([0.0, 1.0, 0.0]),
-                              jnp.bool_(False), GOAL)
+                              jnp.bool_(False), GOAL, R)
         return float(t[1])
 
     assert r2([0.0, 3.0, 1.0], [0.0, 3.4, 1.0]) == pytest.approx(0.4 / GOAL_NORM, rel=1e-5)  # 32 -> 31.6 m
@@ -84,7 +84,7 @@ def test_reward_r2_progress():
     # Halfway between the two readings, half of each.
     half = RP.replace(r2_progress=0.5)
     t, _ = E.reward_terms(half, OY, jnp.int32(0), jnp.array([0.0, 3.0, 1.0]), jnp.array([0.3, 3.4, 1.0]),
-                          jnp.array([0.0, 1.0, 0.0]), jnp.bool_(False), GOAL)
+                          jnp.array([0.0, 1.0, 0.0]), jnp.bool_(False), GOAL, R)
     expected = 0.5 * (0.5 + 32.0 - np.hypot(31.6, 0.3)) / GOAL_NORM
     assert float(t[1]) == pytest.approx(expected, rel=1e-5)
 
@@ -365,7 +365,7 @@ size = [1.0, 0.5, 1.0]
     np.testing.assert_array_equal(trunc, [0, 0, 0, 0, 0])
     np.testing.assert_array_equal(coll, [1, 0, 0, 1, 1])
     np.testing.assert_array_equal(succ, [0, 1, 0, 0, 0])
-    # Drones 2 and 4 start beyond the first sphere without its credit (the state is set by
+    # The second and fourth drones start beyond the first sphere without its credit (the state is set by
     # hand), so their step counts it: at the goal, and at the box contact 4.5 m past its far
     # edge. The second sphere lies beyond the goal and is never passed; the crash into the
     # first sphere counts nothing; the wall crash counts the sphere it cleared on the way.
