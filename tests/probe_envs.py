@@ -116,7 +116,6 @@ class Recall(_Probe):
                              metrics={"episode/return": r}, info={**state.info, "t": t + 1})
 
 
-
 class Lasting(_Probe):
     """Episodes of 1 to `longest` steps, the length L drawn at reset and observed (obs =
     (L, t)); the reward of a step is 0.1 t + a_0, the return its sum, and the episode ends

@@ -1,6 +1,5 @@
 """SAC losses against hand-computed values, and learning on problems with known answers."""
 
-
 import jax
 import jax.numpy as jnp
 import numpy as np
