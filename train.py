@@ -2,6 +2,7 @@
 
     python train.py                                  # CPU default: env1, sensor-only, minutes
     python train.py --preset gpu                     # GPU-sized (the default on a GPU backend)
+    python train.py --agent mlp                      # MLP-SAC (on a GPU the gpu_mlp preset)
     python train.py --obs multimodal --set image_hw=[128,224] --set sac.learning_rate=1e-4
     python train.py --out runs/a --resume            # continue from the last checkpoint
     python train.py --minutes 10                     # stop (with a checkpoint) after 10 minutes
@@ -22,8 +23,8 @@ import sys
 def parse(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--preset", default=None,
-                    help="cpu | gpu | gpu_images | paper | paper_images (default: cpu, or on a GPU backend "
-                         "gpu, gpu_images with --obs multimodal)")
+                    help="cpu | gpu | gpu_mlp | gpu_images | paper | paper_images (default: cpu, or on a GPU "
+                         "backend gpu, gpu_mlp with --agent mlp, gpu_images with --obs multimodal)")
     ap.add_argument("--scene", help="scene TOML file or name in scenes/ (default scenes/env1.toml)")
     ap.add_argument("--agent", choices=["gtrxl", "mlp"])
     ap.add_argument("--obs", choices=["sensor", "multimodal"])
@@ -59,10 +60,10 @@ def main(argv=None) -> int:
         if "scene" in fields:
             fields["scene"] = _scene_name(scene_path(fields["scene"]))
         backend = jax.default_backend()
-        name = args.preset or C.default_preset(backend, args.obs)
+        name = args.preset or C.default_preset(backend, args.obs, args.agent)
         cfg = C.override(C.preset(name, **fields), args.set)
-        if args.preset is None and C.default_preset(backend, cfg.obs) != name:  # `--set obs=multimodal`
-            name = C.default_preset(backend, cfg.obs)
+        if args.preset is None and C.default_preset(backend, cfg.obs, cfg.agent) != name:  # `--set obs=multimodal`
+            name = C.default_preset(backend, cfg.obs, cfg.agent)
             cfg = C.override(C.preset(name, **fields), args.set)
         out = pathlib.Path(args.out or f"runs/{pathlib.Path(cfg.scene).stem}-{cfg.agent}-{cfg.obs}-s{cfg.seed}")
         if out.exists() and not out.is_dir():

@@ -104,7 +104,7 @@ def ours_pendulum(steps, envs, grad, quick):
 
 
 def corridor(agent, obs, minutes, seed, scene, drones, image_hw, preset=None, assignments=()):
-    preset = preset or C.default_preset(jax.default_backend(), obs)
+    preset = preset or C.default_preset(jax.default_backend(), obs, agent)
     sizes = {} if drones is None else {"num_drones": drones}
     cfg = C.preset(preset, agent=agent, obs=obs, seed=seed, scene=scene, total_steps=10**9,
                    eval_episodes=64, image_hw=tuple(image_hw), **sizes)
@@ -202,7 +202,7 @@ def main(argv=None):
     ap.add_argument("--drones", type=int, help="corridor: drones (default: the preset's)")
     ap.add_argument("--image-hw", type=int, nargs=2, default=[144, 256])
     ap.add_argument("--skip-brax", action="store_true")
-    ap.add_argument("--preset", help="corridor: the config preset (default: train.py's, by backend and --obs)")
+    ap.add_argument("--preset", help="corridor: the config preset (default: train.py's, by backend, --agent and --obs)")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="corridor: config overrides, as train.py's --set")
     ap.add_argument("--parallel", action="store_true",

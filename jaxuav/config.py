@@ -10,6 +10,8 @@ Presets:
     gpu     the recipe that reached 90% eval success on env1 within 5 minutes on one GPU in
             three seeds of three (GTrXL-SAC): 1,024 drones, batch 512 x 4 updates a step, the
             paper's window, n-step targets of 10, reward scale 10, spread starts 0.5
+    gpu_mlp the gpu recipe for MLP-SAC (which `--agent mlp` takes on a GPU): 16 updates a
+            step, not 4; three seeds of three reached 90% within 5 minutes
     gpu_images  the gpu recipe, multimodal 144 x 256: 256 drones, batch 32, replay 300,000,
             one-step targets, one CNN for both twin critics
     paper   Table 4 as written (lr 6e-4, replay 100,000, batch 256, 1,000 random steps)
@@ -220,12 +222,25 @@ PRESETS: dict[str, dict[str, Any]] = {
         iters_per_chunk=50, eval_every=2, eval_episodes=64, spread_starts=0.5,
         sac=dict(batch_size=512, window=16, grad_updates_per_step=4, reward_scale=10.0, n_step=10),
     ),
+    # MLP-SAC at the gpu recipe with 16 updates a step: 90% within 5 minutes in seeds 0-2 (H100,
+    # 2026-12-22 twenty-third session: 83.9, 37.1 and 57.5 s, 1.0-1.6M env steps), where at 4
+    # seeds 0 and 1 did and seed 2 stalled before the S-curve for 7.5M env steps. Its update is
+    # cheap beside the env step (about 0.45 ms against 9 ms on an H200), so replaying each
+    # transition four times as often cost the 5-minute runs little: 3.4-3.6e4 env steps/s,
+    # evaluations included. GTrXL-SAC keeps the gpu preset's 4, the setting measured for it.
+    "gpu_mlp": dict(
+        agent="mlp", num_drones=1024, total_steps=4_000_000, random_steps=20_480, replay_size=2_000_000,
+        iters_per_chunk=50, eval_every=2, eval_episodes=64, spread_starts=0.5,
+        sac=dict(batch_size=512, window=16, grad_updates_per_step=16, reward_scale=10.0, n_step=10),
+    ),
     # The gpu recipe with the camera, cut to fit one card: 300,000 uint8 frames of 144 x 256 are
     # 10.3 GiB of replay. One CNN for both twin critics (DrQ's, not Table 2's one each): 1.52x the
     # env steps a second (657 against 432 on an H100), and its 10-minute run reached 100% eval
     # success at 470 s, where the twins' own CNNs passed at most 3 obstacles in their runs.
     # n_step stays 1: at 10 the camera agent passed at most 0.27 obstacles in 10 minutes
-    # (bench/BENCHMARKS.md, 2026-12-21, nineteenth and twentieth sessions).
+    # (bench/BENCHMARKS.md, 2026-12-21, nineteenth and twentieth sessions). cnn_chunk stays 1:
+    # all at once the chunk ran 1.57x faster on an H100, but with 13.9 GiB of temporaries where
+    # 1 needs 1.1 (XLA's plan, beside 10.3 GiB of replay and state; 2026-12-22).
     "gpu_images": dict(
         obs="multimodal", num_drones=256, total_steps=4_000_000, random_steps=20_480, replay_size=300_000,
         iters_per_chunk=50, eval_every=2, eval_episodes=64, spread_starts=0.5, share_critic_cnn=True,
@@ -303,12 +318,14 @@ def preset(name: str = "cpu", **overrides) -> TrainConfig:
     return _build(TrainConfig, _merge(merged, overrides))
 
 
-def default_preset(backend: str, obs: str | None = None) -> str:
-    """The preset a run takes when none is named: cpu, or on a GPU backend gpu (sensor) or
-    gpu_images (multimodal)."""
+def default_preset(backend: str, obs: str | None = None, agent: str | None = None) -> str:
+    """The preset a run takes when none is named: cpu, or on a GPU backend gpu_images
+    (multimodal), gpu_mlp (sensor, MLP-SAC) or gpu (sensor, GTrXL-SAC)."""
     if backend != "gpu":
         return "cpu"
-    return "gpu_images" if obs == "multimodal" else "gpu"
+    if obs == "multimodal":
+        return "gpu_images"
+    return "gpu_mlp" if agent == "mlp" else "gpu"
 
 
 def _merge(a: dict, b: dict) -> dict:

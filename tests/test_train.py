@@ -461,10 +461,33 @@ def test_cli_resume_of_a_complete_run_and_a_hard_interrupt(tmp_path, capsys, mon
     assert "interrupted" in err and "--resume" in err and "Traceback" not in err
 
 
+def test_cli_default_preset_follows_the_backend_agent_and_obs(tmp_path, monkeypatch):
+    cli = _cli()
+    seen = []
+
+    def record(cfg, *a, **k):
+        seen.append(cfg)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(T, "fit", record)
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    for i, argv in enumerate([[], ["--agent", "mlp"], ["--set", "agent=mlp"], ["--agent", "mlp", "--obs", "multimodal"],
+                              ["--preset", "gpu", "--agent", "mlp"], ["--set", "obs=multimodal"]]):
+        assert cli.main(argv + ["--out", str(tmp_path / str(i))]) == 130
+    got = [(c.agent, c.obs, c.sac.grad_updates_per_step, c.num_drones) for c in seen]
+    assert got == [("gtrxl", "sensor", 4, 1024), ("mlp", "sensor", 16, 1024), ("mlp", "sensor", 16, 1024),
+                   ("mlp", "multimodal", 4, 256), ("mlp", "sensor", 4, 1024), ("gtrxl", "multimodal", 4, 256)]
+
+
 def test_default_preset_and_replay_checkpointing_by_size():
-    assert C.default_preset("cpu") == "cpu" and C.default_preset("cpu", "multimodal") == "cpu"
-    assert C.default_preset("gpu") == "gpu" and C.default_preset("gpu", "sensor") == "gpu"
-    assert C.default_preset("gpu", "multimodal") == "gpu_images"
+    assert C.default_preset("cpu") == "cpu" and C.default_preset("cpu", "multimodal", "mlp") == "cpu"
+    assert C.default_preset("gpu") == "gpu" and C.default_preset("gpu", "sensor", "gtrxl") == "gpu"
+    assert C.default_preset("gpu", "sensor", "mlp") == "gpu_mlp"
+    assert C.default_preset("gpu", "multimodal") == "gpu_images" == C.default_preset("gpu", "multimodal", "mlp")
+    # gpu_mlp is the gpu recipe with MLP-SAC and 16 updates a step, nothing else.
+    gpu, mlp = C.to_dict(C.preset("gpu", agent="mlp")), C.to_dict(C.preset("gpu_mlp"))
+    assert mlp["sac"].pop("grad_updates_per_step") == 16 and gpu["sac"].pop("grad_updates_per_step") == 4
+    assert mlp == gpu
     key = jax.random.PRNGKey(0)
 
     def replay_of(cfg):
