@@ -17,6 +17,11 @@ The MLP agent, same env and sizes, is the baseline in the same run (the differen
 GTrXL); the GTrXL is compiled with its layers unrolled (the default) and scanned unless
 `--layouts` names one. With `JAX_COMPILATION_CACHE_DIR` set and warm, "compile" is the
 cache's load time.
+Every row carries XLA's memory plan of the chunk (`chunk_argument_gib`: replay and state;
+`chunk_temp_gib`: the temporaries); `--memory-only` compiles the chunk against abstract shapes
+and stops there, so a size that would not fit the card can be weighed on any machine:
+    python bench/bench_compile.py --memory-only --agents gtrxl --layouts unrolled --obs multimodal \
+        --preset gpu_images --drones 256 --set cnn_chunk=0
 Writes $OUT/bench_compile.json when $OUT is set.
 """
 
@@ -57,13 +62,22 @@ def measure(agent: str, layout: str | None, args) -> dict:
     key = jax.random.PRNGKey(0)
     row = {"agent": agent, "layers": layout, "obs": args.obs, "drones": cfg.num_drones, "batch": cfg.sac.batch_size,
            "grad_updates_per_step": cfg.sac.grad_updates_per_step, "iters_per_chunk": cfg.iters_per_chunk}
-    ts, row["init_s"] = _timed(lambda: tr.init(key))  # compile included: init is run once
+    if args.memory_only:  # abstract shapes: nothing is allocated or run
+        ts = jax.eval_shape(tr.init, key)
+    else:
+        ts, row["init_s"] = _timed(lambda: tr.init(key))  # compile included: init is run once
     # The compiled chunk holds the learning branch whether or not the timed chunks take it
     # (it waits for random_steps and a full window in the replay): compile times do not
     # depend on it, run times do (learning_fraction_last_chunk says which was timed).
     lowered, row["chunk_lower_s"] = _timed(lambda: tr.run_chunk.lower(ts))
     row["chunk_stablehlo_mb"] = round(len(lowered.as_text()) / 1e6, 2)
     chunk, row["chunk_compile_s"] = _timed(lambda: lowered.compile())
+    mem = chunk.memory_analysis()  # XLA's plan: a card holds the arguments (replay, state) and the temporaries
+    if mem is not None:
+        row["chunk_argument_gib"] = round(mem.argument_size_in_bytes / 2**30, 2)
+        row["chunk_temp_gib"] = round(mem.temp_size_in_bytes / 2**30, 2)
+    if args.memory_only:
+        return row
     times = []
     for _ in range(args.chunks):
         (ts, m), dt = _timed(lambda: chunk(ts))
@@ -95,6 +109,8 @@ def main(argv=None):
     ap.add_argument("--eval-episodes", type=int, default=64)
     ap.add_argument("--chunks", type=int, default=3, help="timed runs of the compiled chunk")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="config overrides")
+    ap.add_argument("--memory-only", action="store_true",
+                    help="compile the chunk against abstract shapes and report its memory plan; run nothing")
     ap.add_argument("--no-eval", action="store_true",
                     help="time the training chunk only (compile_total_s then leaves out the evaluation)")
     args = ap.parse_args(argv)
