@@ -4,7 +4,7 @@
 # until MARKER appears in queue.log or SECONDS have passed, then copy the finished text results
 # into $OUT (when set), so a call cut off by its time limit still returns what was done.
 #
-#     bash bench/collect.sh SECONDS "end mm_train" [RESULTS_DIR]   # default runs/pending-<UTC date>
+#     bash bench/collect.sh SECONDS "end mm_train_chunk0" [RESULTS_DIR]   # default runs/pending-<UTC date>
 #
 # Name RESULTS_DIR (here and to pending.sh) when the calls may straddle midnight UTC: the
 # default follows each call's own date.
@@ -15,7 +15,7 @@
 # counts are kept in RESULTS_DIR/.seen/).
 set -u
 wait_s=${1:?seconds to follow}
-marker=${2:?a queue.log marker to stop at, e.g. "end mm_train" or "all done"}
+marker=${2:?a queue.log marker to stop at, e.g. "end mm_train_chunk0" or "all done"}
 cd "$(dirname "$0")/.."
 R=${3:-runs/pending-$(date -u +%Y%m%d)}
 mkdir -p "$R/.seen"
