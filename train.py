@@ -62,7 +62,7 @@ def main(argv=None) -> int:
         backend = jax.default_backend()
         name = args.preset or C.default_preset(backend, args.obs, args.agent)
         cfg = C.override(C.preset(name, **fields), args.set)
-        if args.preset is None and C.default_preset(backend, cfg.obs, cfg.agent) != name:  # `--set obs=multimodal`
+        if args.preset is None and C.default_preset(backend, cfg.obs, cfg.agent) != name:  # `--set obs=...`, `--set agent=...`
             name = C.default_preset(backend, cfg.obs, cfg.agent)
             cfg = C.override(C.preset(name, **fields), args.set)
         out = pathlib.Path(args.out or f"runs/{pathlib.Path(cfg.scene).stem}-{cfg.agent}-{cfg.obs}-s{cfg.seed}")

@@ -197,6 +197,23 @@ def _sac_problems(sac: SACConfig) -> list[str]:
     return [f"sac.{name} = {getattr(sac, name)}: expected {want}" for name, ok, want in checks if not ok]
 
 
+def _merge(a: dict, b: dict) -> dict:
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+# The sizes and aids that reached 90% eval success on env1 on one GPU (bench/BENCHMARKS.md;
+# docs/DESIGN.md "The gpu preset is the measured recipe"). n_step 10, not eq. 13's one step:
+# GTrXL-SAC reached 90% within 5 minutes in seeds 0-2 at 10 (H100, 2026-12-21 twentieth
+# session: 175, 100 and 100 s), in 2 of 3 at 1; MLP-SAC in 2 of 3 at 10, none at 1.
+_GPU = dict(
+    num_drones=1024, total_steps=4_000_000, random_steps=20_480, replay_size=2_000_000,
+    iters_per_chunk=50, eval_every=2, eval_episodes=64, spread_starts=0.5,
+    sac=dict(batch_size=512, window=16, grad_updates_per_step=4, reward_scale=10.0, n_step=10),
+)
+
 PRESETS: dict[str, dict[str, Any]] = {
     # reward_scale 10 as in the gpu recipe: at 1, `python train.py` ended passing env1's first
     # obstacle in 0 of 16 eval episodes (hovering to the time limit); at 10, in 16 of 16 in
@@ -213,26 +230,14 @@ PRESETS: dict[str, dict[str, Any]] = {
         sac=dict(batch_size=64, window=8, grad_updates_per_step=1, learning_rate=6e-4, reward_scale=10.0,
                  n_step=10),
     ),
-    # The sizes and aids that reached 90% eval success on env1 on one GPU (bench/BENCHMARKS.md;
-    # docs/DESIGN.md "The gpu preset is the measured recipe"). n_step 10, not eq. 13's one step:
-    # GTrXL-SAC reached 90% within 5 minutes in seeds 0-2 at 10 (H100, 2026-12-21 twentieth
-    # session: 175, 100 and 100 s), in 2 of 3 at 1; MLP-SAC in 2 of 3 at 10, none at 1.
-    "gpu": dict(
-        num_drones=1024, total_steps=4_000_000, random_steps=20_480, replay_size=2_000_000,
-        iters_per_chunk=50, eval_every=2, eval_episodes=64, spread_starts=0.5,
-        sac=dict(batch_size=512, window=16, grad_updates_per_step=4, reward_scale=10.0, n_step=10),
-    ),
+    "gpu": _GPU,
     # MLP-SAC at the gpu recipe with 16 updates a step: 90% within 5 minutes in seeds 0-2 (H100,
     # 2026-12-22 twenty-third session: 83.9, 37.1 and 57.5 s, 1.0-1.6M env steps), where at 4
     # seeds 0 and 1 did and seed 2 stalled before the S-curve for 7.5M env steps. Its update is
     # cheap beside the env step (about 0.45 ms against 9 ms on an H200), so replaying each
-    # transition four times as often cost the 5-minute runs little: 3.4-3.6e4 env steps/s,
+    # transition four times as often cost the 5-minute runs little: 3.3-3.6e4 env steps/s,
     # evaluations included. GTrXL-SAC keeps the gpu preset's 4, the setting measured for it.
-    "gpu_mlp": dict(
-        agent="mlp", num_drones=1024, total_steps=4_000_000, random_steps=20_480, replay_size=2_000_000,
-        iters_per_chunk=50, eval_every=2, eval_episodes=64, spread_starts=0.5,
-        sac=dict(batch_size=512, window=16, grad_updates_per_step=16, reward_scale=10.0, n_step=10),
-    ),
+    "gpu_mlp": _merge(_GPU, dict(agent="mlp", sac=dict(grad_updates_per_step=16))),
     # The gpu recipe with the camera, cut to fit one card: 300,000 uint8 frames of 144 x 256 are
     # 10.3 GiB of replay. One CNN for both twin critics (DrQ's, not Table 2's one each): 1.52x the
     # env steps a second (657 against 432 on an H100), and its 10-minute run reached 100% eval
@@ -326,13 +331,6 @@ def default_preset(backend: str, obs: str | None = None, agent: str | None = Non
     if obs == "multimodal":
         return "gpu_images"
     return "gpu_mlp" if agent == "mlp" else "gpu"
-
-
-def _merge(a: dict, b: dict) -> dict:
-    out = dict(a)
-    for k, v in b.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
 
 
 def to_dict(cfg) -> dict:
