@@ -21,8 +21,25 @@ policy fails from each part of the corridor, which the paper's start alone does 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import pathlib
 import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxuav.agents.policy import deterministic_policy
+from jaxuav.envs import corridor as E
+from jaxuav.envs.expert import expert_policy
+from jaxuav.evaluation import plots, report, restore
+from jaxuav.evaluation.report import EvalError
+from jaxuav.sim import camera
+from jaxuav.sim import scene as sc
+from jaxuav.sim.scene import SceneError
+from jaxuav.training import checkpoint as ckpt
+from jaxuav.training import compile_cache
+from jaxuav.training.checkpoint import CheckpointError
 
 SUMMARY_COLUMNS = (("success_rate", "success", "{:.2f}"), ("collision_rate", "collide", "{:.2f}"),
                    ("timeout_rate", "timeout", "{:.2f}"), ("time_to_goal_mean_s", "t_goal s", "{:.1f}"),
@@ -57,11 +74,6 @@ def parse(argv=None):
 
 def main(argv=None) -> int:
     args = parse(argv)
-    from jaxuav import compile_cache
-    from jaxuav.checkpoint import CheckpointError
-    from jaxuav.evaluate import EvalError
-    from jaxuav.scene import SceneError
-
     compile_cache.enable()
     try:
         return run(args)
@@ -70,31 +82,10 @@ def main(argv=None) -> int:
         return 2
 
 
-def _load_agent(step_dir: pathlib.Path):
-    """(config, trainer, actor, meta, scene) of the checkpoint in `step_dir`: one step
-    directory, resolved once, so that a run still training (and saving) cannot have the
-    config, the weights and the summary's name read from different steps."""
-    import jax
-
-    from jaxuav import checkpoint as ckpt
-    from jaxuav.train import load_scene, make_env, make_train
-
-    cfg, meta = ckpt.read_config(step_dir)
-    # The run's own scene and its text (older checkpoints hold none: the file cfg.scene names).
-    scene = load_scene(cfg, meta.get("scene_toml"))
-    trainer = make_train(cfg, make_env(cfg, scene[0]))
-    key = jax.random.PRNGKey(0)
-    abstract = ckpt.abstract_target(cfg, jax.eval_shape(trainer.init, key))
-    tree, meta = ckpt.restore(step_dir, abstract)
-    return cfg, trainer, tree["sac"].actor, meta, scene
-
-
 def restored_checkpoint(checkpoint, which: str) -> tuple[str, pathlib.Path]:
-    """(best | last, step directory) of the checkpoint `_load_agent` restores, which is not
+    """(best | last, step directory) of the checkpoint `restore.load` restores, which is not
     always --which's: a checkpoints/best, checkpoints/last or step directory names its own,
     and a run with no best yet falls back to its last."""
-    from jaxuav import checkpoint as ckpt
-
     d, step = ckpt.resolve(checkpoint, which)
     return (d.name if d.name in ("best", "last") else which), d / str(step)
 
@@ -123,14 +114,6 @@ def _default_out(args, scenes_named: str, restored: pathlib.Path | None = None) 
 
 
 def run(args) -> int:
-    import jax
-    import numpy as np
-
-    from jaxuav import camera, evaluate
-    from jaxuav import env as E
-    from jaxuav import scene as sc
-    from jaxuav.evaluate import EvalError
-
     if args.episodes < 1:
         raise ValueError(f"--episodes {args.episodes}: expected >= 1")
     if not 0.0 <= args.spread_starts <= 1.0:
@@ -143,25 +126,26 @@ def run(args) -> int:
         if not args.checkpoint:
             raise ValueError("a CHECKPOINT is needed unless --policy expert")
         which, restored = restored_checkpoint(args.checkpoint, args.which)
-        cfg, trainer, actor, meta, scene = _load_agent(restored)
-        scenes = [scene]  # the run's own, with its text
-        env_cfg = dict(obs=cfg.obs, camera=camera.Camera(height=cfg.image_hw[0], width=cfg.image_hw[1]),
-                       max_steps=cfg.max_episode_steps, rewards=cfg.rewards)
+        # The step directory, resolved once, so that a run still training (and saving) cannot
+        # have the config, the weights and the summary's name read from different steps.
+        agent = restore.load(restored)
+        scenes = [agent.scene]  # the run's own, with its text
+        env_cfg = agent.env.config
         if which != args.which:
             print(f"note: --which {args.which}: restoring {restored}", file=sys.stderr)
         info = {"checkpoint": str(pathlib.Path(args.checkpoint).absolute()), "which": which,
-                "restored": str(restored), "env_steps": meta.get("env_steps"), "config": meta.get("config"),
-                "policy": f"{cfg.agent}_sac"}
+                "restored": str(restored), "env_steps": agent.meta.get("env_steps"),
+                "config": agent.meta.get("config"), "policy": f"{agent.config.net.arch}_sac"}
     else:
-        cfg = trainer = actor = None
+        agent = None
         scenes = ["scenes/env1.toml"]
-        env_cfg = dict(obs="sensor")
+        env_cfg = E.EnvConfig()
         info = {"policy": "expert"}
     if args.max_steps is not None:
         if args.max_steps < 1:
             raise ValueError(f"--max-steps {args.max_steps}: expected >= 1")
-        env_cfg["max_steps"] = args.max_steps
-    env_cfg["spread_starts"] = args.spread_starts
+        env_cfg = dataclasses.replace(env_cfg, max_steps=args.max_steps)
+    env_cfg = dataclasses.replace(env_cfg, spread_starts=args.spread_starts)
     info["spread_starts"] = args.spread_starts
     named = ""
     if args.all_scenes:
@@ -187,57 +171,47 @@ def run(args) -> int:
     arrays = {}
     key = jax.random.PRNGKey(args.seed)
     for src, text in scenes:
-        env = E.CorridorEnv(src, E.EnvConfig(**env_cfg))
+        env = E.CorridorEnv(src, env_cfg)
         path = env.world.scene.path
         name = env.world.scene.name
         base, k = name, 2
         while name in summary["scenes"]:  # two files of one name: keep both, apart
             name, k = f"{base}-{k}", k + 1
         if args.policy == "agent":
-            _check_compatible(trainer, actor, env, path)
-            policy = evaluate.agent_policy(trainer.nets, actor, env.v_max)
+            _check_compatible(agent, env, path)
+            policy = deterministic_policy(agent.nets, agent.actor, env.v_max)
         else:
-            policy = evaluate.expert_policy(env)
-        rec = evaluate.rollout(env, policy, jax.random.fold_in(key, len(arrays)), args.episodes)
+            policy = expert_policy(env)
+        rec = report.fly(env, policy, jax.random.fold_in(key, len(arrays)), args.episodes)
         # The scene's text too: the folder draws its corridor (plots.compare_trajectories)
         # wherever the file has gone since.
-        row = {"scene": str(path), **evaluate.summarize(rec, env)}
+        row = {"scene": str(path), **report.summarize(rec, env)}
         summary["scenes"][name] = {**row, "scene_toml": text}
-        arrays.update(evaluate.npz_arrays(name, rec))
+        arrays.update(report.npz_arrays(name, rec))
         _figures(env, rec, name, out, gif=not args.no_gif)
     np.savez_compressed(out / "trajectories.npz", **arrays)
-    evaluate.write_summary(out / "summary.json", summary)
+    report.write_summary(out / "summary.json", summary)
     _table(summary, info.get("policy", ""))
     print(f"wrote {out}/summary.json, trajectories.npz and figures")
     return 0
 
 
-def _check_compatible(trainer, actor, env, path):
+def _check_compatible(agent, env, path):
     """Refuse a scene whose observations the checkpoint's networks cannot read."""
-    import jax
-
-    from jaxuav.evaluate import EvalError
-
     obs = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs
-    want = trainer.eval_env.observation_size
+    want = agent.env.observation_size
     have = {k: tuple(v.shape) for k, v in obs.items()}
     want = {k: tuple(v) for k, v in want.items()} if isinstance(want, dict) else {"state": (want,)}
     if have != want:
         raise EvalError(f"scene {path}: observations {have} do not match the checkpoint's networks {want}")
     try:
-        jax.eval_shape(trainer.nets.actor_step, actor, obs, True, trainer.nets.actor_init_memory())
+        jax.eval_shape(agent.nets.actor_step, agent.actor, obs, True, agent.nets.actor_init_memory())
     except Exception as e:  # a shape error deep in flax: report what and where
         raise EvalError(f"scene {path}: the checkpoint's actor cannot read its observations: {e}") from None
 
 
 def _figures(env, rec, name, out, gif: bool):
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-
-    from jaxuav import camera, evaluate, plots
-
-    tr = evaluate.trajectories(rec)
+    tr = report.trajectories(rec)
     world = env.world
     layouts = rec["layouts"]
     lay0 = jax.tree.map(lambda a: a[0], layouts)
@@ -259,8 +233,6 @@ def _figures(env, rec, name, out, gif: bool):
 
 
 def _table(summary, policy):
-    from jaxuav.evaluate import ending_line
-
     cols = SUMMARY_COLUMNS
     w = max(10, 1 + max(len(n) for n in summary["scenes"]))
     head = f"{'scene':<{w}}" + "".join(f"{c[1]:>10}" for c in cols)
@@ -273,7 +245,7 @@ def _table(summary, policy):
     for name, s in summary["scenes"].items():
         for e in s["endings"]:
             if e["outcome"] != "success":
-                print(ending_line(name, e, s["episodes"]))
+                print(report.ending_line(name, e, s["episodes"]))
 
 
 if __name__ == "__main__":

@@ -8,9 +8,9 @@
     python train.py --minutes 10                     # stop (with a checkpoint) after 10 minutes
 
 Writes into --out: config.json, metrics.jsonl, checkpoints/{last,best}/, curves.png (and
-TensorBoard logs under tb/ when tensorboardX is installed). Any config field can be set with
---set FIELD=VALUE (sac.FIELD for SAC, rewards.FIELD for the reward coefficients); see
-jaxuav/config.py for all of them.
+TensorBoard logs under tb/ when tensorboardX is installed). Any config field below can be set
+with --set PATH=VALUE (values read as JSON: true, null, [1, 2]; a whole section as an object,
+--set 'sac={"gamma": 0.98}'); --print-config prints the resolved config and exits.
 """
 
 from __future__ import annotations
@@ -19,9 +19,28 @@ import argparse
 import pathlib
 import sys
 
+import jax
+from tqdm import tqdm
+
+from jaxuav.evaluation import plots
+from jaxuav.fields import ConfigError
+from jaxuav.sim.scene import SCENES_DIR, SceneError, scene_path
+from jaxuav.training import checkpoint as ckpt
+from jaxuav.training import compile_cache
+from jaxuav.training import config as C
+from jaxuav.training.checkpoint import CheckpointError, has_checkpoint
+from jaxuav.training.program import load_scene
+from jaxuav.training.runner import TrainingDiverged, fit, resume_config
+
+FIELDS_HELP = f"""config fields (PATH  type  S: static, shapes the program / D: dynamic, a number it reads  = default  meaning):
+{C.help_text()}
+
+presets: {', '.join(C.PRESETS)} (see jaxuav/training/config.py)"""
+
 
 def parse(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(description=__doc__, epilog=FIELDS_HELP,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--preset", default=None,
                     help="cpu | gpu | gpu_mlp | gpu_images | paper | paper_images (default: cpu, or on a GPU "
                          "backend gpu, gpu_mlp with --agent mlp, gpu_images with --obs multimodal)")
@@ -33,7 +52,10 @@ def parse(argv=None):
     ap.add_argument("--seed", type=int)
     ap.add_argument("--out", default=None, help="run directory (default runs/<scene>-<agent>-<obs>-s<seed>)")
     ap.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
-    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override any config field")
+    ap.add_argument("--set", action="append", default=[], metavar="PATH=VALUE",
+                    help="override any config field (listed below), e.g. sac.n_step=5 or env.camera.height=128")
+    ap.add_argument("--print-config", action="store_true",
+                    help="print the resolved config (preset, flags and --set) as JSON and exit")
     ap.add_argument("--minutes", type=float, default=None,
                     help="stop at the first chunk past this wall-clock budget (compiling included), "
                          "with a checkpoint there; --resume continues the run")
@@ -43,29 +65,29 @@ def parse(argv=None):
 
 def main(argv=None) -> int:
     args = parse(argv)
-    import jax
-
-    from jaxuav import compile_cache
-    from jaxuav import config as C
-    from jaxuav.checkpoint import CheckpointError, has_checkpoint
-    from jaxuav.scene import SceneError, scene_path
-    from jaxuav.train import TrainingDiverged, fit, load_scene, resume_config
-
     compile_cache.enable()
     try:
         if args.minutes is not None and not args.minutes > 0:
             raise ValueError(f"--minutes {args.minutes}: expected > 0")
-        fields = {k: v for k, v in dict(scene=args.scene, agent=args.agent, obs=args.obs, num_drones=args.num_drones,
-                                         total_steps=args.steps, seed=args.seed).items() if v is not None}
-        if "scene" in fields:
-            fields["scene"] = _scene_name(scene_path(fields["scene"]))
+        flags = {k: v for k, v in dict(scene=args.scene, num_drones=args.num_drones, total_steps=args.steps,
+                                        seed=args.seed).items() if v is not None}
+        if "scene" in flags:
+            flags["scene"] = _scene_name(scene_path(flags["scene"]))
+        if args.agent is not None:
+            flags["net"] = {"arch": args.agent}
+        if args.obs is not None:
+            flags["env"] = {"obs": args.obs}
         backend = jax.default_backend()
         name = args.preset or C.default_preset(backend, args.obs, args.agent)
-        cfg = C.override(C.preset(name, **fields), args.set)
-        if args.preset is None and C.default_preset(backend, cfg.obs, cfg.agent) != name:  # `--set obs=...`, `--set agent=...`
-            name = C.default_preset(backend, cfg.obs, cfg.agent)
-            cfg = C.override(C.preset(name, **fields), args.set)
-        out = pathlib.Path(args.out or f"runs/{pathlib.Path(cfg.scene).stem}-{cfg.agent}-{cfg.obs}-s{cfg.seed}")
+        cfg = C.override(C.preset(name, **flags), args.set)
+        if args.preset is None and C.default_preset(backend, cfg.env.obs, cfg.net.arch) != name:
+            # `--set env.obs=...` or `--set net.arch=...` picks the preset as the flags do.
+            name = C.default_preset(backend, cfg.env.obs, cfg.net.arch)
+            cfg = C.override(C.preset(name, **flags), args.set)
+        if args.print_config and not args.resume:
+            print(C.to_json(cfg))
+            return 0
+        out = pathlib.Path(args.out or f"runs/{pathlib.Path(cfg.scene).stem}-{cfg.net.arch}-{cfg.env.obs}-s{cfg.seed}")
         if out.exists() and not out.is_dir():
             raise ValueError(f"--out {out}: is a file, not a run directory")
         blocker = next((p for p in out.parents if p.exists() and not p.is_dir()), None)
@@ -76,11 +98,14 @@ def main(argv=None) -> int:
             return 2
         if args.resume:
             cfg, meta = resume_config(out, args.steps)
-            ignored = args.set or args.preset or set(fields) - {"total_steps"}
+            if args.print_config:
+                print(C.to_json(cfg))
+                return 0
+            ignored = args.set or args.preset or set(flags) - {"total_steps"}
             if ignored:
                 print("note: with --resume the run keeps its checkpoint's config; --preset, --set and the "
                       "config flags other than --steps are ignored", file=sys.stderr)
-            if int(meta["chunk"]) + 1 >= cfg.iterations // cfg.iters_per_chunk:
+            if int(meta["chunk"]) + 1 >= C.derive(cfg).chunks:
                 print(f"{out}: the run is complete ({meta['env_steps']} env steps); "
                       f"train it on with --resume --steps N (N > {meta['env_steps']})")
                 return 0
@@ -92,8 +117,9 @@ def main(argv=None) -> int:
         scene = load_scene(cfg, meta.get("scene_toml") if args.resume else None)
         what = "resuming a run" if args.resume else f"{name} preset"
         print(f"jaxuav: {what} on {jax.default_backend()} ({jax.devices()[0].device_kind}); "
-              f"{cfg.agent}-SAC, {cfg.obs}, {cfg.num_drones} drones, {cfg.total_steps} env steps -> {out}\n"
-              f"compiling; progress shows from the first chunk of {cfg.env_steps_per_chunk} env steps", flush=True)
+              f"{cfg.net.arch}-SAC, {cfg.env.obs}, {cfg.num_drones} drones, {cfg.total_steps} env steps -> {out}\n"
+              f"compiling; progress shows from the first chunk of {C.derive(cfg).env_steps_per_chunk} env steps",
+              flush=True)
         limit = None if args.minutes is None else 60.0 * args.minutes
         progress = _Progress(cfg, args.no_progress)
         try:
@@ -101,15 +127,13 @@ def main(argv=None) -> int:
                           total_steps=args.steps if args.resume else None, scene=scene)
         finally:
             progress.close()
-    except (SceneError, ValueError, CheckpointError, TrainingDiverged) as e:
+    except (SceneError, ConfigError, ValueError, CheckpointError, TrainingDiverged) as e:
         print(f"\nerror: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"\ninterrupted: the checkpoints saved so far are kept in {out / 'checkpoints'}; "
               f"continue with: python train.py --out {out} --resume", file=sys.stderr)
         return 130
-    from jaxuav import plots
-
     plots.training_curves([rows], out / "curves.png", labels=[out.name])
     last_eval = next((r for r in reversed(rows) if "eval/success_rate" in r), {})
     stopped = rows[-1].get("stopped") if rows else None
@@ -128,10 +152,8 @@ def main(argv=None) -> int:
 
 def _best_line(out: pathlib.Path, last_eval: dict) -> str:
     """The best checkpoint's evaluation, when it is not the last one's: a policy can pass the
-    corridor at one evaluation and lose it by the next (bench/BENCHMARKS.md, 2026-12-17, sixth
-    session), and the run's final line alone would then read as a failure."""
-    from jaxuav import checkpoint as ckpt
-
+    corridor at one evaluation and lose it by the next, and the run's final line alone would
+    then read as a failure."""
     best_dir = out / "checkpoints" / "best"
     try:  # the manager directory itself, so that a run without a best never falls back to last
         meta = ckpt.read_meta(best_dir)
@@ -148,8 +170,6 @@ def _best_line(out: pathlib.Path, last_eval: dict) -> str:
 def _scene_name(path: pathlib.Path) -> str:
     """How config.json names a scene: from the repository's root for a bundled one (found from
     any directory, `scene.scene_path`), else as an absolute path."""
-    from jaxuav.scene import SCENES_DIR
-
     p = path.resolve()
     try:
         return str(p.relative_to(SCENES_DIR.parent))
@@ -169,9 +189,7 @@ class _Progress:
             print(_describe(row), flush=True)
             return
         if self.bar is None:
-            from tqdm import tqdm
-
-            self.bar = tqdm(total=self.cfg.iterations * self.cfg.num_drones, initial=row["env_steps"], unit="step",
+            self.bar = tqdm(total=C.derive(self.cfg).iterations * self.cfg.num_drones, initial=row["env_steps"], unit="step",
                             dynamic_ncols=True)
         self.bar.n = row["env_steps"]
         self.bar.set_postfix_str(_describe(row, short=True))

@@ -2,7 +2,7 @@
 
 # MJX is imported here, first, so that its notice about the optional warp backend is muted
 # (`_mjx`) whichever module imports it next: brax imports `mujoco.mjx` itself.
-from jaxuav import _mjx
+from jaxuav.sim import _mjx
 
 del _mjx  # the import is the point, not the name
 

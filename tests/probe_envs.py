@@ -4,13 +4,15 @@ import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State
 
-from jaxuav import config as C
+from jaxuav import fields as F
+from jaxuav.training import config as C
 
 
 def probe_config(base: dict, **kw):
-    """The cpu preset under a probe test's sizes `base`, changed by `kw`; a `sac` in `kw` adds to
-    the probe's own (its one-step target among them), not to the cpu preset's."""
-    return C.preset("cpu", **{**base, **kw, "sac": {**base["sac"], **kw.get("sac", {})}})
+    """The cpu preset under a probe test's sizes `base` (nested like the config tree:
+    `net={"arch": "mlp"}`), changed by `kw`; a section in `kw` adds to the probe's own (its
+    one-step target among them), not to the cpu preset's."""
+    return C.preset("cpu", **F.merge(base, kw))
 
 
 class OneStep(Env):

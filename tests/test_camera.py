@@ -12,9 +12,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from jaxuav import camera as C
-from jaxuav import geometry as G
-from jaxuav import scene
+from jaxuav.sim import camera as C
+from jaxuav.sim import geometry as G
+from jaxuav.sim import scene
 
 CAM = C.Camera(36, 64)
 N_POSES = 50

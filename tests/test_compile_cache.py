@@ -2,7 +2,7 @@
 
 import jax
 
-from jaxuav import compile_cache
+from jaxuav.training import compile_cache
 
 
 def _restore(previous):

@@ -11,9 +11,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxuav import control as C
-from jaxuav import geometry as G
-from jaxuav import quadrotor as Q
+from jaxuav.sim import control as C
+from jaxuav.sim import geometry as G
+from jaxuav.sim import quadrotor as Q
 
 AF, RO, GA, LI = Q.Airframe(), Q.Rotor(), C.Gains(), C.Limits()
 ID = jnp.array([1.0, 0.0, 0.0, 0.0])

@@ -6,9 +6,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from jaxuav import env as E
-from jaxuav import flight
-from jaxuav import scene
+from jaxuav.envs import corridor as E
+from jaxuav.sim import flight
+from jaxuav.sim import scene
 
 RP = E.RewardParams()
 # env1's four obstacles: far edges at 5.5, 20.2, 26.0, 35.0 (tests/test_scene.py).
@@ -350,9 +350,9 @@ size = [1.0, 0.5, 1.0]
 
     def one(p0, command):
         s = env.reset(jax.random.PRNGKey(0))
-        drone = flight.init_drone_state(env.world, s.info["layout"], p0, vel=command, params=env.config.flight)
+        drone = flight.init_drone_state(env.world, s.info["layout"], p0, vel=command, params=env.flight)
         s = env.step(s.replace(pipeline_state=drone), command)
-        flown = flight.fly(env.world, s.info["layout"], drone, command, env.config.flight)
+        flown = flight.fly(env.world, s.info["layout"], drone, command, env.flight)
         return (flight.position(s.pipeline_state), flight.position(flown), s.done, s.info["truncation"],
                 s.metrics["episode/collision"], s.metrics["episode/success"], s.info["clearance"],
                 s.metrics["reward/r2"], s.metrics["episode/time_to_goal"], s.metrics["episode/obstacles_passed"],

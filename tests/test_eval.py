@@ -8,8 +8,9 @@ import pathlib
 import numpy as np
 import pytest
 
-from jaxuav import config as C
-from jaxuav import train as T
+from jaxuav.training import config as C
+from jaxuav.training import program as T
+from jaxuav.training import runner
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 
@@ -43,10 +44,11 @@ def outputs(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("eval")
     scene = tmp / "short.toml"
     scene.write_text(SHORT)
-    cfg = C.preset("cpu", scene=str(scene), agent="gtrxl", num_drones=4, total_steps=4 * 20 * 2, random_steps=40,
-                   replay_size=4 * 64, iters_per_chunk=20, eval_every=1, eval_episodes=4, max_episode_steps=40,
-                   d_model=16, num_layers=1, num_heads=2, sac=dict(batch_size=8, window=4))
-    T.fit(cfg, tmp / "run")
+    cfg = C.preset("cpu", scene=str(scene), num_drones=4, total_steps=4 * 20 * 2, random_steps=40,
+                   replay_size=4 * 64, iters_per_chunk=20, eval_every=1, eval_episodes=4, env=dict(max_steps=40),
+                   net=dict(arch="gtrxl", gtrxl=dict(d_model=16, num_layers=1, num_heads=2)),
+                   sac=dict(batch_size=8, window=4))
+    runner.fit(cfg, tmp / "run")
     ev = _cli("eval")
     assert ev.main([str(tmp / "run"), "--episodes", "3", "--out", str(tmp / "agent")]) == 0
     assert ev.main(["--policy", "expert", "--scene", str(scene), "--episodes", "3", "--max-steps", "60",
@@ -57,7 +59,7 @@ def outputs(tmp_path_factory):
 def test_eval_records_the_checkpoint_it_restored(outputs):
     """A checkpoints/best or step directory names its own checkpoint whatever --which says, and
     the summary records that one; a run directory takes --which's."""
-    from jaxuav import checkpoint as ckpt
+    from jaxuav.training import checkpoint as ckpt
 
     restored = _cli("eval").restored_checkpoint
     run = outputs / "run"
@@ -75,7 +77,7 @@ def test_eval_resolves_the_checkpoint_once(outputs, monkeypatch):
     """The run directory is looked up once; the config, the weights and the output folder's
     name all come from that one step directory (a run still saving could otherwise have them
     read from two steps)."""
-    from jaxuav import checkpoint as ckpt
+    from jaxuav.training import checkpoint as ckpt
 
     seen = []
     resolve = ckpt.resolve
@@ -90,7 +92,7 @@ def test_eval_resolves_the_checkpoint_once(outputs, monkeypatch):
 def test_train_cli_names_the_best_checkpoint_when_it_is_not_the_last(outputs):
     """train.py's closing lines name the best evaluation when a later one is the run's last,
     and say nothing more when the last is the best."""
-    from jaxuav import checkpoint as ckpt
+    from jaxuav.training import checkpoint as ckpt
 
     run = outputs / "run"
     meta = ckpt.read_meta(run, "best")
@@ -115,8 +117,8 @@ def test_endings_group_episodes_by_outcome_and_next_obstacle():
     import dataclasses
     import types
 
-    from jaxuav import evaluate
-    from jaxuav import scene as sc
+    from jaxuav.evaluation import report as evaluate
+    from jaxuav.sim import scene as sc
 
     pos = np.zeros((4, 3, 3), np.float32)
     pos[0, 1] = [0.1, 23.7, 2.5]
@@ -155,8 +157,8 @@ def test_jerk_leaves_out_the_partial_last_step_of_a_terminated_episode():
     the last change taken as a decision's would add |0.25 - 1| / 0.2 = 3.75 m/s^3."""
     import types
 
-    from jaxuav import evaluate
-    from jaxuav import scene as sc
+    from jaxuav.evaluation import report as evaluate
+    from jaxuav.sim import scene as sc
 
     vy = np.array([0.2, 0.4, 0.45, 7.0], np.float32)  # the fourth step is past the end
     vel = np.zeros((1, 4, 3), np.float32)
@@ -205,10 +207,10 @@ def test_eval_writes_every_file(outputs, which):
     assert np.all(z["short.done"][~valid] == 0) and np.all(z["short.done"].sum(axis=1) <= 1)
     assert z["short.layout_geom_pos"].shape[:1] == z["short.layout_geom_size"].shape[:1] == (3,)
     if which == "agent":
-        from jaxuav import checkpoint as ckpt
+        from jaxuav.training import checkpoint as ckpt
 
         assert s["meta"]["env_steps"] == ckpt.read_meta(outputs / "run", "best")["env_steps"]
-        assert s["meta"]["config"]["agent"] == "gtrxl" and s["meta"]["which"] == "best"
+        assert s["meta"]["config"]["net"]["arch"] == "gtrxl" and s["meta"]["which"] == "best"
     else:
         assert row["success_rate"] == 1.0
     # Every episode in exactly one endings row, ending where its recorded path ends.
@@ -235,7 +237,7 @@ def test_eval_writes_every_file(outputs, which):
 def test_eval_flies_the_runs_own_scene_into_a_folder_per_choice(outputs, tmp_path, capsys):
     import shutil
 
-    from jaxuav import checkpoint as ckpt
+    from jaxuav.training import checkpoint as ckpt
 
     run = tmp_path / "run"
     shutil.copytree(outputs / "run", run)
@@ -253,9 +255,9 @@ def test_eval_flies_the_runs_own_scene_into_a_folder_per_choice(outputs, tmp_pat
     assert row["episodes"] == 2 and row["scene"].endswith("short.toml (the copy saved with the run)")
     assert row["scene_toml"] == SHORT  # what compare_trajectories draws, with no file to find
     # A bad copy is blamed on the copy, not on the scene file of that name (which is fine).
-    from jaxuav import config as C
-    from jaxuav import scene as sc
-    from jaxuav import train as T
+    from jaxuav.training import config as C
+    from jaxuav.sim import scene as sc
+    from jaxuav.training import program as T
 
     with pytest.raises(sc.SceneError, match=r"short.toml \(the copy saved with the run\): TOML syntax error"):
         T.make_env(C.from_dict(ckpt.read_meta(run, "best")["config"]), "[corridor")

@@ -9,9 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxuav import env as E
-from jaxuav import expert as X
-from jaxuav import flight
+from jaxuav.envs import corridor as E
+from jaxuav.envs import expert as X
+from jaxuav.sim import flight
 
 
 def _expert_success(path, n, seed=0):

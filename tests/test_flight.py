@@ -12,10 +12,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxuav import flight as F
-from jaxuav import geometry as G
-from jaxuav import quadrotor as Q
-from jaxuav import scene
+from jaxuav.sim import flight as F
+from jaxuav.sim import geometry as G
+from jaxuav.sim import quadrotor as Q
+from jaxuav.sim import scene
 
 EMPTY = """
 name = "empty"
@@ -319,6 +319,6 @@ def test_import_prints_no_warp_notice():
     import sys
 
     # Each first import: brax (env, train) imports mujoco.mjx itself, so the package must first.
-    for modules in ("jaxuav.flight, jaxuav.camera", "jaxuav.env", "jaxuav.train"):
+    for modules in ("jaxuav.sim.flight, jaxuav.sim.camera", "jaxuav.envs.corridor", "jaxuav.training.program"):
         out = subprocess.run([sys.executable, "-c", f"import {modules}"], capture_output=True, text=True, check=True)
         assert "warp" not in out.stdout + out.stderr, modules

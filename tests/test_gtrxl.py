@@ -7,14 +7,25 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxuav import gtrxl
+from jaxuav.agents import gtrxl, networks
+from jaxuav.fields import ConfigError
 
 # These tests are bound by XLA:CPU compile time; optimisation level 0 compiles about a third
 # faster and changes results only at float-rounding level.
 _jit = functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0})
 
 CFG = gtrxl.GTrXLConfig()
-MODEL = gtrxl.GTrXL(CFG)
+# mem_len, ff_dim and dtype are the module's attributes now (no longer GTrXLConfig fields);
+# these are the sizes the tests always ran at: eta = 16, ff = 4 d = 192, float32.
+MEM_LEN = 16
+FF_DIM = 4 * CFG.d_model
+
+
+def _model(config=CFG, dtype="float32"):
+    return gtrxl.GTrXL(config, mem_len=MEM_LEN, ff_dim=FF_DIM, dtype=dtype)
+
+
+MODEL = _model()
 
 
 def _tokens(key, num_steps, d=CFG.d_model):
@@ -53,18 +64,20 @@ def scan_steps_fn():
             y, memory = MODEL.apply(p, *inputs, memory, method="step")
             return memory, y
 
-        return jax.lax.scan(body, gtrxl.init_memory(CFG), (x, first))[1]
+        return jax.lax.scan(body, gtrxl.init_memory(CFG, MEM_LEN), (x, first))[1]
 
     return run
 
 
 def test_config_validation():
-    with pytest.raises(ValueError, match="divisible"):
+    with pytest.raises(ConfigError, match="d_model"):
         gtrxl.GTrXLConfig(d_model=50, num_heads=4)
+    # The compute dtype and the memory length are no longer GTrXLConfig's: they are checked
+    # where they are configured now, the `net` section and the NetworkSpec the modules read.
     with pytest.raises(ValueError, match="dtype"):
-        gtrxl.GTrXLConfig(dtype="float16")
+        networks.NetworkConfig(dtype="float16")
     with pytest.raises(ValueError, match="mem_len"):
-        gtrxl.GTrXLConfig(mem_len=0)
+        networks.NetworkSpec(mem_len=0)
 
 
 def test_window_mask_small_example():
@@ -86,13 +99,13 @@ def test_window_mask_small_example():
 def test_shapes_and_memory(params, window_fn):
     x = _tokens(jax.random.key(2), LONG)
     assert window_fn(params, x, _first(LONG)).shape == (LONG, CFG.d_model)
-    memory = gtrxl.init_memory(CFG)
-    assert memory.tokens.shape == (CFG.num_layers, CFG.mem_len, CFG.d_model)
-    assert memory.valid.shape == (CFG.mem_len,) and not memory.valid.any()
+    memory = gtrxl.init_memory(CFG, MEM_LEN)
+    assert memory.tokens.shape == (CFG.num_layers, MEM_LEN, CFG.d_model)
+    assert memory.valid.shape == (MEM_LEN,) and not memory.valid.any()
     step = _jit(lambda p, x, f, m: MODEL.apply(p, x, f, m, method="step"))
     y, memory = step(params, x[0], True, memory)
     assert y.shape == (CFG.d_model,)
-    assert memory.valid.tolist() == [False] * (CFG.mem_len - 1) + [True]
+    assert memory.valid.tolist() == [False] * (MEM_LEN - 1) + [True]
     np.testing.assert_allclose(memory.tokens[0, -1], x[0], atol=1e-7)
 
 
@@ -142,7 +155,7 @@ def test_each_layer_sees_at_most_mem_len_steps_back(params):
     num_steps, t = LONG, 35
     x = _tokens(jax.random.key(9), num_steps)
     first = _first(num_steps)
-    old = t - CFG.mem_len
+    old = t - MEM_LEN
     other = x.at[:old].set(_tokens(jax.random.key(10), old))
     layer = _jit(
         lambda p, x, f: MODEL.apply(p, 0, x, f, method="apply_layer")
@@ -216,8 +229,7 @@ def test_vmap_and_gradients(params):
 
 
 def test_bfloat16_step_matches_window(params):
-    cfg = gtrxl.GTrXLConfig(dtype="bfloat16")
-    model = gtrxl.GTrXL(cfg)
+    model = _model(dtype="bfloat16")
     x = _tokens(jax.random.key(15), 20)
     first = _first(20, (7,))
     p = params  # parameters are float32 whatever the compute dtype
@@ -229,7 +241,7 @@ def test_bfloat16_step_matches_window(params):
             y, memory = model.apply(p, *inputs, memory, method="step")
             return memory, y
 
-        return jax.lax.scan(body, gtrxl.init_memory(cfg), (x, first))[1]
+        return jax.lax.scan(body, gtrxl.init_memory(CFG, MEM_LEN), (x, first))[1]
 
     steps = _jit(run_steps)(p, x, first)
     err = float(np.abs(window.astype(np.float32) - steps.astype(np.float32)).max())
@@ -251,24 +263,23 @@ def _equations(jaxpr):
 def test_bfloat16_attention_scores_accumulate_in_float32(params):
     """The content and position scores of every layer (two products each) take bfloat16
     operands and give float32, so the softmax's logits are never rounded to bfloat16."""
-    cfg = gtrxl.GTrXLConfig(dtype="bfloat16")
     x, first = _tokens(jax.random.key(16), 8), _first(8)
-    jaxpr = jax.make_jaxpr(gtrxl.GTrXL(cfg).apply)(params, x, first).jaxpr
+    jaxpr = jax.make_jaxpr(_model(dtype="bfloat16").apply)(params, x, first).jaxpr
     mixed = [eqn for eqn in _equations(jaxpr) if eqn.primitive.name == "dot_general"
              and all(v.aval.dtype == jnp.bfloat16 for v in eqn.invars) and eqn.outvars[0].aval.dtype == jnp.float32]
-    assert len(mixed) == 2 * cfg.num_layers
+    assert len(mixed) == 2 * CFG.num_layers
 
 
 def test_unrolled_layers_match_scanned(params):
     """scan_layers runs the same stacked parameters as one lax.scan instead of a Python loop:
     same numbers on the window, step and two-stream paths."""
-    models = {scan: gtrxl.GTrXL(gtrxl.GTrXLConfig(scan_layers=scan)) for scan in (False, True)}
+    models = {scan: _model(gtrxl.GTrXLConfig(scan_layers=scan)) for scan in (False, True)}
     num_steps = 12
     x, xq = _tokens(jax.random.key(20), num_steps), _tokens(jax.random.key(21), num_steps)
     first = _first(num_steps, resets=(5,))
-    memory = gtrxl.init_memory(CFG)
+    memory = gtrxl.init_memory(CFG, MEM_LEN)
     memory = memory.replace(tokens=jax.random.normal(jax.random.key(22), memory.tokens.shape),
-                            valid=jnp.arange(CFG.mem_len) >= 6)
+                            valid=jnp.arange(MEM_LEN) >= 6)
 
     @functools.partial(_jit, static_argnums=1)
     def paths(p, scan: bool):

@@ -7,7 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxuav import networks as N
+from jaxuav.agents import networks as N
+from jaxuav.agents.gtrxl import GTrXLConfig
 
 # These tests are bound by XLA:CPU compile time; optimisation level 0 compiles about a third
 # faster and changes results only at float-rounding level.
@@ -21,8 +22,13 @@ T_GRAD = 5  # gradient tests: B x T_GRAD images keep the CNN backward cheap on C
 V_MAX = 2.0
 
 
-def _config(agent, obs, **kw):
-    return N.NetworkConfig(agent=agent, obs=obs, image_hw=SMALL_HW, **kw)
+def _config(agent, obs, num_layers=None, image_hw=SMALL_HW, **net):
+    """The NetworkSpec of `agent` on `obs`: 'sensor' has no image (image_hw None),
+    'multimodal' `image_hw`; `num_layers` None is the GTrXL's default depth; `net`: other
+    NetworkConfig fields. mem_len, ff_dim and action_dim stay the defaults (16, 4 d = 192, 3)."""
+    core = GTrXLConfig() if num_layers is None else GTrXLConfig(num_layers=num_layers)
+    return N.NetworkSpec(N.NetworkConfig(arch=agent, gtrxl=core, **net),
+                         image_hw=image_hw if obs == "multimodal" else None)
 
 
 # Compile time on XLA:CPU dominates these tests. The GTrXL core is checked at full depth (4
@@ -130,7 +136,7 @@ def test_real_init(agent):
     ]
     # Two gates a layer, each b_g leaf stacked over the layers: [num_layers, d_model].
     assert sum(b.shape[0] for b in gate_biases) == (2 * SHALLOW if agent == "gtrxl" else 0)
-    assert all(b.shape[-1] == N.NetworkConfig.d_model for b in gate_biases)
+    assert all(b.shape[-1] == nets.config.net.gtrxl.d_model for b in gate_biases)
     assert all(np.all(b == 2.0) for b in gate_biases)
     twin_kernel = critic_params["params"]["head"]["kernel"]
     assert twin_kernel.shape[0] == N.NUM_CRITICS
@@ -140,7 +146,7 @@ def test_real_init(agent):
 
 
 def test_cnn_gives_72_features_for_144x256():
-    cnn = N.CNN(N.NetworkConfig(obs="multimodal"))
+    cnn = N.CNN(N.NetworkSpec(image_hw=(144, 256)))
     image = jax.ShapeDtypeStruct((144, 256), jnp.uint8)
     variables = jax.eval_shape(cnn.init, jax.random.key(0), image)
     out = jax.eval_shape(cnn.apply, variables, image)
@@ -151,7 +157,7 @@ def test_cnn_gives_72_features_for_144x256():
 
 @pytest.mark.parametrize("hw", [(128, 128), (144, 256), (200, 300), (129, 131), (480, 640)])
 def test_feature_count_formula_matches_cnn(hw):
-    cnn = N.CNN(N.NetworkConfig(obs="multimodal", image_hw=hw))
+    cnn = N.CNN(N.NetworkSpec(image_hw=hw))
     image = jax.ShapeDtypeStruct((3,) + hw, jnp.uint8)
     variables = jax.eval_shape(cnn.init, jax.random.key(0), image)
     assert jax.eval_shape(cnn.apply, variables, image).shape == (3, N.cnn_feature_count(*hw))
@@ -174,14 +180,14 @@ def test_chunked_cnn_matches_all_at_once():
     # 2 x 3 images in chunks of 4: two scan steps, the second padded by 2 images.
     hw = (128, 128)
     image = jax.random.randint(jax.random.key(0), (2, 3) + hw, 0, 256).astype(jnp.uint8)
-    whole = N.CNN(N.NetworkConfig(obs="multimodal", image_hw=hw, cnn_chunk=0))
-    chunked = N.CNN(N.NetworkConfig(obs="multimodal", image_hw=hw, cnn_chunk=4))
+    whole = N.CNN(N.NetworkSpec(N.NetworkConfig(cnn_chunk=0), image_hw=hw))
+    chunked = N.CNN(N.NetworkSpec(N.NetworkConfig(cnn_chunk=4), image_hw=hw))
     variables = jax.jit(whole.init)(jax.random.key(1), image)
     assert jax.tree.structure(variables) == jax.tree.structure(jax.eval_shape(chunked.init, jax.random.key(1), image))
     assert jax.eval_shape(chunked.apply, variables, image).shape == (2, 3, 4)
     _assert_same_loss_and_gradients(whole, chunked, variables, image)
     with pytest.raises(ValueError, match="cnn_chunk"):
-        N.NetworkConfig(obs="multimodal", cnn_chunk=-1)
+        N.NetworkConfig(cnn_chunk=-1)
 
 
 def test_patch_conv_matches_lax_conv_values_and_gradients():
@@ -212,15 +218,15 @@ def test_patch_conv_matches_lax_conv_values_and_gradients():
 def test_cnn_with_patch_convs_has_the_same_parameters_values_and_gradients():
     hw = (128, 128)
     image = jax.random.randint(jax.random.key(0), (2, 3) + hw, 0, 256).astype(jnp.uint8)
-    xla = N.CNN(N.NetworkConfig(obs="multimodal", image_hw=hw, cnn_chunk=4))
-    patches = N.CNN(N.NetworkConfig(obs="multimodal", image_hw=hw, cnn_chunk=4, cnn_conv="patches"))
+    xla = N.CNN(N.NetworkSpec(N.NetworkConfig(cnn_chunk=4), image_hw=hw))
+    patches = N.CNN(N.NetworkSpec(N.NetworkConfig(cnn_chunk=4, cnn_conv="patches"), image_hw=hw))
     variables = jax.jit(xla.init)(jax.random.key(1), image)
     # A checkpoint of either runs in the other: the same tree of the same shapes.
     assert (jax.tree.map(jnp.shape, variables)
             == jax.tree.map(jnp.shape, jax.eval_shape(patches.init, jax.random.key(1), image)))
     _assert_same_loss_and_gradients(xla, patches, variables, image)
-    with pytest.raises(ValueError, match="cnn_conv must be one of 'xla', 'patches', got 'fft'"):
-        N.NetworkConfig(obs="multimodal", cnn_conv="fft")
+    with pytest.raises(ValueError, match="cnn_conv"):
+        N.NetworkConfig(cnn_conv="fft")
 
 
 @pytest.mark.parametrize("window,hw", [(4, (13, 22)), (3, (9, 14)), (4, (10, 10))])
@@ -247,15 +253,16 @@ def test_too_small_image_is_a_clear_error():
         with pytest.raises(ValueError, match=">= 128"):
             N.cnn_feature_count(*hw)
         with pytest.raises(ValueError, match=">= 128"):
-            N.NetworkConfig(obs="multimodal", image_hw=hw)
-    N.NetworkConfig(obs="sensor", image_hw=(36, 64))
+            N.NetworkSpec(image_hw=hw)
+    # Sensor-only is image_hw None now: there is no image size to check.
+    assert not N.NetworkSpec(image_hw=None).multimodal
 
 
 def test_bad_config_and_obs_are_clear_errors():
-    with pytest.raises(ValueError, match="agent"):
-        N.NetworkConfig(agent="lstm")
-    with pytest.raises(ValueError, match="obs"):
-        N.NetworkConfig(obs="image")
+    with pytest.raises(ValueError, match="arch"):
+        N.NetworkConfig(arch="lstm")
+    # The observation mode is no longer the networks' (it is `env.obs`, checked in
+    # tests/test_env.py; a network is multimodal when its NetworkSpec has an image_hw).
     with pytest.raises(ValueError, match="dtype"):
         N.NetworkConfig(dtype="float16")
     nets = N.make_networks(_config("gtrxl", "multimodal"))
@@ -291,7 +298,7 @@ EXPECTED_COUNTS = {
 
 @pytest.mark.parametrize("agent,obs_mode", sorted(EXPECTED_COUNTS))
 def test_parameter_counts(agent, obs_mode):
-    nets = N.make_networks(N.NetworkConfig(agent=agent, obs=obs_mode))
+    nets = N.make_networks(_config(agent, obs_mode, image_hw=(144, 256)))
     obs = {"state": jax.ShapeDtypeStruct((T, 10), jnp.float32)}
     if obs_mode == "multimodal":
         obs["image"] = jax.ShapeDtypeStruct((T, 144, 256), jnp.uint8)
@@ -326,7 +333,7 @@ def test_actor_step_matches_window(agent):
     err = max(float(np.abs(mean_w - mean_s).max()), float(np.abs(log_std_w - log_std_s).max()))
     print(f"{agent}: max |step - window| = {err:.2e}")
     assert err < 1e-5
-    cfg = nets.config
+    cfg = nets.config.net
     assert np.all(log_std_w >= cfg.log_std_min) and np.all(log_std_w <= cfg.log_std_max)
 
 
@@ -460,7 +467,7 @@ def test_shared_critic_cnn_equals_twins_with_equal_cnns(agent):
     assert jax.tree.structure(rest) == jax.tree.structure(g_shared["twin"])
     for a, b in zip(jax.tree.leaves(g_shared["twin"]), jax.tree.leaves(rest)):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
-    with pytest.raises(ValueError, match="share_critic_cnn needs obs='multimodal'"):
+    with pytest.raises(ValueError, match="share_critic_cnn"):
         _config(agent, "sensor", share_critic_cnn=True)
 
 

@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from jaxuav import plots
+from jaxuav.evaluation import plots
 
 BLUE = (31, 119, 180)  # matplotlib's tab:blue, the trail's colour
 
@@ -72,7 +72,7 @@ def test_family_trajectories_are_drawn_over_the_layouts_flown():
     import jax
     import matplotlib.pyplot as plt
 
-    from jaxuav import scene as sc
+    from jaxuav.sim import scene as sc
 
     world = sc.load_world("scenes/random.toml")
     assert world.scene.is_family

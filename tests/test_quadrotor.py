@@ -8,8 +8,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from jaxuav import geometry as G
-from jaxuav import quadrotor as Q
+from jaxuav.sim import geometry as G
+from jaxuav.sim import quadrotor as Q
 
 
 def test_rotor_constants_match_eqs_1_2():

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxuav import replay
+from jaxuav.training import replay
 
 
 def rec(t, n=3):

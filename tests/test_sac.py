@@ -6,11 +6,12 @@ import numpy as np
 import optax
 import pytest
 
-from jaxuav import config as C
-from jaxuav.config import SACConfig
-from jaxuav import sac as S
-from jaxuav import train as T
-from jaxuav.networks import CNN, NetworkConfig, Networks, make_networks
+from jaxuav.training import config as C
+from jaxuav.agents.sac import SACConfig
+from jaxuav.agents import sac as S
+from jaxuav.training import program as T
+from jaxuav.agents.gtrxl import GTrXLConfig
+from jaxuav.agents.networks import CNN, NetworkConfig, NetworkSpec, Networks, make_networks
 
 from probe_envs import ArrayObs, OneStep, Recall, probe_config
 
@@ -52,7 +53,7 @@ WINDOW = {
 
 
 def test_critic_loss_by_hand():
-    cfg = C.SACConfig(gamma=0.9)
+    cfg = SACConfig(gamma=0.9)
     critic = {"w": jnp.array([1.0, 2.0])}
     target = {"w": jnp.array([0.5, 0.25])}
     log_alpha = jnp.log(0.5)
@@ -69,7 +70,7 @@ def test_critic_loss_by_hand():
 
 
 def test_reward_scale_multiplies_the_reward_in_the_target():
-    cfg = C.SACConfig(gamma=0.9, reward_scale=10.0)
+    cfg = SACConfig(gamma=0.9, reward_scale=10.0)
     critic = {"w": jnp.array([1.0, 2.0])}
     target = {"w": jnp.array([0.5, 0.25])}
     _, aux = S.critic_loss(fake_nets(), cfg, 1.0, critic, target, {"scale": 1.0}, jnp.log(0.5), WINDOW, None)
@@ -79,7 +80,7 @@ def test_reward_scale_multiplies_the_reward_in_the_target():
 
 
 def test_truncation_bootstraps_and_last_is_masked():
-    cfg = C.SACConfig(gamma=0.9)
+    cfg = SACConfig(gamma=0.9)
     w = dict(WINDOW, terminated=jnp.array([0.0, 0.0, 0.0]))  # t=1 truncated, not terminated
     critic, target = {"w": jnp.array([1.0, 1.0])}, {"w": jnp.array([1.0, 1.0])}
     loss, aux = S.critic_loss(fake_nets(), cfg, 1.0, critic, target, {"scale": 1.0}, jnp.log(1.0), w, None)
@@ -97,7 +98,7 @@ def test_non_finite_void_entries_leave_the_losses_finite():
     """A final observation after a termination is never bootstrapped from and a `last`
     record is void: NaN there must not reach the loss value (with these closed-form nets;
     real networks' attention and gradients still see NaN inputs, `_masked_mean` says why)."""
-    cfg = C.SACConfig(gamma=0.9)
+    cfg = SACConfig(gamma=0.9)
     critic, target = {"w": jnp.array([1.0, 2.0])}, {"w": jnp.array([0.5, 0.25])}
     w = dict(WINDOW, obs={"state": WINDOW["obs"]["state"].at[2].set(jnp.nan)})
     args = (fake_nets(), cfg, 1.0, critic, target, {"scale": 1.0}, jnp.log(0.5))
@@ -116,7 +117,7 @@ def test_batch_losses_weigh_every_fitted_position_alike():
     fits the critic at t = 0, 1 and the actor at t = 0, 1; CUT (an episode's last record at
     t = 0) at t = 1 and t = 1, 2. The batch loss is the mean over those 3 + 3 positions, not
     the mean of the two windows' means (the actor's after the critic's step)."""
-    cfg = C.SACConfig(gamma=0.9)
+    cfg = SACConfig(gamma=0.9)
     nets = fake_nets()
     critic, target, actor = {"w": jnp.array([1.0, 2.0])}, {"w": jnp.array([0.5, 0.25])}, {"scale": 1.0}
     cut = dict(WINDOW, last=jnp.array([True, False, False]), first=jnp.array([False, True, False]),
@@ -159,7 +160,7 @@ def test_n_step_targets_by_hand():
 def test_n_step_critic_fits_the_positions_with_their_full_lookahead():
     """n_step = 2 on WINDOW (3 records): only t = 0 is fitted, y_0 = r_0 + gamma r_1 (the
     step from t = 1 terminates)."""
-    cfg = C.SACConfig(gamma=0.9, n_step=2)
+    cfg = SACConfig(gamma=0.9, n_step=2)
     critic, target = {"w": jnp.array([1.0, 2.0])}, {"w": jnp.array([0.5, 0.25])}
     loss, aux = S.critic_loss(fake_nets(), cfg, 1.0, critic, target, {"scale": 1.0}, jnp.log(0.5), WINDOW, None)
     y0 = 1.0 + 0.9 * 2.0
@@ -178,7 +179,7 @@ def test_n_step_critic_fits_the_positions_with_their_full_lookahead():
 def test_burn_in_positions_are_context_only():
     """burn_in = 1 on WINDOW: the critic fits t = 1 only (t = 0 is burn-in, t = 2 the last),
     the actor t = 1 only; rewards at burn-in positions change nothing."""
-    cfg = C.SACConfig(gamma=0.9, burn_in=1)
+    cfg = SACConfig(gamma=0.9, burn_in=1)
     critic, target = {"w": jnp.array([1.0, 2.0])}, {"w": jnp.array([0.5, 0.25])}
     args = (fake_nets(), cfg, 1.0, critic, target, {"scale": 1.0}, jnp.log(0.5))
     loss, aux = S.critic_loss(*args, WINDOW, None)
@@ -198,10 +199,11 @@ def test_burn_in_learns_a_cue_beyond_the_window():
     """Recall(3): the cue is 3 steps before the paying step, the window 2 (3 records). Without
     burn-in no fitted position can see the cue, and a policy blind to it earns at most 0.75
     (measured on this CPU: 0.57-0.78 over 6 chunks); with burn_in = 2, 2 layers reach it."""
-    cfg = _probe_config("gtrxl", total_steps=16 * 100 * 4, max_episode_steps=8, replay_size=16 * 128, num_layers=2,
+    cfg = _probe_config("gtrxl", total_steps=16 * 100 * 4, env=dict(max_steps=8), replay_size=16 * 128,
+                        net=dict(gtrxl=dict(num_layers=2)),
                         sac=dict(batch_size=64, window=2, burn_in=2, grad_updates_per_step=1, learning_rate=3e-3,
                                  init_alpha=0.05, reward_scale=1.0))
-    assert cfg.sequence_length == 5
+    assert C.derive(cfg).sequence_length == 5
     tr = T.make_train(cfg, Recall(3))
     ts = tr.init(jax.random.PRNGKey(0))
     for _ in range(4):
@@ -232,9 +234,10 @@ def test_actor_and_alpha_loss_by_hand():
 
 
 def _probe_config(agent, **kw):
-    base = dict(agent=agent, num_drones=16, total_steps=16 * 300, random_steps=16 * 20, replay_size=16 * 64,
-                iters_per_chunk=100, eval_every=1, eval_episodes=16, max_episode_steps=2,
-                mlp_hidden=64, d_model=16, num_layers=1, num_heads=2, checkpoint_replay=True,
+    base = dict(num_drones=16, total_steps=16 * 300, random_steps=16 * 20, replay_size=16 * 64,
+                iters_per_chunk=100, eval_every=1, eval_episodes=16, checkpoint_replay=True,
+                env=dict(max_steps=2),
+                net=dict(arch=agent, mlp_hidden=64, gtrxl=dict(d_model=16, num_layers=1, num_heads=2)),
                 sac=dict(batch_size=64, window=2, grad_updates_per_step=1, learning_rate=3e-3, init_alpha=0.05,
                          reward_scale=1.0, n_step=1))
     return probe_config(base, **kw)
@@ -246,7 +249,8 @@ def test_learns_one_step_problem(agent, n_step):
     n_step 3 every replayed sequence of 4 records crosses episode ends, so a target that
     summed rewards past a termination would put Q near 1 + gamma + gamma^2, not 1."""
     cfg = C.override(_probe_config(agent), [f"sac.n_step={n_step}"])
-    assert cfg.sequence_length == cfg.window + n_step
+    sizes = C.derive(cfg)
+    assert sizes.sequence_length == sizes.window + n_step
     tr = T.make_train(cfg, OneStep())
     ts = tr.init(jax.random.PRNGKey(0))
     for _ in range(3):
@@ -304,8 +308,8 @@ def test_sharing_the_critic_cnn_saves_exactly_its_passes_in_an_update():
     batch = jax.tree.map(lambda x: jnp.zeros((batch_size,) + x.shape, x.dtype), window)
 
     def update_flops(**net):
-        nets = make_networks(NetworkConfig(obs="multimodal", image_hw=hw, num_layers=1, mem_len=length - 1,
-                                           cnn_chunk=0, **net))
+        nets = make_networks(NetworkSpec(NetworkConfig(gtrxl=GTrXLConfig(num_layers=1), cnn_chunk=0, **net),
+                                         image_hw=hw, mem_len=length - 1))
         init, update = S.make_sac(nets, SACConfig(), 3, 2.0)
         state = jax.eval_shape(init, jax.random.key(0), window)
         return jax.jit(update).lower(state, batch, jax.random.key(1)).cost_analysis()["flops"]
@@ -314,7 +318,7 @@ def test_sharing_the_critic_cnn_saves_exactly_its_passes_in_an_update():
     shared = update_flops(share_critic_cnn=True)
     reads = update_flops(share_critic_cnn=True, actor_reads_critic_cnn=True)
 
-    cnn = CNN(NetworkConfig(obs="multimodal", image_hw=hw, cnn_chunk=0))
+    cnn = CNN(NetworkSpec(NetworkConfig(cnn_chunk=0), image_hw=hw))
     params = jax.eval_shape(cnn.init, jax.random.key(0), jnp.zeros((1,) + hw, jnp.uint8))
 
     def cost(fn, images):
@@ -338,8 +342,9 @@ def test_actor_reading_the_critic_cnn_acts_with_the_cnn_the_critics_trained():
     hw, length = (128, 128), 3
 
     def config(agent):
-        return NetworkConfig(agent=agent, obs="multimodal", image_hw=hw, num_layers=1, mem_len=length - 1,
-                             cnn_chunk=0, share_critic_cnn=True, actor_reads_critic_cnn=True)
+        return NetworkSpec(NetworkConfig(arch=agent, gtrxl=GTrXLConfig(num_layers=1), cnn_chunk=0,
+                                         share_critic_cnn=True, actor_reads_critic_cnn=True),
+                           image_hw=hw, mem_len=length - 1)
 
     window = _image_window(length, hw)
     gtrxl = make_networks(config("gtrxl"))
@@ -376,5 +381,5 @@ def test_actor_reading_the_critic_cnn_acts_with_the_cnn_the_critics_trained():
     on_features = nets.actor_window(new.actor, nets.critic_features(new.critic, window["obs"]), window["first"])
     for a, b in zip(on_images, on_features):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
-    with pytest.raises(ValueError, match="actor_reads_critic_cnn needs share_critic_cnn"):
-        NetworkConfig(obs="multimodal", image_hw=hw, actor_reads_critic_cnn=True)
+    with pytest.raises(ValueError, match="actor_reads_critic_cnn"):
+        NetworkConfig(actor_reads_critic_cnn=True)

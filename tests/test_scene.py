@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from jaxuav import geometry as G
-from jaxuav import scene
+from jaxuav.sim import geometry as G
+from jaxuav.sim import scene
 
 SCENES = sorted((pathlib.Path(__file__).resolve().parent.parent / "scenes").glob("*.toml"))
 

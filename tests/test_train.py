@@ -11,17 +11,19 @@ import jax
 import numpy as np
 import pytest
 
-from jaxuav import checkpoint as ckpt
-from jaxuav import config as C
-from jaxuav import train as T
+from jaxuav.training import checkpoint as ckpt
+from jaxuav.training import config as C
+from jaxuav.training import logs, runner
+from jaxuav.training import program as T
 
 from probe_envs import Lasting, OneStep, Recall, probe_config
 
 
 def probe_cfg(**kw):
-    base = dict(agent="mlp", num_drones=8, total_steps=8 * 40 * 4, random_steps=8 * 10, replay_size=8 * 64,
-                iters_per_chunk=40, eval_every=2, eval_episodes=8, max_episode_steps=2, mlp_hidden=32,
-                checkpoint_replay=True, sac=dict(batch_size=32, window=2, grad_updates_per_step=1, n_step=1))
+    base = dict(num_drones=8, total_steps=8 * 40 * 4, random_steps=8 * 10, replay_size=8 * 64,
+                iters_per_chunk=40, eval_every=2, eval_episodes=8, checkpoint_replay=True,
+                env=dict(max_steps=2), net=dict(arch="mlp", mlp_hidden=32),
+                sac=dict(batch_size=32, window=2, grad_updates_per_step=1, n_step=1))
     return probe_config(base, **kw)
 
 
@@ -39,7 +41,8 @@ RESUME_CASES = {
     "mlp": (dict(), OneStep),
     # 3-step episodes against 40-step chunks: the checkpoint falls inside episodes, so the
     # actor's carried memory and the env's state mid-episode must come back exactly.
-    "gtrxl": (dict(agent="gtrxl", d_model=16, num_layers=1, num_heads=2, max_episode_steps=8), lambda: Recall(2)),
+    "gtrxl": (dict(net=dict(arch="gtrxl", gtrxl=dict(d_model=16, num_layers=1, num_heads=2)), env=dict(max_steps=8)),
+              lambda: Recall(2)),
 }
 
 
@@ -60,8 +63,8 @@ def test_resume_reproduces_uninterrupted_run(tmp_path, monkeypatch, case):
 
         return dataclasses.replace(trainer, run_chunk=run_chunk)
 
-    monkeypatch.setattr(T, "make_train", spied)
-    _, full = T.fit(cfg, tmp_path / "full", env=make_env())
+    monkeypatch.setattr(runner, "make_train", spied)
+    _, full = runner.fit(cfg, tmp_path / "full", env=make_env())
     assert len(full) == 4 and ckpt.has_checkpoint(tmp_path / "full")
 
     def stop_after_checkpoint(row, n):
@@ -69,8 +72,8 @@ def test_resume_reproduces_uninterrupted_run(tmp_path, monkeypatch, case):
             raise Stop
 
     with pytest.raises(Stop):
-        T.fit(cfg, tmp_path / "cut", env=make_env(), progress=stop_after_checkpoint)
-    _, resumed = T.fit(cfg, tmp_path / "cut", resume=True, env=make_env())
+        runner.fit(cfg, tmp_path / "cut", env=make_env(), progress=stop_after_checkpoint)
+    _, resumed = runner.fit(cfg, tmp_path / "cut", resume=True, env=make_env())
     assert [r["chunk"] for r in resumed] == [0, 1, 2, 3]
     assert trainers[2].run_chunk._cache_size() == 1  # the restored state and its successors: one program
     # ... and the fresh run's program, so a resume finds it in the persistent compilation cache.
@@ -82,19 +85,19 @@ def test_resume_reproduces_uninterrupted_run(tmp_path, monkeypatch, case):
 
 def test_time_limit_stops_at_a_checkpoint_and_resume_finishes_the_same_run(tmp_path):
     cfg = probe_cfg()
-    _, full = T.fit(cfg, tmp_path / "full", env=OneStep())
+    _, full = runner.fit(cfg, tmp_path / "full", env=OneStep())
     # Each row's rate covers the wall-clock since the row before (its evaluation and
     # checkpoint too), and the chunk's and the evaluation's own seconds fit inside it.
     walls = [0.0] + [r["wall_s"] for r in full]
     for r, before in zip(full, walls):
-        assert cfg.env_steps_per_chunk / r["env_steps_per_s"] == pytest.approx(r["wall_s"] - before, abs=2e-3)
+        assert C.derive(cfg).env_steps_per_chunk / r["env_steps_per_s"] == pytest.approx(r["wall_s"] - before, abs=2e-3)
         assert 0 < r["time/chunk_s"] + r.get("time/eval_s", 0.0) <= r["wall_s"] - before + 1e-3
     assert ["time/eval_s" in r for r in full] == ["eval/return" in r for r in full] == [False, True, False, True]
-    _, cut = T.fit(cfg, tmp_path / "cut", env=OneStep(), time_limit_s=0.0)
+    _, cut = runner.fit(cfg, tmp_path / "cut", env=OneStep(), time_limit_s=0.0)
     # Past the limit after chunk 0: evaluated and checkpointed there, although eval_every is 2.
     assert [r["chunk"] for r in cut] == [0] and "eval/return" in cut[0] and cut[0]["stopped"] == "time_limit"
     assert ckpt.read_meta(tmp_path / "cut", "last")["chunk"] == 0
-    _, resumed = T.fit(cfg, tmp_path / "cut", resume=True, env=OneStep())
+    _, resumed = runner.fit(cfg, tmp_path / "cut", resume=True, env=OneStep())
     assert [r["chunk"] for r in resumed] == [0, 1, 2, 3]
     assert resumed[1]["wall_s"] >= resumed[0]["wall_s"]  # the run's time over both calls
 
@@ -113,25 +116,25 @@ def test_interrupt_stops_at_the_chunk_end_with_a_checkpoint_and_resume_extends(t
 
     # Chunk 0 is all random actions (random_steps = one chunk): it reports no losses.
     cfg = probe_cfg(random_steps=8 * 40)
-    _, full = T.fit(cfg, tmp_path / "full", env=OneStep())
+    _, full = runner.fit(cfg, tmp_path / "full", env=OneStep())
     assert not any(k.startswith("train/") for k in full[0]) and "train/critic_loss" in full[1]
 
     def ctrl_c_at_chunk_0(row, n):
         if row["chunk"] == 0:
             os.kill(os.getpid(), signal.SIGINT)  # what Ctrl-C sends, while chunk 1 is ahead
 
-    _, cut = T.fit(cfg, tmp_path / "cut", env=OneStep(), progress=ctrl_c_at_chunk_0)
+    _, cut = runner.fit(cfg, tmp_path / "cut", env=OneStep(), progress=ctrl_c_at_chunk_0)
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is gone again
     assert [r["chunk"] for r in cut] == [0, 1] and cut[1]["stopped"] == "interrupt"
     assert ckpt.read_meta(tmp_path / "cut", "last")["chunk"] == 1
-    _, resumed = T.fit(cfg, tmp_path / "cut", resume=True, env=OneStep())
+    _, resumed = runner.fit(cfg, tmp_path / "cut", resume=True, env=OneStep())
     assert _strip([{k: v for k, v in r.items() if k != "stopped"} for r in resumed]) == _strip(full)
     # A finished run trains on with a larger total; a smaller one than it has done is refused.
-    _, longer = T.fit(cfg, tmp_path / "cut", resume=True, env=OneStep(), total_steps=cfg.total_steps * 3 // 2)
+    _, longer = runner.fit(cfg, tmp_path / "cut", resume=True, env=OneStep(), total_steps=cfg.total_steps * 3 // 2)
     assert [r["chunk"] for r in longer] == [0, 1, 2, 3, 4, 5] and _strip(longer[:4]) == _strip(resumed)
     assert C.from_dict(json.loads((tmp_path / "cut/config.json").read_text())).total_steps == cfg.total_steps * 3 // 2
     with pytest.raises(ValueError, match="already at"):
-        T.fit(cfg, tmp_path / "cut", resume=True, env=OneStep(), total_steps=8)
+        runner.fit(cfg, tmp_path / "cut", resume=True, env=OneStep(), total_steps=8)
 
 
 def _abstract(cfg):
@@ -141,7 +144,7 @@ def _abstract(cfg):
 
 def test_checkpoint_keeps_last_and_best_and_config(tmp_path):
     cfg = probe_cfg(total_steps=8 * 40 * 8, keep_checkpoints=2)
-    _, rows = T.fit(cfg, tmp_path / "r", env=OneStep())
+    _, rows = runner.fit(cfg, tmp_path / "r", env=OneStep())
     last = sorted(int(p.name) for p in (tmp_path / "r/checkpoints/last").iterdir() if p.name.isdigit())
     assert last == [8 * 40 * 6, 8 * 40 * 8]
     meta = ckpt.read_meta(tmp_path / "r", "last")
@@ -154,9 +157,9 @@ def test_checkpoint_keeps_last_and_best_and_config(tmp_path):
     # stopped there with "Checkpoint for step 2560 already exists" and no row for that chunk.
     assert ckpt.resolve(tmp_path / "r", "best")[1] == last[-1]
     shutil.move(tmp_path / "r/checkpoints/last" / str(last[-1]), tmp_path / "aside")
-    _, again = T.fit(cfg, tmp_path / "r", resume=True, env=OneStep())
+    _, again = runner.fit(cfg, tmp_path / "r", resume=True, env=OneStep())
     assert _strip(again) == _strip(rows) and again[-1]["best"]
-    assert _strip(T.read_metrics(tmp_path / "r/metrics.jsonl")) == _strip(rows)
+    assert _strip(logs.read_metrics(tmp_path / "r/metrics.jsonl")) == _strip(rows)
     assert ckpt.resolve(tmp_path / "r", "best")[1] == ckpt.resolve(tmp_path / "r", "last")[1] == last[-1]
     # An unreadable best is refused by its file, not as a bare JSON error.
     (tmp_path / "r/checkpoints/best" / str(last[-1]) / "meta/metadata").write_text("garbage")
@@ -233,13 +236,13 @@ def test_metrics_file_cut_mid_write_loses_only_its_last_line(tmp_path, capsys):
     rows = [{"chunk": 0, "env_steps": 8}, {"chunk": 1, "env_steps": 16}]
     text = "".join(json.dumps(r) + "\n" for r in rows)
     path.write_text(text + '{"chunk": 2, "env_st')
-    assert T.read_metrics(path) == rows
+    assert logs.read_metrics(path) == rows
     assert "line 3 was cut off" in capsys.readouterr().err
     path.write_text(text)
-    assert T.read_metrics(path) == rows and T.read_metrics(tmp_path / "none.jsonl") == []
+    assert logs.read_metrics(path) == rows and logs.read_metrics(tmp_path / "none.jsonl") == []
     path.write_text(json.dumps(rows[0]) + "\nnot json\n" + json.dumps(rows[1]) + "\n")
     with pytest.raises(ValueError, match="metrics.jsonl: line 2 is not a metrics row"):
-        T.read_metrics(path)
+        logs.read_metrics(path)
 
 
 def _refused_in_one_line(capfd, caplog, match, restore):
@@ -262,8 +265,8 @@ def _refused_in_one_line(capfd, caplog, match, restore):
 @pytest.mark.filterwarnings("error::pytest.PytestUnraisableExceptionWarning")
 def test_mismatched_checkpoint_is_refused(tmp_path, capfd, caplog):
     cfg = probe_cfg(total_steps=8 * 40 * 2)
-    T.fit(cfg, tmp_path / "r", env=OneStep())
-    other = probe_cfg(total_steps=8 * 40 * 2, mlp_hidden=48)
+    runner.fit(cfg, tmp_path / "r", env=OneStep())
+    other = probe_cfg(total_steps=8 * 40 * 2, net=dict(mlp_hidden=48))
     message = _refused_in_one_line(capfd, caplog, "does not match|expected",
                                    lambda: ckpt.restore(tmp_path / "r", _abstract(other), "last"))
     assert "strict" not in message, message  # orbax's advice on arguments no user of the CLIs can pass
@@ -272,7 +275,7 @@ def test_mismatched_checkpoint_is_refused(tmp_path, capfd, caplog):
 @pytest.mark.filterwarnings("error::pytest.PytestUnraisableExceptionWarning")
 def test_corrupt_checkpoint_is_refused(tmp_path, capfd, caplog):
     cfg = probe_cfg(total_steps=8 * 40 * 4)  # two checkpoints: 640 and 1280
-    T.fit(cfg, tmp_path / "r", env=OneStep())
+    runner.fit(cfg, tmp_path / "r", env=OneStep())
     d, step = ckpt.resolve(tmp_path / "r", "last")
     files = [p for p in (d / str(step) / "state").rglob("*") if p.is_file() and p.stat().st_size > 64]
     assert files
@@ -282,12 +285,12 @@ def test_corrupt_checkpoint_is_refused(tmp_path, capfd, caplog):
     # A refused resume writes nothing: config.json keeps the run's total, not the asked one.
     before = (tmp_path / "r/config.json").read_text()
     with pytest.raises(ckpt.CheckpointError, match=f"corrupt.*move .*last/{step} aside .*from env step {step // 2}"):
-        T.fit(cfg, tmp_path / "r", resume=True, env=OneStep(), total_steps=cfg.total_steps * 2)
+        runner.fit(cfg, tmp_path / "r", resume=True, env=OneStep(), total_steps=cfg.total_steps * 2)
     assert (tmp_path / "r/config.json").read_text() == before
     blocker = tmp_path / "file"
     blocker.write_text("x")
     with pytest.raises(ValueError, match="file/run: cannot create the run directory"):
-        T.fit(cfg, blocker / "run", env=OneStep())
+        runner.fit(cfg, blocker / "run", env=OneStep())
     with pytest.raises(ckpt.CheckpointError, match="no such"):
         ckpt.resolve(tmp_path / "nothing")
 
@@ -296,15 +299,15 @@ def test_an_unfinished_step_directory_is_refused_before_anything_is_written(tmp_
     """An empty checkpoints/last/<step> (left by hand or a copy cut short) made orbax refuse
     to save that step only after training up to it, with a metrics row already written."""
     cfg = probe_cfg(total_steps=8 * 40 * 2)
-    T.fit(cfg, tmp_path / "r", env=OneStep())
+    runner.fit(cfg, tmp_path / "r", env=OneStep())
     run = tmp_path / "r"
     stray = run / "checkpoints/last/960"
     stray.mkdir()
     before = {f: (run / f).read_text() for f in ("config.json", "metrics.jsonl")}
     with pytest.raises(ckpt.CheckpointError, match="last/960: an unfinished checkpoint .no 'meta' and 'state'.*move it aside"):
-        T.resume_config(run, cfg.total_steps * 2)
+        runner.resume_config(run, cfg.total_steps * 2)
     with pytest.raises(ckpt.CheckpointError, match="last/960: an unfinished checkpoint"):
-        T.fit(cfg, run, resume=True, env=OneStep(), total_steps=cfg.total_steps * 2)
+        runner.fit(cfg, run, resume=True, env=OneStep(), total_steps=cfg.total_steps * 2)
     assert {f: (run / f).read_text() for f in before} == before
     with pytest.raises(ckpt.CheckpointError, match="last/960: an unfinished checkpoint .no 'meta'.: nothing to restore"):
         ckpt.resolve(stray)
@@ -320,8 +323,8 @@ def test_nan_stops_training_and_keeps_last_good_checkpoint(tmp_path, caplog):
     # Learning starts at chunk 1; an absurd step size then drives the losses to inf/NaN.
     cfg = probe_cfg(total_steps=8 * 40 * 4, eval_every=1, random_steps=8 * 40,
                     sac=dict(batch_size=32, window=2, learning_rate=1e30, max_grad_norm=0.0))
-    with pytest.raises(T.TrainingDiverged, match="train/critic_loss") as e:
-        T.fit(cfg, tmp_path / "r", env=OneStep())
+    with pytest.raises(runner.TrainingDiverged, match="train/critic_loss") as e:
+        runner.fit(cfg, tmp_path / "r", env=OneStep())
     assert "last good checkpoint" in str(e.value)
     meta = ckpt.read_meta(tmp_path / "r", "last")
     assert meta["chunk"] == 0
@@ -333,28 +336,30 @@ def test_nan_stops_training_and_keeps_last_good_checkpoint(tmp_path, caplog):
 
 
 def test_config_overrides_and_errors():
-    cfg = C.override(C.preset("cpu"), ["sac.learning_rate=1e-4", "num_drones=4", "image_hw=[72, 128]"])
-    assert cfg.sac.learning_rate == 1e-4 and cfg.num_drones == 4 and cfg.image_hw == (72, 128)
+    cfg = C.override(C.preset("cpu"), ["sac.learning_rate=1e-4", "num_drones=4", "env.camera.height=72",
+                                       "env.camera.width=128"])
+    assert cfg.sac.learning_rate == 1e-4 and cfg.num_drones == 4 and cfg.env.camera.shape == (72, 128)
     assert C.from_dict(json.loads(C.to_json(cfg))) == cfg
     written_before_burn_in = json.loads(C.to_json(cfg))
     del written_before_burn_in["sac"]["burn_in"]
     assert C.from_dict(written_before_burn_in) == cfg
     with pytest.raises(ValueError, match="unknown field"):
         C.override(cfg, ["sac.lr=1"])
-    with pytest.raises(ValueError, match="agent"):
-        C.preset("cpu", agent="ppo")
+    with pytest.raises(ValueError, match="net.arch = 'ppo'"):
+        C.preset("cpu", net={"arch": "ppo"})
     with pytest.raises(ValueError, match="preset"):
         C.preset("tpu")
     # Values of the wrong type are refused by field name, before any validation compares them.
-    for assignment, message in (("sac.batch_size=abc", "'sac.batch_size' = 'abc': expected an integer"),
-                                ("num_drones=2.5", "'num_drones' = 2.5: expected an integer"),
-                                ("sac.learning_rate=fast", "'sac.learning_rate' = 'fast': expected a finite number"),
-                                ("sac.reward_scale=true", "'sac.reward_scale' = True: expected a finite number"),
-                                ("rewards.v_min=NaN", "'rewards.v_min' = nan: expected a finite number"),
-                                ("checkpoint_replay=1", "'checkpoint_replay' = 1: expected true or false"),
-                                ("agent=3", "'agent' = 3: expected a string"),
-                                ("image_hw=[72, 128, 3]", "'image_hw' = [72, 128, 3]: expected [height, width]"),
-                                ("sac=3", "section 'sac' = 3: expected a table")):
+    for assignment, message in (("sac.batch_size=abc", "sac.batch_size = 'abc': expected an integer"),
+                                ("num_drones=2.5", "num_drones = 2.5: expected an integer"),
+                                ("sac.learning_rate=fast", "sac.learning_rate = 'fast': expected a finite number"),
+                                ("sac.reward_scale=true", "sac.reward_scale = True: expected a finite number"),
+                                ("env.rewards.v_min=NaN", "env.rewards.v_min = nan: expected a finite number"),
+                                ("checkpoint_replay=1", "checkpoint_replay = 1: expected true or false"),
+                                ("net.arch=3", "net.arch = 3: expected a string"),
+                                ("env.camera.mount_pos=[0, 1]", "env.camera.mount_pos = [0, 1]: expected 3 values"),
+                                ("env.z_band=7", "env.z_band = 7: expected a list"),
+                                ("sac=3", "sac = 3: expected a table")):
         with pytest.raises(ValueError) as e:
             C.override(cfg, [assignment])
         assert message in str(e.value), (assignment, str(e.value))
@@ -363,11 +368,11 @@ def test_config_overrides_and_errors():
     for assignment, message in (("eval_every=0", "eval_every = 0: expected >= 1"),
                                 ("keep_checkpoints=0", "keep_checkpoints = 0: expected >= 1"),
                                 ("random_steps=-5", "random_steps = -5: expected >= 0"),
-                                ("image_hw=[-5, 10]", "image_hw = [-5, 10]: expected a positive"),
-                                ("obs=multimodal", "image_hw = [72, 128]: too small for the paper's CNN (Table 1)"),
-                                ("mlp_hidden=0", "mlp_hidden = 0: expected >= 1"),
-                                ("cnn_chunk=-1", "cnn_chunk = -1: expected >= 0"),
-                                ("cnn_conv=fft", "cnn_conv = 'fft': expected 'xla' or 'patches'"),
+                                ("env.camera.height=-5", "env.camera.height = -5: expected a positive integer"),
+                                ("env.obs=multimodal", "env.camera = 72 x 128: too small for the paper's CNN (Table 1)"),
+                                ("net.mlp_hidden=0", "net.mlp_hidden = 0: expected >= 1"),
+                                ("net.cnn_chunk=-1", "net.cnn_chunk = -1: expected >= 0"),
+                                ("net.cnn_conv=fft", "net.cnn_conv = 'fft': expected 'xla' or 'patches'"),
                                 ("sac.init_alpha=-1", "sac.init_alpha = -1.0: expected > 0"),
                                 ("sac.learning_rate=0", "sac.learning_rate = 0.0: expected > 0"),
                                 ("sac.gamma=1", "sac.gamma = 1.0: expected in [0, 1)"),
@@ -376,19 +381,20 @@ def test_config_overrides_and_errors():
                                 ("sac.max_grad_norm=-1", "sac.max_grad_norm = -1.0: expected >= 0"),
                                 ("sac.burn_in=-1", "sac.burn_in = -1: expected >= 0"),
                                 ("sac.n_step=0", "sac.n_step = 0: expected >= 1"),
-                                ("num_heads=5", "d_model = 48, num_heads = 5: d_model must be a multiple"),
-                                ("dtype=float64x", "dtype = 'float64x': expected 'float32' or 'bfloat16'"),
-                                ("max_episode_steps=5", "sac.window = 8: longer than an episode (max_episode_steps = 5)"),
+                                ("net.gtrxl.num_heads=5", "net.gtrxl.d_model = 48: expected a multiple of num_heads = 5"),
+                                ("net.dtype=float64x", "net.dtype = 'float64x': expected 'float32' or 'bfloat16'"),
+                                ("env.max_steps=5", "sac.window = 8: longer than an episode (env.max_steps = 5)"),
                                 ("sac.batch_size=50000", "sac.batch_size = 50000: more windows than the replay holds")):
         with pytest.raises(ValueError) as e:
             C.override(cfg, [assignment])
         assert message in str(e.value), (assignment, str(e.value))
     with pytest.raises(ValueError, match="sac.burn_in = 4: only the GTrXL agent has a history"):
-        C.override(cfg, ["sac.burn_in=4", "agent=mlp"])
-    assert C.override(cfg, ["sac.burn_in=4"]).sequence_length == 4 + 8 + 10  # the cpu preset: window 8, n_step 10
-    assert C.override(cfg, ["sac.n_step=5", "agent=mlp"]).sequence_length == 1 + 5
-    assert C.override(cfg, ["cnn_chunk=0"]).cnn_chunk == 0
-    assert C.override(cfg, ["cnn_conv=patches"]).cnn_conv == "patches"
+        C.override(cfg, ["sac.burn_in=4", "net.arch=mlp"])
+    # the cpu preset: window 8, n_step 10
+    assert C.derive(C.override(cfg, ["sac.burn_in=4"])).sequence_length == 4 + 8 + 10
+    assert C.derive(C.override(cfg, ["sac.n_step=5", "net.arch=mlp"])).sequence_length == 1 + 5
+    assert C.override(cfg, ["net.cnn_chunk=0"]).net.cnn_chunk == 0
+    assert C.override(cfg, ["net.cnn_conv=patches"]).net.cnn_conv == "patches"
     assert C.override(cfg, ["sac.target_entropy=null"]).sac.target_entropy is None
     assert C.override(cfg, ["sac.target_entropy=-2"]).sac.target_entropy == -2.0
     # A whole section sets the fields it names and keeps the preset's others (it replaced them
@@ -430,7 +436,7 @@ def test_cli_refuses_bad_scene(tmp_path, capsys):
     assert cli.main(["--scene", str(bad), "--set", "random_steps=5000", "--steps", "4000", "--out", str(tmp_path / "o")]) == 2
     assert "note: random_steps = 5000 >= 4000 env steps: the whole run takes random actions" in capsys.readouterr().err
     assert cli.main(["--set", "sac.batch_size=abc", "--out", str(tmp_path / "o")]) == 2
-    assert "'sac.batch_size' = 'abc'" in capsys.readouterr().err
+    assert "sac.batch_size = 'abc'" in capsys.readouterr().err
     assert cli.main(["--scene", "", "--out", str(tmp_path / "o")]) == 2
     assert "scene '': empty name" in capsys.readouterr().err
     assert cli.main(["--minutes", "0", "--out", str(tmp_path / "o")]) == 2
@@ -443,7 +449,7 @@ def test_cli_refuses_bad_scene(tmp_path, capsys):
 def test_cli_resume_of_a_complete_run_and_a_hard_interrupt(tmp_path, capsys, monkeypatch):
     cli = _cli()
     cfg = probe_cfg(total_steps=8 * 40 * 2)
-    T.fit(cfg, tmp_path / "r", env=OneStep())
+    runner.fit(cfg, tmp_path / "r", env=OneStep())
     assert cli.main(["--out", str(tmp_path / "r"), "--resume"]) == 0
     assert "the run is complete (640 env steps)" in capsys.readouterr().out
     assert cli.main(["--out", str(tmp_path / "r"), "--resume", "--steps", "320"]) == 2
@@ -455,7 +461,7 @@ def test_cli_resume_of_a_complete_run_and_a_hard_interrupt(tmp_path, capsys, mon
     def interrupted(*a, **k):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(T, "fit", interrupted)
+    monkeypatch.setattr(cli, "fit", interrupted)
     assert cli.main(["--out", str(tmp_path / "new")]) == 130
     err = capsys.readouterr().err
     assert "interrupted" in err and "--resume" in err and "Traceback" not in err
@@ -469,12 +475,12 @@ def test_cli_default_preset_follows_the_backend_agent_and_obs(tmp_path, monkeypa
         seen.append(cfg)
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(T, "fit", record)
+    monkeypatch.setattr(cli, "fit", record)
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
-    for i, argv in enumerate([[], ["--agent", "mlp"], ["--set", "agent=mlp"], ["--agent", "mlp", "--obs", "multimodal"],
-                              ["--preset", "gpu", "--agent", "mlp"], ["--set", "obs=multimodal"]]):
+    for i, argv in enumerate([[], ["--agent", "mlp"], ["--set", "net.arch=mlp"], ["--agent", "mlp", "--obs", "multimodal"],
+                              ["--preset", "gpu", "--agent", "mlp"], ["--set", "env.obs=multimodal"]]):
         assert cli.main(argv + ["--out", str(tmp_path / str(i))]) == 130
-    got = [(c.agent, c.obs, c.sac.grad_updates_per_step, c.num_drones) for c in seen]
+    got = [(c.net.arch, c.env.obs, c.sac.grad_updates_per_step, c.num_drones) for c in seen]
     assert got == [("gtrxl", "sensor", 4, 1024), ("mlp", "sensor", 16, 1024), ("mlp", "sensor", 16, 1024),
                    ("mlp", "multimodal", 4, 256), ("mlp", "sensor", 4, 1024), ("gtrxl", "multimodal", 4, 256)]
 
@@ -485,7 +491,7 @@ def test_default_preset_and_replay_checkpointing_by_size():
     assert C.default_preset("gpu", "sensor", "mlp") == "gpu_mlp"
     assert C.default_preset("gpu", "multimodal") == "gpu_images" == C.default_preset("gpu", "multimodal", "mlp")
     # gpu_mlp is the gpu recipe with MLP-SAC and 16 updates a step, nothing else.
-    gpu, mlp = C.to_dict(C.preset("gpu", agent="mlp")), C.to_dict(C.preset("gpu_mlp"))
+    gpu, mlp = C.to_dict(C.preset("gpu", net={"arch": "mlp"})), C.to_dict(C.preset("gpu_mlp"))
     assert mlp["sac"].pop("grad_updates_per_step") == 16 and gpu["sac"].pop("grad_updates_per_step") == 4
     assert mlp == gpu
     key = jax.random.PRNGKey(0)
@@ -507,13 +513,13 @@ def test_default_preset_and_replay_checkpointing_by_size():
 
 def test_resume_without_the_replay_keeps_learning_state(tmp_path):
     cfg = probe_cfg(checkpoint_replay=False)
-    _, cut = T.fit(cfg, tmp_path / "r", env=OneStep(), time_limit_s=0.0)
+    _, cut = runner.fit(cfg, tmp_path / "r", env=OneStep(), time_limit_s=0.0)
     assert ckpt.read_meta(tmp_path / "r", "last")["replay"] is False
     tr = T.make_train(cfg, OneStep())
     shapes = jax.eval_shape(tr.init, jax.random.PRNGKey(cfg.seed))
     tree, _ = ckpt.restore(tmp_path / "r", ckpt.state_tree(shapes, False), "last")
     assert "replay" not in tree and int(tree["env_steps"]) == cut[0]["env_steps"] > 0
-    _, resumed = T.fit(cfg, tmp_path / "r", resume=True, env=OneStep())
+    _, resumed = runner.fit(cfg, tmp_path / "r", resume=True, env=OneStep())
     assert [r["chunk"] for r in resumed] == [0, 1, 2, 3]
     assert resumed[1]["env_steps"] == 2 * cut[0]["env_steps"]
     # Updates wait for the refilled replay to hold random_steps (80) transitions: rows 10-40.
@@ -535,7 +541,7 @@ def test_chunk_reward_per_step_counts_flown_steps_only():
 def test_evaluation_stops_when_its_last_episode_ends_with_the_full_rollouts_metrics():
     # Episodes of 1-3 steps under a 12-step limit: the rollout stops at the longest one, and
     # its metrics are those of a plain loop over all 12 decisions.
-    cfg = probe_cfg(max_episode_steps=12, eval_episodes=16)
+    cfg = probe_cfg(env=dict(max_steps=12), eval_episodes=16)
     tr = T.make_train(cfg, env=Lasting(3))
     actor = tr.init(jax.random.PRNGKey(0)).sac.actor
     key = jax.random.PRNGKey(5)
@@ -548,7 +554,7 @@ def test_evaluation_stops_when_its_last_episode_ends_with_the_full_rollouts_metr
     decide = jax.jit(jax.vmap(lambda o, f, m: tr.act(actor, o, f, m, None, True)))
     first, ended, ret = np.ones(e, bool), np.zeros(e, bool), np.zeros(e)
     final = {}
-    for _ in range(cfg.max_episode_steps):
+    for _ in range(cfg.env.max_steps):
         a, mem = decide(s.obs, first, mem)
         s = jax.vmap(tr.eval_env.step)(s, a)
         ret += np.where(ended, 0.0, np.asarray(s.reward))
@@ -566,47 +572,53 @@ def test_evaluation_stops_when_its_last_episode_ends_with_the_full_rollouts_metr
 
 
 def test_spread_starts_train_only():
-    tr = T.make_train(C.preset("cpu", spread_starts=0.25))
+    tr = T.make_train(C.preset("cpu", env={"spread_starts": 0.25}))
     assert tr.env.env.config.spread_starts == 0.25
     assert tr.eval_env.config.spread_starts == 0.0  # evaluation always flies from the paper's start
     with pytest.raises(ValueError, match="only a CorridorEnv"):
-        T.make_train(probe_cfg(spread_starts=0.25), env=OneStep())
+        T.make_train(probe_cfg(env=dict(spread_starts=0.25)), env=OneStep())
     with pytest.raises(ValueError, match="spread_starts"):
-        C.preset("cpu", spread_starts=-0.1)
+        C.preset("cpu", env={"spread_starts": -0.1})
 
 
 def test_reward_coefficients_from_the_config_reach_both_envs():
-    cfg = C.override(C.preset("cpu"), ["rewards.r2_progress=1", "rewards.collision_penalty=-5"])
-    assert cfg.rewards.r2_progress == 1.0 and isinstance(cfg.rewards.r2_progress, float)
-    assert cfg.rewards.collision_penalty == -5.0 and cfg.rewards.pass_base == 2.0
+    cfg = C.override(C.preset("cpu"), ["env.rewards.r2_progress=1", "env.rewards.collision_penalty=-5"])
+    rewards = cfg.env.rewards
+    assert rewards.r2_progress == 1.0 and isinstance(rewards.r2_progress, float)
+    assert rewards.collision_penalty == -5.0 and rewards.pass_base == 2.0
     assert C.from_dict(json.loads(C.to_json(cfg))) == cfg
     written_before_burn_in = json.loads(C.to_json(cfg))
     del written_before_burn_in["sac"]["burn_in"]
     assert C.from_dict(written_before_burn_in) == cfg
     old = C.to_dict(C.preset("cpu"))
-    del old["rewards"]  # a config.json written before the section existed: the paper's rewards
-    assert C.from_dict(old).rewards == C.preset("cpu").rewards
+    del old["env"]["rewards"]  # a config.json without the section: the paper's rewards
+    assert C.from_dict(old).env.rewards == C.preset("cpu").env.rewards
     tr = T.make_train(cfg)
-    assert tr.env.env.config.rewards == cfg.rewards and tr.eval_env.config.rewards == cfg.rewards
-    with pytest.raises(ValueError, match="rewards.r2_progress = 2"):
-        C.override(cfg, ["rewards.r2_progress=2"])
-    with pytest.raises(ValueError, match="unknown field"):
-        C.override(cfg, ["rewards.r9=1"])
+    assert tr.env.env.config.rewards == rewards and tr.eval_env.config.rewards == rewards
+    with pytest.raises(ValueError, match="env.rewards.r2_progress = 2"):
+        C.override(cfg, ["env.rewards.r2_progress=2"])
+    with pytest.raises(ValueError, match="unknown field 'env.rewards.r9'"):
+        C.override(cfg, ["env.rewards.r9=1"])
 
 
 def test_network_sizes_follow_the_config():
-    net = T.network_config(probe_cfg(agent="gtrxl", d_model=64, num_heads=8, num_layers=2), OneStep())
-    assert (net.d_model, net.num_heads, net.num_layers, net.ff_dim, net.mem_len) == (64, 8, 2, 256, 2)
-    default = T.network_config(C.preset("cpu"), OneStep())
-    assert (default.d_model, default.ff_dim) == (48, 192)  # paper 5.1: d = 48; ff 4 d
-    assert not default.share_critic_cnn  # Table 2: each critic its own CNN
-    shared = C.override(C.preset("cpu", obs="multimodal"), ["share_critic_cnn=true"])
-    assert T.network_config(shared, OneStep()).share_critic_cnn
-    with pytest.raises(ValueError, match="share_critic_cnn = true with obs = 'sensor'"):
-        C.override(C.preset("cpu"), ["share_critic_cnn=true"])
-    assert not default.actor_reads_critic_cnn  # Table 1: the actor trains its own CNN
-    reads = C.override(shared, ["actor_reads_critic_cnn=true"])
-    assert T.network_config(reads, OneStep()).actor_reads_critic_cnn
-    with pytest.raises(ValueError, match="actor_reads_critic_cnn = true with share_critic_cnn = false.*set "
+    def spec(cfg):
+        return C.derive(cfg, OneStep().observation_size, OneStep().action_size).network
+
+    net = spec(probe_cfg(net=dict(arch="gtrxl", gtrxl=dict(d_model=64, num_heads=8, num_layers=2))))
+    g = net.net.gtrxl
+    assert (g.d_model, g.num_heads, g.num_layers, net.ff_dim, net.mem_len) == (64, 8, 2, 256, 2)
+    default = spec(C.preset("cpu"))
+    assert (default.net.gtrxl.d_model, default.ff_dim, default.mem_len) == (48, 192, 8)  # paper 5.1: d = 48; ff 4 d
+    assert default.image_hw is None and C.derive(C.preset("cpu", env={"obs": "multimodal"})).network.image_hw == (144, 256)
+    assert not default.net.share_critic_cnn  # Table 2: each critic its own CNN
+    shared = C.override(C.preset("cpu", env={"obs": "multimodal"}), ["net.share_critic_cnn=true"])
+    assert C.derive(shared).network.net.share_critic_cnn
+    with pytest.raises(ValueError, match="net.share_critic_cnn = true with env.obs = 'sensor'"):
+        C.override(C.preset("cpu"), ["net.share_critic_cnn=true"])
+    assert not default.net.actor_reads_critic_cnn  # Table 1: the actor trains its own CNN
+    reads = C.override(shared, ["net.actor_reads_critic_cnn=true"])
+    assert C.derive(reads).network.net.actor_reads_critic_cnn
+    with pytest.raises(ValueError, match="net.actor_reads_critic_cnn = true with share_critic_cnn = false.*set "
                                          "share_critic_cnn = true"):
-        C.override(C.preset("cpu", obs="multimodal"), ["actor_reads_critic_cnn=true"])
+        C.override(C.preset("cpu", env={"obs": "multimodal"}), ["net.actor_reads_critic_cnn=true"])

@@ -47,11 +47,11 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 from flax import struct
-from jaxuav._mjx import mjx
+from jaxuav.sim._mjx import mjx
 
-from jaxuav import control as C
-from jaxuav import geometry as G
-from jaxuav import quadrotor as Q
+from jaxuav.sim import control as C
+from jaxuav.sim import geometry as G
+from jaxuav.sim import quadrotor as Q
 
 INTEGRATORS = {"Euler": mjx.IntegratorType.EULER, "RK4": mjx.IntegratorType.RK4,
                "implicitfast": mjx.IntegratorType.IMPLICITFAST}

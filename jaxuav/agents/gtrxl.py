@@ -49,7 +49,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-_DTYPES = ("float32", "bfloat16")
+from jaxuav.fields import check, static
+
+DTYPES = ("float32", "bfloat16")
 # Finite rather than -inf so that a fully masked row (impossible here: a position always sees
 # itself) could never turn into NaN.
 _MASKED_LOGIT = -1e30
@@ -57,38 +59,33 @@ _MASKED_LOGIT = -1e30
 
 @dataclasses.dataclass(frozen=True)
 class GTrXLConfig:
-    """Static GTrXL sizes (paper 5.1: d = 48, 4 heads, 4 layers; memory eta = 16).
+    """The GTrXL's sizes (paper 5.1: d = 48, 4 heads, 4 layers); the `net.gtrxl` section.
 
-    ``ff_dim`` (hidden width of the per-layer MLP f of eq. 19) is not given by the paper; 4 d is
-    the usual Transformer ratio. ``dtype`` is the matmul compute dtype; parameters, the
-    residual stream between layers (gate outputs, memory), LayerNorm statistics and the
-    attention softmax stay float32. ``scan_layers`` runs the layers as one ``lax.scan``
-    (compiled once) instead of unrolled (compiled once per layer, and XLA may fuse across
-    layers); same parameters and the same numbers either way. Off by default: on the CPU the
-    scan saves about 8 s of compile but runs the training chunk about 20% slower
-    (bench/BENCHMARKS.md, 2026-12-15); on the GPU it is not measured yet.
+    How it is run comes from the rest of the config (`training.config.derive`): the memory
+    length eta (`sac.window`), the feed-forward width (4 d, the usual Transformer ratio: the
+    paper does not give it) and the matmul dtype (`net.dtype`) are the modules' `mem_len`,
+    `ff_dim` and `dtype` attributes. Parameters, the residual stream between layers (gate
+    outputs, memory), LayerNorm statistics and the attention softmax stay float32 whatever
+    the dtype.
     """
 
-    d_model: int = 48
-    num_heads: int = 4
-    num_layers: int = 4
-    mem_len: int = 16
-    ff_dim: int = 192
-    gate_bias_init: float = 2.0
-    dtype: str = "float32"
-    scan_layers: bool = False
+    d_model: int = static(48, "token width d (paper 5.1: 48)")
+    num_heads: int = static(4, "attention heads (paper 5.1: 4); d_model must be a multiple")
+    num_layers: int = static(4, "GTrXL layers (paper 5.1: 4)")
+    gate_bias_init: float = static(2.0, "initial GRU gate bias b_g (eq. 20): each layer starts near the identity")
+    # Same parameters and numbers either way. On the 2-core CPU the scan saves about 8 s of
+    # compile but runs the training chunk about 20% slower (docs/results.md, compile times).
+    scan_layers: bool = static(False, "run the layers as one lax.scan (compiled once) instead of unrolled")
 
     def __post_init__(self):
-        for name in ("d_model", "num_heads", "num_layers", "mem_len", "ff_dim"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"GTrXLConfig.{name} must be >= 1, got {getattr(self, name)}")
-        if self.d_model % self.num_heads:
-            raise ValueError(
-                f"GTrXLConfig.d_model ({self.d_model}) must be divisible by num_heads "
-                f"({self.num_heads})"
-            )
-        if self.dtype not in _DTYPES:
-            raise ValueError(f"GTrXLConfig.dtype must be one of {_DTYPES}, got {self.dtype!r}")
+        check(self)
+
+    def problems(self) -> list[str]:
+        out = [f"{name} = {getattr(self, name)}: expected >= 1"
+               for name in ("d_model", "num_heads", "num_layers") if getattr(self, name) < 1]
+        if not out and self.d_model % self.num_heads:
+            out.append(f"d_model = {self.d_model}: expected a multiple of num_heads = {self.num_heads}")
+        return out
 
     @property
     def head_dim(self) -> int:
@@ -108,11 +105,11 @@ class Memory:
     valid: jax.Array
 
 
-def init_memory(config: GTrXLConfig) -> Memory:
+def init_memory(config: GTrXLConfig, mem_len: int) -> Memory:
     """An empty memory (no valid slots) for ``GTrXL.step``; batch it with ``jax.tree.map``."""
     return Memory(
-        tokens=jnp.zeros((config.num_layers, config.mem_len, config.d_model), jnp.float32),
-        valid=jnp.zeros((config.mem_len,), bool),
+        tokens=jnp.zeros((config.num_layers, mem_len, config.d_model), jnp.float32),
+        valid=jnp.zeros((mem_len,), bool),
     )
 
 
@@ -168,13 +165,15 @@ class RelMultiHeadAttention(nn.Module):
     """
 
     config: GTrXLConfig
+    mem_len: int
+    dtype: str = "float32"
 
     @nn.compact
     def __call__(self, q_in, kv_in, allowed, dist):
         """q_in [Tq, d], kv_in [Tk, d] (both already layer-normed), allowed [Tq, Tk] bool,
         dist [Tq, Tk] int in [0, mem_len] -> [Tq, d]."""
         cfg = self.config
-        dtype = jnp.dtype(cfg.dtype)
+        dtype = jnp.dtype(self.dtype)
         heads, head_dim = cfg.num_heads, cfg.head_dim
         proj = lambda shape, name: nn.DenseGeneral(
             shape, use_bias=False, dtype=dtype, name=name
@@ -182,7 +181,7 @@ class RelMultiHeadAttention(nn.Module):
         query = proj((heads, head_dim), "query")(q_in)
         key = proj((heads, head_dim), "key")(kv_in)
         value = proj((heads, head_dim), "value")(kv_in)
-        rel = sinusoid_embedding(cfg.mem_len + 1, cfg.d_model)
+        rel = sinusoid_embedding(self.mem_len + 1, cfg.d_model)
         rel_key = proj((heads, head_dim), "rel_key")(jnp.asarray(rel))
         u = self.param("u", nn.initializers.zeros, (heads, head_dim))
         v = self.param("v", nn.initializers.zeros, (heads, head_dim))
@@ -208,12 +207,13 @@ class GRUGate(nn.Module):
     """GRU-type gate g(x, y) of paper eq. 20 (Parisotto et al. 2019)."""
 
     config: GTrXLConfig
+    dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x, y):
         cfg = self.config
         d = cfg.d_model
-        dtype = jnp.dtype(cfg.dtype)
+        dtype = jnp.dtype(self.dtype)
         # W_r, W_z, W_g fused into one matmul on y and U_r, U_z into one on x; same parameters
         # as six separate d x d matrices (U_g must act on r * x, so it stays separate).
         dense = lambda features, name: nn.Dense(
@@ -236,20 +236,23 @@ class GTrXLLayer(nn.Module):
     """One GTrXL layer, paper eqs. 17-19 with the gates of eq. 20."""
 
     config: GTrXLConfig
+    mem_len: int
+    ff_dim: int
+    dtype: str = "float32"
 
     @nn.compact
     def __call__(self, e, kv, allowed, dist):
         """e [Tq, d] queries' own tokens (the layer input E), kv [Tk, d] raw tokens attended to
         ([SG(M), E] or the two-stream concatenation) -> E' [Tq, d]."""
         cfg = self.config
-        dtype = jnp.dtype(cfg.dtype)
+        dtype = jnp.dtype(self.dtype)
         norm_attn = nn.LayerNorm(dtype=dtype, name="ln_attn")
-        y_bar = RelMultiHeadAttention(cfg, name="attn")(norm_attn(e), norm_attn(kv), allowed, dist)
-        y = GRUGate(cfg, name="gate_attn")(e, nn.relu(y_bar))
-        hidden = nn.relu(nn.Dense(cfg.ff_dim, dtype=dtype, name="mlp_in")(
+        y_bar = RelMultiHeadAttention(cfg, self.mem_len, self.dtype, name="attn")(norm_attn(e), norm_attn(kv), allowed, dist)
+        y = GRUGate(cfg, self.dtype, name="gate_attn")(e, nn.relu(y_bar))
+        hidden = nn.relu(nn.Dense(self.ff_dim, dtype=dtype, name="mlp_in")(
             nn.LayerNorm(dtype=dtype, name="ln_mlp")(y)))
         e_bar = nn.Dense(cfg.d_model, dtype=dtype, name="mlp_out")(hidden)
-        return GRUGate(cfg, name="gate_mlp")(y, nn.relu(e_bar))
+        return GRUGate(cfg, self.dtype, name="gate_mlp")(y, nn.relu(e_bar))
 
 
 def _layer_slice(stacked, index: int):
@@ -263,13 +266,22 @@ class GTrXL(nn.Module):
     [num_layers, ...]; each layer initialised from its own key), so one parameter tree serves
     both ways of running them: unrolled, or with ``config.scan_layers`` as one ``lax.scan``
     over that axis (the layer traced and compiled once, not ``num_layers`` times).
+
+    ``mem_len`` is eta, the steps back each layer attends (paper 5.1: 16); ``ff_dim`` the
+    width of each layer's MLP f (eq. 19); ``dtype`` the matmuls' compute dtype.
     """
 
     config: GTrXLConfig
+    mem_len: int = 16
+    ff_dim: int = 192
+    dtype: str = "float32"
 
     def setup(self):
         cfg = self.config
-        self._layer = GTrXLLayer(cfg, parent=None)
+        if self.mem_len < 1 or self.ff_dim < 1 or self.dtype not in DTYPES:
+            raise ValueError(f"GTrXL(mem_len={self.mem_len}, ff_dim={self.ff_dim}, dtype={self.dtype!r}): expected "
+                             f"mem_len and ff_dim >= 1 and a dtype in {DTYPES}")
+        self._layer = GTrXLLayer(cfg, self.mem_len, self.ff_dim, self.dtype, parent=None)
 
         def init_stack(rng):
             e = jnp.zeros((1, cfg.d_model), jnp.float32)
@@ -298,7 +310,7 @@ class GTrXL(nn.Module):
 
     def hidden_states(self, x, first):
         """Window path keeping every layer's input and the final output: [num_layers + 1, T, d]."""
-        allowed, dist = window_mask(first, self.config.mem_len)
+        allowed, dist = window_mask(first, self.mem_len)
         e0 = x.astype(jnp.float32)
 
         def body(e, params):
@@ -310,7 +322,7 @@ class GTrXL(nn.Module):
 
     def apply_layer(self, index: int, x, first):
         """Window path through layer ``index`` alone (a diagnostic: identity at init)."""
-        allowed, dist = window_mask(first, self.config.mem_len)
+        allowed, dist = window_mask(first, self.mem_len)
         e = x.astype(jnp.float32)
         return self._run(_layer_slice(self.layers, index), e, e, allowed, dist)
 
@@ -323,7 +335,7 @@ class GTrXL(nn.Module):
         cfg = self.config
         valid = memory.valid & ~jnp.asarray(first, bool)
         allowed = jnp.concatenate([valid, jnp.ones((1,), bool)])[None, :]
-        dist = np.arange(cfg.mem_len, -1, -1)[None, :]
+        dist = np.arange(self.mem_len, -1, -1)[None, :]
 
         def body(e, layer_in):
             params, tokens = layer_in
@@ -346,7 +358,7 @@ class GTrXL(nn.Module):
         dense layer is batched once (about 2x the window path's cost).
         """
         num_steps = x.shape[0]
-        allowed, dist = two_stream_mask(first, self.config.mem_len)
+        allowed, dist = two_stream_mask(first, self.mem_len)
 
         def body(e, params):
             return self._run(params, e, e, allowed, dist), None

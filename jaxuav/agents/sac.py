@@ -49,6 +49,8 @@ actor acts on the features it was trained on.
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from typing import Any
 
 import jax
@@ -57,8 +59,60 @@ import numpy as np
 import optax
 from flax import struct
 
-from jaxuav.config import SACConfig
-from jaxuav.networks import Networks
+from jaxuav.agents.networks import Networks
+from jaxuav.fields import check, dynamic, static
+
+LR_SCHEDULES = ("constant", "exponential")
+
+
+@dataclasses.dataclass(frozen=True)
+class SACConfig:
+    """SAC's config section (`sac`): paper 3.3, eqs. 12-16, Table 4."""
+
+    gamma: float = dynamic(0.99, "discount (Table 4)")
+    tau: float = dynamic(0.005, "soft target update rate, every gradient step (Table 4: frequency 1)")
+    init_alpha: float = dynamic(0.2, "initial entropy temperature alpha (log alpha is learned, eq. 16)")
+    # Haarnoja et al. 2018's reward scale; the paper: 1. It sets the task reward against the
+    # entropy bonus alpha H; Q and its metrics are in scaled units, episode returns are not.
+    reward_scale: float = dynamic(1.0, "multiplies r in the critic target (eq. 13)")
+    target_entropy: float | None = dynamic(None, "H_0 for actions scaled to [-1, 1]; null: -|A|")
+    learning_rate: float = dynamic(6e-4, "Adam step size for actor, critics and alpha (Table 4)")
+    lr_schedule: str = static("constant", "'constant' or 'exponential' (the paper's image runs, 5.2)")
+    lr_decay_rate: float = dynamic(0.5, "for 'exponential': the factor per lr_decay_steps updates")
+    lr_decay_steps: int = dynamic(100_000, "for 'exponential': updates per lr_decay_rate")
+    batch_size: int = static(256, "windows per gradient update (Table 4)")
+    window: int = static(16, "eta: steps of history recomputed per sampled window, and the GTrXL's memory length")
+    # No loss is taken at them, so a fitted position's attention (eta back per layer) reaches
+    # before the window as acting's memory does (docs/DESIGN.md, "Windows and burn-in").
+    burn_in: int = static(0, "replayed steps before each window given as context only (R2D2's burn-in; GTrXL only)")
+    n_step: int = static(1, "steps the critic target looks ahead (n-step return; 1 is eq. 13)")
+    grad_updates_per_step: int = static(1, "gradient updates per vectorised env step (all drones)")
+    max_grad_norm: float = dynamic(10.0, "global-norm gradient clipping; 0 turns it off")
+
+    def __post_init__(self):
+        check(self)
+
+    def problems(self) -> list[str]:
+        """Values outside the range where eqs. 12-16 mean anything (a negative alpha or rate,
+        a discount past 1), named, before anything compiles."""
+        checks = (
+            ("batch_size", self.batch_size >= 1, ">= 1"),
+            ("window", self.window >= 1, ">= 1"),
+            ("burn_in", self.burn_in >= 0, ">= 0"),
+            ("n_step", self.n_step >= 1, ">= 1"),
+            ("grad_updates_per_step", self.grad_updates_per_step >= 0, ">= 0"),
+            ("gamma", 0.0 <= self.gamma < 1.0, "in [0, 1)"),
+            ("tau", 0.0 < self.tau <= 1.0, "in (0, 1]"),
+            ("init_alpha", self.init_alpha > 0.0, "> 0 (log alpha is learned)"),
+            ("reward_scale", self.reward_scale > 0.0, "> 0"),
+            ("learning_rate", self.learning_rate > 0.0, "> 0"),
+            ("lr_schedule", self.lr_schedule in LR_SCHEDULES, "'constant' or 'exponential'"),
+            ("lr_decay_rate", 0.0 < self.lr_decay_rate <= 1.0, "in (0, 1]"),
+            ("lr_decay_steps", self.lr_decay_steps >= 1, ">= 1"),
+            ("max_grad_norm", self.max_grad_norm >= 0.0, ">= 0 (0: no clipping)"),
+            ("target_entropy", self.target_entropy is None or math.isfinite(self.target_entropy), "finite or null"),
+        )
+        return [f"{name} = {getattr(self, name)!r}: expected {want}" for name, ok, want in checks if not ok]
 
 
 @struct.dataclass

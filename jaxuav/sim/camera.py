@@ -107,7 +107,9 @@ import numpy as np
 from jax import lax
 from jax.extend.core import Literal as _Literal
 
-from jaxuav import geometry as G
+from jaxuav.fields import check, static
+from jaxuav.sim import geometry as G
+from jaxuav.sim._mjx import mjx
 
 __all__ = [
     "Camera",
@@ -145,43 +147,47 @@ def params_per_geom(geom_type: int) -> int:
 
 @dataclass(frozen=True)
 class Camera:
-    """Static camera spec (hashable: a jit static argument).
+    """Static camera spec (hashable: a jit static argument); the `env.camera` config section.
 
-    height, width   image size in pixels (row 0 top, column 0 left)
-    fov_deg         horizontal field of view, degrees (vertical follows from square pixels)
-    max_range       depth clamp in metres; misses and farther hits read max_range
-    mount_pos       camera origin in the body frame, metres
-    mount_quat      camera -> body rotation (w, x, y, z); identity looks along body +y
+    Row 0 of an image is its top, column 0 its left; pixels are square, so the vertical field
+    of view follows from the horizontal one and the image's aspect.
     """
 
-    height: int = 144
-    width: int = 256
-    fov_deg: float = 90.0
-    max_range: float = 20.0
-    mount_pos: tuple = (0.0, 0.0, 0.0)
-    mount_quat: tuple = (1.0, 0.0, 0.0, 0.0)
+    height: int = static(144, "image height in pixels (paper 5.1.2: 144)")
+    width: int = static(256, "image width in pixels (paper 5.1.2: 256)")
+    fov_deg: float = static(90.0, "horizontal field of view, degrees")
+    max_range: float = static(20.0, "depth clamp in metres; misses and farther hits read max_range")
+    mount_pos: tuple[float, float, float] = static((0.0, 0.0, 0.0), "camera origin in the body frame, metres")
+    mount_quat: tuple[float, float, float, float] = static(
+        (1.0, 0.0, 0.0, 0.0), "camera -> body rotation (w, x, y, z); identity looks along body +y")
 
     def __post_init__(self):
+        check(self)
+        object.__setattr__(self, "height", int(self.height))
+        object.__setattr__(self, "width", int(self.width))
+        object.__setattr__(self, "fov_deg", float(self.fov_deg))
+        object.__setattr__(self, "max_range", float(self.max_range))
+        mq = tuple(float(v) for v in self.mount_quat)
+        n = math.sqrt(sum(v * v for v in mq))
+        object.__setattr__(self, "mount_pos", tuple(float(v) for v in self.mount_pos))
+        object.__setattr__(self, "mount_quat", tuple(v / n for v in mq))
+
+    def problems(self) -> list[str]:
+        out = []
         for name in ("height", "width"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-                raise ValueError(f"Camera.{name} must be a positive int, got {v!r}")
-            object.__setattr__(self, name, int(v))
+                out.append(f"{name} = {v!r}: expected a positive integer")
         if not 0.0 < float(self.fov_deg) < 180.0:
-            raise ValueError(f"Camera.fov_deg must be in (0, 180), got {self.fov_deg!r}")
+            out.append(f"fov_deg = {self.fov_deg!r}: expected a value in (0, 180)")
         if not float(self.max_range) > 0.0 or not math.isfinite(float(self.max_range)):
-            raise ValueError(f"Camera.max_range must be a positive number, got {self.max_range!r}")
-        object.__setattr__(self, "fov_deg", float(self.fov_deg))
-        object.__setattr__(self, "max_range", float(self.max_range))
-        mp = tuple(float(v) for v in self.mount_pos)
+            out.append(f"max_range = {self.max_range!r}: expected a positive number")
+        if len(tuple(self.mount_pos)) != 3:
+            out.append(f"mount_pos = {self.mount_pos!r}: expected 3 numbers")
         mq = tuple(float(v) for v in self.mount_quat)
-        if len(mp) != 3:
-            raise ValueError(f"Camera.mount_pos needs 3 numbers, got {self.mount_pos!r}")
-        n = math.sqrt(sum(v * v for v in mq)) if len(mq) == 4 else 0.0
-        if n == 0.0:
-            raise ValueError(f"Camera.mount_quat needs 4 numbers, not all zero, got {self.mount_quat!r}")
-        object.__setattr__(self, "mount_pos", mp)
-        object.__setattr__(self, "mount_quat", tuple(v / n for v in mq))
+        if len(mq) != 4 or math.sqrt(sum(v * v for v in mq)) == 0.0:
+            out.append(f"mount_quat = {self.mount_quat!r}: expected 4 numbers, not all zero")
+        return out
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -495,8 +501,6 @@ def render_gray(world, layout, pos, quat, camera: Camera = DEFAULT_CAMERA):
 
 @functools.lru_cache(maxsize=16)
 def _mjx_data0(world):
-    from jaxuav._mjx import mjx
-
     # Cached across calls, so it must be concrete even when first reached inside a trace
     # (a traced value cached here leaks into the next jit: UnexpectedTracerError).
     with jax.ensure_compile_time_eval():
@@ -518,8 +522,6 @@ def render_depth_mjx(world, layout, pos, quat, camera: Camera = DEFAULT_CAMERA, 
     `mjx.make_data` (pass them to keep them jit arguments rather than constants). `mjx.ray`
     maps rays with matmuls, so on GPUs it carries their reduced float32 precision.
     """
-    from jaxuav._mjx import mjx
-
     pos = jnp.asarray(pos, jnp.float32)
     quat = jnp.asarray(quat, jnp.float32)
     m = world.model_for(layout, world.mjx_model if mjx_model is None else mjx_model)

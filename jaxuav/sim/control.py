@@ -57,8 +57,8 @@ import math
 import jax.numpy as jnp
 from flax import struct
 
-from jaxuav import geometry as G
-from jaxuav import quadrotor as Q
+from jaxuav.sim import geometry as G
+from jaxuav.sim import quadrotor as Q
 
 
 @struct.dataclass

@@ -1,15 +1,9 @@
-"""Deterministic evaluation (paper 6.2): parallel episodes, per-step records, summaries.
+"""Deterministic evaluation (paper 6.2): recorded episodes, summaries, where episodes end.
 
-A policy is a pair of pure per-drone functions over the env `State`:
-
-    init(state) -> carry                  at the episode's reset
-    act(carry, state) -> (action, carry)  every decision
-
-`agent_policy` wraps a trained actor (deterministic tanh(mean) action, GTrXL memory in the
-carry); `expert_policy` plans the layout's path at reset and tracks it. `rollout` runs
-`episodes` of them in parallel (each its own start and, for a family, its own layout)
-for `max_steps` decisions under one jit and returns numpy records, frozen after each
-episode's end.
+`fly` runs `episodes` of a policy in parallel (each its own start and, for a family, its own
+layout) with `envs.rollout.rollout`, the rollout training's evaluation uses too, and returns
+numpy records. A policy is `agents.policy.deterministic_policy` of a trained actor (restored
+by `evaluation.restore.load`) or `envs.expert.expert_policy`.
 """
 
 from __future__ import annotations
@@ -21,81 +15,43 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxuav import expert as X
-from jaxuav import flight
-from jaxuav.env import REWARD_TERMS, CorridorEnv
-from jaxuav.geometry import body_euler
+from jaxuav.envs.corridor import REWARD_TERMS, CorridorEnv
+from jaxuav.envs.rollout import rollout
+from jaxuav.sim import flight
+from jaxuav.sim.geometry import body_euler
 
 
 class EvalError(RuntimeError):
     """Evaluation cannot run as asked (checkpoint/scene mismatch, unwritable output)."""
 
 
-def agent_policy(nets, actor, v_max):
-    def init(state):
-        return nets.actor_init_memory()
-
-    def act(memory, state):
-        first = state.info["first"] > 0
-        (mean, _), memory = nets.actor_step(actor, state.obs, first, memory)
-        return nets.deterministic_action(mean, v_max), memory
-
-    return init, act
+def _record(s, a, s2):
+    """What eval.py keeps of each decision of an episode."""
+    d = s2.pipeline_state
+    return {
+        "pos": flight.position(d), "vel": flight.velocity(d), "quat": flight.quaternion(d), "command": a,
+        "reward": s2.reward, "reward_terms": jnp.stack([s2.metrics[f"reward/{n}"] for n in REWARD_TERMS]),
+        "done": s2.done, "truncation": s2.info["truncation"], "clearance": s2.info["clearance"],
+    }
 
 
-def expert_policy(env: CorridorEnv, config: X.ExpertConfig = X.ExpertConfig()):
-    def init(state):
-        return X.plan(env.world, state.info["layout"], config)
-
-    def act(plan, state):
-        return X.act(plan, flight.position(state.pipeline_state), env.v_max, config), plan
-
-    return init, act
-
-
-def rollout(env: CorridorEnv, policy, key, episodes: int):
-    """-> dict of numpy arrays; per-step arrays [E, T] / [E, T, k], T = max_steps; `final` the
-    episode metrics at `end_step` [E], each episode's first done step (T - 1 if none)."""
-    init, act = policy
-    steps = env.config.max_steps
-
-    def one(k):
-        s0 = env.reset(k)
-        carry0 = init(s0)
-
-        def body(c, _):
-            s, carry, alive = c
-            a, carry = act(carry, s)
-            s2 = env.step(s, a)
-            d = s2.pipeline_state
-            rec = {
-                "pos": flight.position(d), "vel": flight.velocity(d),
-                "quat": flight.quaternion(d), "command": a,
-                "reward": s2.reward, "reward_terms": jnp.stack([s2.metrics[f"reward/{n}"] for n in REWARD_TERMS]),
-                "done": s2.done, "truncation": s2.info["truncation"], "clearance": s2.info["clearance"],
-                "valid": alive,
-            }
-            # After an episode ends its state before the last step is stepped again, so the
-            # records past `valid` are not the episode's (npz_arrays blanks them).
-            s_next = jax.tree.map(lambda x, y: jnp.where(alive & (s2.done == 0), x, y), s2, s)
-            s_next = s_next.replace(info={**s_next.info, "first": jnp.float32(0.0)})
-            return (s_next, carry, alive & (s2.done == 0)), (rec, s2.metrics)
-
-        (s, _, _), (recs, metrics) = jax.lax.scan(body, (s0, carry0, jnp.bool_(True)), None, length=steps)
-        ended = recs["done"] > 0
-        first_end = jnp.where(jnp.any(ended), jnp.argmax(ended), steps - 1)
-        final = jax.tree.map(lambda m: m[first_end], metrics)
-        start = {"pos0": flight.position(s0.pipeline_state), "vel0": flight.velocity(s0.pipeline_state),
-                 "quat0": flight.quaternion(s0.pipeline_state)}
-        return recs, final, start, s0.info["layout"], first_end
-
-    recs, final, start, layouts, end_step = jax.jit(jax.vmap(one))(jax.random.split(key, episodes))
-    out = {k: np.asarray(v) for k, v in recs.items()}
-    out["end_step"] = np.asarray(end_step)
-    out.update({k: np.asarray(v) for k, v in start.items()})
-    out["final"] = {k: np.asarray(v) for k, v in final.items()}
-    out["layouts"] = jax.tree.map(np.asarray, layouts)
-    return out
+def fly(env: CorridorEnv, policy, key, episodes: int) -> dict:
+    """`episodes` deterministic episodes of `policy` (`envs.rollout`'s `(init, act)`) in
+    `env`, recorded -> dict of numpy arrays: per-step arrays [E, T] / [E, T, k] with T =
+    env.config.max_steps (`valid` False past an episode's end), `end_step` [E] each episode's
+    first done step (T - 1 if none), `final` the episode metrics there, the starts
+    (`pos0`, `vel0`, `quat0`) and `layouts` as flown."""
+    run = jax.jit(lambda k: rollout(env, policy, k, episodes, env.config.max_steps, record=_record))
+    out = run(key)
+    rec = {k: np.asarray(v) for k, v in out["records"].items()}
+    rec["valid"] = np.asarray(out["valid"])
+    rec["end_step"] = np.asarray(out["end_step"])
+    s0 = out["initial"].pipeline_state
+    rec["pos0"], rec["vel0"] = np.asarray(flight.position(s0)), np.asarray(flight.velocity(s0))
+    rec["quat0"] = np.asarray(flight.quaternion(s0))
+    rec["final"] = {k: np.asarray(v) for k, v in out["final"].items()}
+    rec["layouts"] = jax.tree.map(np.asarray, out["initial"].info["layout"])
+    return rec
 
 
 def trajectories(rec) -> dict:

@@ -55,47 +55,52 @@ import numpy as np
 from brax.envs.base import Env, State, Wrapper
 from flax import struct
 
-from jaxuav import camera as cam
-from jaxuav import flight
-from jaxuav import scene as sc
-from jaxuav.geometry import quat_to_euler
-from jaxuav.rewards import REWARD_TERMS, RewardParams, reward_terms
+from jaxuav.sim import camera as cam
+from jaxuav.fields import check, dynamic, section, static
+from jaxuav.sim import flight
+from jaxuav.sim.flight import flight_params
+from jaxuav.sim import scene as sc
+from jaxuav.sim.geometry import quat_to_euler
+from jaxuav.envs.rewards import REWARD_TERMS, RewardParams, reward_terms
+
+
+OBS_MODES = ("sensor", "multimodal")
 
 
 @dataclass(frozen=True)
 class EnvConfig:
-    """Static environment configuration.
+    """The environment's config section (`env`): observation, episode rules, rewards.
 
-    obs            'sensor' (state only, no rendering) or 'multimodal' (state + image)
-    camera         depth camera (default 144 x 256, 90 deg, 20 m; paper 5.1.2)
-    max_steps      decisions per episode before truncation (paper Table 3: 200)
-    z_band         (z_min, z_max) altitude band; None = the corridor's floor to ceiling
-    attitude_limit tilt (rad) beyond which the episode terminates (the PID caps its
-                   command at 35 deg; this catches loss of control)
-    spread_starts  fraction of episodes that start at rest at a random collision-free
-                   point of the corridor between the start and the goal instead of at the
-                   paper's start (a training aid for exploration; 0, the default, is the
-                   paper). Obstacles behind such a start count as passed, so r1 keeps each
-                   obstacle's own index and no pass is paid twice.
+    The physics (airframe, rotor, PID gains, time steps) is not configured here: it comes
+    from the scene's world (`flight.flight_params`), or from `CorridorEnv(..., flight=...)`.
     """
 
-    obs: str = "sensor"
-    camera: Any = None
-    max_steps: int = 200
-    z_band: tuple | None = None
-    attitude_limit: float = float(np.deg2rad(60.0))
-    normalize_state: bool = True
-    spread_starts: float = 0.0
-    rewards: RewardParams = dataclasses.field(default_factory=RewardParams)
-    flight: Any = None
+    obs: str = static("sensor", "'sensor' (state only, paper 5.1.1) or 'multimodal' (state + depth image, 5.1.2)")
+    camera: cam.Camera = section(cam.Camera, "the forward depth camera (multimodal only)")
+    max_steps: int = static(200, "decisions per episode before truncation (paper Table 3)")
+    z_band: tuple[float, float] | None = dynamic(None, "(z_min, z_max) altitude band; null: the corridor's floor to ceiling")
+    attitude_limit: float = dynamic(float(np.deg2rad(60.0)), "tilt (rad) past which an episode terminates (loss of control)")
+    normalize_state: bool = static(True, "scale p and v to about [-1, 1] by the corridor size and v_max (false: raw, as the paper)")
+    # Obstacles behind such a start count as passed, so r1 keeps each obstacle's own index
+    # and no pass is paid twice. Evaluation always starts at the paper's start.
+    spread_starts: float = dynamic(0.0, "fraction of training episodes started at rest at a random clear point "
+                                        "between start and goal (an exploration aid; 0: the paper)")
+    rewards: RewardParams = section(RewardParams, "reward coefficients of paper eqs. 25-30")
 
     def __post_init__(self):
-        if self.obs not in ("sensor", "multimodal"):
-            raise ValueError(f"EnvConfig.obs = {self.obs!r}: expected 'sensor' or 'multimodal'")
+        check(self)
+
+    def problems(self) -> list[str]:
+        out = []
+        if self.obs not in OBS_MODES:
+            out.append(f"obs = {self.obs!r}: expected 'sensor' or 'multimodal'")
         if self.max_steps < 1:
-            raise ValueError(f"EnvConfig.max_steps = {self.max_steps}: expected >= 1")
+            out.append(f"max_steps = {self.max_steps}: expected >= 1")
         if not 0.0 <= self.spread_starts <= 1.0:
-            raise ValueError(f"EnvConfig.spread_starts = {self.spread_starts}: expected a fraction in [0, 1]")
+            out.append(f"spread_starts = {self.spread_starts}: expected a fraction in [0, 1]")
+        if self.z_band is not None and not self.z_band[0] < self.z_band[1]:
+            out.append(f"z_band = {list(self.z_band)}: expected z_min < z_max")
+        return out
 
 
 @struct.dataclass
@@ -128,7 +133,7 @@ class CorridorEnv(Env):
     `scene_or_world` is a path, a `scene.Scene` or a compiled `scene.World`.
     """
 
-    def __init__(self, scene_or_world, config: EnvConfig | None = None):
+    def __init__(self, scene_or_world, config: EnvConfig | None = None, flight: flight.FlightParams | None = None):
         if isinstance(scene_or_world, sc.World):
             world = scene_or_world
         elif isinstance(scene_or_world, sc.Scene):
@@ -136,21 +141,17 @@ class CorridorEnv(Env):
         else:
             world = sc.load_world(sc.scene_path(scene_or_world))
         self.world = world
-        config = EnvConfig() if config is None else config
-        if config.camera is None:
-            config = dataclasses.replace(config, camera=cam.Camera())
-        if config.flight is None:
-            config = dataclasses.replace(config, flight=flight.flight_params(world))
-        self.config = config
+        self.config = config = EnvConfig() if config is None else config
+        self.flight = fp = flight_params(world) if flight is None else flight
         c = world.corridor
         self.z_band = config.z_band if config.z_band is not None else (0.0, c.height)
         self.goal = np.array([0.0, c.goal_y, c.start[2]], np.float32)  # d of eq. 26
-        self.decision_dt = float(config.flight.decision_dt)
+        self.decision_dt = float(fp.decision_dt)
 
     def replace_config(self, **changes) -> "CorridorEnv":
         """The same compiled world under an `EnvConfig` with `changes` (e.g. the training
         aid `spread_starts`), without compiling the scene again."""
-        return CorridorEnv(self.world, dataclasses.replace(self.config, **changes))
+        return CorridorEnv(self.world, dataclasses.replace(self.config, **changes), self.flight)
 
     # ------------------------------------------------------------------ brax Env API
 
@@ -171,7 +172,7 @@ class CorridorEnv(Env):
 
     @property
     def v_max(self) -> float:
-        return float(self.config.flight.v_max)
+        return float(self.flight.v_max)
 
     def reset(self, rng) -> State:
         return self.observe(self.reset_physics(rng))
@@ -190,7 +191,7 @@ class CorridorEnv(Env):
         start = jnp.asarray(c.start, jnp.float32) + jitter * jax.random.uniform(k_start, (3,), minval=-1.0, maxval=1.0)
         if self.config.spread_starts > 0.0:
             start = self._spread_start(k_spread, layout, start)
-        drone = flight.init_drone_state(world, layout, start, params=self.config.flight)
+        drone = flight.init_drone_state(world, layout, start, params=self.flight)
         # Obstacles already behind the start are passed (none for the paper's start).
         passed = jnp.sum(layout.obstacle_y[:, 1] < start[1]).astype(jnp.int32)
         zero = jnp.float32(0.0)
@@ -239,7 +240,7 @@ class CorridorEnv(Env):
         info = state.info
         layout = info["layout"]
         command = jnp.asarray(action, jnp.float32)
-        drone, trace = flight.fly_substeps(world, layout, state.pipeline_state, command, cfg.flight)
+        drone, trace = flight.fly_substeps(world, layout, state.pipeline_state, command, self.flight)
 
         # Every substep is checked, and the first one that ends the episode ends it there: a
         # drone that touches an obstacle stops at the contact instead of flying on through it
@@ -257,7 +258,7 @@ class CorridorEnv(Env):
         terminated = jnp.any(event)
         k = jnp.where(terminated, jnp.argmax(event), event.shape[0] - 1)
         collision, success = hit[k], terminated & ~failed[k]
-        drone = jax.lax.cond(terminated, lambda: flight.at_substep(world, layout, drone, trace, k, cfg.flight),
+        drone = jax.lax.cond(terminated, lambda: flight.at_substep(world, layout, drone, trace, k, self.flight),
                              lambda: drone)
         flown = jnp.arange(event.shape[0]) <= k
         clear = jnp.min(jnp.where(flown, nearest, jnp.inf))
@@ -299,7 +300,7 @@ class CorridorEnv(Env):
             reward=reward.astype(jnp.float32),
             done=done.astype(jnp.float32),
             metrics=self._metrics(terms, ep, truncated.astype(jnp.float32),
-                                  (ep.steps - 1) * self.decision_dt + (k + 1) * cfg.flight.sim_dt),
+                                  (ep.steps - 1) * self.decision_dt + (k + 1) * self.flight.sim_dt),
             info=info,
         )
 

@@ -1,131 +1,32 @@
-"""Matplotlib figures: corridor views with obstacles, trajectories over them.
+"""Matplotlib figures: training curves, per-axis time series, episode GIFs, and trajectories
+of evaluated policies over their corridors.
 
-Every obstacle primitive is convex, so its projection onto a view plane is the convex hull
-of projected surface samples: one routine draws boxes (rotated too), capsules and spheres.
+The corridor views themselves (`corridor_figure`, `draw_corridor`, `prim_points`,
+`convex_hull`) live in `jaxuav.sim.scene.draw`, which `python -m jaxuav.sim.scene` draws with
+too; they are re-exported here under the same names.
 """
 
 from __future__ import annotations
 
+import json
+import pathlib
+import types
+
+# The backend is the caller's: pyplot picks it at the first figure, not at import, so headless
+# runs fall back to Agg and notebooks draw inline.
+import matplotlib.pyplot as plt
 import numpy as np
+from PIL import Image
 
-from jaxuav import geometry as G
-
-_VIEWS = {"top": (1, 0, "y [m]", "x [m]"), "side": (1, 2, "y [m]", "z [m]")}
-
-
-def _sphere_dirs(n: int = 24) -> np.ndarray:
-    t = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
-    rings = [np.stack([np.cos(t) * np.cos(e), np.sin(t) * np.cos(e), np.full_like(t, np.sin(e))], -1)
-             for e in np.linspace(-np.pi / 2, np.pi / 2, 9)]
-    return np.concatenate(rings)
-
-
-def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    w, u = q[0], q[1:]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
-
-
-def prim_points(geom_type: int, pos, quat, size) -> np.ndarray:
-    """Surface samples [n, 3] (world frame) of one convex primitive."""
-    pos, quat, size = (np.asarray(a, dtype=float) for a in (pos, quat, size))
-    if geom_type == G.BOX:
-        local = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], float) * size
-    elif geom_type == G.SPHERE:
-        local = _sphere_dirs() * size[0]
-    elif geom_type == G.CAPSULE:
-        s = _sphere_dirs() * size[0]
-        local = np.concatenate([s + [0, 0, size[1]], s - [0, 0, size[1]]])
-    else:
-        raise ValueError(f"cannot draw geom type {geom_type}")
-    return pos + _rotate(quat, local)
-
-
-def convex_hull(points: np.ndarray) -> np.ndarray:
-    """Andrew's monotone chain; points [n, 2] -> hull vertices in counter-clockwise order."""
-    pts = sorted(set(map(tuple, np.round(points, 9))))
-    if len(pts) <= 2:
-        return np.array(pts)
-
-    def cross(o, a, b):
-        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
-
-    def half(seq):
-        out = []
-        for p in seq:
-            while len(out) >= 2 and cross(out[-2], out[-1], p) <= 0:
-                out.pop()
-            out.append(p)
-        return out
-
-    lower, upper = half(pts), half(reversed(pts))
-    return np.array(lower[:-1] + upper[:-1])
-
-
-def draw_corridor(ax, world, layout=None, view: str = "top", color="tab:red", alpha=0.6, bounds=True):
-    """Draw the corridor outline, goal line and every obstacle of `layout` (default nominal)."""
-    from matplotlib.patches import Polygon
-
-    layout = world.nominal if layout is None else layout
-    h, v, hl, vl = _VIEWS[view]
-    lo, hi = world.bounds
-    if bounds:
-        ax.plot([lo[h], hi[h], hi[h], lo[h], lo[h]], [lo[v], lo[v], hi[v], hi[v], lo[v]], color="0.3", lw=1)
-        ax.axvline(world.goal_y, color="tab:green", ls="--", lw=1)
-    pos, quat, size = (np.asarray(a) for a in (layout.geom_pos, layout.geom_quat, layout.geom_size))
-    for i, t in enumerate(world.geom_types):
-        if t == G.PLANE:
-            continue
-        pts = prim_points(t, pos[i], quat[i], size[i])[:, [h, v]]
-        # Clip to the corridor so primitives that run into the walls draw as they appear.
-        pts = np.clip(pts, [lo[h], lo[v]], [hi[h], hi[v]])
-        hull = convex_hull(pts)
-        if len(hull) >= 3:
-            ax.add_patch(Polygon(hull, closed=True, fc=color, ec="none", alpha=alpha))
-    ax.set_xlim(lo[h], hi[h])
-    ax.set_ylim(lo[v], hi[v])
-    ax.set_xlabel(hl)
-    ax.set_ylabel(vl)
-    ax.set_aspect("equal")
-    return ax
-
-
-def _layout_at(layouts, i):
-    import jax
-
-    return jax.tree.map(lambda a: np.asarray(a)[i], layouts)
-
-
-def corridor_figure(world, layouts=None, trajectories=None, path=None, title=None):
-    """Top and side views of a corridor, optionally several layouts and trajectories over it.
-
-    `layouts`: a batched Layout (leading axis) drawn translucent; `trajectories`: positions
-    [E, T, 3] (NaN-padded after an episode's end) or a list of [T_i, 3] arrays.
-    """
-    import matplotlib.pyplot as plt
-
-    lo, hi = world.bounds
-    span = hi[1] - lo[1]
-    fig, axes = plt.subplots(2, 1, figsize=(min(16, 2 + span * 0.35), 5.5), constrained_layout=True)
-    for ax, view in zip(axes, ("top", "side")):
-        if layouts is None:
-            draw_corridor(ax, world, None, view)
-        else:
-            n = np.asarray(layouts.geom_pos).shape[0]
-            for i in range(n):
-                draw_corridor(ax, world, _layout_at(layouts, i), view, alpha=max(0.08, 0.6 / n), bounds=i == 0)
-        if trajectories is not None:
-            h, v = _VIEWS[view][:2]
-            for tr in trajectories:
-                tr = np.asarray(tr)
-                ax.plot(tr[:, h], tr[:, v], lw=0.8, alpha=0.8)
-        ax.set_title(f"{title or world.scene.name}: {view} view", fontsize=10)
-        ax.plot([world.corridor.start[1]], [world.corridor.start[0 if view == 'top' else 2]], "k^", ms=5)
-    if path is not None:
-        fig.savefig(path, dpi=120)
-        plt.close(fig)
-    return fig
-
+from jaxuav.sim import scene as sc
+from jaxuav.sim.scene.draw import (  # noqa: F401  (re-exported: plots.corridor_figure etc.)
+    _VIEWS,
+    convex_hull,
+    corridor_figure,
+    draw_corridor,
+    prim_points,
+)
+from jaxuav.training.logs import read_metrics
 
 def _series(rows, key):
     pts = [(r["env_steps"], r[key]) for r in rows if key in r and r[key] == r[key]]
@@ -145,8 +46,6 @@ def training_curves(runs, path=None, labels=None, groups=None):
     `runs`: list of metric-row lists (metrics.jsonl of each run). Runs sharing a `groups`
     label are drawn as their mean with a min-max band over seeds.
     """
-    import matplotlib.pyplot as plt
-
     labels = labels or [f"run {i}" for i in range(len(runs))]
     groups = groups or labels
     fig, axes = plt.subplots(1, len(CURVES), figsize=(4.5 * len(CURVES), 3.4), constrained_layout=True)
@@ -179,16 +78,8 @@ def training_curves(runs, path=None, labels=None, groups=None):
     return fig
 
 
-def _plt():
-    # The backend is the caller's: headless runs fall back to Agg, notebooks draw inline.
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def time_series(series: dict, ylabels, title, path=None, episodes=None):
     """Per-axis curves vs decision step (paper Figs. 14 and 18); `series`: label -> [E, T, 3]."""
-    plt = _plt()
     fig, axes = plt.subplots(1, 3, figsize=(14, 3.4), constrained_layout=True)
     for j, ax in enumerate(axes):
         for i, (label, arr) in enumerate(series.items()):
@@ -217,7 +108,6 @@ def episode_gif(world, layout, pos, frames, path, every: int = 2, fps: int = 10)
 
     pos [T, 3] (NaN after the end), frames uint8 [T, H, W].
     """
-    plt = _plt()
     valid = np.isfinite(pos[:, 0])
     n = int(valid.sum())
     images = []
@@ -251,8 +141,6 @@ def _paletted(images, grays: int = 192):
     camera's value) and coloured pixels to the nearest of up to 256 - `grays` colours median-cut
     from every frame's colours, so the same colour is the same entry in every frame.
     """
-    from PIL import Image
-
     wide = [a.astype(np.int16) for a in images]
     coloured = [np.ptp(a, axis=-1) > 8 for a in wide]
     uniq = np.unique(np.concatenate([a[m] for a, m in zip(images, coloured)]), axis=0)
@@ -282,9 +170,6 @@ def _paletted(images, grays: int = 192):
 
 def load_eval(eval_dir) -> dict:
     """An eval.py output dir -> {'summary': dict, 'arrays': {scene: {field: array}}}."""
-    import json
-    import pathlib
-
     d = pathlib.Path(eval_dir)
     summary = json.loads((d / "summary.json").read_text())
     arrays = {}
@@ -297,11 +182,7 @@ def load_eval(eval_dir) -> dict:
 
 def load_metrics(path) -> list[dict]:
     """A train metrics.jsonl (or its run dir) -> list of rows, read as a resume reads them
-    (`train.read_metrics`: a line cut off mid-write by a running or killed run is dropped)."""
-    import pathlib
-
-    from jaxuav.train import read_metrics
-
+    (`logs.read_metrics`: a line cut off mid-write by a running or killed run is dropped)."""
     p = pathlib.Path(path)
     p = p / "metrics.jsonl" if p.is_dir() else p
     if not p.is_file():
@@ -316,11 +197,6 @@ def compare_trajectories(evals: dict, scene: str, world=None, path=None):
     layouts the first policy's episodes flew (translucent, one per episode; the same draws
     for every policy evaluated with the same --seed), not over its nominal corridor.
     """
-    import types
-
-    from jaxuav import scene as sc
-
-    plt = _plt()
     if world is None:
         row = next(iter(evals.values()))["summary"]["scenes"][scene]
         if "scene_toml" in row:  # the corridor as flown, wherever its file has gone

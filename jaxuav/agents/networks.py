@@ -2,7 +2,7 @@
 
 Build everything through one factory::
 
-    nets = make_networks(NetworkConfig(agent="gtrxl", obs="multimodal"))
+    nets = make_networks(NetworkSpec(NetworkConfig(arch="gtrxl"), image_hw=(144, 256)))
 
 ``nets`` is a frozen ``Networks`` of pure functions (jit them at the top; batch with vmap):
 
@@ -21,9 +21,9 @@ Build everything through one factory::
     sync_actor_cnn(actor_params, critic_params) -> actor_params with the critics' CNN
         (actor_reads_critic_cnn only, else None)
 
-Shapes. An observation is a dict ``{'state': f32[10]}`` (``obs='sensor'``) or
-``{'state': f32[10], 'image': uint8[H, W]}`` (``obs='multimodal'``; grayscale, scaled to [0, 1]
-inside). ``*_window`` functions take a leading time axis T on every leaf and ``first`` bool [T]
+Shapes. An observation is a dict ``{'state': f32[10]}`` (sensor: ``image_hw`` None) or
+``{'state': f32[10], 'image': uint8[H, W]}`` (multimodal, H x W = ``image_hw``; grayscale,
+scaled to [0, 1] inside). ``*_window`` functions take a leading time axis T on every leaf and ``first`` bool [T]
 (``first[t]`` True: step t starts an episode, so nothing earlier is attended from t on).
 ``actor_step`` takes one unbatched step, with scalar ``first``: pass True on an episode's first
 step and the memory is forgotten inside, so acting never needs to reset memory by hand.
@@ -43,7 +43,7 @@ of the velocity command in m/s units. ``log_std`` is soft-clipped into
 [log_std_min, log_std_max] = [-5, 2] by a rescaled tanh (the CleanRL/SAC convention), so it
 keeps a gradient everywhere rather than being cut off by a hard clip.
 
-The MLP baselines (``agent='mlp'``, the paper's "SAC") have the same signatures: they ignore
+The MLP baselines (``arch='mlp'``, the paper's "SAC") have the same signatures: they ignore
 ``first``, their memory is the empty pytree ``()``, and ``critic_two_stream`` is simply Q of the
 policy actions. Their hidden layers use ReLU (the SAC reference; the paper does not say), on
 [CNN features ++ raw state (++ action)].
@@ -71,7 +71,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxuav import gtrxl
+from jaxuav.agents import gtrxl
+from jaxuav.fields import check, section, static
 
 # Table 1 / Table 2 CNN: (conv 3x3 output channels, max-pool window or None); all VALID,
 # conv stride 1, pool stride 2, ELU after every conv.
@@ -133,112 +134,101 @@ def cnn_feature_count(height: int, width: int) -> int:
     return h * w * c
 
 
+ARCHS = ("gtrxl", "mlp")
+CNN_CONV_NAMES = ("xla", "patches")  # the keys of CNN_CONVS (below)
+
+
 @dataclasses.dataclass(frozen=True)
 class NetworkConfig:
-    """Static network configuration (paper 5.1, Tables 1-2).
+    """The networks' config section (`net`): which agent, its sizes and how its CNN runs.
 
-    agent: 'gtrxl' (GTrXL-SAC) or 'mlp' (the paper's SAC baseline: actor 5 FC, critic 4 FC).
-    obs: 'sensor' (state only, 5.1.1) or 'multimodal' (state + grayscale image, 5.1.2).
-    image_hw: image height, width for 'multimodal' (paper: 144 x 256).
-    d_model, num_heads, num_layers, mem_len, ff_dim: GTrXL sizes (5.1: 48, 4, 4; eta = 16;
-        ff_dim, the GTrXL MLP width, is not in the paper: 4 d). The multimodal critic's state
-        and action FCs are d_model // 2 = 24 wide (Table 2), so its concat is 72 + 24 + 24.
-    action_dim: 3 (velocity command).
-    mlp_hidden: hidden width of the MLP baselines; the paper does not give it, 256 is the SAC
-        default (Haarnoja et al. 2018).
-    log_std_min, log_std_max: range of the actor's log standard deviation.
-    dtype: compute dtype, 'float32' or 'bfloat16'. Parameters stay float32, and so do the
-        output heads (HEAD_DTYPE).
-    cnn_chunk: images per rematerialised CNN step when one call holds more images (a window
-        of L images, under vmap over B windows: B x cnn_chunk images a step); 0 runs them
-        all at once. At the paper's batch (256 windows x 16 images of 144 x 256, float32)
-        the twin critics' forward + backward needs 282 GiB of temporaries all at once and
-        18 GiB in steps of 256 images (XLA's memory analysis): a step's activations are
-        recomputed in the backward pass instead of kept.
-    scan_layers: the GTrXL's layers as one lax.scan (compiled once) or, by default, unrolled;
-        the same parameters and numbers either way (gtrxl.GTrXLConfig).
-    cnn_conv: how the CNN's 3 x 3 convolutions run: 'xla' (`lax.conv_general_dilated`, cuDNN
-        on a GPU) or 'patches' (`patch_conv`: one matmul over the 9 shifted slices, so the
-        backward pass is a matmul and slice gradients instead of cuDNN's data and filter
-        gradients). The same parameters and values either way (to matmul precision).
-    share_critic_cnn: multimodal only (an error otherwise). False (the paper's Table 2): each
-        twin critic has its own CNN. True: the twins read one CNN's image features (DrQ's and
-        SAC-AE's critic encoder, Yarats et al.), trained by both critics' losses, with its own
-        soft target.
-        An update then runs the CNN over a batch's images 9 times instead of 14, since the
-        critics' forward, backward and target passes each run once instead of twice.
-    actor_reads_critic_cnn: needs share_critic_cnn (an error otherwise). True: the actor's
-        losses read the shared critic CNN's features with the gradient stopped (DrQ's actor,
-        Yarats et al. 2021), and its own CNN slot holds a copy of the critic's, refreshed
-        after every update (`sync_actor_cnn`), so that acting runs the CNN the critics
-        trained. An update then runs the CNN 5 times instead of 9: the actor's forward in
-        the critic loss and its forward + backward in its own loss go. The paper's actor
-        (Table 1) trains its own CNN.
+    What the rest of the config fixes (the image size from `env.camera`, the memory length
+    from `sac.window`, the action size from the env) is added by `training.config.derive`,
+    which builds the `NetworkSpec` the modules read.
     """
 
-    agent: str = "gtrxl"
-    obs: str = "sensor"
-    image_hw: tuple[int, int] = (144, 256)
-    d_model: int = gtrxl.GTrXLConfig.d_model  # the sizes' defaults live in one place, gtrxl.py
-    num_heads: int = gtrxl.GTrXLConfig.num_heads
-    num_layers: int = gtrxl.GTrXLConfig.num_layers
-    mem_len: int = gtrxl.GTrXLConfig.mem_len
-    ff_dim: int = gtrxl.GTrXLConfig.ff_dim
-    action_dim: int = 3
-    mlp_hidden: int = 256
-    log_std_min: float = -5.0
-    log_std_max: float = 2.0
-    dtype: str = "float32"
-    cnn_chunk: int = 1
-    scan_layers: bool = gtrxl.GTrXLConfig.scan_layers
-    cnn_conv: str = "xla"
-    share_critic_cnn: bool = False
-    actor_reads_critic_cnn: bool = False
+    arch: str = static("gtrxl", "'gtrxl' (GTrXL-SAC) or 'mlp' (the paper's SAC baseline: actor 5 FC, critic 4 FC)")
+    gtrxl: gtrxl.GTrXLConfig = section(gtrxl.GTrXLConfig, "GTrXL sizes (paper 5.1)")
+    # The paper does not give it; 256 is the SAC default (Haarnoja et al. 2018).
+    mlp_hidden: int = static(256, "hidden width of the MLP baselines")
+    log_std_min: float = static(-5.0, "lower end of the actor's log standard deviation (soft-clipped)")
+    log_std_max: float = static(2.0, "upper end of the actor's log standard deviation (soft-clipped)")
+    dtype: str = static("float32", "matmul compute dtype, 'float32' or 'bfloat16'; parameters and heads stay float32")
+    # At the paper's batch (256 windows x 16 images of 144 x 256, float32) the twin critics'
+    # forward + backward needs 282 GiB of temporaries all at once and 18 GiB in steps of 256
+    # images (XLA's memory analysis): a step's activations are recomputed in the backward pass.
+    cnn_chunk: int = static(1, "images per rematerialised CNN step (per window under vmap); 0: all at once")
+    cnn_conv: str = static("xla", "the CNN's 3 x 3 convolutions: 'xla' (lax.conv, cuDNN) or 'patches' (one matmul)")
+    # DrQ's and SAC-AE's critic encoder (Yarats et al.): an update runs the CNN over a batch's
+    # images 9 times instead of 14. The paper's Table 2 gives each twin its own.
+    share_critic_cnn: bool = static(False, "multimodal: the twin critics read one CNN (with its own soft target)")
+    # DrQ's actor (Yarats et al. 2021): the actor's CNN slot holds a copy of the critics',
+    # refreshed after every update (`sync_actor_cnn`); 5 CNN passes an update instead of 9.
+    actor_reads_critic_cnn: bool = static(False, "with share_critic_cnn: the actor's losses read the critics' "
+                                                 "CNN features, gradient stopped")
 
     def __post_init__(self):
-        if self.agent not in ("gtrxl", "mlp"):
-            raise ValueError(f"NetworkConfig.agent must be 'gtrxl' or 'mlp', got {self.agent!r}")
-        if self.obs not in ("sensor", "multimodal"):
-            raise ValueError(
-                f"NetworkConfig.obs must be 'sensor' or 'multimodal', got {self.obs!r}"
-            )
-        object.__setattr__(self, "image_hw", tuple(int(n) for n in self.image_hw))
-        if len(self.image_hw) != 2:
-            raise ValueError(f"NetworkConfig.image_hw must be (height, width), got {self.image_hw}")
-        if self.obs == "multimodal":
-            cnn_output_shape(*self.image_hw)
-        for name in ("action_dim", "mlp_hidden"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"NetworkConfig.{name} must be >= 1, got {getattr(self, name)}")
-        if not self.log_std_min < self.log_std_max:
-            raise ValueError("NetworkConfig.log_std_min must be < log_std_max")
-        if self.cnn_chunk < 0:
-            raise ValueError(f"NetworkConfig.cnn_chunk must be >= 0 (0: no chunking), got {self.cnn_chunk}")
-        if self.cnn_conv not in CNN_CONVS:
-            raise ValueError(f"NetworkConfig.cnn_conv must be one of {', '.join(map(repr, CNN_CONVS))}, "
-                             f"got {self.cnn_conv!r}")
-        if self.share_critic_cnn and self.obs != "multimodal":
-            raise ValueError("NetworkConfig.share_critic_cnn needs obs='multimodal': a sensor-only critic "
-                             "has no CNN")
-        if self.actor_reads_critic_cnn and not self.share_critic_cnn:
-            raise ValueError("NetworkConfig.actor_reads_critic_cnn needs share_critic_cnn: the actor reads "
-                             "the one CNN the twins share")
-        self.gtrxl_config()
+        check(self)
 
-    def gtrxl_config(self) -> gtrxl.GTrXLConfig:
-        return gtrxl.GTrXLConfig(
-            d_model=self.d_model,
-            num_heads=self.num_heads,
-            num_layers=self.num_layers,
-            mem_len=self.mem_len,
-            ff_dim=self.ff_dim,
-            dtype=self.dtype,
-            scan_layers=self.scan_layers,
-        )
+    def problems(self) -> list[str]:
+        out = []
+        if self.arch not in ARCHS:
+            out.append(f"arch = {self.arch!r}: expected 'gtrxl' or 'mlp'")
+        if self.mlp_hidden < 1:
+            out.append(f"mlp_hidden = {self.mlp_hidden}: expected >= 1")
+        if not self.log_std_min < self.log_std_max:
+            out.append(f"log_std_min = {self.log_std_min}: expected < log_std_max = {self.log_std_max}")
+        if self.dtype not in gtrxl.DTYPES:
+            out.append(f"dtype = {self.dtype!r}: expected 'float32' or 'bfloat16'")
+        if self.cnn_chunk < 0:
+            out.append(f"cnn_chunk = {self.cnn_chunk}: expected >= 0 (0: all at once)")
+        if self.cnn_conv not in CNN_CONV_NAMES:
+            out.append(f"cnn_conv = {self.cnn_conv!r}: expected {' or '.join(map(repr, CNN_CONV_NAMES))}")
+        if self.actor_reads_critic_cnn and not self.share_critic_cnn:
+            out.append("actor_reads_critic_cnn = true with share_critic_cnn = false: the actor reads the one "
+                       "CNN the twin critics share (set share_critic_cnn = true, or actor_reads_critic_cnn = false)")
+        return out
+
+
+@dataclasses.dataclass(frozen=True)
+class NetworkSpec:
+    """Everything that shapes the networks (hashable: modules hold it): the `net` section and
+    what the rest of the config or the env fixes (`training.config.derive` builds it).
+
+    image_hw: the camera image's (height, width) for a multimodal agent; None: sensor only.
+    mem_len: eta, the steps back each GTrXL layer attends (the SAC window, paper 5.1: 16).
+    ff_dim: width of each GTrXL layer's MLP (4 d_model).
+    action_dim: 3, the velocity command.
+    """
+
+    net: NetworkConfig = NetworkConfig()
+    image_hw: tuple[int, int] | None = None
+    mem_len: int = 16
+    ff_dim: int = 192
+    action_dim: int = 3
+
+    def __post_init__(self):
+        if self.image_hw is not None:
+            if len(tuple(self.image_hw)) != 2:
+                raise ValueError(f"NetworkSpec.image_hw = {self.image_hw!r}: expected (height, width)")
+            object.__setattr__(self, "image_hw", tuple(int(n) for n in self.image_hw))
+            cnn_output_shape(*self.image_hw)
+        elif self.net.share_critic_cnn:
+            raise ValueError("share_critic_cnn needs a multimodal observation: a sensor-only critic has no CNN")
+        for name in ("mem_len", "ff_dim", "action_dim"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"NetworkSpec.{name} = {getattr(self, name)}: expected >= 1")
+
+    @property
+    def multimodal(self) -> bool:
+        return self.image_hw is not None
 
     @property
     def compute_dtype(self):
-        return jnp.dtype(self.dtype)
+        return jnp.dtype(self.net.dtype)
+
+    def gtrxl(self) -> gtrxl.GTrXL:
+        return gtrxl.GTrXL(self.net.gtrxl, self.mem_len, self.ff_dim, self.net.dtype)
 
 
 def max_pool(x, window: int, stride: int = _POOL_STRIDE):
@@ -285,12 +275,13 @@ def patch_conv(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilatio
 HEAD_DTYPE = jnp.float32
 
 CNN_CONVS = {"xla": None, "patches": patch_conv}  # NetworkConfig.cnn_conv -> nn.Conv's conv_general_dilated
+assert tuple(CNN_CONVS) == CNN_CONV_NAMES
 
 
 class _ConvStack(nn.Module):
     """The layers of Table 1 on uint8 [N, H, W] -> [N, F]; a scan body (carry untouched)."""
 
-    config: NetworkConfig
+    config: NetworkSpec
 
     @nn.compact
     def __call__(self, carry, image):
@@ -298,7 +289,7 @@ class _ConvStack(nn.Module):
         x = (image.astype(jnp.float32) / 255.0)[..., None]
         for channels, pool in CNN_LAYERS:
             x = nn.elu(nn.Conv(channels, (_CONV_KERNEL,) * 2, padding="VALID", dtype=dtype,
-                               conv_general_dilated=CNN_CONVS[self.config.cnn_conv])(x))
+                               conv_general_dilated=CNN_CONVS[self.config.net.cnn_conv])(x))
             if pool is not None:
                 x = max_pool(x, pool)
         return carry, x.reshape(x.shape[0], -1)
@@ -312,19 +303,19 @@ class CNN(nn.Module):
     paths use the same parameters ("layers").
     """
 
-    config: NetworkConfig
+    config: NetworkSpec
 
     @nn.compact
     def __call__(self, image):
         height, width = image.shape[-2:]
         if (height, width) != self.config.image_hw:
             raise ValueError(
-                f"image is {height} x {width} but NetworkConfig.image_hw is {self.config.image_hw}"
+                f"image is {height} x {width} but NetworkSpec.image_hw is {self.config.image_hw}"
             )
         lead = image.shape[:-2]
         n = int(np.prod(lead, dtype=np.int64))
         flat = image.reshape((n, height, width))
-        chunk = self.config.cnn_chunk
+        chunk = self.config.net.cnn_chunk
         if chunk < 1 or n <= chunk:
             _, features = _ConvStack(self.config, name="layers")(None, flat)
         else:
@@ -339,11 +330,11 @@ class CNN(nn.Module):
 
 def _image(obs: dict) -> jax.Array:
     if "image" not in obs:
-        raise ValueError("obs='multimodal' needs an 'image' entry in the observation dict")
+        raise ValueError("a multimodal network needs an 'image' entry in the observation dict")
     return obs["image"]
 
 
-def _image_features(cfg: NetworkConfig, obs: dict) -> jax.Array:
+def _image_features(cfg: NetworkSpec, obs: dict) -> jax.Array:
     """A network's image features: obs['image_features'] where given (the twins' shared CNN's,
     which make_networks computes once for both with `share_critic_cnn`), else its own CNN's."""
     if "image_features" in obs:
@@ -355,31 +346,31 @@ class ActorEncoder(nn.Module):
     """Observation -> GTrXL token [..., d]: Table 1 (CNN ++ FC 10->48 tanh, FC 120->48 tanh) or
     5.1.1 (FC 10->48 tanh, FC 48->48 tanh)."""
 
-    config: NetworkConfig
+    config: NetworkSpec
 
     @nn.compact
     def __call__(self, obs):
         cfg = self.config
         dtype = cfg.compute_dtype
-        state = jnp.tanh(nn.Dense(cfg.d_model, dtype=dtype, name="state_fc")(obs["state"]))
-        if cfg.obs == "multimodal":
+        state = jnp.tanh(nn.Dense(cfg.net.gtrxl.d_model, dtype=dtype, name="state_fc")(obs["state"]))
+        if cfg.multimodal:
             state = jnp.concatenate([_image_features(cfg, obs).astype(dtype), state], -1)
-        return jnp.tanh(nn.Dense(cfg.d_model, dtype=dtype, name="joint_fc")(state))
+        return jnp.tanh(nn.Dense(cfg.net.gtrxl.d_model, dtype=dtype, name="joint_fc")(state))
 
 
 class CriticObsEncoder(nn.Module):
     """Observation features of Table 2: CNN ++ state FC 10->24 tanh (multimodal), or the raw
     state (sensor; 5.1.1 feeds [state, action] into the first FC)."""
 
-    config: NetworkConfig
+    config: NetworkSpec
 
     @nn.compact
     def __call__(self, obs):
         cfg = self.config
         dtype = cfg.compute_dtype
-        if cfg.obs == "sensor":
+        if not cfg.multimodal:
             return obs["state"].astype(dtype)
-        state = jnp.tanh(nn.Dense(cfg.d_model // 2, dtype=dtype, name="state_fc")(obs["state"]))
+        state = jnp.tanh(nn.Dense(cfg.net.gtrxl.d_model // 2, dtype=dtype, name="state_fc")(obs["state"]))
         return jnp.concatenate([_image_features(cfg, obs).astype(dtype), state], -1)
 
 
@@ -387,37 +378,37 @@ class CriticToken(nn.Module):
     """(observation features, action) -> GTrXL token [..., d]: Table 2 action FC 3->24 tanh and
     FC 120->48 tanh (multimodal), or FC 13->48 tanh, FC 48->48 tanh (sensor, 5.1.1)."""
 
-    config: NetworkConfig
+    config: NetworkSpec
 
     @nn.compact
     def __call__(self, features, action):
         cfg = self.config
         dtype = cfg.compute_dtype
-        if cfg.obs == "multimodal":
-            act = jnp.tanh(nn.Dense(cfg.d_model // 2, dtype=dtype, name="action_fc")(action))
+        if cfg.multimodal:
+            act = jnp.tanh(nn.Dense(cfg.net.gtrxl.d_model // 2, dtype=dtype, name="action_fc")(action))
             x = jnp.concatenate([features, act], -1)
-            return jnp.tanh(nn.Dense(cfg.d_model, dtype=dtype, name="joint_fc")(x))
+            return jnp.tanh(nn.Dense(cfg.net.gtrxl.d_model, dtype=dtype, name="joint_fc")(x))
         x = jnp.concatenate([features, action.astype(dtype)], -1)
-        x = jnp.tanh(nn.Dense(cfg.d_model, dtype=dtype, name="fc_1")(x))
-        return jnp.tanh(nn.Dense(cfg.d_model, dtype=dtype, name="fc_2")(x))
+        x = jnp.tanh(nn.Dense(cfg.net.gtrxl.d_model, dtype=dtype, name="fc_1")(x))
+        return jnp.tanh(nn.Dense(cfg.net.gtrxl.d_model, dtype=dtype, name="fc_2")(x))
 
 
-def _gaussian_head(cfg: NetworkConfig, raw):
+def _gaussian_head(cfg: NetworkSpec, raw):
     mean, pre_log_std = jnp.split(raw.astype(jnp.float32), 2, axis=-1)
-    half_range = 0.5 * (cfg.log_std_max - cfg.log_std_min)
-    log_std = cfg.log_std_min + half_range * (jnp.tanh(pre_log_std) + 1.0)
+    half_range = 0.5 * (cfg.net.log_std_max - cfg.net.log_std_min)
+    log_std = cfg.net.log_std_min + half_range * (jnp.tanh(pre_log_std) + 1.0)
     return mean, log_std
 
 
 class GTrXLActor(nn.Module):
     """GTrXL-SAC actor (Table 1 / 5.1.1 encoder -> 4 GTrXL layers -> FC 48 -> 2 x A)."""
 
-    config: NetworkConfig
+    config: NetworkSpec
 
     def setup(self):
         cfg = self.config
         self.encoder = ActorEncoder(cfg)
-        self.core = gtrxl.GTrXL(cfg.gtrxl_config())
+        self.core = cfg.gtrxl()
         self.head = nn.Dense(2 * cfg.action_dim, dtype=HEAD_DTYPE)
 
     def __call__(self, obs, first):
@@ -431,13 +422,13 @@ class GTrXLActor(nn.Module):
 class GTrXLCritic(nn.Module):
     """One GTrXL-SAC critic (Table 2 / 5.1.1 -> 4 GTrXL layers -> FC 48 -> 1)."""
 
-    config: NetworkConfig
+    config: NetworkSpec
 
     def setup(self):
         cfg = self.config
         self.obs_encoder = CriticObsEncoder(cfg)
         self.token = CriticToken(cfg)
-        self.core = gtrxl.GTrXL(cfg.gtrxl_config())
+        self.core = cfg.gtrxl()
         self.head = nn.Dense(1, dtype=HEAD_DTYPE)
 
     def __call__(self, obs, action, first):
@@ -453,10 +444,10 @@ class GTrXLCritic(nn.Module):
         return self.head(y)[..., 0].astype(jnp.float32)
 
 
-def _mlp_features(cfg: NetworkConfig, obs):
+def _mlp_features(cfg: NetworkSpec, obs):
     dtype = cfg.compute_dtype
     state = obs["state"].astype(dtype)
-    if cfg.obs == "sensor":
+    if not cfg.multimodal:
         return state
     return jnp.concatenate([_image_features(cfg, obs).astype(dtype), state], -1)
 
@@ -465,7 +456,7 @@ class MLPActor(nn.Module):
     """Baseline SAC actor (Figs. 6b, 9b): [CNN ++] state -> 4 x FC hidden ReLU -> FC 2 x A,
     five FC layers in all."""
 
-    config: NetworkConfig
+    config: NetworkSpec
 
     @nn.compact
     def __call__(self, obs, first):
@@ -473,7 +464,7 @@ class MLPActor(nn.Module):
         cfg = self.config
         x = _mlp_features(cfg, obs)
         for index in range(4):
-            x = nn.relu(nn.Dense(cfg.mlp_hidden, dtype=cfg.compute_dtype, name=f"fc_{index}")(x))
+            x = nn.relu(nn.Dense(cfg.net.mlp_hidden, dtype=cfg.compute_dtype, name=f"fc_{index}")(x))
         raw = nn.Dense(2 * cfg.action_dim, dtype=HEAD_DTYPE, name="head")(x)
         return _gaussian_head(cfg, raw)
 
@@ -485,7 +476,7 @@ class MLPCritic(nn.Module):
     """Baseline SAC critic (Figs. 7b, 10b): [CNN ++] state ++ action -> 3 x FC hidden ReLU ->
     FC 1, four FC layers in all."""
 
-    config: NetworkConfig
+    config: NetworkSpec
 
     @nn.compact
     def __call__(self, obs, action, first):
@@ -493,7 +484,7 @@ class MLPCritic(nn.Module):
         cfg = self.config
         x = jnp.concatenate([_mlp_features(cfg, obs), action.astype(cfg.compute_dtype)], -1)
         for index in range(3):
-            x = nn.relu(nn.Dense(cfg.mlp_hidden, dtype=cfg.compute_dtype, name=f"fc_{index}")(x))
+            x = nn.relu(nn.Dense(cfg.net.mlp_hidden, dtype=cfg.compute_dtype, name=f"fc_{index}")(x))
         return nn.Dense(1, dtype=HEAD_DTYPE, name="head")(x)[..., 0]
 
     def two_stream(self, obs, action, policy_action, first):
@@ -529,7 +520,7 @@ def deterministic_action(mean, v_max):
 class Networks:
     """Pure functions of the actor and the twin critics; see the module docstring."""
 
-    config: NetworkConfig
+    config: NetworkSpec
     actor_init: Callable[..., Any]
     actor_window: Callable[..., Any]
     actor_step: Callable[..., Any]
@@ -555,14 +546,13 @@ def _init_first(obs_window) -> jax.Array:
     return jnp.zeros((num_steps,), bool).at[0].set(True)
 
 
-def make_networks(config: NetworkConfig) -> Networks:
+def make_networks(config: NetworkSpec) -> Networks:
     """Build the actor, twin critics and action functions for ``config``."""
-    if config.agent == "gtrxl":
+    if config.net.arch == "gtrxl":
         actor, critic = GTrXLActor(config), GTrXLCritic(config)
-        gtrxl_config = config.gtrxl_config()
 
         def actor_init_memory():
-            return gtrxl.init_memory(gtrxl_config)
+            return gtrxl.init_memory(config.net.gtrxl, config.mem_len)
 
     else:
         actor, critic = MLPActor(config), MLPCritic(config)
@@ -596,7 +586,7 @@ def make_networks(config: NetworkConfig) -> Networks:
             )
         )(params)
 
-    if config.share_critic_cnn:
+    if config.net.share_critic_cnn:
         # Parameters {"cnn": one CNN, "twin": the twins without theirs}; the features are
         # computed outside the vmap over the twins, so once for both.
         cnn = CNN(config)
@@ -642,7 +632,7 @@ def make_networks(config: NetworkConfig) -> Networks:
         sample_action=sample_action,
         deterministic_action=deterministic_action,
         critic_features=critic_features,
-        sync_actor_cnn=sync_actor_cnn if config.actor_reads_critic_cnn else None,
+        sync_actor_cnn=sync_actor_cnn if config.net.actor_reads_critic_cnn else None,
     )
 
 
@@ -676,6 +666,7 @@ __all__ = [
     "CNN_MIN_SIDE",
     "NUM_CRITICS",
     "NetworkConfig",
+    "NetworkSpec",
     "Networks",
     "cnn_feature_count",
     "cnn_output_shape",

@@ -43,7 +43,7 @@ import math
 import jax.numpy as jnp
 from flax import struct
 
-from jaxuav import geometry as G
+from jaxuav.sim import geometry as G
 
 # 0 front-right, 1 rear-left, 2 front-left, 3 rear-right (AirSim's quad-X order).
 ROTOR_SIGN_X = (1.0, -1.0, -1.0, 1.0)  # sign of each rotor's body x (right)

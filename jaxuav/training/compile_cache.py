@@ -11,6 +11,8 @@ from __future__ import annotations
 import os
 import pathlib
 
+import jax
+
 
 def default_dir() -> pathlib.Path:
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
@@ -19,8 +21,6 @@ def default_dir() -> pathlib.Path:
 
 def enable() -> str | None:
     """Point jax at the cache directory; returns it, or None when disabled or unwritable."""
-    import jax
-
     if os.environ.get("JAXUAV_COMPILE_CACHE", "").lower() in ("0", "off", "false", "no"):
         return None
     path = os.environ.get("JAX_COMPILATION_CACHE_DIR") or str(default_dir())

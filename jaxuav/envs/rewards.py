@@ -9,8 +9,8 @@
     r4 = -0.1 if ||v|| < v_min else 0
     r5 = -2 on collision
 
-Kept apart from env.py so that a training config can carry the coefficients without
-importing the simulator.
+Kept apart from corridor.py so that a config can carry the coefficients without importing
+the simulator.
 """
 
 from __future__ import annotations
@@ -18,25 +18,40 @@ from __future__ import annotations
 import jax.numpy as jnp
 from flax import struct
 
+from jaxuav.fields import dynamic
+
 REWARD_TERMS = ("r1", "r2", "r3", "r4", "r5")
 
 
 @struct.dataclass
 class RewardParams:
-    """Coefficients of paper eqs. 25-30 (dynamic leaves; defaults are the paper's)."""
+    """Coefficients of paper eqs. 25-30; the `env.rewards` config section.
 
-    pass_base: float = 2.0  # r1 = pass_base (1 + n_p / N_b)
-    forward_gain: float = 0.03  # r3 for v_y > 0
-    backward_penalty: float = -0.1  # r3 otherwise
-    slow_penalty: float = -0.1  # r4
-    v_min: float = 0.1  # r4 threshold (m/s)
-    collision_penalty: float = -2.0  # r5
-    safety_penalty: float = 0.0  # per step closer than d_safe to an obstacle; 0 = off
-    d_safe: float = 0.3  # m, the safety margin of eq. 31
+    A pytree of dynamic leaves (defaults are the paper's): it is checked when the config tree
+    is built, not in `__post_init__`, which runs again on traced leaves under vmap.
+    """
+
+    pass_base: float = dynamic(2.0, "r1 = pass_base (1 + n_p / N_b) for the n_p-th obstacle passed (eq. 25)")
+    forward_gain: float = dynamic(0.03, "r3 = forward_gain v_y for v_y > 0 (eq. 27)")
+    backward_penalty: float = dynamic(-0.1, "r3 for v_y <= 0 (eq. 27)")
+    slow_penalty: float = dynamic(-0.1, "r4 when the speed is below v_min (eq. 28)")
+    v_min: float = dynamic(0.1, "r4's speed threshold, m/s (eq. 28)")
+    collision_penalty: float = dynamic(-2.0, "r5 on collision (eq. 29)")
+    safety_penalty: float = dynamic(0.0, "per step closer than d_safe to an obstacle; 0: off (eq. 31's margin)")
+    d_safe: float = dynamic(0.3, "the safety margin of eq. 31, m")
     # r2's blend: 0 pays the step length (eq. 26 as written: any motion earns it, so flying
     # back and forth forever is worth 0.0114 / (1 - gamma) on env1); 1 pays the decrease of
     # the distance to the goal point, which sums to the same ~1 over a flight to the goal.
-    r2_progress: float = 0.0
+    r2_progress: float = dynamic(0.0, "r2: 0 pays the step length (eq. 26 as written), 1 the progress to the goal")
+
+    def problems(self) -> list[str]:
+        out = []
+        if not 0.0 <= self.r2_progress <= 1.0:
+            out.append(f"r2_progress = {self.r2_progress}: expected a fraction in [0, 1]")
+        for name in ("v_min", "d_safe"):
+            if getattr(self, name) < 0.0:
+                out.append(f"{name} = {getattr(self, name)}: expected >= 0")
+        return out
 
 
 def reward_terms(rp: RewardParams, obstacle_y, passed_before, p_prev, p, v, collision, goal, radius):

@@ -28,11 +28,14 @@ import sys
 import threading
 import time
 import warnings
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
+
+from jaxuav.training import config as C
 
 FORMAT_VERSION = 1
 
@@ -272,9 +275,8 @@ def read_meta(path, which: str = "best") -> dict:
 
 
 def read_config(path, which: str = "best"):
-    """The TrainConfig saved in a checkpoint's metadata (with its metadata), or CheckpointError."""
-    from jaxuav import config as C
-
+    """The TrainConfig saved in a checkpoint's metadata (with its metadata), or CheckpointError.
+    A config written before the config tree is migrated (`config.migrate`)."""
     d, step = resolve(path, which)
     meta = _meta_at(d / str(step))
     file = d / str(step) / "meta" / "metadata"
@@ -328,6 +330,39 @@ def restore(path, abstract_tree: dict, which: str = "best") -> tuple[dict, dict]
         raise CheckpointError(f"{d / str(step)}: checkpoint is corrupt or does not match this config/code: {failure}")
     _check_same(target, out["state"], d / str(step))
     return _unpack(abstract_tree, out["state"]), meta
+
+
+def restore_part(path, prefix: str, abstract, which: str = "best") -> tuple[Any, dict]:
+    """One subtree of a checkpoint's state, without reading the rest: `prefix` is its key path
+    in the saved tree (`"['sac'].actor"` for the actor's parameters), `abstract` its shapes.
+    A policy restored this way needs no trainer, replay or environment state."""
+    d, step = resolve(path, which)
+    where = d / str(step)
+    meta = _meta_at(where)
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(f"{where}: checkpoint format {meta.get('format_version')} is not {FORMAT_VERSION}")
+    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    target = {prefix + k: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device)
+              for k, x in _pack(abstract).items()}
+    with _quiet_read_only():
+        mgr = ocp.CheckpointManager(d, item_names=("state", "meta"), options=ocp.CheckpointManagerOptions(read_only=True))
+    failure = None
+    with _failed_reads_muted() as muted:
+        try:
+            args = ocp.args.PyTreeRestore(target, restore_args=ocp.checkpoint_utils.construct_restore_args(target),
+                                          partial_restore=True)
+            out = mgr.restore(step, args=ocp.args.Composite(state=args))
+        except Exception as e:  # orbax raises many types; all of them mean "this checkpoint cannot be used"
+            failure = _first_words(e)
+        finally:
+            mgr.close()
+        if failure is not None:
+            muted.drain()
+    if failure is not None:
+        raise CheckpointError(f"{where}: checkpoint is corrupt or does not match this config/code: {failure}")
+    _check_same(target, out["state"], where)
+    packed = {k[len(prefix):]: v for k, v in out["state"].items()}
+    return _unpack(abstract, packed), meta
 
 
 def _first_words(e: Exception, limit: int = 300) -> str:

@@ -24,6 +24,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from jaxuav.sim import flight
+
 
 @dataclass(frozen=True)
 class ExpertConfig:
@@ -111,3 +113,16 @@ def act(plan_: Plan, pos, v_max, config: ExpertConfig = ExpertConfig()):
     vx = config.lateral_gain * (tx - pos[0])
     vz = config.lateral_gain * (tz - pos[2])
     return jnp.clip(jnp.stack([vx, vy, vz]), -v_max, v_max)
+
+
+def expert_policy(env, config: ExpertConfig = ExpertConfig()):
+    """`(init, act)` for `envs.rollout.rollout`: plan the episode's layout at reset, then track
+    the plan from the drone's position. `env` is a `CorridorEnv`."""
+
+    def init(state):
+        return plan(env.world, state.info["layout"], config)
+
+    def step(plan_: Plan, state, first):
+        return act(plan_, flight.position(state.pipeline_state), env.v_max, config), plan_
+
+    return init, step

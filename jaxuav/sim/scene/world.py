@@ -1,0 +1,271 @@
+"""Compiled corridors: `compile(scene)` -> `World` (MuJoCo model, MJX models, nominal layout,
+metadata; `World.sample_layout` draws a family's layouts), its MJCF text, `load_world`, and
+the check that a family's ranges never put an obstacle on the start."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from jaxuav.sim import geometry as G
+from jaxuav.sim._mjx import mjx
+from jaxuav.sim.quadrotor import Airframe
+from jaxuav.sim.scene.layout import EXPAND, NUM_WALLS, Layout, _expand_scene, _layout_from
+from jaxuav.sim.scene.parse import _start_corners, _validate, _where, load
+from jaxuav.sim.scene.schema import DEFAULT_DRONE_RADIUS, Corridor, Obstacle, Scene, SceneError
+
+
+# ----------------------------------------------------------------------------- family start
+
+
+FAMILY_CHECK_LAYOUTS = 128
+
+
+def _draw(o: Obstacle, key) -> dict:
+    """One uniform draw of an obstacle's fields within their ranges (fixed fields stay)."""
+    p = {}
+    for k, name in zip(jax.random.split(key, len(o.lo)), sorted(o.lo)):
+        lo = jnp.asarray(o.lo[name], jnp.float32)
+        hi = jnp.asarray(o.hi[name], jnp.float32)
+        p[name] = lo + (hi - lo) * jax.random.uniform(k, lo.shape)
+    return p
+
+
+def _check_family_start(world: "World") -> None:
+    """Refuse a family whose ranges can put an obstacle on the start: `_validate` sees the
+    nominal layout and the ends of each range, not what lies between (a sphere whose y
+    ranges across the start); FAMILY_CHECK_LAYOUTS draws of each ranged obstacle do."""
+    sc, c = world.scene, world.corridor
+    corners = jnp.asarray(_start_corners(c), jnp.float32)
+    rng = np.random.default_rng(0)
+    for o in sc.obstacles:
+        ranged = sorted(k for k in o.lo if not np.array_equal(o.lo[k], o.hi[k]))
+        if not ranged:
+            continue
+        draws = {k: (o.lo[k] + (o.hi[k] - o.lo[k]) * rng.random((FAMILY_CHECK_LAYOUTS,) + np.shape(o.lo[k]))
+                     ).astype(np.float32) for k in o.lo}
+
+        def clearance(p, o=o):
+            prims = EXPAND[o.kind](p, c)
+            return jnp.min(jnp.stack([jnp.min(G.geom_sdf(q.type, q.pos, q.quat, q.size, corners)) for q in prims]))
+
+        near = np.asarray(jax.vmap(clearance)(draws)) < world.drone_radius
+        if near.any():
+            raise SceneError(
+                f"{_where(sc.path, (o.index, o.kind), ranged[0])}: in {int(near.sum())} of "
+                f"{FAMILY_CHECK_LAYOUTS} draws of its ranges this obstacle lies on the start "
+                f"{list(c.start)} (jitter {list(c.start_jitter)}) or within the drone's radius "
+                f"{world.drone_radius:g} m of it; narrow its ranges ({', '.join(ranged)})"
+            )
+
+
+
+# ----------------------------------------------------------------------------- World
+
+
+@dataclass(frozen=True, eq=False)
+class World:
+    """A compiled corridor: MuJoCo model (C), MJX models, layout slots and metadata.
+
+    `mjx_model` keeps MuJoCo's contacts (drone vs world only). `physics_model` is the same
+    model with contacts off: episodes end at the first touch, and the environment detects it
+    exactly from signed distances (`geometry.sdf_all`), so MJX's contact pipeline (3.2x the
+    cost of the free-body dynamics at 65,536 drones on an H100, bench/BENCHMARKS.md, issue 3)
+    would only compute forces for states that end the episode.
+    """
+
+    scene: Scene
+    mj_model: mujoco.MjModel
+    mjx_model: Any
+    physics_model: Any
+    geom_types: tuple  # static: MuJoCo type of each static geom slot
+    obstacle_spans: tuple  # (first slot, end slot) per obstacle
+    nominal: Layout
+    drone_body: int
+    drone_geom: int
+    drone_radius: float
+    airframe: Airframe
+
+    @property
+    def corridor(self) -> Corridor:
+        return self.scene.corridor
+
+    @property
+    def num_geoms(self) -> int:
+        return len(self.geom_types)
+
+    @property
+    def num_obstacles(self) -> int:
+        return len(self.scene.obstacles)
+
+    @property
+    def goal_y(self) -> float:
+        return self.corridor.goal_y
+
+    @property
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi) of the corridor box, x/y/z."""
+        c = self.corridor
+        return (np.array([-c.width / 2, c.back_y, 0.0]), np.array([c.width / 2, c.length, c.height]))
+
+    def sample_layout(self, key) -> Layout:
+        """Draw one corridor of the family (pure, jittable, vmappable over keys).
+
+        A scene without ranges returns its nominal layout for every key.
+        """
+        if not self.scene.is_family:
+            return self.nominal
+        keys = jax.random.split(key, max(1, len(self.scene.obstacles)))
+        params = [_draw(o, k) for k, o in zip(keys, self.scene.obstacles)]
+        prims, _, obstacle_y = _expand_scene(self.scene.obstacles, self.corridor, params)
+        return _layout_from(prims, obstacle_y)
+
+    def model_for(self, layout: Layout, model=None):
+        """`model` (default `physics_model`) with the static geom slots set from `layout`."""
+        m = self.physics_model if model is None else model
+        n = self.num_geoms
+        return m.replace(
+            geom_pos=m.geom_pos.at[:n].set(layout.geom_pos),
+            geom_quat=m.geom_quat.at[:n].set(layout.geom_quat),
+            geom_size=m.geom_size.at[:n].set(layout.geom_size),
+            geom_rbound=m.geom_rbound.at[:n].set(layout.geom_rbound),
+            geom_aabb=m.geom_aabb.at[:n].set(layout.geom_aabb),
+        )
+
+    def mj_model_for(self, layout: Layout) -> mujoco.MjModel:
+        """A C MjModel copy with one (unbatched) layout, for MuJoCo's own reference checks."""
+        return mujoco.MjModel.from_xml_string(self.mjcf(layout))
+
+    def sdf(self, layout: Layout, p):
+        """Signed distances [..., G] from points p [..., 3] to every static geom."""
+        return G.sdf_all(self.geom_types, layout.geom_pos, layout.geom_quat, layout.geom_size, p)
+
+    def mjcf(self, layout: Layout | None = None) -> str:
+        return _mjcf(self, self.nominal if layout is None else layout)
+
+
+def _fmt(v) -> str:
+    return " ".join(f"{float(x):.9g}" for x in np.asarray(v).reshape(-1))
+
+
+def _mjcf_text(scene: Scene, types, layout: Layout, drone_radius, airframe: Airframe, sim_dt, integrator) -> str:
+    c = scene.corridor
+    names = ["floor", "ceiling", "wall_left", "wall_right", "wall_back"]
+    geoms = []
+    type_tag = {G.PLANE: "plane", G.BOX: "box", G.CAPSULE: "capsule", G.SPHERE: "sphere"}
+    pos, quat, size = (np.asarray(a) for a in (layout.geom_pos, layout.geom_quat, layout.geom_size))
+    for i, t in enumerate(types):
+        if i < NUM_WALLS:
+            name = names[i]
+            mat = "wall"
+            sz = "0 0 0.1"
+        else:
+            name = f"geom{i}"
+            mat = "obstacle"
+            sz = _fmt(size[i][: {G.BOX: 3, G.CAPSULE: 2, G.SPHERE: 1}[t]])
+        geoms.append(
+            f'    <geom name="{name}" type="{type_tag[t]}" pos="{_fmt(pos[i])}" quat="{_fmt(quat[i])}" '
+            f'size="{sz}" material="{mat}" contype="0" conaffinity="1" group="0"/>'
+        )
+    ixx, iyy, izz = airframe.inertia()
+    return f"""<mujoco model="{scene.name}">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{sim_dt:.9g}" gravity="0 0 {-airframe.gravity:.9g}" integrator="{integrator}"/>
+  <visual><global offwidth="640" offheight="480"/></visual>
+  <asset>
+    <material name="wall" rgba="0.75 0.75 0.78 1"/>
+    <material name="obstacle" rgba="0.85 0.35 0.2 1"/>
+    <material name="drone" rgba="0.1 0.3 0.9 1"/>
+  </asset>
+  <worldbody>
+{chr(10).join(geoms)}
+    <body name="drone" pos="{_fmt(c.start)}">
+      <freejoint name="drone"/>
+      <inertial pos="0 0 0" mass="{airframe.mass:.9g}" diaginertia="{ixx:.9g} {iyy:.9g} {izz:.9g}"/>
+      <geom name="drone" type="sphere" size="{drone_radius:.9g}" material="drone" contype="1" conaffinity="0" group="1"/>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+
+def _mjcf(world: World, layout: Layout) -> str:
+    return _mjcf_text(
+        world.scene, world.geom_types, layout, world.drone_radius, world.airframe,
+        float(world.mj_model.opt.timestep),
+        {0: "Euler", 1: "RK4", 2: "implicit", 3: "implicitfast"}[int(world.mj_model.opt.integrator)],
+    )
+
+
+def compile(
+    scene: Scene,
+    *,
+    drone_radius: float = DEFAULT_DRONE_RADIUS,
+    airframe: Airframe | None = None,
+    sim_dt: float = 0.01,
+    integrator: str = "Euler",
+) -> World:
+    """Compile a Scene into a World (MjModel, mjx.Model, layout slots, metadata).
+
+    The drone is a free body (mass and inertia from `airframe`) with a sphere collision geom
+    of `drone_radius` in geom group 1 that collides only with the world (contype 1,
+    conaffinity 0 vs the world's 0/1: static-static pairs are never checked). A radius other
+    than the one `load` checked the scene's openings and start against (`checked_radius`,
+    DEFAULT_DRONE_RADIUS by default) checks the scene again for it.
+    """
+    if drone_radius != scene.checked_radius:
+        _validate(scene, drone_radius)
+
+    airframe = Airframe() if airframe is None else airframe
+    prims, spans, obstacle_y = _expand_scene(scene.obstacles, scene.corridor, [
+        {k: jnp.asarray(v, jnp.float32) for k, v in o.nominal().items()} for o in scene.obstacles
+    ])
+    types = tuple(p.type for p in prims)
+    nominal = _layout_from(prims, obstacle_y)
+    xml = _mjcf_text(scene, types, nominal, drone_radius, airframe, sim_dt, integrator)
+    try:
+        mj_model = mujoco.MjModel.from_xml_string(xml)
+    except ValueError as e:
+        raise SceneError(f"{scene.path}: MuJoCo rejected the compiled model: {e}") from None
+    n = len(types)
+    # Geoms of a layout move; MuJoCo's "same frame as body" shortcut would pin them.
+    mj_model.geom_sameframe[:n] = 0
+    # MuJoCo normalises quaternions and recomputes bounds; keep the layout its exact mirror.
+    nominal = nominal.replace(
+        geom_quat=jnp.asarray(mj_model.geom_quat[:n], jnp.float32),
+        geom_rbound=jnp.asarray(mj_model.geom_rbound[:n], jnp.float32),
+        geom_aabb=jnp.asarray(mj_model.geom_aabb[:n], jnp.float32),
+    )
+    mjx_model = mjx.put_model(mj_model)
+    free = mujoco.MjModel.from_xml_string(xml)
+    free.geom_sameframe[:n] = 0
+    free.geom_contype[:] = 0
+    free.geom_conaffinity[:] = 0
+    physics_model = mjx.put_model(free)
+    world = World(
+        scene=scene,
+        mj_model=mj_model,
+        mjx_model=mjx_model,
+        physics_model=physics_model,
+        geom_types=types,
+        obstacle_spans=tuple(spans),
+        nominal=nominal,
+        drone_body=mj_model.body("drone").id,
+        drone_geom=mj_model.geom("drone").id,
+        drone_radius=float(drone_radius),
+        airframe=airframe,
+    )
+    if scene.is_family:
+        _check_family_start(world)
+    return world
+
+
+def load_world(path, **kwargs) -> World:
+    """`compile(load(path), **kwargs)`; `load` checks the scene against the `drone_radius`
+    given, so `compile` does not check it again."""
+    return compile(load(path, drone_radius=kwargs.get("drone_radius")), **kwargs)

@@ -1,0 +1,332 @@
+"""The training run's config tree, its presets, derived sizes, overrides and JSON round trip.
+
+    TrainConfig                    the run: scene, seed, drones, steps, replay, chunks, evaluation
+      env:  EnvConfig              envs/corridor.py: observation, episode rules
+        camera:  Camera            sim/camera.py: the depth camera
+        rewards: RewardParams      envs/rewards.py: eqs. 25-30
+      net:  NetworkConfig          agents/networks.py: which agent, how its CNN runs
+        gtrxl: GTrXLConfig         agents/gtrxl.py: the GTrXL's sizes
+      sac:  SACConfig              agents/sac.py: eqs. 12-16, Table 4
+
+Each section is a frozen dataclass declared beside the code that reads it; every field is
+marked static (it shapes the jitted program) or dynamic (a number the program reads;
+`jaxuav.fields`). What follows from several sections (the GTrXL's memory length, the
+network's image size, the replay's capacity, the chunk counts) is computed in one pure
+function, `derive`. A config is never mutated: `override` returns a new one.
+
+Presets:
+    cpu     the default of `python train.py`: sensor-only GTrXL-SAC on env1, sized to finish
+            in minutes on a 2-core CPU
+    gpu     the recipe that reached 90% eval success on env1 within 5 minutes on one GPU in
+            three seeds of three (GTrXL-SAC): 1,024 drones, batch 512 x 4 updates a step, the
+            paper's window, n-step targets of 10, reward scale 10, spread starts 0.5
+    gpu_mlp the gpu recipe for MLP-SAC (which `--agent mlp` takes on a GPU): 16 updates a
+            step, not 4; three seeds of three reached 90% within 5 minutes
+    gpu_images  the gpu recipe, multimodal 144 x 256: 256 drones, batch 32, replay 300,000,
+            one-step targets, one CNN for both twin critics
+    paper   Table 4 as written (lr 6e-4, replay 100,000, batch 256, 1,000 random steps)
+    paper_images  multimodal 144 x 256; lr 1e-4 with exponential decay (paper 5.2)
+
+config.json carries `"schema": SCHEMA`. A config written before the tree (flat fields such as
+`agent`, `image_hw`, `max_episode_steps`) is migrated field by field on load (`migrate`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from typing import Any
+
+from jaxuav import fields as F
+from jaxuav.agents.networks import CNN_MIN_SIDE, NetworkConfig, NetworkSpec
+from jaxuav.agents.sac import SACConfig
+from jaxuav.envs.corridor import EnvConfig
+from jaxuav.fields import ConfigError, dynamic, section, static
+
+SCHEMA = 2
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """A training run (paper Algorithm 1, Table 4): the run's own fields and its sections."""
+
+    scene: str = static("scenes/env1.toml", "scene TOML file (a path, or a name in scenes/)")
+    seed: int = static(0, "seed of everything: same seed, same results")
+    num_drones: int = static(16, "drones stepped in parallel, each in its own world")
+    total_steps: int = static(32_000, "environment steps, all drones together (rounded up to whole chunks)")
+    random_steps: int = static(1_000, "uniform random actions first, and replay filled before updates (Table 4)")
+    replay_size: int = static(100_000, "replay transitions, all drones together (Table 4)")
+    iters_per_chunk: int = static(50, "vectorised env steps per jitted call: the logging granularity")
+    eval_every: int = static(5, "chunks between evaluations (and checkpoints)")
+    eval_episodes: int = static(16, "deterministic evaluation episodes, in parallel")
+    keep_checkpoints: int = static(3, "checkpoints kept in checkpoints/last")
+    checkpoint_replay: bool | None = static(None, "checkpoints hold the replay; null: when it is at most 64 MiB")
+    env: EnvConfig = section(EnvConfig, "the environment")
+    net: NetworkConfig = section(NetworkConfig, "the actor and critic networks")
+    sac: SACConfig = section(SACConfig, "soft actor-critic")
+
+    def __post_init__(self):
+        F.check(self)
+
+    def problems(self) -> list[str]:
+        """The run's own ranges and what no single section can check alone."""
+        out = []
+        for name in ("num_drones", "total_steps", "iters_per_chunk", "eval_every", "eval_episodes",
+                     "keep_checkpoints"):
+            if getattr(self, name) < 1:
+                out.append(f"{name} = {getattr(self, name)}: expected >= 1")
+        for name in ("random_steps", "replay_size"):
+            if getattr(self, name) < 0:
+                out.append(f"{name} = {getattr(self, name)}: expected >= 0")
+        if out:
+            return out
+        multimodal = self.env.obs == "multimodal"
+        cam = self.env.camera
+        if multimodal and min(cam.height, cam.width) < CNN_MIN_SIDE:
+            out.append(f"env.camera = {cam.height} x {cam.width}: too small for the paper's CNN (Table 1), "
+                       f"which needs a height and width of at least {CNN_MIN_SIDE}")
+        if self.net.share_critic_cnn and not multimodal:
+            out.append(f"net.share_critic_cnn = true with env.obs = {self.env.obs!r}: only the multimodal "
+                       "critics have a CNN to share (set net.share_critic_cnn = false)")
+        if self.sac.burn_in > 0 and self.net.arch != "gtrxl":
+            out.append(f"sac.burn_in = {self.sac.burn_in}: only the GTrXL agent has a history to burn in "
+                       f"(net.arch = {self.net.arch!r}); use 0")
+        if out:
+            return out  # derive() below would fail on them less clearly
+        d = derive(self)
+        per_drone = self.replay_size // self.num_drones
+        if per_drone < d.sequence_length + 1:
+            out.append(f"replay_size = {self.replay_size}: holds {per_drone} steps per drone, fewer than a "
+                       f"sampled sequence of {d.sequence_length} plus one")
+        if d.window > self.env.max_steps:
+            out.append(f"sac.window = {self.sac.window}: longer than an episode (env.max_steps = "
+                       f"{self.env.max_steps}), so every window would span episodes it cannot attend across")
+        if self.sac.batch_size > self.replay_size:
+            out.append(f"sac.batch_size = {self.sac.batch_size}: more windows than the replay holds "
+                       f"transitions (replay_size = {self.replay_size})")
+        return out
+
+
+@dataclass(frozen=True)
+class Derived:
+    """What the config's sections fix together (`derive`)."""
+
+    window: int  # steps per learning window: eta for GTrXL, 1 for the memoryless MLP
+    sequence_length: int  # records per replayed sample: burn-in + window + n_step lookahead
+    replay_capacity: int  # rows per drone of the time-major replay
+    env_steps_per_chunk: int  # env steps (all drones) of one jitted chunk
+    iterations: int  # vectorised env steps, rounded up to whole chunks
+    chunks: int  # jitted chunks of the whole run
+    network: NetworkSpec  # the networks' shapes
+
+
+def derive(cfg: TrainConfig, observation_size=None, action_size: int = 3) -> Derived:
+    """The derived sizes of a run, in one place. `observation_size` is the env's (an int or a
+    dict with 'state' and, for a camera, 'image'); by default the corridor env's for `cfg.env`.
+
+    The GTrXL's memory length is the SAC window eta (paper 5.1: both 16), its feed-forward
+    width 4 d_model (the usual Transformer ratio; the paper does not give it)."""
+    window = cfg.sac.window if cfg.net.arch == "gtrxl" else 1
+    sequence_length = cfg.sac.burn_in + window + cfg.sac.n_step
+    chunk = cfg.iters_per_chunk * cfg.num_drones
+    iterations = -(-cfg.total_steps // chunk) * cfg.iters_per_chunk
+    if observation_size is None:
+        multimodal = cfg.env.obs == "multimodal"
+        image_hw = (cfg.env.camera.height, cfg.env.camera.width) if multimodal else None
+    else:
+        image = observation_size.get("image") if isinstance(observation_size, dict) else None
+        image_hw = tuple(image) if image is not None else None
+    network = NetworkSpec(net=cfg.net, image_hw=image_hw, mem_len=cfg.sac.window,
+                          ff_dim=4 * cfg.net.gtrxl.d_model, action_dim=action_size)
+    return Derived(
+        window=window,
+        sequence_length=sequence_length,
+        replay_capacity=max(cfg.replay_size // cfg.num_drones, sequence_length + 1),
+        env_steps_per_chunk=chunk,
+        iterations=iterations,
+        chunks=iterations // cfg.iters_per_chunk,
+        network=network,
+    )
+
+
+# The sizes and aids that reached 90% eval success on env1 on one GPU (docs/results.md,
+# "Learning on env1"; docs/DESIGN.md "The gpu preset is the measured recipe"). n_step 10, not
+# eq. 13's one step: GTrXL-SAC reached 90% within 5 minutes in seeds 0-2 at 10 (H100: 175, 100
+# and 100 s), in 2 of 3 at 1; MLP-SAC in 2 of 3 at 10, none at 1.
+_GPU = dict(
+    num_drones=1024, total_steps=4_000_000, random_steps=20_480, replay_size=2_000_000,
+    iters_per_chunk=50, eval_every=2, eval_episodes=64, env=dict(spread_starts=0.5),
+    sac=dict(batch_size=512, window=16, grad_updates_per_step=4, reward_scale=10.0, n_step=10),
+)
+
+PRESETS: dict[str, dict[str, Any]] = {
+    # reward_scale 10 as in the gpu recipe: at 1, `python train.py` ended passing env1's first
+    # obstacle in 0 of 16 eval episodes (hovering to the time limit); at 10, in 16 of 16.
+    # 32,000 steps, not 40,000: the 2-core CPU took up to 9 min 54 s for 40,000, too near the
+    # README's 10 minutes; the policy passes the first obstacle in 16 of 16 evaluation
+    # episodes at 32,000 as at 40,000. The replay holds every step.
+    # n_step 10, not the paper's one-step target (eq. 13): over seeds 0-2 the final policy
+    # passed the first obstacle in 16 of 16 episodes and two obstacles in each seed; at
+    # n_step 1, seed 1 ended passing it in 1 of 16, seed 2 passed one obstacle
+    # (docs/results.md, "The CPU default").
+    "cpu": dict(
+        num_drones=16, total_steps=32_000, random_steps=1_000, replay_size=40_000,
+        iters_per_chunk=50, eval_every=5, eval_episodes=16,
+        sac=dict(batch_size=64, window=8, grad_updates_per_step=1, learning_rate=6e-4, reward_scale=10.0,
+                 n_step=10),
+    ),
+    "gpu": _GPU,
+    # MLP-SAC at the gpu recipe with 16 updates a step: 90% within 5 minutes in seeds 0-2 (H100:
+    # 83.9, 37.1 and 57.5 s, 1.0-1.6M env steps), where at 4 seeds 0 and 1 did and seed 2
+    # stalled before the S-curve for 7.5M env steps. Its update is cheap beside the env step
+    # (about 0.45 ms against 9 ms on an H200), so replaying each transition four times as
+    # often cost little: 3.3-3.6e4 env steps/s, evaluations included. GTrXL-SAC keeps the gpu
+    # preset's 4, the setting measured for it.
+    "gpu_mlp": F.merge(_GPU, dict(net=dict(arch="mlp"), sac=dict(grad_updates_per_step=16))),
+    # The gpu recipe with the camera, cut to fit one card: 300,000 uint8 frames of 144 x 256 are
+    # 10.3 GiB of replay. One CNN for both twin critics (DrQ's, not Table 2's one each): 1.52x
+    # the env steps a second (657 against 432 on an H100), and its 10-minute run reached 100%
+    # eval success at 470 s, where the twins' own CNNs passed at most 3 obstacles. n_step stays
+    # 1: at 10 the camera agent passed at most 0.27 obstacles in 10 minutes. cnn_chunk stays 1:
+    # all at once the chunk ran 1.57x faster on an H100, but with 13.9 GiB of temporaries where
+    # 1 needs 1.1 (XLA's plan, beside 10.3 GiB of replay and state).
+    "gpu_images": dict(
+        num_drones=256, total_steps=4_000_000, random_steps=20_480, replay_size=300_000,
+        iters_per_chunk=50, eval_every=2, eval_episodes=64,
+        env=dict(obs="multimodal", spread_starts=0.5), net=dict(share_critic_cnn=True),
+        sac=dict(batch_size=32, window=16, grad_updates_per_step=4, reward_scale=10.0, n_step=1),
+    ),
+    "paper": dict(
+        num_drones=1, total_steps=200_000, random_steps=1_000, replay_size=100_000,
+        iters_per_chunk=200, eval_every=10, eval_episodes=8,
+        sac=dict(batch_size=256, window=16, grad_updates_per_step=1, learning_rate=6e-4),
+    ),
+    "paper_images": dict(
+        num_drones=1, total_steps=200_000, random_steps=1_000, replay_size=100_000,
+        iters_per_chunk=200, eval_every=10, eval_episodes=8, env=dict(obs="multimodal"),
+        sac=dict(batch_size=256, window=16, learning_rate=1e-4, lr_schedule="exponential"),
+    ),
+}
+
+FIELDS = F.paths(TrainConfig)  # every field's dotted path
+
+
+def preset(name: str = "cpu", **overrides) -> TrainConfig:
+    """A named preset, with `overrides` (nested dicts for sections) merged over it."""
+    if name not in PRESETS:
+        raise ConfigError([f"unknown preset {name!r} (known: {', '.join(PRESETS)})"])
+    merged = F.merge(F.merge(F.to_dict(TrainConfig()), PRESETS[name]), overrides)
+    return F.build(TrainConfig, merged)
+
+
+def default_preset(backend: str, obs: str | None = None, arch: str | None = None) -> str:
+    """The preset a run takes when none is named: cpu, or on a GPU backend gpu_images
+    (multimodal), gpu_mlp (sensor, MLP-SAC) or gpu (sensor, GTrXL-SAC)."""
+    if backend != "gpu":
+        return "cpu"
+    if obs == "multimodal":
+        return "gpu_images"
+    return "gpu_mlp" if arch == "mlp" else "gpu"
+
+
+def to_dict(cfg: TrainConfig) -> dict:
+    """The config as config.json holds it, with its schema version."""
+    return {"schema": SCHEMA, **F.to_dict(cfg)}
+
+
+def to_json(cfg: TrainConfig) -> str:
+    return json.dumps(to_dict(cfg), indent=1, sort_keys=True)
+
+
+def from_dict(d: dict, where: str = "config") -> TrainConfig:
+    """A config from config.json's dict (or a checkpoint's metadata): this schema, or an
+    earlier one migrated (`migrate`); anything else refused in one line naming `where`."""
+    if not isinstance(d, dict):
+        raise ConfigError([f"{where}: expected a table of config fields, got {type(d).__name__}"])
+    schema = d.get("schema", 1)
+    if schema == 1:
+        d = migrate(d)
+    elif schema != SCHEMA:
+        raise ConfigError([f"{where}: config schema {schema!r} is not one this version reads "
+                           f"(1 or {SCHEMA}); it was written by another version of jaxuav"])
+    body = {k: v for k, v in d.items() if k != "schema"}
+    try:
+        return F.build(TrainConfig, body)
+    except ConfigError as e:
+        raise ConfigError([f"{where}: {p}" for p in e.problems]) from None
+
+
+# Schema 1 (flat, before the tree) -> schema 2 paths. `image_hw` splits in two; the old
+# `spread_starts`, `rewards` and `max_episode_steps` move into env.
+_V1_PATHS = {
+    "agent": "net.arch", "obs": "env.obs", "max_episode_steps": "env.max_steps",
+    "spread_starts": "env.spread_starts", "rewards": "env.rewards",
+    "d_model": "net.gtrxl.d_model", "num_heads": "net.gtrxl.num_heads", "num_layers": "net.gtrxl.num_layers",
+    "scan_layers": "net.gtrxl.scan_layers", "mlp_hidden": "net.mlp_hidden", "dtype": "net.dtype",
+    "cnn_chunk": "net.cnn_chunk", "cnn_conv": "net.cnn_conv", "share_critic_cnn": "net.share_critic_cnn",
+    "actor_reads_critic_cnn": "net.actor_reads_critic_cnn",
+}
+
+
+def migrate(old: dict) -> dict:
+    """A schema-1 config dict (flat fields, as config.json held them before the tree) as a
+    schema-2 one. Fields it does not know are kept where they were, so that building the
+    config then refuses them by name."""
+    new: dict = {"schema": SCHEMA}
+
+    def put(path: str, value):
+        node = new
+        *heads, leaf = path.split(".")
+        for h in heads:
+            node = node.setdefault(h, {})
+        node[leaf] = value
+
+    for k, v in old.items():
+        if k == "image_hw":
+            if not (isinstance(v, (list, tuple)) and len(v) == 2):
+                raise ConfigError([f"image_hw = {v!r}: expected [height, width]"])
+            put("env.camera.height", v[0])
+            put("env.camera.width", v[1])
+        elif k in _V1_PATHS:
+            put(_V1_PATHS[k], v)
+        else:
+            put(k, v)
+    return new
+
+
+def override(cfg: TrainConfig, assignments: list[str]) -> TrainConfig:
+    """Apply `path=value` strings (`sac.gamma=0.98`, `env.camera.height=128`; values parsed as
+    JSON when they can be, a whole section as an object: `sac={"gamma": 0.98}` sets only the
+    fields it names). An unknown path is refused with the nearest known ones."""
+    d = F.to_dict(cfg)
+    for a in assignments:
+        if "=" not in a:
+            raise ConfigError([f"override {a!r}: expected FIELD=VALUE"])
+        key, raw = a.split("=", 1)
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        if key in _V1_PATHS or key == "image_hw":
+            new = "env.camera.height and env.camera.width" if key == "image_hw" else _V1_PATHS[key]
+            raise ConfigError([f"unknown field {key!r}: it is {new} now"])
+        d = F.set_path(d, key, value, FIELDS)
+    return F.build(TrainConfig, d)
+
+
+def help_text() -> str:
+    """Every field's path, type, default, static/dynamic mark and meaning: `train.py --help`."""
+    rows = F.describe(TrainConfig)
+    w_path = max(len(r[0]) for r in rows)
+    w_type = max(len(r[1]) for r in rows)
+    lines = []
+    for path, type_, default, kind, doc in rows:
+        mark = "S" if kind == F.STATIC else "D"
+        lines.append(f"  {path:<{w_path}}  {type_:<{w_type}}  {mark}  = {default}  {doc}")
+    return "\n".join(lines)
+
+
+def replace_steps(cfg: TrainConfig, total_steps: int) -> TrainConfig:
+    """The same run with another total (the one field a resume may change: it shapes nothing)."""
+    return dataclasses.replace(cfg, total_steps=total_steps)

@@ -1,0 +1,63 @@
+"""A run's logs: metrics.jsonl (one JSON row per chunk) and, when tensorboardX is installed,
+TensorBoard events beside it."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import sys
+
+
+def read_metrics(path) -> list[dict]:
+    """The rows of a run's metrics.jsonl ([] when there is none). An unfinished last line (a
+    run killed while writing it) is dropped with a warning; any other bad line is refused with
+    its file and line number."""
+    path = pathlib.Path(path)
+    if not path.exists():
+        return []
+    text = path.read_text()
+    lines = text.splitlines()
+    rows = []
+    for i, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+            if not isinstance(row, dict) or not isinstance(row.get("chunk"), int):
+                raise ValueError("not a row of a chunk")
+        except ValueError as e:
+            if i == len(lines) - 1 and not text.endswith("\n"):
+                print(f"warning: {path}: line {i + 1} was cut off mid-write; dropped", file=sys.stderr)
+                break
+            raise ValueError(f"{path}: line {i + 1} is not a metrics row ({e})") from None
+        rows.append(row)
+    return rows
+
+
+def write_rows(path, rows: list[dict]) -> None:
+    """metrics.jsonl holding exactly `rows` (a resumed run drops the rows after its checkpoint)."""
+    pathlib.Path(path).write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+
+def append_row(path, row: dict) -> None:
+    with pathlib.Path(path).open("a") as f:
+        f.write(json.dumps(row) + "\n")
+
+
+def log_scalars(writer, row: dict, step: int) -> None:
+    """The row's float metrics (those named `group/name`) as TensorBoard scalars at `step`."""
+    if writer is None:
+        return
+    for k, v in row.items():
+        if isinstance(v, float) and "/" in k:
+            writer.add_scalar(k, v, step)
+
+
+def tensorboard(out, purge_after: int | None = None):
+    """A TensorBoard writer when tensorboardX is installed. A resumed run hides the events its
+    first run wrote after the checkpoint it resumes from, as metrics.jsonl drops those rows."""
+    try:  # an optional dependency: imported where it is used, so that its absence is no error
+        from tensorboardX import SummaryWriter
+    except ImportError:
+        return None
+    return SummaryWriter(str(out / "tb"), purge_step=None if purge_after is None else purge_after + 1)

@@ -1,0 +1,273 @@
+"""The jitted training program of GTrXL-SAC / MLP-SAC (paper Algorithm 1, Table 4).
+
+    trainer = make_train(config)            # builds env, networks, SAC; nothing compiled yet
+    state = trainer.init(key)               # TrainState: SAC + env + actor memory + replay
+    state, metrics = trainer.run_chunk(state)
+    eval_metrics = trainer.evaluate(state.sac.actor, key)
+
+The host loop around it (metrics, evaluation schedule, checkpoints, signals) is
+`training.runner.fit`.
+
+Jit nesting (the one place it is written down):
+
+    run_chunk = jit(scan over `iters_per_chunk` iterations, donate the TrainState) of
+        iteration = { act:    vmap over drones of actor_step (one GTrXL step with carried
+                              memory) -> tanh-Gaussian sample, or uniform random actions
+                              while env_steps < random_steps;
+                      env:    vmap over drones of AutoReset(env).step (K physics substeps
+                              under lax.scan inside `flight.fly`);
+                      store:  replay.add of the record for all drones;
+                      learn:  lax.cond(ready: past random_steps and the replay
+                              holding as many, scan over G gradient updates of
+                              { replay.sample (burn_in + eta + n_step records per window)
+                                -> vmap over windows of the SAC losses
+                                -> optax steps -> soft target update }) }
+    evaluate  = jit(envs.rollout.rollout: vmap over episodes of reset, while_loop of the
+                deterministic policy until every episode has ended or env.max_steps)
+    Python: a loop over chunks only, for logging, evaluation, NaN checks and checkpoints
+    (`training.runner.fit`; a checkpoint is written on a background thread); nothing inside
+    a chunk returns to Python.
+
+The trainer accepts any brax `Env` whose observation is an array (taken as 'state') or a
+dict of arrays; `AutoReset` adds the deferred reset that keeps each episode's last
+observation for the replay, so termination (no bootstrap) and truncation (bootstrap) stay
+apart from the env through the replay to the critic target.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import Env, State, Wrapper
+from flax import struct
+
+from jaxuav.agents import policy as P
+from jaxuav.agents import sac as S
+from jaxuav.agents.networks import make_networks
+from jaxuav.envs.corridor import AutoReset, CorridorEnv
+from jaxuav.envs.rollout import rollout
+from jaxuav.sim import scene
+from jaxuav.training import replay as R
+from jaxuav.training.config import TrainConfig, derive
+
+EPISODE_KEYS = ("return", "success", "collision", "steps", "obstacles_passed", "path_length", "min_clearance")
+
+
+class DictObs(Wrapper):
+    """Presents an array observation as {'state': obs} (the agents read dicts)."""
+
+    def reset(self, rng):
+        s = self.env.reset(rng)
+        return s.replace(obs=self._wrap(s.obs))
+
+    def step(self, state, action):
+        inner = state.replace(obs=state.obs["state"])
+        s = self.env.step(inner, action)
+        return s.replace(obs=self._wrap(s.obs))
+
+    @staticmethod
+    def _wrap(obs):
+        return obs if isinstance(obs, dict) else {"state": obs}
+
+
+@struct.dataclass
+class TrainState:
+    sac: S.SACState
+    env: State  # batched over drones
+    memory: Any  # actor memory, batched over drones
+    replay: R.Replay
+    key: jax.Array
+    iteration: jax.Array
+    env_steps: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class Trainer:
+    config: TrainConfig
+    sizes: Any  # training.config.Derived: the run's derived sizes
+    env: Env  # AutoReset-wrapped, per drone
+    eval_env: Env  # per episode, no auto reset
+    nets: Any
+    v_max: float
+    init: Callable
+    run_chunk: Callable
+    evaluate: Callable
+    act: Callable  # (actor params, obs, first, memory, key, deterministic) per drone
+
+
+def load_scene(cfg: TrainConfig, scene_text: str | None = None):
+    """The run's scene, parsed and checked, with the TOML text the run keeps (scene.toml,
+    checkpoint metadata): from the file `cfg.scene` names, or from `scene_text`, the copy a run
+    saved, so that resuming or evaluating a run flies its own corridor whatever became of that
+    file. Raises SceneError naming which."""
+    if scene_text is None:
+        return scene.load_with_text(cfg.scene)
+    # An error in the copy is the copy's, not the file's, which may have changed since.
+    return scene.loads(scene_text, f"{cfg.scene} (the copy saved with the run)",
+                       default_name=pathlib.Path(cfg.scene).stem), scene_text
+
+
+def make_env(cfg: TrainConfig, source=None):
+    """The corridor environment of a config (observation mode, episode length, rewards) in
+    its scene: `source` is a parsed `Scene`, or the TOML a run saved (or None) as
+    `load_scene` reads it. Its episodes start at the paper's start (`spread_starts` is for
+    training episodes alone: `make_train` applies it)."""
+    parsed = source if isinstance(source, scene.Scene) else load_scene(cfg, source)[0]
+    return CorridorEnv(parsed, dataclasses.replace(cfg.env, spread_starts=0.0))
+
+
+def make_train(config: TrainConfig, env: Env | None = None) -> Trainer:
+    """Build the pure functions of training; `env` defaults to the config's corridor (any
+    brax Env with a dict or array observation will do)."""
+    cfg = config
+    base = make_env(cfg) if env is None else env
+    v_max = float(getattr(base, "v_max", 1.0))
+    eval_env = base if isinstance(base.observation_size, dict) else DictObs(base)
+    train_env = AutoReset(eval_env)
+    spread = cfg.env.spread_starts
+    if spread > 0.0:
+        if not isinstance(base, CorridorEnv):
+            raise ValueError(f"env.spread_starts = {spread}: only a CorridorEnv can start along its corridor")
+        # Training episodes may start along the corridor; evaluation keeps the paper's start.
+        train_env = AutoReset(base.replace_config(spread_starts=spread))
+    sizes = derive(cfg, base.observation_size, base.action_size)
+    nets = make_networks(sizes.network)
+    init_sac, update = S.make_sac(nets, cfg.sac, base.action_size, v_max)
+    n = cfg.num_drones
+    length = sizes.sequence_length
+    vstep = jax.vmap(train_env.step)
+    vreset = jax.vmap(train_env.reset)
+
+    def batch_memory(m, count):
+        return jax.tree.map(lambda x: jnp.broadcast_to(x, (count,) + x.shape), m)
+
+    def record_of(s: State, action, nxt: State):
+        trunc = nxt.info["truncation"].astype(jnp.float32)
+        return {
+            "obs": s.obs,
+            "first": s.info["first"] > 0,
+            "last": s.done > 0,
+            "action": action,
+            "reward": nxt.reward.astype(jnp.float32),
+            "terminated": nxt.done.astype(jnp.float32) * (1.0 - trunc),
+            "truncated": trunc,
+        }
+
+    def act(actor, obs, first, memory, key, deterministic: bool):
+        return P.act(nets, v_max, actor, obs, first, memory, key, deterministic)
+
+    def init(key) -> TrainState:
+        k_env, k_sac, k_run = jax.random.split(key, 3)
+        env_state = vreset(jax.random.split(k_env, n))
+        one = jax.tree.map(lambda x: x[0], env_state)
+        example = record_of(one, jnp.zeros(base.action_size, jnp.float32), one)
+        window = jax.tree.map(lambda x: jnp.broadcast_to(x, (length,) + jnp.shape(x)), example)
+        return TrainState(
+            sac=init_sac(k_sac, window),
+            env=env_state,
+            memory=batch_memory(nets.actor_init_memory(), n),
+            replay=R.init(example, sizes.replay_capacity, n),
+            key=k_run,
+            iteration=jnp.int32(0),
+            env_steps=jnp.int32(0),
+        )
+
+    def learn(sac_state, buf, key):
+        def one(c, k):
+            ks, ku = jax.random.split(k)
+            batch = R.sample(buf, ks, cfg.sac.batch_size, length)
+            c, m = update(c, batch, ku)
+            return c, m
+
+        sac_state, ms = jax.lax.scan(one, sac_state, jax.random.split(key, cfg.sac.grad_updates_per_step))
+        # The mean of the G updates' metrics, not the last update's alone.
+        return sac_state, jax.tree.map(lambda x: jnp.mean(x, axis=0), ms)
+
+    def iteration(ts: TrainState, _):
+        key, k_act, k_rand, k_learn = jax.random.split(ts.key, 4)
+        s = ts.env
+        first = s.info["first"] > 0
+        a_pi, memory = jax.vmap(lambda o, f, m, k: act(ts.sac.actor, o, f, m, k, False))(
+            s.obs, first, ts.memory, jax.random.split(k_act, n))
+        a_rand = jax.random.uniform(k_rand, a_pi.shape, minval=-v_max, maxval=v_max)
+        exploring = ts.env_steps < cfg.random_steps
+        action = jnp.where(exploring, a_rand, a_pi)
+        nxt = vstep(s, action)
+        buf = R.add(ts.replay, record_of(s, action, nxt))
+        # Table 4's training start: updates begin once the replay holds random_steps
+        # transitions. A fresh run has them when exploring ends; a resume whose checkpoint
+        # left the replay out refills it with the policy's own flights before learning again.
+        filled = buf.size * n >= min(cfg.random_steps, sizes.replay_capacity * n)
+        ready = (~exploring) & filled & R.can_sample(buf, length) & (cfg.sac.grad_updates_per_step > 0)
+        if cfg.sac.grad_updates_per_step > 0:
+            shapes = jax.eval_shape(learn, ts.sac, buf, k_learn)[1]
+            skip = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+            sac_state, losses = jax.lax.cond(ready, lambda: learn(ts.sac, buf, k_learn), lambda: (ts.sac, skip))
+        else:
+            sac_state, losses = ts.sac, {}
+        ended = nxt.done > 0
+        ep = {f"episode/{k}": jnp.sum(jnp.where(ended, nxt.metrics.get(f"episode/{k}", jnp.zeros_like(nxt.reward)), 0.0))
+              for k in EPISODE_KEYS}
+        out = {
+            "episodes": jnp.sum(ended.astype(jnp.float32)),
+            # A step that only resets (AutoReset: reward 0, its action ignored) is not a flight step.
+            "flown": jnp.sum(1.0 - nxt.info["first"]),
+            "reward": jnp.sum(jnp.where(nxt.info["first"] > 0, 0.0, nxt.reward)),
+            "learning": ready.astype(jnp.float32),
+            **ep,
+            **losses,
+        }
+        ts = ts.replace(sac=sac_state, env=nxt, memory=memory, replay=buf, key=key,
+                        iteration=ts.iteration + 1, env_steps=ts.env_steps + n)
+        return ts, out
+
+    def run_chunk(ts: TrainState):
+        ts, outs = jax.lax.scan(iteration, ts, None, length=cfg.iters_per_chunk)
+        episodes = jnp.sum(outs["episodes"])
+        m = {
+            "chunk/episodes": episodes,
+            "chunk/reward_per_step": jnp.sum(outs["reward"]) / jnp.maximum(jnp.sum(outs["flown"]), 1.0),
+            "chunk/learning_fraction": jnp.mean(outs["learning"]),
+        }
+        for k in EPISODE_KEYS:
+            m[f"episode/{k}"] = jnp.sum(outs[f"episode/{k}"]) / jnp.maximum(episodes, 1.0)
+        learned = jnp.maximum(jnp.sum(outs["learning"]), 1.0)
+        for k, v in outs.items():
+            if k.startswith("train/"):
+                m[k] = jnp.sum(v * outs["learning"]) / learned
+        return ts, m
+
+    def evaluate(actor, key):
+        """Deterministic policy, `eval_episodes` episodes in parallel, metrics at first done
+        (`envs.rollout.rollout`, which stops when the last episode ends)."""
+        out = rollout(eval_env, P.deterministic_policy(nets, actor, v_max), key, cfg.eval_episodes,
+                      cfg.env.max_steps)
+        final = out["final"]
+        m = {f"eval/{k.split('/', 1)[1]}": jnp.mean(v) for k, v in final.items() if k.startswith("episode/")}
+        # The return of the first episode, whatever metrics the env reports (brax envs too).
+        m["eval/return"] = jnp.mean(out["return"])
+        if "episode/success" in final:
+            m["eval/success_rate"] = jnp.mean(final["episode/success"])
+        if "episode/obstacles_passed" in final:
+            m["eval/first_obstacle_rate"] = jnp.mean((final["episode/obstacles_passed"] >= 1).astype(jnp.float32))
+        if "episode/time_to_goal" in final and "episode/success" in final:
+            # Over the episodes that reached the goal (failures hold 0); `fit` drops it when none did.
+            won = final["episode/success"]
+            m["eval/time_to_goal"] = jnp.sum(final["episode/time_to_goal"] * won) / jnp.maximum(jnp.sum(won), 1.0)
+        m["eval/ended_fraction"] = jnp.mean(out["ended"].astype(jnp.float32))
+        m["eval/decisions"] = out["decisions"].astype(jnp.float32)
+        return m
+
+    return Trainer(
+        config=cfg, sizes=sizes, env=train_env, eval_env=eval_env, nets=nets, v_max=v_max,
+        init=jax.jit(init),
+        run_chunk=jax.jit(run_chunk, donate_argnums=0),
+        evaluate=jax.jit(evaluate),
+        act=act,
+    )
+
+

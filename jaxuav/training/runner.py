@@ -1,0 +1,216 @@
+"""The host loop of training: `fit` runs the jitted chunks of `training.program` and, between
+them, evaluates, checks for non-finite losses, writes metrics and checkpoints, and stops on a
+time limit or Ctrl-C with a checkpoint. Nothing inside a chunk returns to Python; the jit
+nesting is written down once, in `training.program`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import pathlib
+import signal
+import sys
+import threading
+import time
+from typing import Callable
+
+import jax
+from brax.envs.base import Env
+
+from jaxuav.training import checkpoint as ckpt
+from jaxuav.training import config as C
+from jaxuav.training import logs
+from jaxuav.training.config import TrainConfig
+from jaxuav.training.program import load_scene, make_env, make_train
+
+
+class TrainingDiverged(RuntimeError):
+    """A loss became NaN or infinite; the last good checkpoint is kept."""
+
+
+def check_finite(metrics: dict, where: str) -> None:
+    bad = [k for k, v in metrics.items() if k.startswith("train/") and not math.isfinite(float(v))]
+    if bad:
+        raise TrainingDiverged(
+            f"non-finite {', '.join(bad)} at {where}; training stopped, the last good checkpoint is kept"
+        )
+
+
+def _eval_key(cfg: TrainConfig, chunk: int):
+    # Evaluation draws are a function of seed and chunk alone, so a resumed run evaluates
+    # on the same episodes as an uninterrupted one.
+    return jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 1_000_003), chunk)
+
+
+def resume_config(out, total_steps: int | None = None) -> tuple[TrainConfig, dict]:
+    """The config and metadata a resume of the run in `out` continues from (its last
+    checkpoint's), with `total_steps` when given: no fewer than the run has done."""
+    cfg, meta = ckpt.read_config(out, "last")
+    # Here so that a resume blocked by an unfinished step fails before minutes of compile;
+    # the Checkpointer checks again just before the first write, for fresh runs too.
+    ckpt.check_finished(out)
+    if total_steps is None:
+        return cfg, meta
+    if total_steps < int(meta["env_steps"]):
+        raise ValueError(f"total_steps = {total_steps}: the run in {out} is already at {meta['env_steps']} env steps")
+    return C.replace_steps(cfg, total_steps), meta
+
+
+def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None = None, env: Env | None = None,
+        time_limit_s: float | None = None, total_steps: int | None = None, scene=None):
+    """Train `cfg` into run directory `out` (config.json, metrics.jsonl, checkpoints, curves.png).
+
+    With `resume`, the config and state come from the run's last checkpoint and training
+    continues where it stopped; the same seed then gives the same metrics as a run that was
+    never interrupted when the replay is part of the checkpoint (`checkpoint.includes_replay`).
+    `total_steps` with `resume` trains on to that many env steps instead of the run's own
+    total (the one config field a resume may change: it shapes nothing). `wall_s` in the
+    metrics counts on from the resumed run's last row, so it is the run's time over all its
+    sessions, up to the end of the row's evaluation; `env_steps_per_s` is the chunk's env steps
+    over the wall-clock since the previous row (its evaluation, checkpoint and logging
+    included; the first chunk's includes the compile). `time/chunk_s` and `time/eval_s` are
+    the training chunk's and the evaluation's own seconds, for where the time goes.
+
+    Training stops early, with an evaluation and a checkpoint at the chunk where it stops and
+    `stopped` in that chunk's row, at the first chunk that ends `time_limit_s` seconds into
+    this call (compiling included) or after an interrupt (Ctrl-C: the chunk on the device
+    finishes first, since a running XLA program cannot be stopped; a Ctrl-C after that raises
+    KeyboardInterrupt, keeping the checkpoints saved so far). `resume` continues it. Raises
+    TrainingDiverged on a non-finite loss, before that state is saved.
+
+    `scene` is the run's `(Scene, text)` as `load_scene` returns it, for a caller that has
+    read and checked it already (train.py does, before its banner); without `env`, fit reads it.
+    """
+    out = pathlib.Path(out)
+    start_chunk = 0
+    scene_text = None
+    if resume:
+        cfg, meta = resume_config(out, total_steps)
+        start_chunk = int(meta["chunk"]) + 1
+        scene_text = meta.get("scene_toml")
+    if env is None:
+        # The run keeps its scene's text (scene.toml, checkpoint metadata): an edited or moved
+        # file changes nothing for its resume or its evaluation.
+        parsed, scene_text = scene if scene is not None else load_scene(cfg, scene_text)
+        env = make_env(cfg, parsed)
+    trainer = make_train(cfg, env)  # a bad scene or config fails here, before the run directory is touched
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ValueError(f"{out}: cannot create the run directory ({e.strerror or e})") from None
+    key = jax.random.PRNGKey(cfg.seed)
+    ts = trainer.init(key)
+    (device,) = jax.tree.leaves(ts)[0].devices()  # where init put it: JAX's default device
+    with_replay = ckpt.includes_replay(cfg, ts)
+    metrics_path = out / "metrics.jsonl"
+    rows = []
+    if resume:
+        try:
+            tree, _ = ckpt.restore(out, ckpt.abstract_target(cfg, ts), "last")
+        except ckpt.CheckpointError as e:
+            d, step = ckpt.resolve(out, "last")
+            older = [s for s in ckpt.checkpoint_steps(d) if s < step]
+            if not older:
+                raise
+            raise ckpt.CheckpointError(f"{e}; to resume from the one before, move {d / str(step)} aside "
+                                       f"(the run then goes on from env step {older[-1]})") from None
+        ts = ts.replace(**tree)
+        rows = [r for r in logs.read_metrics(metrics_path) if r["chunk"] < start_chunk]
+    # Every leaf committed to one device, fresh or restored. Orbax commits what it restores
+    # but leaves the MJX state's empty arrays uncommitted, and that mix made the second chunk
+    # compile run_chunk again; and committed inputs lower to another program than the
+    # uncommitted ones of a fresh init, so a resume compiled run_chunk anew where the
+    # persistent cache holds the fresh run's (14 of a resume's 24 s on the 2-core CPU).
+    ts = jax.device_put(ts, device)
+    saver = ckpt.Checkpointer(out, cfg.keep_checkpoints)
+    # Only now, with the checkpoint restored and the run's files readable, is anything of the
+    # run directory written: a refused resume leaves it as it was.
+    (out / "config.json").write_text(C.to_json(cfg))
+    if scene_text is not None:
+        (out / "scene.toml").write_text(scene_text)
+    n_chunks = trainer.sizes.chunks
+    logs.write_rows(metrics_path, rows)
+    steps0 = int(ts.env_steps)
+    writer = logs.tensorboard(out, purge_after=steps0 if resume else None)
+    wall0 = rows[-1]["wall_s"] if rows else 0.0
+    t0 = t_prev = time.perf_counter()
+    try:
+        with _interruptible() as interrupt:
+            for c in range(start_chunk, n_chunks):
+                t_chunk = time.perf_counter()
+                ts, m = trainer.run_chunk(ts)
+                m = {k: float(v) for k, v in jax.device_get(m).items()}
+                check_finite(m, f"chunk {c} (env step {int(ts.env_steps)})")
+                if m["chunk/learning_fraction"] == 0.0:  # random actions: no update, so no losses to report
+                    m = {k: v for k, v in m.items() if not k.startswith("train/")}
+                env_steps = int(ts.env_steps)
+                now = time.perf_counter()
+                stopped = ("time_limit" if time_limit_s is not None and now - t0 >= time_limit_s
+                           else "interrupt" if interrupt.requested else None)
+                row = {"chunk": c, "env_steps": env_steps, **m, "time/chunk_s": now - t_chunk}
+                meta = None
+                if (c + 1) % cfg.eval_every == 0 or c == n_chunks - 1 or stopped:
+                    e = {k: float(v) for k, v in jax.device_get(trainer.evaluate(ts.sac.actor, _eval_key(cfg, c))).items()}
+                    if e.get("eval/success_rate") == 0.0:
+                        e.pop("eval/time_to_goal", None)
+                    row.update(e)
+                    row["time/eval_s"] = time.perf_counter() - now
+                    meta = {"config": C.to_dict(cfg), "chunk": c, "env_steps": env_steps, "eval": e,
+                            "replay": with_replay}
+                    if scene_text is not None:
+                        meta["scene_toml"] = scene_text
+                    row["best"] = saver.beats_best(ckpt.eval_score(e))
+                if stopped and c < n_chunks - 1:
+                    row["stopped"] = stopped
+                # The wall-clock after the evaluation, and the rate over everything since the
+                # previous row (its checkpoint and logging too): what a user waits for.
+                now = time.perf_counter()
+                row["wall_s"] = round(wall0 + now - t0, 3)
+                row["env_steps_per_s"] = trainer.sizes.env_steps_per_chunk / max(now - t_prev, 1e-9)
+                t_prev = now
+                rows.append(row)
+                # The row before its checkpoint: a run killed in between resumes from the
+                # previous checkpoint and drops this row, where the other order would leave a
+                # checkpoint whose row was never written.
+                logs.append_row(metrics_path, row)
+                if meta is not None:
+                    saver.save(env_steps, ckpt.state_tree(ts, with_replay), meta, ckpt.eval_score(e))
+                logs.log_scalars(writer, row, env_steps)
+                if progress is not None:
+                    progress(row, n_chunks)
+                if stopped:
+                    break
+    finally:
+        saver.close()
+        if writer is not None:
+            writer.close()
+    return ts, rows
+
+
+class _Interrupt:
+    requested = False
+
+
+@contextlib.contextmanager
+def _interruptible():
+    """The first SIGINT asks the loop to stop at the end of the chunk (with a checkpoint); the
+    handler then steps aside, so a second one raises KeyboardInterrupt as usual. Outside the
+    main thread, where no handler can be set, SIGINT keeps its usual meaning."""
+    flag = _Interrupt()
+    if threading.current_thread() is not threading.main_thread():
+        yield flag
+        return
+    previous = signal.getsignal(signal.SIGINT)
+
+    def handler(signum, frame):
+        flag.requested = True
+        signal.signal(signal.SIGINT, previous)
+        print("\ninterrupt: stopping after this chunk, with an evaluation and a checkpoint "
+              "(Ctrl-C again to stop without them)", file=sys.stderr, flush=True)
+
+    signal.signal(signal.SIGINT, handler)
+    try:
+        yield flag
+    finally:
+        signal.signal(signal.SIGINT, previous)
