@@ -5,10 +5,6 @@ drones, same run, with the static floor of the kernel and the fraction of it ach
     python bench/bench_camera.py                 # GPU: 144x256, 64/256/1024 drones, env1, env3
     python bench/bench_camera.py --quick         # CPU smoke run at tiny sizes
 
-On the offline GPU machine, from the repository root:
-    python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site \
-        .whl/*.whl && export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 && python3 bench/bench_camera.py
-
 Prints a table (device name first) and writes $OUT/bench_camera.json when $OUT is set.
 Floor: per-ray op counts come from the kernel's jaxpr (`camera.kernel_op_counts`); the
 FMA-pipe instruction estimate adds DIV_FMA_PIPE instructions per fp32 division and
@@ -35,8 +31,9 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jaxuav import camera as C  # noqa: E402
-from jaxuav import scene  # noqa: E402
+from jaxuav.sim import camera as C  # noqa: E402
+from jaxuav.sim._mjx import mjx  # noqa: E402  (without MJX's warp notice)
+from jaxuav.sim import scene  # noqa: E402
 
 DIV_FMA_PIPE = 4  # div.full.f32: MUFU.RCP + ~4 FMA-pipe instructions (assumed)
 SQRT_FMA_PIPE = 6  # sqrt.rn.f32: MUFU.RSQ + ~6 (assumed)
@@ -188,7 +185,6 @@ def main(argv=None):
               f"({fl['fma']} FMA, {fl['div']} div, {fl['sqrt']} sqrt), ~{fl['fma_pipe_instr']} FMA-pipe "
               f"instr; {fl['params_per_drone']} params/drone; floor "
               f"{fmt(fl.get('floor_rays_per_s'))} rays/s", flush=True)
-        from mujoco import mjx
         mjx_data = mjx.make_data(w.mjx_model)
         nmax = max(drones)
         pos_all, quat_all = C.sample_poses(w, lay, nmax, seed=0)

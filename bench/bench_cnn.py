@@ -3,17 +3,18 @@
     python bench/bench_cnn.py                       # GPU: 256 and 4096 images of 144 x 256
     python bench/bench_cnn.py --quick               # CPU smoke run (tiny sizes)
 
-bench_networks.py puts the multimodal actor's forward + backward at 64x its TF32 FLOP floor
-(2026-12-14, H100). This splits the CNN (paper Table 1: conv 3x3 + ELU, max-pool 4 or 3 with
-stride 2, VALID) into its layers and times, for each, on the input shape that layer sees:
+bench_networks.py puts the multimodal actor's forward + backward at 64x its TF32 FLOP floor on
+an H100 (docs/results.md, "Networks at the paper's batch"). This splits the CNN (paper Table 1:
+conv 3x3 + ELU, max-pool 4 or 3 with stride 2, VALID) into its layers and times, for each, on
+the input shape that layer sees:
 
     conv           the 3x3 convolution alone (`lax.conv_general_dilated`, NHWC as the network runs it)
     conv_patches   the same as a matmul over 3x3 patches (im2col; `networks.patch_conv`, the
-                   network's `cnn_conv='patches'`), its backward a matmul and slice gradients
+                   network's `net.cnn_conv='patches'`), its backward a matmul and slice gradients
     conv_nchw      the same in NCHW layout, transposed in and out
     layer          conv + ELU + pool (`networks.max_pool`), as the network runs it (one jit)
     pool           the pool alone on the conv output: `reduce_window` (flax `nn.max_pool`), whose
-                   gradient is XLA's `select_and_scatter` (what the network ran until 2026-12-14)
+                   gradient is XLA's `select_and_scatter` (the baseline of pool_slices)
     pool_slices    the same pool as `networks.max_pool`, a max over strided slices, rows then
                    columns (the same values; its gradient is elementwise selects, no scatter)
 
@@ -49,7 +50,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 from bench_networks import time_compiled  # noqa: E402  (bench/ is the script's directory)
-from jaxuav import networks as N  # noqa: E402
+from jaxuav.agents import networks as N  # noqa: E402
 
 
 def pool_window(x, window: int, stride: int):
@@ -61,7 +62,7 @@ def conv(x, kernel):
 
 
 def conv_patches(x, kernel):
-    """The same convolution as `networks.patch_conv` runs it (`cnn_conv='patches'`): one matmul
+    """The same convolution as `networks.patch_conv` runs it (`net.cnn_conv='patches'`): one matmul
     over the 3 x 3 shifted slices (im2col), [N Ho Wo, 9 Cin] @ [9 Cin, Cout], so that its
     backward is a matmul and slice gradients instead of cuDNN's data and filter gradients,
     which can be slow at a few channels on large maps."""
@@ -197,8 +198,8 @@ def main(argv=None):
                     except Exception as error:  # out of memory at 4096: record, go on
                         row["error"] = f"{type(error).__name__}: {error}"[:300]
                     emit(row)
-            config = N.NetworkConfig(agent="gtrxl", obs="multimodal", image_hw=(args.height, args.width),
-                                     dtype=dtype_name, cnn_chunk=0)
+            config = N.NetworkSpec(net=N.NetworkConfig(arch="gtrxl", dtype=dtype_name, cnn_chunk=0),
+                                   image_hw=(args.height, args.width))
             cnn = N.CNN(config)
             image = jax.random.randint(key, (n, args.height, args.width), 0, 256, jnp.int32).astype(jnp.uint8)
             params = jax.jit(cnn.init)(key, image[:1])

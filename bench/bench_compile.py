@@ -5,14 +5,14 @@
     XLA_FLAGS=--xla_gpu_autotune_level=0 python bench/bench_compile.py ...   # autotuning off
     python bench/bench_compile.py --quick                                    # CPU smoke run
     python bench/bench_compile.py --agents gtrxl --layouts unrolled --obs multimodal --preset gpu_images \
-        --drones 256 --chunks 2 --no-eval --set random_steps=0 --set iters_per_chunk=20 --set cnn_chunk=0
+        --drones 256 --chunks 2 --no-eval --set random_steps=0 --set iters_per_chunk=20 --set net.cnn_chunk=0
                       # what a multimodal chunk costs with the CNN all at once (env steps/s of the last chunk)
 
 A cold `python train.py` waits for `init`, `run_chunk` and `evaluate` to compile before it
 learns anything; on the GPU that was most of the first chunk (157 s of a 273 s run to 90%
-success, BENCHMARKS 2026-12-14). For each agent this times, separately: tracing and lowering
-to StableHLO, XLA's compile, and then `--chunks` runs of the compiled chunk and one
-evaluation, so a compiler flag's saving can be weighed against what it costs at run time.
+success; docs/results.md, "Compile times"). For each agent this times, separately: tracing
+and lowering to StableHLO, XLA's compile, and then `--chunks` runs of the compiled chunk and
+one evaluation, so a compiler flag's saving can be weighed against what it costs at run time.
 The MLP agent, same env and sizes, is the baseline in the same run (the difference is the
 GTrXL); the GTrXL is compiled with its layers unrolled (the default) and scanned unless
 `--layouts` names one. With `JAX_COMPILATION_CACHE_DIR` set and warm, "compile" is the
@@ -21,7 +21,7 @@ Every row carries XLA's memory plan of the chunk (`chunk_argument_gib`: replay a
 `chunk_temp_gib`: the temporaries); `--memory-only` compiles the chunk against abstract shapes
 and stops there, so a size that would not fit the card can be weighed on any machine:
     python bench/bench_compile.py --memory-only --agents gtrxl --layouts unrolled --obs multimodal \
-        --preset gpu_images --drones 256 --set cnn_chunk=0
+        --preset gpu_images --drones 256 --set net.cnn_chunk=0
 Writes $OUT/bench_compile.json when $OUT is set.
 """
 
@@ -40,8 +40,8 @@ if str(ROOT) not in sys.path:
 
 import jax  # noqa: E402
 
-from jaxuav import config as C  # noqa: E402
-from jaxuav import train as T  # noqa: E402
+from jaxuav.training import config as C  # noqa: E402
+from jaxuav.training import program as T  # noqa: E402
 
 
 def _timed(fn):
@@ -52,15 +52,17 @@ def _timed(fn):
 
 
 def measure(agent: str, layout: str | None, args) -> dict:
-    cfg = C.preset(args.preset, agent=agent, obs=args.obs, seed=0, scene=args.scene, num_drones=args.drones,
-                   total_steps=10**9, eval_episodes=args.eval_episodes)
+    cfg = C.preset(args.preset, net=dict(arch=agent), env=dict(obs=args.obs), seed=0, scene=args.scene,
+                   num_drones=args.drones, total_steps=10**9, eval_episodes=args.eval_episodes)
     if args.quick:
         cfg = C.override(cfg, ["random_steps=0", "iters_per_chunk=2", "sac.batch_size=4", "replay_size=512",
-                               "max_episode_steps=20"])
-    cfg = C.override(cfg, list(args.set) + ([f"scan_layers={str(layout == 'scan').lower()}"] if layout else []))
+                               "env.max_steps=20"])
+    layers = [f"net.gtrxl.scan_layers={str(layout == 'scan').lower()}"] if layout else []
+    cfg = C.override(cfg, list(args.set) + layers)
     tr = T.make_train(cfg)
     key = jax.random.PRNGKey(0)
-    row = {"agent": agent, "layers": layout, "obs": args.obs, "drones": cfg.num_drones, "batch": cfg.sac.batch_size,
+    row = {"agent": cfg.net.arch, "layers": layout, "obs": cfg.env.obs, "drones": cfg.num_drones,
+           "batch": cfg.sac.batch_size,
            "grad_updates_per_step": cfg.sac.grad_updates_per_step, "iters_per_chunk": cfg.iters_per_chunk}
     if args.memory_only:  # abstract shapes: nothing is allocated or run
         ts = jax.eval_shape(tr.init, key)

@@ -32,11 +32,11 @@ if str(ROOT) not in sys.path:
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
-from jaxuav._mjx import mjx  # noqa: E402  (without MJX's warp notice)
+from jaxuav.sim._mjx import mjx  # noqa: E402  (without MJX's warp notice)
 
-from jaxuav import camera as C  # noqa: E402
-from jaxuav import env as E  # noqa: E402
-from jaxuav import flight  # noqa: E402
+from jaxuav.sim import camera as C  # noqa: E402
+from jaxuav.envs import corridor as E  # noqa: E402
+from jaxuav.sim import flight  # noqa: E402
 
 
 def timeit(f, x, reps):
@@ -182,7 +182,7 @@ def main(argv=None):
     sensor = E.CorridorEnv(args.scene, E.EnvConfig(obs="sensor"))
     multi = E.CorridorEnv(sensor.world, E.EnvConfig(obs="multimodal", camera=cam))
     world = sensor.world
-    fp = sensor.config.flight
+    fp = sensor.flight
     k = fp.substeps
     rows = []
 

@@ -33,10 +33,10 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
-from jaxuav._mjx import mjx  # noqa: E402  (without MJX's warp notice)
+from jaxuav.sim._mjx import mjx  # noqa: E402  (without MJX's warp notice)
 
-from jaxuav import flight as F  # noqa: E402
-from jaxuav import scene  # noqa: E402
+from jaxuav.sim import flight as F  # noqa: E402
+from jaxuav.sim import scene  # noqa: E402
 
 
 def timeit(fn, arg, reps):

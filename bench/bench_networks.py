@@ -39,7 +39,7 @@ import traceback
 import jax
 import jax.numpy as jnp
 
-from jaxuav import networks as N
+from jaxuav.agents import networks as N
 
 V_MAX = 2.0
 ALPHA = 0.2
@@ -204,8 +204,8 @@ def main(argv=None):
     parser.add_argument("--agents", default="gtrxl,mlp")
     parser.add_argument("--dtypes", default="float32,bfloat16")
     parser.add_argument("--cases", default="", help="comma-separated subset of the timed cases (default all)")
-    parser.add_argument("--cnn-chunk", type=int, default=N.NetworkConfig.cnn_chunk,
-                        help="images per rematerialised CNN step (NetworkConfig.cnn_chunk; 0: all at once)")
+    parser.add_argument("--cnn-chunk", type=int, default=N.NetworkConfig().cnn_chunk,
+                        help="images per rematerialised CNN step (net.cnn_chunk; 0: all at once)")
     args = parser.parse_args(argv)
     if args.quick:
         args.batch, args.window, args.iters, args.warmup = 2, 4, 2, 1
@@ -243,15 +243,16 @@ def main(argv=None):
         # Same key and float32 parameters for every dtype, so the outputs are comparable.
         reference_means = {}
         for dtype in args.dtypes.split(","):
-            config = N.NetworkConfig(agent=agent, obs="multimodal", image_hw=image_hw, dtype=dtype,
-                                      cnn_chunk=args.cnn_chunk)
+            net = N.NetworkConfig(arch=agent, dtype=dtype, cnn_chunk=args.cnn_chunk)
+            config = N.NetworkSpec(net=net, image_hw=image_hw)  # an image size: the multimodal networks
             nets = N.make_networks(config)
             k_actor, k_critic = jax.random.split(jax.random.key(1))
             one = jax.tree.map(lambda x: x[0], (obs, act))
             actor_params = jax.jit(nets.actor_init)(k_actor, one[0])
             critic_params = jax.jit(nets.critic_init)(k_critic, *one)
             cases, acting_step = _cases(nets)
-            whole_cases, _ = _cases(N.make_networks(dataclasses.replace(config, cnn_chunk=0)))
+            whole_cases, _ = _cases(N.make_networks(
+                dataclasses.replace(config, net=dataclasses.replace(net, cnn_chunk=0))))
             if args.cases:
                 wanted = args.cases.split(",")
                 unknown = sorted(set(wanted) - set(cases))
@@ -260,7 +261,7 @@ def main(argv=None):
                 cases = {k: v for k, v in cases.items() if k in wanted}
             inputs = (actor_params, critic_params, obs, act, first, jax.random.key(2))
             for name, fn in cases.items():
-                row = {"agent": agent, "dtype": dtype, "case": name}
+                row = {"agent": net.arch, "dtype": dtype, "case": name}
                 try:
                     row.update(_time(jax.jit(fn), inputs, args.warmup, args.iters, jax.jit(whole_cases[name])))
                 except Exception as error:  # an OOM in one case should not lose the others
@@ -271,7 +272,7 @@ def main(argv=None):
                 lambda m: jnp.broadcast_to(m, (args.batch,) + m.shape), nets.actor_init_memory()
             )
             step_obs = jax.tree.map(lambda x: x[:, 0], obs)
-            row = {"agent": agent, "dtype": dtype, "case": "actor_step"}
+            row = {"agent": net.arch, "dtype": dtype, "case": "actor_step"}
             row.update(
                 _time(
                     jax.jit(acting_step),
@@ -289,7 +290,7 @@ def main(argv=None):
             diff = _step_vs_window(nets, actor_params, obs, first, sequences)
             emit(
                 {
-                    "agent": agent,
+                    "agent": net.arch,
                     "dtype": dtype,
                     "case": "step_vs_window",
                     "max_abs_diff": diff,
@@ -300,7 +301,7 @@ def main(argv=None):
             deviation = jnp.max(jnp.abs(reference_means["bfloat16"] - reference_means["float32"]))
             emit(
                 {
-                    "agent": agent,
+                    "agent": net.arch,
                     "dtype": "bfloat16",
                     "case": "bf16_vs_f32_mean",
                     "max_abs_diff": float(deviation),

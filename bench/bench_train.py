@@ -37,8 +37,8 @@ if str(ROOT) not in sys.path:
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jaxuav import config as C  # noqa: E402
-from jaxuav import train as T  # noqa: E402
+from jaxuav.training import config as C  # noqa: E402
+from jaxuav.training import program as T  # noqa: E402
 
 
 def _shim():
@@ -78,15 +78,16 @@ def ours_pendulum(steps, envs, grad, quick):
 
     env = EpisodeWrapper(benvs.get_environment("inverted_pendulum", backend="mjx"), episode_length=1000, action_repeat=1)
     chunk = 50 if not quick else 5
-    cfg = C.preset("gpu", agent="mlp", num_drones=envs, total_steps=steps, random_steps=8192 if not quick else 256,
+    cfg = C.preset("gpu", num_drones=envs, total_steps=steps, random_steps=8192 if not quick else 256,
                    replay_size=1_000_000 if not quick else 10_000, iters_per_chunk=chunk, eval_every=10**9,
-                   eval_episodes=16, max_episode_steps=1000, mlp_hidden=256, spread_starts=0.0,
+                   eval_episodes=16, env=dict(max_steps=1000, spread_starts=0.0),
+                   net=dict(arch="mlp", mlp_hidden=256),
                    sac=dict(batch_size=256 if not quick else 32, grad_updates_per_step=grad, learning_rate=6e-4,
                             gamma=0.99, max_grad_norm=0.0, reward_scale=1.0, n_step=1))  # brax's one-step target
     tr = T.make_train(cfg, env)
     t0 = time.perf_counter()
     ts = tr.init(jax.random.PRNGKey(0))
-    n_chunks = cfg.iterations // cfg.iters_per_chunk
+    n_chunks = tr.sizes.chunks
     evals, marks, times = [], [], []
     eval_at = {max(1, n_chunks * (i + 1) // 4) - 1 for i in range(4)}
     for c in range(n_chunks):
@@ -106,8 +107,9 @@ def ours_pendulum(steps, envs, grad, quick):
 def corridor(agent, obs, minutes, seed, scene, drones, image_hw, preset=None, assignments=()):
     preset = preset or C.default_preset(jax.default_backend(), obs, agent)
     sizes = {} if drones is None else {"num_drones": drones}
-    cfg = C.preset(preset, agent=agent, obs=obs, seed=seed, scene=scene, total_steps=10**9,
-                   eval_episodes=64, image_hw=tuple(image_hw), **sizes)
+    height, width = image_hw
+    cfg = C.preset(preset, net=dict(arch=agent), env=dict(obs=obs, camera=dict(height=height, width=width)),
+                   seed=seed, scene=scene, total_steps=10**9, eval_episodes=64, **sizes)
     cfg = C.override(cfg, list(assignments))
     print(f"  config: {C.to_dict(cfg)}", flush=True)
     tr = T.make_train(cfg)
@@ -147,14 +149,14 @@ def corridor(agent, obs, minutes, seed, scene, drones, image_hw, preset=None, as
                    "critic_loss": float(m["train/critic_loss"]), "alpha": float(m["train/alpha"]),
                    "q": float(m["train/q"])}
             history.append(row)
-            print(f"  {agent}/{obs} seed {seed}: {row}", flush=True)
+            print(f"  {cfg.net.arch}/{cfg.env.obs} seed {seed}: {row}", flush=True)
             if reached is None and row["eval_success"] >= 0.9:
                 reached = row
                 break
-    return {"agent": agent, "obs": obs, "seed": seed, "drones": cfg.num_drones, "config": C.to_dict(cfg),
+    return {"agent": cfg.net.arch, "obs": cfg.env.obs, "seed": seed, "drones": cfg.num_drones, "config": C.to_dict(cfg),
             "init_s": init_s, "compile_s": compile_s, "first_chunk_s": first_chunk_s, "reached_90": reached, "history": history,
             "final": history[-1] if history else None,
-            "final_policy": _final_rollout(cfg, tr, ts.sac.actor, f"{agent}_{obs}_seed{seed}")}
+            "final_policy": _final_rollout(cfg, tr, ts.sac.actor, f"{cfg.net.arch}_{cfg.env.obs}_seed{seed}")}
 
 
 def _final_rollout(cfg, tr, actor, tag, episodes: int = 16):
@@ -167,23 +169,24 @@ def _final_rollout(cfg, tr, actor, tag, episodes: int = 16):
     out = os.environ.get("OUT")
     if not out:
         return None
-    from jaxuav import evaluate, plots
+    from jaxuav.agents.policy import deterministic_policy
+    from jaxuav.evaluation import plots, report
 
     pathlib.Path(out).mkdir(parents=True, exist_ok=True)
     env = T.make_env(cfg)
-    policy = evaluate.agent_policy(tr.nets, actor, env.v_max)
-    rec = evaluate.rollout(env, policy, jax.random.PRNGKey(7), episodes)
-    paths = evaluate.trajectories(rec)["pos"]
+    policy = deterministic_policy(tr.nets, actor, env.v_max)
+    rec = report.fly(env, policy, jax.random.PRNGKey(7), episodes)
+    paths = report.trajectories(rec)["pos"]
     plots.corridor_figure(env.world, trajectories=list(paths), path=pathlib.Path(out, f"traj_{tag}.png"),
                           title=f"{tag}: final policy, {episodes} episodes")
-    np.savez_compressed(pathlib.Path(out, f"traj_{tag}.npz"), **evaluate.npz_arrays(tag, rec))
-    summary = evaluate.summarize(rec, env)
+    np.savez_compressed(pathlib.Path(out, f"traj_{tag}.npz"), **report.npz_arrays(tag, rec))
+    summary = report.summarize(rec, env)
     print(f"  final policy {tag}: {summary['success_rate']:.2f} success, "
           f"{summary['obstacles_passed_mean']:.2f} obstacles", flush=True)
     spread_env = env.replace_config(spread_starts=1.0)
-    spread = evaluate.summarize(evaluate.rollout(spread_env, policy, jax.random.PRNGKey(8), 4 * episodes), spread_env)
+    spread = report.summarize(report.fly(spread_env, policy, jax.random.PRNGKey(8), 4 * episodes), spread_env)
     for e in spread["endings"]:
-        print("  " + evaluate.ending_line(f"final policy {tag}, starts along the corridor", e, 4 * episodes), flush=True)
+        print("  " + report.ending_line(f"final policy {tag}, starts along the corridor", e, 4 * episodes), flush=True)
     return {**summary, "spread_starts": spread}
 
 
