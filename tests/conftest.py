@@ -4,21 +4,23 @@ pyproject runs `-n 2 --dist loadfile`: each file goes whole to one of two worker
 in collection order as workers free up. Collected alphabetically, test_train.py (about 5
 minutes on the 2-core CI) came last, so a run could end with one worker busy on it and the
 other idle. Longest first, the last files handed out are the short ones. The costs are
-worker seconds on the 2-core CPU (`pytest --durations=0`, 2026-12-21); a file not listed
+worker seconds of the whole suite on the 2-core CPU (`pytest --durations=0`); a file not listed
 keeps its place after them.
 """
 
 FILE_SECONDS = {
-    "test_eval.py": 290,
-    "test_train.py": 305,
-    "test_networks.py": 280,
+    "test_eval.py": 330,
     "test_env.py": 270,
-    "test_sac.py": 255,
-    "test_expert.py": 200,
-    "test_scene.py": 90,
-    "test_flight.py": 70,
-    "test_gtrxl.py": 55,
-    "test_camera.py": 35,
+    "test_sac.py": 245,
+    "test_networks.py": 240,
+    "test_train.py": 215,
+    "test_expert.py": 135,
+    "test_config.py": 135,
+    "test_smoke.py": 120,
+    "test_scene.py": 75,
+    "test_flight.py": 65,
+    "test_gtrxl.py": 30,
+    "test_camera.py": 25,
 }
 
 

@@ -184,6 +184,7 @@ def test_matches_mj_ray_paper_scenes(name):
 COMMON_POSE = (np.array([0.0, 2.0, 1.5]), np.array([1.0, 0.0, 0.0, 0.0]))
 
 
+@pytest.mark.slow
 def test_matches_mj_ray_random_family_layouts():
     """random.toml: 3 sampled layouts x 50 poses, vmapped over (layout, pose) in one call;
     the same pose in different layouts gives different images."""
@@ -282,6 +283,7 @@ def test_matches_mj_ray_raw_primitives(tmp_path):
         assert (gid == g).sum() > 20, f"geom {g} hardly seen"
 
 
+@pytest.mark.slow
 def test_matches_mj_ray_anywhere_inside_behind_and_any_attitude():
     """Poses anywhere, also inside obstacles (MuJoCo sees the exit) and outside the corridor
     behind its one-sided walls, with arbitrary attitudes; mount offset and rotation."""

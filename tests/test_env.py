@@ -117,6 +117,7 @@ def test_bad_config():
         E.EnvConfig(obs="rgb")
 
 
+@pytest.mark.slow
 def test_collision_matches_mujoco(env1):
     """Our sdf-based touch test against MuJoCo's C collision on 200+ states near obstacles."""
     w = scene.load_world("scenes/env3.toml")  # all obstacle primitive types but spheres
@@ -154,6 +155,7 @@ def _hover_rollout(env, n, steps, keys, action):
     return jax.jit(lambda s: jax.lax.scan(body, s, None, length=steps))(jax.vmap(env.reset)(keys))
 
 
+@pytest.mark.slow
 def test_truncation_separate_from_termination(env1):
     import dataclasses
 
@@ -166,6 +168,7 @@ def test_truncation_separate_from_termination(env1):
     assert np.asarray(coll).sum() == 0 and np.asarray(succ).sum() == 0
 
 
+@pytest.mark.slow
 def test_collision_terminates_without_truncation(env1):
     keys = jax.random.split(jax.random.PRNGKey(1), 2)
     # Full speed at the left wall: collision within a few decisions.
@@ -176,6 +179,7 @@ def test_collision_terminates_without_truncation(env1):
     assert (np.asarray(rew)[t, [0, 1]] <= -2.0 + 0.2).all()
 
 
+@pytest.mark.slow
 def test_autoreset_fresh_start_and_layout():
     env = E.AutoReset(E.CorridorEnv("scenes/random.toml", E.EnvConfig(max_steps=2)))
     s0 = env.reset(jax.random.PRNGKey(0))
@@ -214,6 +218,7 @@ def test_autoreset_runs_a_wrapped_corridor_envs_own_step():
     assert float(reward) == 5.0
 
 
+@pytest.mark.slow
 def test_step_does_not_retrace_across_events():
     env = E.AutoReset(E.CorridorEnv("scenes/env1.toml", E.EnvConfig(max_steps=4)))
     traces = []
@@ -232,6 +237,7 @@ def test_step_does_not_retrace_across_events():
     assert seen_done >= 3 and len(traces) == 1
 
 
+@pytest.mark.slow
 def test_spread_starts_clear_inside_and_credited():
     # The family scene: a fresh layout per reset, so clearance is checked against each draw.
     base = E.CorridorEnv("scenes/random.toml")
@@ -276,6 +282,7 @@ def test_reset_is_deterministic(env1):
     np.testing.assert_array_equal(np.asarray(a.obs["state"]), np.asarray(b.obs["state"]))
 
 
+@pytest.mark.slow
 def test_safety_margin_and_min_clearance_count_obstacles_only():
     """Eq. 31's margin is to the obstacles i = 1..N_b: the floor 0.75 m below the drone's
     surface is not one. Starts jittered along y put the sphere's surface 1.75-2.75 m away."""
@@ -313,6 +320,7 @@ radius = 0.5
     np.testing.assert_allclose(safety[far], 0.0, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_episode_ends_at_the_first_event_substep():
     """At 3 m/s a decision covers ~0.6 m. The drone touching the sphere at y = 3 (contact at
     y = 2.25) stops at the contact, not 0.4 m inside; the drone crossing goal_y = 8 before

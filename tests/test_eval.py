@@ -56,6 +56,7 @@ def outputs(tmp_path_factory):
     return tmp
 
 
+@pytest.mark.slow
 def test_eval_records_the_checkpoint_it_restored(outputs):
     """A checkpoints/best or step directory names its own checkpoint whatever --which says, and
     the summary records that one; a run directory takes --which's."""
@@ -73,6 +74,7 @@ def test_eval_records_the_checkpoint_it_restored(outputs):
     assert s["meta"]["which"] == "best" and s["meta"]["restored"] == str(best[0] / str(best[1]))
 
 
+@pytest.mark.slow
 def test_eval_resolves_the_checkpoint_once(outputs, monkeypatch):
     """The run directory is looked up once; the config, the weights and the output folder's
     name all come from that one step directory (a run still saving could otherwise have them
@@ -89,6 +91,7 @@ def test_eval_resolves_the_checkpoint_once(outputs, monkeypatch):
     assert (run / "eval" / f"last-{step}-1ep-5steps" / "summary.json").exists()
 
 
+@pytest.mark.slow
 def test_train_cli_names_the_best_checkpoint_when_it_is_not_the_last(outputs):
     """train.py's closing lines name the best evaluation when a later one is the run's last,
     and say nothing more when the last is the best."""
@@ -181,6 +184,7 @@ def test_jerk_leaves_out_the_partial_last_step_of_a_terminated_episode():
     assert evaluate.summarize(truncated, env)["mean_jerk_mps3"] == pytest.approx(3.75 / 2, rel=1e-4)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("which", ["agent", "expert"])
 def test_eval_writes_every_file(outputs, which):
     d = outputs / which
@@ -234,6 +238,7 @@ def test_eval_writes_every_file(outputs, which):
         assert row["path_length_mean_m"] is None
 
 
+@pytest.mark.slow
 def test_eval_flies_the_runs_own_scene_into_a_folder_per_choice(outputs, tmp_path, capsys):
     import shutil
 
@@ -279,6 +284,7 @@ def test_eval_flies_the_runs_own_scene_into_a_folder_per_choice(outputs, tmp_pat
     capsys.readouterr()
 
 
+@pytest.mark.slow
 def test_notebooks_execute(outputs, monkeypatch):
     import nbformat
     from nbclient import NotebookClient
@@ -293,6 +299,7 @@ def test_notebooks_execute(outputs, monkeypatch):
         assert not any(o.get("output_type") == "error" for o in outputs_seen), name
 
 
+@pytest.mark.slow
 def test_eval_errors(tmp_path, outputs, capsys):
     ev = _cli("eval")
     assert ev.main([str(tmp_path / "missing")]) == 2

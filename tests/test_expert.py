@@ -34,6 +34,7 @@ def _expert_success(path, n, seed=0):
     return np.asarray(run(s)[3])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["env1", "env2", "env3", "random"])
 def test_expert_flies_every_corridor(name):
     succ = _expert_success(f"scenes/{name}.toml", 64)

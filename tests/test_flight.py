@@ -107,6 +107,7 @@ def test_substeps_and_params(world):
         F.flight_params(world, integrator="Verlet")
 
 
+@pytest.mark.slow
 def test_hover(rollout, params):
     pos, vel, final = rollout["pos"][0], rollout["vel"][0], rollout["final"]
     drift = np.linalg.norm(pos[-1] - START)
@@ -119,6 +120,7 @@ def test_hover(rollout, params):
     np.testing.assert_allclose(np.asarray(final.motor[0]), hover, rtol=0.01)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("row", sorted(STEPS))
 def test_step_response(rollout, row):
     name, axis, val = STEPS[row]
@@ -145,6 +147,7 @@ def test_step_response(rollout, row):
     assert others < 0.05
 
 
+@pytest.mark.slow
 def test_diagonal_command_clipped_per_axis(rollout):
     vel = rollout["vel"]
     for row in (5, 6):  # (2, 2, 2) and (3, 3, 3): both fly (2, 2, 2), |v| = 3.46 m/s
@@ -153,6 +156,7 @@ def test_diagonal_command_clipped_per_axis(rollout):
     np.testing.assert_allclose(vel[5], vel[6], atol=1e-6)
 
 
+@pytest.mark.slow
 def test_random_sequences_limits(rollout, params):
     pos, vel, quat, u, tilt_des = (rollout[k] for k in ("pos", "vel", "quat", "u", "tilt_des"))
     for a in (pos, vel, quat, u):
@@ -173,6 +177,7 @@ def test_random_sequences_limits(rollout, params):
     assert yaw.max() < 30.0
 
 
+@pytest.mark.slow
 def test_altitude_held_while_manoeuvring(rollout):
     """vz = 0 with fresh horizontal commands every 0.2 s: the collective is tilt-compensated,
     so an attitude lagging the command costs no lift (the f_des . b3 projection ended these
@@ -243,6 +248,7 @@ def reference_rk4(u, af, rotor, x0_motor, seconds=1.0, h=5e-4, every=0.01):
     return np.stack(out_p, 1), np.stack(out_q, 1)
 
 
+@pytest.mark.slow
 def test_open_loop_matches_float64_rk4(world, params):
     """Fixed motor commands (PID bypassed), 1 s: MJX vs the float64 reference, 5 command sets.
 
@@ -281,6 +287,7 @@ def test_open_loop_matches_float64_rk4(world, params):
 # ----------------------------------------------------------------------------- batching, retrace
 
 
+@pytest.mark.slow
 def test_compiles_once_for_a_batch_of_layouts(rollout, world):
     """50 calls of jit(vmap(fly)) with new states and commands: one trace, one executable."""
     assert rollout["traces"] == 1
@@ -300,6 +307,7 @@ def test_compiles_once_for_a_batch_of_layouts(rollout, world):
                                rtol=1e-4, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_init_drone_state(rollout, world, params):
     s0 = rollout["state0"]
     np.testing.assert_allclose(np.asarray(F.position(s0)), np.broadcast_to(START, (B, 3)))
@@ -313,6 +321,7 @@ def test_init_drone_state(rollout, world, params):
     np.testing.assert_allclose(np.asarray(F.position(s1)), np.broadcast_to(START + 1.0, (B, 3)), atol=1e-6)
 
 
+@pytest.mark.slow
 def test_import_prints_no_warp_notice():
     """MJX's "Failed to import warp" line (warp is an optional backend jaxuav does not use)."""
     import subprocess

@@ -110,6 +110,7 @@ def _setup(agent, obs_mode, num_layers=SHALLOW):
     )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("agent", ["gtrxl", "mlp"])
 def test_real_init(agent):
     nets = N.make_networks(_config(agent, "sensor", num_layers=SHALLOW))
@@ -176,6 +177,7 @@ def _assert_same_loss_and_gradients(a, b, variables, image):
         np.testing.assert_allclose(y, x, rtol=1e-4, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_chunked_cnn_matches_all_at_once():
     # 2 x 3 images in chunks of 4: two scan steps, the second padded by 2 images.
     hw = (128, 128)
@@ -190,6 +192,7 @@ def test_chunked_cnn_matches_all_at_once():
         N.NetworkConfig(cnn_chunk=-1)
 
 
+@pytest.mark.slow
 def test_patch_conv_matches_lax_conv_values_and_gradients():
     k_x, k_k, k_g = jax.random.split(jax.random.key(0), 3)
     x, kernel = jax.random.normal(k_x, (2, 9, 11, 3)), jax.random.normal(k_k, (3, 3, 3, 5))
@@ -215,6 +218,7 @@ def test_patch_conv_matches_lax_conv_values_and_gradients():
         N.patch_conv(x, kernel, (1, 1), "SAME")
 
 
+@pytest.mark.slow
 def test_cnn_with_patch_convs_has_the_same_parameters_values_and_gradients():
     hw = (128, 128)
     image = jax.random.randint(jax.random.key(0), (2, 3) + hw, 0, 256).astype(jnp.uint8)
@@ -229,6 +233,7 @@ def test_cnn_with_patch_convs_has_the_same_parameters_values_and_gradients():
         N.NetworkConfig(cnn_conv="fft")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("window,hw", [(4, (13, 22)), (3, (9, 14)), (4, (10, 10))])
 def test_max_pool_matches_reduce_window_values_and_gradient(window, hw):
     import flax.linen as nn
@@ -408,6 +413,7 @@ def _dead_leaves(grads):
 @pytest.mark.parametrize(
     "agent,obs_mode", [("gtrxl", "multimodal"), ("gtrxl", "sensor"), ("mlp", "sensor")]
 )
+@pytest.mark.slow
 def test_every_parameter_gets_a_gradient(agent, obs_mode):
     nets, actor_params, critic_params = _setup(agent, obs_mode)
     actor_grads, critic_grads = _sac_shaped_grads(nets, actor_params, critic_params, obs_mode)
@@ -432,6 +438,7 @@ def _with_cnn_in_each_twin(agent, shared):
     return twin
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("agent", ["gtrxl", "mlp"])
 def test_shared_critic_cnn_equals_twins_with_equal_cnns(agent):
     shared_nets = N.make_networks(_config(agent, "multimodal", num_layers=SHALLOW, share_critic_cnn=True))

@@ -195,6 +195,7 @@ def test_burn_in_positions_are_context_only():
     assert float(a_loss) == pytest.approx(0.5 * 0.2 - 0.2, rel=1e-6)
 
 
+@pytest.mark.slow
 def test_burn_in_learns_a_cue_beyond_the_window():
     """Recall(3): the cue is 3 steps before the paying step, the window 2 (3 records). Without
     burn-in no fitted position can see the cue, and a policy blind to it earns at most 0.75
@@ -243,6 +244,7 @@ def _probe_config(agent, **kw):
     return probe_config(base, **kw)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("agent, n_step", [("mlp", 1), ("gtrxl", 1), ("mlp", 3)])
 def test_learns_one_step_problem(agent, n_step):
     """Q -> r (known) and the deterministic policy -> 0.5 c on the OneStep probe. With
@@ -268,6 +270,7 @@ def test_learns_one_step_problem(agent, n_step):
     assert float(e["eval/return"]) > 0.95
 
 
+@pytest.mark.slow
 def test_trains_array_observation_env():
     cfg = _probe_config("mlp", total_steps=16 * 100)
     tr = T.make_train(cfg, ArrayObs())
@@ -291,6 +294,7 @@ def _image_window(length, hw):
             "last": jnp.zeros(length, bool), "first": jnp.zeros(length, bool).at[0].set(True)}
 
 
+@pytest.mark.slow
 def test_sharing_the_critic_cnn_saves_exactly_its_passes_in_an_update():
     """XLA's count of one update's FLOPs (lowered, not compiled) with the twins' own CNNs, one
     shared CNN, and the actor reading that one too, against the CNN's own costs.
@@ -333,6 +337,7 @@ def test_sharing_the_critic_cnn_saves_exactly_its_passes_in_an_update():
     assert reads / shared < 0.75
 
 
+@pytest.mark.slow
 def test_actor_reading_the_critic_cnn_acts_with_the_cnn_the_critics_trained():
     """The actor's CNN slot is the critics' CNN after init and after every update; the actor's
     loss puts no gradient into it; and the actor on raw images (acting) gives what it gives

@@ -68,6 +68,7 @@ def _step_two(w, model, steps=3):
     return np.asarray(run(layouts))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("path", SCENES, ids=lambda p: p.stem)
 def test_scene_compiles_and_steps_two_drones(path, worlds):
     w = worlds[path.stem]
@@ -80,6 +81,7 @@ def test_scene_compiles_and_steps_two_drones(path, worlds):
     assert (q[:, 2] < w.corridor.start[2]).all()  # gravity acts
 
 
+@pytest.mark.slow
 def test_contact_model_steps_and_collides_drone_with_world_only(worlds):
     w = worlds["random"]
     m = w.mj_model
@@ -128,6 +130,7 @@ def test_geometry_matches_design():
     assert sdf([1.0, 36.0, 1.0]) < 0
 
 
+@pytest.mark.slow
 def test_family_layouts_differ_per_key_and_repeat_per_key(worlds):
     w = worlds["random"]
     k = jax.random.split(jax.random.PRNGKey(0), 3)
@@ -152,6 +155,7 @@ def test_family_layout_matches_its_own_compiled_model(worlds):
     np.testing.assert_allclose(m.geom_size[:n], np.asarray(lay.geom_size), atol=1e-6)
 
 
+@pytest.mark.slow
 def test_family_batch_rays_see_different_corridors(worlds):
     w = worlds["random"]
     layouts = jax.vmap(w.sample_layout)(jax.random.split(jax.random.PRNGKey(0), 4))

@@ -1,41 +1,21 @@
 """Every shipped scene in every observation mode: reset and step compile under jit and vmap,
-give the declared shapes and dtypes, and nothing is NaN."""
+give the declared shapes and dtypes, and nothing is NaN (`smoke.check_reset_and_step`).
+env1 is in the quick tier; each other scene costs about half a minute of compiling on a CPU,
+so those run with the whole suite (`slow`)."""
 
-import jax
-import jax.numpy as jnp
-import numpy as np
 import pytest
 
-from jaxuav.envs import corridor as E
-from jaxuav.sim import camera
+from jaxuav.envs.corridor import OBS_MODES
 from jaxuav.sim import scene as sc
-
-SCENES = sorted(p.stem for p in sc.SCENES_DIR.glob("*.toml"))
-SMALL = camera.Camera(height=36, width=64)  # the same kernel as 144 x 256, a quicker compile
+from smoke import SCENES, check_reset_and_step
 
 
 def test_every_scene_is_shipped():
     assert {"env1", "env2", "env3", "random"} <= set(SCENES)
 
 
-@pytest.mark.parametrize("obs", E.OBS_MODES)
-@pytest.mark.parametrize("name", SCENES)
-def test_reset_and_step_compile_with_the_declared_shapes(name, obs):
-    env = E.AutoReset(E.CorridorEnv(sc.scene_path(name), E.EnvConfig(obs=obs, camera=SMALL)))
-    drones = 2
-    reset, step = jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
-    forward = jnp.tile(jnp.array([0.0, 1.0, 0.0]), (drones, 1))
-    states = [reset(jax.random.split(jax.random.PRNGKey(0), drones))]
-    for _ in range(2):
-        states.append(step(states[-1], forward))
-    for s in states:
-        declared = env.observation_size
-        assert set(s.obs) == set(declared)
-        for k, shape in declared.items():
-            assert s.obs[k].shape == (drones,) + tuple(shape), (k, s.obs[k].shape)
-        assert s.obs["state"].dtype == jnp.float32
-        if obs == "multimodal":
-            assert s.obs["image"].dtype == jnp.uint8
-        assert s.reward.shape == s.done.shape == (drones,)
-        for leaf in jax.tree.leaves((s.obs, s.reward, s.done, s.metrics)):
-            assert np.isfinite(np.asarray(leaf, np.float64)).all()
+@pytest.mark.parametrize("name", [n if n == "env1" else pytest.param(n, marks=pytest.mark.slow) for n in SCENES])
+def test_reset_and_step_compile_with_the_declared_shapes(name):
+    world = sc.load_world(sc.scene_path(name))  # compiled once for both modes
+    for obs in OBS_MODES:
+        check_reset_and_step(world, obs)

@@ -46,6 +46,7 @@ RESUME_CASES = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", sorted(RESUME_CASES))
 def test_resume_reproduces_uninterrupted_run(tmp_path, monkeypatch, case):
     kw, make_env = RESUME_CASES[case]
@@ -83,6 +84,7 @@ def test_resume_reproduces_uninterrupted_run(tmp_path, monkeypatch, case):
     assert [json.loads(l)["chunk"] for l in lines] == [0, 1, 2, 3]
 
 
+@pytest.mark.slow
 def test_time_limit_stops_at_a_checkpoint_and_resume_finishes_the_same_run(tmp_path):
     cfg = probe_cfg()
     _, full = runner.fit(cfg, tmp_path / "full", env=OneStep())
@@ -110,6 +112,7 @@ def test_time_limit_stops_at_a_checkpoint_and_resume_finishes_the_same_run(tmp_p
     assert without(resumed, lambda k: False)[1:] == without(full, lambda k: False)[1:]
 
 
+@pytest.mark.slow
 def test_interrupt_stops_at_the_chunk_end_with_a_checkpoint_and_resume_extends(tmp_path):
     import os
     import signal
@@ -142,6 +145,7 @@ def _abstract(cfg):
     return ckpt.abstract_target(cfg, jax.eval_shape(tr.init, jax.random.PRNGKey(0)))
 
 
+@pytest.mark.slow
 def test_checkpoint_keeps_last_and_best_and_config(tmp_path):
     cfg = probe_cfg(total_steps=8 * 40 * 8, keep_checkpoints=2)
     _, rows = runner.fit(cfg, tmp_path / "r", env=OneStep())
@@ -262,6 +266,7 @@ def _refused_in_one_line(capfd, caplog, match, restore):
     return str(e.value)
 
 
+@pytest.mark.slow
 @pytest.mark.filterwarnings("error::pytest.PytestUnraisableExceptionWarning")
 def test_mismatched_checkpoint_is_refused(tmp_path, capfd, caplog):
     cfg = probe_cfg(total_steps=8 * 40 * 2)
@@ -272,6 +277,7 @@ def test_mismatched_checkpoint_is_refused(tmp_path, capfd, caplog):
     assert "strict" not in message, message  # orbax's advice on arguments no user of the CLIs can pass
 
 
+@pytest.mark.slow
 @pytest.mark.filterwarnings("error::pytest.PytestUnraisableExceptionWarning")
 def test_corrupt_checkpoint_is_refused(tmp_path, capfd, caplog):
     cfg = probe_cfg(total_steps=8 * 40 * 4)  # two checkpoints: 640 and 1280
@@ -319,6 +325,7 @@ def test_an_unfinished_step_directory_is_refused_before_anything_is_written(tmp_
     assert ckpt.resolve(run, "best")[0].name == "last"  # a run with no best falls back to its last
 
 
+@pytest.mark.slow
 def test_nan_stops_training_and_keeps_last_good_checkpoint(tmp_path, caplog):
     # Learning starts at chunk 1; an absurd step size then drives the losses to inf/NaN.
     cfg = probe_cfg(total_steps=8 * 40 * 4, eval_every=1, random_steps=8 * 40,
@@ -511,6 +518,7 @@ def test_default_preset_and_replay_checkpointing_by_size():
     assert not ckpt.includes_replay(C.override(cpu, ["checkpoint_replay=false"]), sensor)
 
 
+@pytest.mark.slow
 def test_resume_without_the_replay_keeps_learning_state(tmp_path):
     cfg = probe_cfg(checkpoint_replay=False)
     _, cut = runner.fit(cfg, tmp_path / "r", env=OneStep(), time_limit_s=0.0)
@@ -527,6 +535,7 @@ def test_resume_without_the_replay_keeps_learning_state(tmp_path):
     assert resumed[1]["chunk/learning_fraction"] == pytest.approx(31 / 40)
 
 
+@pytest.mark.slow
 def test_chunk_reward_per_step_counts_flown_steps_only():
     # OneStep: each flight step ends its episode and the next step only resets (reward 0), so
     # half of the chunk's steps are resets; over the flown ones the mean reward is the mean
@@ -538,6 +547,7 @@ def test_chunk_reward_per_step_counts_flown_steps_only():
     assert float(m["episode/return"]) < 0.9  # random actions on [-1, 1]: far from the best return, 1
 
 
+@pytest.mark.slow
 def test_evaluation_stops_when_its_last_episode_ends_with_the_full_rollouts_metrics():
     # Episodes of 1-3 steps under a 12-step limit: the rollout stops at the longest one, and
     # its metrics are those of a plain loop over all 12 decisions.

@@ -74,7 +74,7 @@ class GTrXLConfig:
     num_layers: int = static(4, "GTrXL layers (paper 5.1: 4)")
     gate_bias_init: float = static(2.0, "initial GRU gate bias b_g (eq. 20): each layer starts near the identity")
     # Same parameters and numbers either way. On the 2-core CPU the scan saves about 8 s of
-    # compile but runs the training chunk about 20% slower (docs/results.md, compile times).
+    # compile but runs the training chunk about 20% slower (docs/results.md, "Compile times").
     scan_layers: bool = static(False, "run the layers as one lax.scan (compiled once) instead of unrolled")
 
     def __post_init__(self):

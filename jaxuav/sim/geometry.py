@@ -2,7 +2,7 @@
 
 Everything here is elementwise `jnp` (no `@`/einsum): on GPUs XLA runs float32 matmuls on
 TF32 units by default (10-bit mantissa, ~1e-3 relative), enough to move a grazing ray's hit
-by metres (`mjx.ray` on the GPU, bench/BENCHMARKS.md), so geometry never goes through a
+by metres (`mjx.ray` on the GPU, docs/results.md), so geometry never goes through a
 matrix unit.
 
 Quaternions are (w, x, y, z), MuJoCo's order. Geom types are MuJoCo's `mjtGeom` integers.

@@ -151,7 +151,7 @@ def derive(cfg: TrainConfig, observation_size=None, action_size: int = 3) -> Der
 
 
 # The sizes and aids that reached 90% eval success on env1 on one GPU (docs/results.md,
-# "Learning on env1"; docs/DESIGN.md "The gpu preset is the measured recipe"). n_step 10, not
+# "Learning env1, sensor only"; docs/DESIGN.md "The gpu preset is the measured recipe"). n_step 10, not
 # eq. 13's one step: GTrXL-SAC reached 90% within 5 minutes in seeds 0-2 at 10 (H100: 175, 100
 # and 100 s), in 2 of 3 at 1; MLP-SAC in 2 of 3 at 10, none at 1.
 _GPU = dict(
@@ -169,7 +169,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # n_step 10, not the paper's one-step target (eq. 13): over seeds 0-2 the final policy
     # passed the first obstacle in 16 of 16 episodes and two obstacles in each seed; at
     # n_step 1, seed 1 ended passing it in 1 of 16, seed 2 passed one obstacle
-    # (docs/results.md, "The CPU default").
+    # (docs/results.md, "The default CPU run").
     "cpu": dict(
         num_drones=16, total_steps=32_000, random_steps=1_000, replay_size=40_000,
         iters_per_chunk=50, eval_every=5, eval_episodes=16,

@@ -67,7 +67,7 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
     `total_steps` with `resume` trains on to that many env steps instead of the run's own
     total (the one config field a resume may change: it shapes nothing). `wall_s` in the
     metrics counts on from the resumed run's last row, so it is the run's time over all its
-    sessions, up to the end of the row's evaluation; `env_steps_per_s` is the chunk's env steps
+    invocations, up to the end of the row's evaluation; `env_steps_per_s` is the chunk's env steps
     over the wall-clock since the previous row (its evaluation, checkpoint and logging
     included; the first chunk's includes the compile). `time/chunk_s` and `time/eval_s` are
     the training chunk's and the evaluation's own seconds, for where the time goes.

@@ -75,7 +75,7 @@ class World:
     `mjx_model` keeps MuJoCo's contacts (drone vs world only). `physics_model` is the same
     model with contacts off: episodes end at the first touch, and the environment detects it
     exactly from signed distances (`geometry.sdf_all`), so MJX's contact pipeline (3.2x the
-    cost of the free-body dynamics at 65,536 drones on an H100, bench/BENCHMARKS.md, issue 3)
+    cost of the free-body dynamics at 65,536 drones on an H100, docs/results.md)
     would only compute forces for states that end the episode.
     """
 
