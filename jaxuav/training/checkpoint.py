@@ -307,51 +307,23 @@ def _quiet_read_only():
         log.removeFilter(keep)
 
 
-def restore(path, abstract_tree: dict, which: str = "best") -> tuple[dict, dict]:
-    """Restore `(state tree, meta)` against `abstract_tree` (e.g. from `jax.eval_shape`)."""
-    d, step = resolve(path, which)
-    meta = read_meta(d / str(step))
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise CheckpointError(f"{d / str(step)}: checkpoint format {meta.get('format_version')} is not {FORMAT_VERSION}")
-    target = jax.tree.map(ocp.utils.to_shape_dtype_struct, _pack(abstract_tree))
-    with _quiet_read_only():
-        mgr = ocp.CheckpointManager(d, item_names=("state", "meta"), options=ocp.CheckpointManagerOptions(read_only=True))
-    failure = None
-    with _failed_reads_muted() as muted:
-        try:
-            out = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target)))
-        except Exception as e:  # orbax raises many types; all of them mean "this checkpoint cannot be used"
-            failure = _first_words(e)
-        finally:
-            mgr.close()
-        if failure is not None:
-            muted.drain()
-    if failure is not None:
-        raise CheckpointError(f"{d / str(step)}: checkpoint is corrupt or does not match this config/code: {failure}")
-    _check_same(target, out["state"], d / str(step))
-    return _unpack(abstract_tree, out["state"]), meta
-
-
-def restore_part(path, prefix: str, abstract, which: str = "best") -> tuple[Any, dict]:
-    """One subtree of a checkpoint's state, without reading the rest: `prefix` is its key path
-    in the saved tree (`"['sac'].actor"` for the actor's parameters), `abstract` its shapes.
-    A policy restored this way needs no trainer, replay or environment state."""
-    d, step = resolve(path, which)
-    where = d / str(step)
+def _checked_meta(where: pathlib.Path) -> dict:
     meta = _meta_at(where)
     if meta.get("format_version") != FORMAT_VERSION:
         raise CheckpointError(f"{where}: checkpoint format {meta.get('format_version')} is not {FORMAT_VERSION}")
-    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-    target = {prefix + k: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device)
-              for k, x in _pack(abstract).items()}
+    return meta
+
+
+def _read_state(d: pathlib.Path, step: int, target: dict, state_args) -> dict:
+    """The `state` item of step `step` under manager directory `d`, read with `state_args`
+    and checked against the packed `target`; any failure as a CheckpointError naming it."""
+    where = d / str(step)
     with _quiet_read_only():
         mgr = ocp.CheckpointManager(d, item_names=("state", "meta"), options=ocp.CheckpointManagerOptions(read_only=True))
     failure = None
     with _failed_reads_muted() as muted:
         try:
-            args = ocp.args.PyTreeRestore(target, restore_args=ocp.checkpoint_utils.construct_restore_args(target),
-                                          partial_restore=True)
-            out = mgr.restore(step, args=ocp.args.Composite(state=args))
+            out = mgr.restore(step, args=ocp.args.Composite(state=state_args))
         except Exception as e:  # orbax raises many types; all of them mean "this checkpoint cannot be used"
             failure = _first_words(e)
         finally:
@@ -361,8 +333,31 @@ def restore_part(path, prefix: str, abstract, which: str = "best") -> tuple[Any,
     if failure is not None:
         raise CheckpointError(f"{where}: checkpoint is corrupt or does not match this config/code: {failure}")
     _check_same(target, out["state"], where)
-    packed = {k[len(prefix):]: v for k, v in out["state"].items()}
-    return _unpack(abstract, packed), meta
+    return out["state"]
+
+
+def restore(path, abstract_tree: dict, which: str = "best") -> tuple[dict, dict]:
+    """Restore `(state tree, meta)` against `abstract_tree` (e.g. from `jax.eval_shape`)."""
+    d, step = resolve(path, which)
+    meta = _checked_meta(d / str(step))
+    target = jax.tree.map(ocp.utils.to_shape_dtype_struct, _pack(abstract_tree))
+    state = _read_state(d, step, target, ocp.args.StandardRestore(target))
+    return _unpack(abstract_tree, state), meta
+
+
+def restore_part(path, prefix: str, abstract, which: str = "best") -> tuple[Any, dict]:
+    """One subtree of a checkpoint's state, without reading the rest: `prefix` is its key path
+    in the saved tree (`"['sac'].actor"` for the actor's parameters), `abstract` its shapes.
+    A policy restored this way needs no trainer, replay or environment state."""
+    d, step = resolve(path, which)
+    meta = _checked_meta(d / str(step))
+    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    target = {prefix + k: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device)
+              for k, x in _pack(abstract).items()}
+    args = ocp.args.PyTreeRestore(target, restore_args=ocp.checkpoint_utils.construct_restore_args(target),
+                                  partial_restore=True)
+    state = _read_state(d, step, target, args)
+    return _unpack(abstract, {k[len(prefix):]: v for k, v in state.items()}), meta
 
 
 def _first_words(e: Exception, limit: int = 300) -> str:
