@@ -5,6 +5,7 @@ import gc
 import json
 import pathlib
 import shutil
+import signal
 import time
 
 import jax
@@ -112,10 +113,22 @@ def test_time_limit_stops_at_a_checkpoint_and_resume_finishes_the_same_run(tmp_p
     assert without(resumed, lambda k: False)[1:] == without(full, lambda k: False)[1:]
 
 
+@pytest.fixture
+def sigint(request):
+    """SIGINT set to `request.param` (Ctrl-C's usual meaning by default) for one test, whatever
+    this process was started with (a shell script's `cmd &` starts it with SIGINT ignored)."""
+    found = signal.getsignal(signal.SIGINT)
+    wanted = getattr(request, "param", signal.default_int_handler)
+    signal.signal(signal.SIGINT, wanted)
+    try:
+        yield wanted
+    finally:
+        signal.signal(signal.SIGINT, found)
+
+
 @pytest.mark.slow
-def test_interrupt_stops_at_the_chunk_end_with_a_checkpoint_and_resume_extends(tmp_path):
+def test_interrupt_stops_at_the_chunk_end_with_a_checkpoint_and_resume_extends(tmp_path, sigint):
     import os
-    import signal
 
     # Chunk 0 is all random actions (random_steps = one chunk): it reports no losses.
     cfg = probe_cfg(random_steps=8 * 40)
@@ -127,7 +140,7 @@ def test_interrupt_stops_at_the_chunk_end_with_a_checkpoint_and_resume_extends(t
             os.kill(os.getpid(), signal.SIGINT)  # what Ctrl-C sends, while chunk 1 is ahead
 
     _, cut = runner.fit(cfg, tmp_path / "cut", env=OneStep(), progress=ctrl_c_at_chunk_0)
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is gone again
+    assert signal.getsignal(signal.SIGINT) is sigint  # the handler is gone again
     assert [r["chunk"] for r in cut] == [0, 1] and cut[1]["stopped"] == "interrupt"
     assert ckpt.read_meta(tmp_path / "cut", "last")["chunk"] == 1
     _, resumed = runner.fit(cfg, tmp_path / "cut", resume=True, env=OneStep())
@@ -138,6 +151,14 @@ def test_interrupt_stops_at_the_chunk_end_with_a_checkpoint_and_resume_extends(t
     assert C.from_dict(json.loads((tmp_path / "cut/config.json").read_text())).total_steps == cfg.total_steps * 3 // 2
     with pytest.raises(ValueError, match="already at"):
         runner.fit(cfg, tmp_path / "cut", resume=True, env=OneStep(), total_steps=8)
+
+
+@pytest.mark.parametrize("sigint", [signal.SIG_IGN], indirect=True)
+def test_a_trainer_started_with_sigint_ignored_keeps_ignoring_it(tmp_path, sigint):
+    seen = []
+    runner.fit(probe_cfg(total_steps=8 * 40), tmp_path / "r", env=OneStep(),
+               progress=lambda row, n: seen.append(signal.getsignal(signal.SIGINT)))
+    assert seen == [signal.SIG_IGN] and signal.getsignal(signal.SIGINT) is signal.SIG_IGN
 
 
 def _abstract(cfg):

@@ -195,13 +195,18 @@ class _Interrupt:
 @contextlib.contextmanager
 def _interruptible():
     """The first SIGINT asks the loop to stop at the end of the chunk (with a checkpoint); the
-    handler then steps aside, so a second one raises KeyboardInterrupt as usual. Outside the
-    main thread, where no handler can be set, SIGINT keeps its usual meaning."""
+    handler then steps aside, so a second one raises KeyboardInterrupt as usual. The
+    disposition found is put back after the loop. Outside the main thread, where no handler can
+    be set, and in a process started with SIGINT ignored (`cmd &` in a script), SIGINT keeps
+    the meaning it had."""
     flag = _Interrupt()
     if threading.current_thread() is not threading.main_thread():
         yield flag
         return
     previous = signal.getsignal(signal.SIGINT)
+    if previous is signal.SIG_IGN:
+        yield flag
+        return
 
     def handler(signum, frame):
         flag.requested = True
