@@ -77,6 +77,9 @@ def main(argv=None) -> int:
             flags["net"] = {"arch": args.agent}
         if args.obs is not None:
             flags["env"] = {"obs": args.obs}
+        if args.resume:
+            # --steps goes to the resumed run's own config (resume_config), not to a preset's.
+            flags.pop("total_steps", None)
         backend = jax.default_backend()
         name = args.preset or C.default_preset(backend, args.obs, args.agent)
         cfg = C.override(C.preset(name, **flags), args.set)
@@ -101,7 +104,7 @@ def main(argv=None) -> int:
             if args.print_config:
                 print(C.to_json(cfg))
                 return 0
-            ignored = args.set or args.preset or set(flags) - {"total_steps"}
+            ignored = args.set or args.preset or set(flags)
             if ignored:
                 print("note: with --resume the run keeps its checkpoint's config; --preset, --set and the "
                       "config flags other than --steps are ignored", file=sys.stderr)

@@ -75,6 +75,13 @@ def test_unknown_fields_are_refused_with_the_nearest_names():
         C.from_dict({**C.to_dict(cfg), "num_drone": 4})
     with pytest.raises(F.ConfigError, match="unknown field 'seed.x': 'seed' is not a config section"):
         C.override(cfg, ["seed.x=1"])
+    with pytest.raises(F.ConfigError, match=r"seed = 99999999999999999999999: expected an integer in \[0, 2\*\*31\)"):
+        C.override(cfg, ["seed=99999999999999999999999"])
+    with pytest.raises(F.ConfigError, match=r"seed = -1"):
+        C.override(cfg, ["seed=-1"])
+    with pytest.raises(F.ConfigError, match=r"iters_per_chunk = 100000: one chunk is 1,600,000 env steps \(16 drones "
+                                            r"a step\), more than total_steps = 1,600; use at most 100"):
+        C.override(cfg, ["iters_per_chunk=100000", "total_steps=1600"])
 
 
 def test_a_schema_1_config_migrates_field_by_field():

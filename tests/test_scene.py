@@ -284,6 +284,8 @@ def test_bad_input_raises_scene_error(case):
         ("start = [0.0, 0.0, 1.0]", "start = [2.1, 0.0, 1.0]", "'start'"),
         ("width = 4.0", "width = -4.0", "'width'"),
         ("width = 4.0", "width = { uniform = [3.0, 4.0] }", "'width'"),
+        # y 0 +- 0.5 against a goal at 0.3: some starts would lie past the goal, "successes"
+        ("goal_y = 35.0", "goal_y = 0.3", "field 'start_jitter': start y 0 + jitter 0.5 reaches the goal at y 0.3"),
     ],
 )
 def test_bad_corridor(old, new, needle):

@@ -79,6 +79,9 @@ class TrainConfig:
         for name in ("random_steps", "replay_size"):
             if getattr(self, name) < 0:
                 out.append(f"{name} = {getattr(self, name)}: expected >= 0")
+        # jax.random.PRNGKey keeps 32 bits of a seed: 2**32 would silently be seed 0 again.
+        if not 0 <= self.seed < 2**31:
+            out.append(f"seed = {self.seed}: expected an integer in [0, 2**31)")
         if out:
             return out
         multimodal = self.env.obs == "multimodal"
@@ -102,6 +105,12 @@ class TrainConfig:
         if d.window > self.env.max_steps:
             out.append(f"sac.window = {self.sac.window}: longer than an episode (env.max_steps = "
                        f"{self.env.max_steps}), so every window would span episodes it cannot attend across")
+        if d.env_steps_per_chunk > self.total_steps:
+            # One jitted chunk cannot be stopped by Ctrl-C or a time limit once it runs.
+            most = max(self.total_steps // self.num_drones, 1)
+            out.append(f"iters_per_chunk = {self.iters_per_chunk}: one chunk is {d.env_steps_per_chunk:,} env steps "
+                       f"({self.num_drones} drones a step), more than total_steps = {self.total_steps:,}; "
+                       f"use at most {most}")
         if self.sac.batch_size > self.replay_size:
             out.append(f"sac.batch_size = {self.sac.batch_size}: more windows than the replay holds "
                        f"transitions (replay_size = {self.replay_size})")

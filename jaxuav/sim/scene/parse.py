@@ -344,6 +344,12 @@ def _validate(scene: Scene, r: float | None = None) -> None:
             f"{path}: [corridor]: field 'start': start {list(c.start)} with jitter {list(c.start_jitter)} "
             f"is not inside the corridor (|x| < {c.width / 2:g}, 0 < z < {c.height:g}, {c.back_y:g} < y < goal)"
         )
+    if sy + jy >= c.goal_y:
+        # A start drawn past the goal plane would count as a success before any flight.
+        raise SceneError(
+            f"{path}: [corridor]: field 'start_jitter': start y {sy:g} + jitter {jy:g} reaches the goal at "
+            f"y {c.goal_y:g}; every start must lie before the goal"
+        )
     # Check every obstacle at its nominal value and at the low and high ends of its ranges.
     for o in scene.obstacles:
         where_o = (o.index, o.kind)
