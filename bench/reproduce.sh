@@ -86,6 +86,7 @@ step mm_memory cpu 1200 shared 'for c in 1 0; do OUT=$D/cnn_chunk$c python bench
 step update_profile gpu 1500 shared 'OUT=$D/preset python bench/bench_update.py --json update_preset.json || rc=$?; OUT=$D/bf16 python bench/bench_update.py --no-whole --set net.dtype=bfloat16 --pieces cnn_fwd,cnn_fwd_bwd,critic_loss_fwd_bwd,actor_loss_fwd_bwd,sac_update,train_iteration --json update_bf16.json || rc=$?; OUT=$D/chunk0 python bench/bench_update.py --set net.cnn_chunk=0 --pieces cnn_fwd,cnn_fwd_bwd,critic_loss_fwd_bwd,actor_loss_fwd_bwd,sac_update,train_iteration --json update_chunk0.json || rc=$?; exit ${rc:-0}'
 # The default CPU run
 step cpu_default cpu 1200 cold '$TIME python train.py --out $D/run --no-progress && python eval.py $D/run --which last --no-gif --episodes 16'
+step cpu_profile cpu 900 shared 'python bench/bench_update.py --preset cpu --pieces replay_sample,critic_loss_fwd_bwd,actor_loss_fwd_bwd,gtrxl_fwd_bwd,sac_update,env_step,train_iteration --json gtrxl.json && python bench/bench_update.py --preset cpu --set net.arch=mlp --pieces replay_sample,critic_loss_fwd_bwd,actor_loss_fwd_bwd,sac_update,env_step,train_iteration --json mlp.json'
 step cpu_seeds cpu 5400 shared 'for s in 0 1 2; do for n in 10 1; do $TIME python train.py --no-progress --out $D/s$s-n$n --seed $s --set sac.n_step=$n || rc=$?; done; done; exit ${rc:-0}'
 step cpu_scale1 cpu 1200 shared '$TIME python train.py --no-progress --out $D/run --steps 40000 --set sac.n_step=1 --set sac.reward_scale=1'
 # Compile times
