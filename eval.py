@@ -116,6 +116,8 @@ def _default_out(args, scenes_named: str, restored: pathlib.Path | None = None) 
 def run(args) -> int:
     if args.episodes < 1:
         raise ValueError(f"--episodes {args.episodes}: expected >= 1")
+    if not 0 <= args.seed < 2**31:  # jax.random.PRNGKey keeps 32 bits: a wider seed is another's
+        raise ValueError(f"--seed {args.seed}: expected an integer in [0, 2**31)")
     if not 0.0 <= args.spread_starts <= 1.0:
         raise ValueError(f"--spread-starts {args.spread_starts:g}: expected a fraction in [0, 1]")
     if args.policy == "expert" and args.checkpoint:

@@ -3,7 +3,7 @@
     python train.py                                  # CPU default: env1, sensor-only, minutes
     python train.py --preset gpu                     # GPU-sized (the default on a GPU backend)
     python train.py --agent mlp                      # MLP-SAC (on a GPU the gpu_mlp preset)
-    python train.py --obs multimodal --set image_hw=[128,224] --set sac.learning_rate=1e-4
+    python train.py --obs multimodal --set env.camera.height=128 --set env.camera.width=224 --set sac.learning_rate=1e-4
     python train.py --out runs/a --resume            # continue from the last checkpoint
     python train.py --minutes 10                     # stop (with a checkpoint) after 10 minutes
 
@@ -57,7 +57,7 @@ def parse(argv=None):
     ap.add_argument("--print-config", action="store_true",
                     help="print the resolved config (preset, flags and --set) as JSON and exit")
     ap.add_argument("--minutes", type=float, default=None,
-                    help="stop at the first chunk past this wall-clock budget (compiling included), "
+                    help="stop at the first chunk past this wall-clock limit (compiling included), "
                          "with a checkpoint there; --resume continues the run")
     ap.add_argument("--no-progress", action="store_true", help="print one line per chunk instead of a progress bar")
     return ap.parse_args(argv)
@@ -112,6 +112,8 @@ def main(argv=None) -> int:
                 print(f"{out}: the run is complete ({meta['env_steps']} env steps); "
                       f"train it on with --resume --steps N (N > {meta['env_steps']})")
                 return 0
+        if not args.resume:
+            C.check_chunks(cfg)  # before the banner: the user's input, not a failure of the run
         if cfg.random_steps >= cfg.total_steps:
             print(f"note: random_steps = {cfg.random_steps} >= {cfg.total_steps} env steps: the whole run takes "
                   f"random actions and never updates the networks", file=sys.stderr)

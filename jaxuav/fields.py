@@ -9,6 +9,10 @@ Every config section is a frozen dataclass owned by the module that uses it (`En
     dynamic  a rate, gain or coefficient that the program reads as a number: a sweep could
              vmap it without recompiling
 
+A field that picks a code path (a null that switches a term off, a threshold tested in
+Python) is static, and so are the host loop's own fields (steps, seed, the evaluation and
+checkpoint schedule): no jitted program takes them as an input.
+
 and a one-line doc, which `python train.py --help` prints beside the field's type and default.
 
 A section may define `problems(self) -> list[str]`, each "field = value: expected ...";

@@ -33,7 +33,9 @@ def test_every_field_is_declared_once_with_a_kind_and_a_doc():
     assert len(set(leaves)) == len(leaves), sorted(k for k in leaves if leaves.count(k) > 1)
     kinds = F.kinds(C.TrainConfig)
     assert kinds["env.camera.height"] == kinds["sac.batch_size"] == kinds["net.arch"] == F.STATIC
-    assert kinds["sac.gamma"] == kinds["env.rewards.pass_base"] == kinds["env.spread_starts"] == F.DYNAMIC
+    assert kinds["sac.gamma"] == kinds["env.rewards.pass_base"] == kinds["env.attitude_limit"] == F.DYNAMIC
+    # A field that switches a code path is static, whatever its type.
+    assert kinds["env.spread_starts"] == kinds["sac.max_grad_norm"] == kinds["env.z_band"] == F.STATIC
     help_text = C.help_text()
     assert all(p in help_text for p in paths)
 
@@ -79,9 +81,16 @@ def test_unknown_fields_are_refused_with_the_nearest_names():
         C.override(cfg, ["seed=99999999999999999999999"])
     with pytest.raises(F.ConfigError, match=r"seed = -1"):
         C.override(cfg, ["seed=-1"])
+    # A new run's first chunk may not be longer than the run (no Ctrl-C or time limit acts
+    # inside a chunk); a saved config is read as it was trained.
+    big = C.override(cfg, ["iters_per_chunk=100000", "total_steps=1600"])
     with pytest.raises(F.ConfigError, match=r"iters_per_chunk = 100000: one chunk is 1,600,000 env steps \(16 drones "
                                             r"a step\), more than total_steps = 1,600; use at most 100"):
-        C.override(cfg, ["iters_per_chunk=100000", "total_steps=1600"])
+        C.check_chunks(big)
+    with pytest.raises(F.ConfigError, match=r"total_steps = 8: fewer than one vectorised step of num_drones = 16"):
+        C.check_chunks(C.override(cfg, ["total_steps=8"]))
+    assert C.from_dict(C.to_dict(big)) == big
+    C.check_chunks(cfg)
 
 
 def test_a_schema_1_config_migrates_field_by_field():

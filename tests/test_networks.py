@@ -259,7 +259,7 @@ def test_too_small_image_is_a_clear_error():
             N.cnn_feature_count(*hw)
         with pytest.raises(ValueError, match=">= 128"):
             N.NetworkSpec(image_hw=hw)
-    # Sensor-only is image_hw None now: there is no image size to check.
+    # A sensor-only spec has no image (image_hw None): there is no image size to check.
     assert not N.NetworkSpec(image_hw=None).multimodal
 
 

@@ -75,7 +75,7 @@ class SACConfig:
     # Haarnoja et al. 2018's reward scale; the paper: 1. It sets the task reward against the
     # entropy bonus alpha H; Q and its metrics are in scaled units, episode returns are not.
     reward_scale: float = dynamic(1.0, "multiplies r in the critic target (eq. 13)")
-    target_entropy: float | None = dynamic(None, "H_0 for actions scaled to [-1, 1]; null: -|A|")
+    target_entropy: float | None = static(None, "H_0 for actions scaled to [-1, 1]; null: -|A|")
     learning_rate: float = dynamic(6e-4, "Adam step size for actor, critics and alpha (Table 4)")
     lr_schedule: str = static("constant", "'constant' or 'exponential' (the paper's image runs, 5.2)")
     lr_decay_rate: float = dynamic(0.5, "for 'exponential': the factor per lr_decay_steps updates")
@@ -87,7 +87,7 @@ class SACConfig:
     burn_in: int = static(0, "replayed steps before each window given as context only (R2D2's burn-in; GTrXL only)")
     n_step: int = static(1, "steps the critic target looks ahead (n-step return; 1 is eq. 13)")
     grad_updates_per_step: int = static(1, "gradient updates per vectorised env step (all drones)")
-    max_grad_norm: float = dynamic(10.0, "global-norm gradient clipping; 0 turns it off")
+    max_grad_norm: float = static(10.0, "global-norm gradient clipping; 0 turns it off")
 
     def __post_init__(self):
         check(self)

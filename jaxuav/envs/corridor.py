@@ -15,7 +15,7 @@ Action (paper eq. 24): the velocity command [vx, vy, vz] in m/s; values beyond
 [-v_max, v_max] are clipped per axis by the PID (`control`). The agents' tanh-squashed
 Gaussian already emits m/s (networks scale by v_max).
 
-Reward (paper eqs. 25-30; `jaxuav/rewards.py`), each term in `metrics['reward/r1'..'reward/r5']`:
+Reward (paper eqs. 25-30; `jaxuav/envs/rewards.py`), each term in `metrics['reward/r1'..'reward/r5']`:
     r1 = 2 (1 + n_p / N_b) when obstacle n_p (1-based, counted in the order their far edges
          are crossed) is passed, i.e. the drone crosses its far y edge for the first time
     r2 = ||p_t - p_{t-1}|| / ||d||, d = (0, goal_y, start_z), the goal point as the paper
@@ -47,7 +47,6 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -78,12 +77,12 @@ class EnvConfig:
     obs: str = static("sensor", "'sensor' (state only, paper 5.1.1) or 'multimodal' (state + depth image, 5.1.2)")
     camera: cam.Camera = section(cam.Camera, "the forward depth camera (multimodal only)")
     max_steps: int = static(200, "decisions per episode before truncation (paper Table 3)")
-    z_band: tuple[float, float] | None = dynamic(None, "(z_min, z_max) altitude band; null: the corridor's floor to ceiling")
+    z_band: tuple[float, float] | None = static(None, "(z_min, z_max) altitude band; null: the corridor's floor to ceiling")
     attitude_limit: float = dynamic(float(np.deg2rad(60.0)), "tilt (rad) past which an episode terminates (loss of control)")
     normalize_state: bool = static(True, "scale p and v to about [-1, 1] by the corridor size and v_max (false: raw, as the paper)")
     # Obstacles behind such a start count as passed, so r1 keeps each obstacle's own index
     # and no pass is paid twice. Evaluation always starts at the paper's start.
-    spread_starts: float = dynamic(0.0, "fraction of training episodes started at rest at a random clear point "
+    spread_starts: float = static(0.0, "fraction of training episodes started at rest at a random clear point "
                                         "between start and goal (an exploration aid; 0: the paper)")
     rewards: RewardParams = section(RewardParams, "reward coefficients of paper eqs. 25-30")
 

@@ -79,7 +79,8 @@ class TrainConfig:
         for name in ("random_steps", "replay_size"):
             if getattr(self, name) < 0:
                 out.append(f"{name} = {getattr(self, name)}: expected >= 0")
-        # jax.random.PRNGKey keeps 32 bits of a seed: 2**32 would silently be seed 0 again.
+        # jax.random.PRNGKey keeps 32 bits of a seed (2**32 would silently be seed 0 again), and
+        # the evaluation's key is seed + 1,000,003 (training.runner): 2**31 leaves room for both.
         if not 0 <= self.seed < 2**31:
             out.append(f"seed = {self.seed}: expected an integer in [0, 2**31)")
         if out:
@@ -105,12 +106,6 @@ class TrainConfig:
         if d.window > self.env.max_steps:
             out.append(f"sac.window = {self.sac.window}: longer than an episode (env.max_steps = "
                        f"{self.env.max_steps}), so every window would span episodes it cannot attend across")
-        if d.env_steps_per_chunk > self.total_steps:
-            # One jitted chunk cannot be stopped by Ctrl-C or a time limit once it runs.
-            most = max(self.total_steps // self.num_drones, 1)
-            out.append(f"iters_per_chunk = {self.iters_per_chunk}: one chunk is {d.env_steps_per_chunk:,} env steps "
-                       f"({self.num_drones} drones a step), more than total_steps = {self.total_steps:,}; "
-                       f"use at most {most}")
         if self.sac.batch_size > self.replay_size:
             out.append(f"sac.batch_size = {self.sac.batch_size}: more windows than the replay holds "
                        f"transitions (replay_size = {self.replay_size})")
@@ -172,8 +167,8 @@ _GPU = dict(
 PRESETS: dict[str, dict[str, Any]] = {
     # reward_scale 10 as in the gpu recipe: at 1, `python train.py` ended passing env1's first
     # obstacle in 0 of 16 eval episodes (hovering to the time limit); at 10, in 16 of 16.
-    # 32,000 steps, not 40,000: the 2-core CPU took up to 9 min 54 s for 40,000, too near the
-    # README's 10 minutes; the policy passes the first obstacle in 16 of 16 evaluation
+    # 32,000 steps, not 40,000: the 2-core CPU took up to 9 min 54 s for 40,000 and 6 min 44 s
+    # to 7 min 47 s for 32,000; the policy passes the first obstacle in 16 of 16 evaluation
     # episodes at 32,000 as at 40,000. The replay holds every step.
     # n_step 10, not the paper's one-step target (eq. 13): over seeds 0-2 the final policy
     # passed the first obstacle in 16 of 16 episodes and two obstacles in each seed; at
@@ -334,6 +329,22 @@ def help_text() -> str:
         mark = "S" if kind == F.STATIC else "D"
         lines.append(f"  {path:<{w_path}}  {type_:<{w_type}}  {mark}  = {default}  {doc}")
     return "\n".join(lines)
+
+
+def check_chunks(cfg: TrainConfig) -> None:
+    """Refuse a new run whose first chunk would be longer than the whole run: one jitted chunk
+    cannot be stopped by Ctrl-C or a time limit once it runs. (A saved run is not refused
+    for it: its chunks are what it was trained with.)"""
+    chunk = derive(cfg).env_steps_per_chunk
+    if chunk <= cfg.total_steps:
+        return
+    if cfg.total_steps < cfg.num_drones:
+        raise ConfigError([f"total_steps = {cfg.total_steps:,}: fewer than one vectorised step of num_drones = "
+                           f"{cfg.num_drones} drones; raise total_steps to at least {cfg.num_drones} or lower "
+                           f"num_drones"])
+    raise ConfigError([f"iters_per_chunk = {cfg.iters_per_chunk}: one chunk is {chunk:,} env steps "
+                       f"({cfg.num_drones} drones a step), more than total_steps = {cfg.total_steps:,}; use at most "
+                       f"{cfg.total_steps // cfg.num_drones}"])
 
 
 def replace_steps(cfg: TrainConfig, total_steps: int) -> TrainConfig:

@@ -89,6 +89,8 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
         cfg, meta = resume_config(out, total_steps)
         start_chunk = int(meta["chunk"]) + 1
         scene_text = meta.get("scene_toml")
+    else:
+        C.check_chunks(cfg)
     if env is None:
         # The run keeps its scene's text (scene.toml, checkpoint metadata): an edited or moved
         # file changes nothing for its resume or its evaluation.
@@ -204,7 +206,7 @@ def _interruptible():
         yield flag
         return
     previous = signal.getsignal(signal.SIGINT)
-    if previous is signal.SIG_IGN:
+    if previous is signal.SIG_IGN or previous is None:  # None: a handler set from C, not Python's to restore
         yield flag
         return
 
