@@ -132,13 +132,7 @@ def _value(name: str, type_: str, v):
 
 def paths(cls, prefix: str = "") -> list[str]:
     """Every field's dotted path in a section tree."""
-    out = []
-    for f in dataclasses.fields(cls):
-        if is_section(f):
-            out += paths(section_type(cls, f), f"{prefix}{f.name}.")
-        else:
-            out.append(prefix + f.name)
-    return out
+    return [row[0] for row in describe(cls, prefix)]
 
 
 def suggest(name: str, known: list[str], n: int = 3) -> str:

@@ -52,7 +52,7 @@ from jaxuav.envs.corridor import AutoReset, CorridorEnv
 from jaxuav.envs.rollout import rollout
 from jaxuav.sim import scene
 from jaxuav.training import replay as R
-from jaxuav.training.config import TrainConfig, derive
+from jaxuav.training.config import Derived, TrainConfig, derive
 
 EPISODE_KEYS = ("return", "success", "collision", "steps", "obstacles_passed", "path_length", "min_clearance")
 
@@ -88,7 +88,7 @@ class TrainState:
 @dataclasses.dataclass(frozen=True)
 class Trainer:
     config: TrainConfig
-    sizes: Any  # training.config.Derived: the run's derived sizes
+    sizes: Derived  # the run's derived sizes
     env: Env  # AutoReset-wrapped, per drone
     eval_env: Env  # per episode, no auto reset
     nets: Any
