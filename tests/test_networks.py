@@ -577,3 +577,46 @@ def test_sampled_log_prob_is_a_normalised_density():
     np.testing.assert_allclose(
         log_prob[inside], log_density(action[inside, 0]), rtol=1e-4, atol=1e-4
     )
+
+
+def test_layer_norm_critic_matches_a_hand_computed_forward_pass():
+    """MLP critic with `critic_layer_norm`: Dense -> LayerNorm (eps 1e-6, learned scale and
+    bias) -> ReLU, three times, then the head, recomputed in numpy from its parameters."""
+    spec = _config("mlp", "sensor", mlp_hidden=8, critic_layer_norm=True)
+    nets = N.make_networks(spec)
+    obs, act = _obs(jax.random.key(0), "sensor"), _actions(jax.random.key(1))
+    shapes = jax.eval_shape(nets.critic_init, jax.random.key(0), obs, act)
+    params = _random_like(shapes, seed=3, ensemble=True)
+    q = np.asarray(nets.critic_window(params, obs, act, _first()))  # [2, T]
+    p = jax.tree.map(np.asarray, params)["params"]
+    assert {"fc_0_norm", "fc_1_norm", "fc_2_norm"} <= set(p)
+    for twin in range(2):
+        x = np.concatenate([np.asarray(obs["state"]), np.asarray(act)], -1).astype(np.float64)
+        for i in range(3):
+            h = x @ p[f"fc_{i}"]["kernel"][twin] + p[f"fc_{i}"]["bias"][twin]
+            norm = p[f"fc_{i}_norm"]
+            h = (h - h.mean(-1, keepdims=True)) / np.sqrt(h.var(-1, keepdims=True) + 1e-6)
+            x = np.maximum(h * norm["scale"][twin] + norm["bias"][twin], 0.0)
+        want = (x @ p["head"]["kernel"][twin] + p["head"]["bias"][twin])[:, 0]
+        np.testing.assert_allclose(q[twin], want, rtol=2e-5, atol=2e-5)
+    # Off (the default), the critics hold Table 2's parameters and nothing else.
+    plain = N.make_networks(_config("mlp", "sensor", mlp_hidden=8))
+    names = set(jax.eval_shape(plain.critic_init, jax.random.key(0), obs, act)["params"])
+    assert names == {"fc_0", "fc_1", "fc_2", "head"}
+
+
+def test_layer_norm_gtrxl_critic_normalises_its_tokens_and_head_input():
+    spec = _config("gtrxl", "sensor", num_layers=SHALLOW, critic_layer_norm=True)
+    nets = N.make_networks(spec)
+    obs, act = _obs(jax.random.key(0), "sensor"), _actions(jax.random.key(1))
+    params = _random_like(jax.eval_shape(nets.critic_init, jax.random.key(0), obs, act), seed=4, ensemble=True)
+    assert "head_norm" in params["params"]
+    token = jax.tree.map(lambda x: np.asarray(x[0]), params["params"]["token"])  # twin 0
+    got = N.CriticToken(spec).apply({"params": token}, obs["state"], act)
+    x = np.concatenate([np.asarray(obs["state"]), np.asarray(act)], -1).astype(np.float64)
+    for name in ("fc_1", "fc_2"):
+        h = x @ token[name]["kernel"] + token[name]["bias"]
+        h = (h - h.mean(-1, keepdims=True)) / np.sqrt(h.var(-1, keepdims=True) + 1e-6)
+        x = np.tanh(h * token[f"{name}_norm"]["scale"] + token[f"{name}_norm"]["bias"])
+    np.testing.assert_allclose(got, x, rtol=1e-5, atol=1e-5)
+    assert nets.critic_window(params, obs, act, _first()).shape == (2, T)

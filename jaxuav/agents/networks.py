@@ -167,6 +167,11 @@ class NetworkConfig:
     actor_reads_critic_cnn: bool = static(False, "with share_critic_cnn: the actor's losses read the critics' "
                                                  "CNN features, gradient stopped")
 
+    # RLPD (Ball et al. 2023) and DroQ (Hiraoka et al. 2022): normalised critic features keep
+    # Q from running away when every transition is replayed many times (high update-to-data).
+    critic_layer_norm: bool = static(False, "LayerNorm before every hidden activation of the critics "
+                                            "(GTrXL: also on its output, before the head)")
+
     def __post_init__(self):
         check(self)
 
@@ -384,13 +389,24 @@ class CriticToken(nn.Module):
     def __call__(self, features, action):
         cfg = self.config
         dtype = cfg.compute_dtype
+        d = cfg.net.gtrxl.d_model
+
+        def fc(x, width, name):
+            return jnp.tanh(_critic_norm(cfg, nn.Dense(width, dtype=dtype, name=name)(x), name))
+
         if cfg.multimodal:
-            act = jnp.tanh(nn.Dense(cfg.net.gtrxl.d_model // 2, dtype=dtype, name="action_fc")(action))
-            x = jnp.concatenate([features, act], -1)
-            return jnp.tanh(nn.Dense(cfg.net.gtrxl.d_model, dtype=dtype, name="joint_fc")(x))
+            x = jnp.concatenate([features, fc(action, d // 2, "action_fc")], -1)
+            return fc(x, d, "joint_fc")
         x = jnp.concatenate([features, action.astype(dtype)], -1)
-        x = jnp.tanh(nn.Dense(cfg.net.gtrxl.d_model, dtype=dtype, name="fc_1")(x))
-        return jnp.tanh(nn.Dense(cfg.net.gtrxl.d_model, dtype=dtype, name="fc_2")(x))
+        return fc(fc(x, d, "fc_1"), d, "fc_2")
+
+
+def _critic_norm(cfg: NetworkSpec, x, name: str):
+    """`net.critic_layer_norm`'s LayerNorm (float32 statistics) named after its layer; the
+    identity when off, so the critics' parameters are Table 2's."""
+    if not cfg.net.critic_layer_norm:
+        return x
+    return nn.LayerNorm(dtype=x.dtype, param_dtype=jnp.float32, name=f"{name}_norm")(x)
 
 
 def _gaussian_head(cfg: NetworkSpec, raw):
@@ -429,11 +445,17 @@ class GTrXLCritic(nn.Module):
         self.obs_encoder = CriticObsEncoder(cfg)
         self.token = CriticToken(cfg)
         self.core = cfg.gtrxl()
+        if cfg.net.critic_layer_norm:
+            self.head_norm = nn.LayerNorm(param_dtype=jnp.float32)
         self.head = nn.Dense(1, dtype=HEAD_DTYPE)
 
-    def __call__(self, obs, action, first):
-        y = self.core(self.token(self.obs_encoder(obs), action), first)
+    def _q(self, y):
+        if self.config.net.critic_layer_norm:
+            y = self.head_norm(y)
         return self.head(y)[..., 0].astype(jnp.float32)
+
+    def __call__(self, obs, action, first):
+        return self._q(self.core(self.token(self.obs_encoder(obs), action), first))
 
     def two_stream(self, obs, action, policy_action, first):
         # Image features are computed once and shared by both streams: the CNN dominates cost.
@@ -441,7 +463,7 @@ class GTrXLCritic(nn.Module):
         _, y = self.core.two_stream(
             self.token(features, action), self.token(features, policy_action), first
         )
-        return self.head(y)[..., 0].astype(jnp.float32)
+        return self._q(y)
 
 
 def _mlp_features(cfg: NetworkSpec, obs):
@@ -484,7 +506,8 @@ class MLPCritic(nn.Module):
         cfg = self.config
         x = jnp.concatenate([_mlp_features(cfg, obs), action.astype(cfg.compute_dtype)], -1)
         for index in range(3):
-            x = nn.relu(nn.Dense(cfg.net.mlp_hidden, dtype=cfg.compute_dtype, name=f"fc_{index}")(x))
+            name = f"fc_{index}"
+            x = nn.relu(_critic_norm(cfg, nn.Dense(cfg.net.mlp_hidden, dtype=cfg.compute_dtype, name=name)(x), name))
         return nn.Dense(1, dtype=HEAD_DTYPE, name="head")(x)[..., 0]
 
     def two_stream(self, obs, action, policy_action, first):
