@@ -129,7 +129,8 @@ def main(argv=None) -> int:
         progress = _Progress(cfg, args.no_progress)
         try:
             _, rows = fit(cfg, out, resume=args.resume, progress=progress, time_limit_s=limit,
-                          total_steps=args.steps if args.resume else None, scene=scene)
+                          total_steps=args.steps if args.resume else None, scene=scene,
+                          say=lambda line: print(line, flush=True))
         finally:
             progress.close()
     except (SceneError, ConfigError, ValueError, CheckpointError, TrainingDiverged) as e:

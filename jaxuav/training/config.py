@@ -62,6 +62,11 @@ class TrainConfig:
     eval_episodes: int = static(16, "deterministic evaluation episodes, in parallel")
     keep_checkpoints: int = static(3, "checkpoints kept in checkpoints/last")
     checkpoint_replay: bool | None = static(None, "checkpoints hold the replay; null: when it is at most 64 MiB")
+    # RLPD's symmetric sampling (Ball et al. 2023): prior data beside online data in every
+    # batch. The scripted expert (envs/expert.py) flies them from training's own starts; they
+    # are drawn again from the seed at every start and resume, never saved.
+    demos: int = static(0, "expert episodes flown into a demonstration buffer at the start; 0: none")
+    demo_ratio: float = static(0.5, "with demos: the fraction of each batch's windows drawn from them")
     env: EnvConfig = section(EnvConfig, "the environment")
     net: NetworkConfig = section(NetworkConfig, "the actor and critic networks")
     sac: SACConfig = section(SACConfig, "soft actor-critic")
@@ -76,7 +81,7 @@ class TrainConfig:
                      "keep_checkpoints"):
             if getattr(self, name) < 1:
                 out.append(f"{name} = {getattr(self, name)}: expected >= 1")
-        for name in ("random_steps", "replay_size"):
+        for name in ("random_steps", "replay_size", "demos"):
             if getattr(self, name) < 0:
                 out.append(f"{name} = {getattr(self, name)}: expected >= 0")
         # jax.random.PRNGKey keeps 32 bits of a seed (2**32 would silently be seed 0 again), and
@@ -96,9 +101,16 @@ class TrainConfig:
         if self.sac.burn_in > 0 and self.net.arch != "gtrxl":
             out.append(f"sac.burn_in = {self.sac.burn_in}: only the GTrXL agent has a history to burn in "
                        f"(net.arch = {self.net.arch!r}); use 0")
+        if self.demos and not 0.0 < self.demo_ratio < 1.0:
+            out.append(f"demo_ratio = {self.demo_ratio}: expected in (0, 1), a share of each batch beside "
+                       "online data")
         if out:
             return out  # derive() below would fail on them less clearly
         d = derive(self)
+        if self.demos and not 1 <= d.demo_batch < self.sac.batch_size:
+            out.append(f"demo_ratio = {self.demo_ratio}: {d.demo_batch} of sac.batch_size = "
+                       f"{self.sac.batch_size} windows from the demonstrations; expected at least one of "
+                       "each kind")
         per_drone = self.replay_size // self.num_drones
         if per_drone < d.sequence_length + 1:
             out.append(f"replay_size = {self.replay_size}: holds {per_drone} steps per drone, fewer than a "
@@ -122,6 +134,7 @@ class Derived:
     env_steps_per_chunk: int  # env steps (all drones) of one jitted chunk
     iterations: int  # vectorised env steps, rounded up to whole chunks
     chunks: int  # jitted chunks of the whole run
+    demo_batch: int  # windows of each batch drawn from the demonstrations (0 without)
     network: NetworkSpec  # the networks' shapes
 
 
@@ -150,6 +163,7 @@ def derive(cfg: TrainConfig, observation_size=None, action_size: int = 3) -> Der
         env_steps_per_chunk=chunk,
         iterations=iterations,
         chunks=iterations // cfg.iters_per_chunk,
+        demo_batch=round(cfg.demo_ratio * cfg.sac.batch_size) if cfg.demos else 0,
         network=network,
     )
 

@@ -19,9 +19,12 @@ Jit nesting (the one place it is written down):
                       store:  replay.add of the record for all drones;
                       learn:  lax.cond(ready: past random_steps and the replay
                               holding as many, scan over G gradient updates of
-                              { replay.sample (burn_in + eta + n_step records per window)
+                              { replay.sample_mixed (burn_in + eta + n_step records per
+                                window; with `demos`, demo_batch of them from the expert's)
                                 -> vmap over windows of the SAC losses
                                 -> optax steps -> soft target update }) }
+    init      = jit(reset of every drone, network init, an empty replay; with `demos`,
+                envs.rollout.rollout of the expert over `demos` episodes into `R.Demos`)
     evaluate  = jit(envs.rollout.rollout: vmap over episodes of reset, while_loop of the
                 deterministic policy until every episode has ended or env.max_steps)
     Python: a loop over chunks only, for logging, evaluation, NaN checks and checkpoints
@@ -49,6 +52,7 @@ from jaxuav.agents import policy as P
 from jaxuav.agents import sac as S
 from jaxuav.agents.networks import make_networks
 from jaxuav.envs.corridor import AutoReset, CorridorEnv
+from jaxuav.envs.expert import expert_policy
 from jaxuav.envs.rollout import rollout
 from jaxuav.sim import scene
 from jaxuav.training import replay as R
@@ -80,6 +84,7 @@ class TrainState:
     env: State  # batched over drones
     memory: Any  # actor memory, batched over drones
     replay: R.Replay
+    demos: R.Demos | None  # expert episodes (config `demos`), drawn again by `init`, never saved
     key: jax.Array
     iteration: jax.Array
     env_steps: jax.Array
@@ -129,11 +134,13 @@ def make_train(config: TrainConfig, env: Env | None = None) -> Trainer:
     eval_env = base if isinstance(base.observation_size, dict) else DictObs(base)
     train_env = AutoReset(eval_env)
     spread = cfg.env.spread_starts
+    if (spread > 0.0 or cfg.demos) and not isinstance(base, CorridorEnv):
+        what = f"env.spread_starts = {spread}" if spread > 0.0 else f"demos = {cfg.demos}"
+        raise ValueError(f"{what}: only a CorridorEnv can start along its corridor or be flown by the expert")
+    # Training episodes may start along the corridor; evaluation keeps the paper's start.
+    episode_env = base.replace_config(spread_starts=spread) if spread > 0.0 else base
     if spread > 0.0:
-        if not isinstance(base, CorridorEnv):
-            raise ValueError(f"env.spread_starts = {spread}: only a CorridorEnv can start along its corridor")
-        # Training episodes may start along the corridor; evaluation keeps the paper's start.
-        train_env = AutoReset(base.replace_config(spread_starts=spread))
+        train_env = AutoReset(episode_env)
     sizes = derive(cfg, base.observation_size, base.action_size)
     nets = make_networks(sizes.network)
     init_sac, update = S.make_sac(nets, cfg.sac, base.action_size, v_max)
@@ -160,6 +167,18 @@ def make_train(config: TrainConfig, env: Env | None = None) -> Trainer:
     def act(actor, obs, first, memory, key, deterministic: bool):
         return P.act(nets, v_max, actor, obs, first, memory, key, deterministic)
 
+    def fly_demos(key) -> R.Demos | None:
+        """`cfg.demos` expert episodes from training's starts, as replay records."""
+        if not cfg.demos:
+            return None
+        out = rollout(episode_env, expert_policy(episode_env), key, cfg.demos, cfg.env.max_steps,
+                      record=lambda s, a, nxt: {**record_of(s, a, nxt), "next_obs": nxt.obs})
+        recs = dict(out["records"])
+        next_obs = recs.pop("next_obs")
+        end = out["end_step"]
+        final_obs = jax.tree.map(lambda x: x[jnp.arange(cfg.demos), end], next_obs)
+        return R.demos_from_rollout(recs, final_obs, end, out["final"]["episode/success"], length)
+
     def init(key) -> TrainState:
         k_env, k_sac, k_run = jax.random.split(key, 3)
         env_state = vreset(jax.random.split(k_env, n))
@@ -171,15 +190,17 @@ def make_train(config: TrainConfig, env: Env | None = None) -> Trainer:
             env=env_state,
             memory=batch_memory(nets.actor_init_memory(), n),
             replay=R.init(example, sizes.replay_capacity, n),
+            # Its own stream, so that a run with demos keeps the same env, networks and actions.
+            demos=fly_demos(jax.random.fold_in(key, 0x64656D6F)),
             key=k_run,
             iteration=jnp.int32(0),
             env_steps=jnp.int32(0),
         )
 
-    def learn(sac_state, buf, key):
+    def learn(sac_state, buf, demos, key):
         def one(c, k):
             ks, ku = jax.random.split(k)
-            batch = R.sample(buf, ks, cfg.sac.batch_size, length)
+            batch = R.sample_mixed(buf, demos, ks, cfg.sac.batch_size, sizes.demo_batch, length)
             c, m = update(c, batch, ku)
             return c, m
 
@@ -204,9 +225,10 @@ def make_train(config: TrainConfig, env: Env | None = None) -> Trainer:
         filled = buf.size * n >= min(cfg.random_steps, sizes.replay_capacity * n)
         ready = (~exploring) & filled & R.can_sample(buf, length) & (cfg.sac.grad_updates_per_step > 0)
         if cfg.sac.grad_updates_per_step > 0:
-            shapes = jax.eval_shape(learn, ts.sac, buf, k_learn)[1]
+            shapes = jax.eval_shape(learn, ts.sac, buf, ts.demos, k_learn)[1]
             skip = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
-            sac_state, losses = jax.lax.cond(ready, lambda: learn(ts.sac, buf, k_learn), lambda: (ts.sac, skip))
+            sac_state, losses = jax.lax.cond(ready, lambda: learn(ts.sac, buf, ts.demos, k_learn),
+                                             lambda: (ts.sac, skip))
         else:
             sac_state, losses = ts.sac, {}
         ended = nxt.done > 0

@@ -16,6 +16,7 @@ import time
 from typing import Callable
 
 import jax
+import numpy as np
 from brax.envs.base import Env
 
 from jaxuav.training import checkpoint as ckpt
@@ -57,8 +58,17 @@ def resume_config(out, total_steps: int | None = None) -> tuple[TrainConfig, dic
     return C.replace_steps(cfg, total_steps), meta
 
 
+def demos_line(demos, demo_batch: int, batch: int) -> str:
+    """What a run's demonstrations hold, for its first lines."""
+    transitions = int(np.sum(np.asarray(demos.ends) + 1))
+    won = int(np.sum(np.asarray(demos.success)))
+    return (f"demonstrations: {demos.episodes} expert episodes, {transitions:,} transitions, {won} of them "
+            f"at the goal; {demo_batch} of each batch's {batch} windows are drawn from them")
+
+
 def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None = None, env: Env | None = None,
-        time_limit_s: float | None = None, total_steps: int | None = None, scene=None):
+        time_limit_s: float | None = None, total_steps: int | None = None, scene=None,
+        say: Callable[[str], None] | None = None):
     """Train `cfg` into run directory `out` (config.json, metrics.jsonl, checkpoints, curves.png).
 
     With `resume`, the config and state come from the run's last checkpoint and training
@@ -81,6 +91,7 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
 
     `scene` is the run's `(Scene, text)` as `load_scene` returns it, for a caller that has
     read and checked it already (train.py does, before its banner); without `env`, fit reads it.
+    `say` gets one-line notes on what the run was given (its demonstrations).
     """
     out = pathlib.Path(out)
     start_chunk = 0
@@ -103,6 +114,8 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
         raise ValueError(f"{out}: cannot create the run directory ({e.strerror or e})") from None
     key = jax.random.PRNGKey(cfg.seed)
     ts = trainer.init(key)
+    if ts.demos is not None and say is not None:
+        say(demos_line(ts.demos, trainer.sizes.demo_batch, cfg.sac.batch_size))
     (device,) = jax.tree.leaves(ts)[0].devices()  # where init put it: JAX's default device
     with_replay = ckpt.includes_replay(cfg, ts)
     metrics_path = out / "metrics.jsonl"
