@@ -18,6 +18,7 @@ FILE_SECONDS = {
     "test_config.py": 135,
     "test_smoke.py": 120,
     "test_scene.py": 75,
+    "test_encoder.py": 65,
     "test_flight.py": 65,
     "test_gtrxl.py": 30,
     "test_camera.py": 25,

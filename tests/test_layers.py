@@ -1,12 +1,12 @@
-"""The package's layers: sim < envs < agents < training < evaluation. No module imports from a
-layer above its own, imports sit at module level unless a comment says why, and the module
-graph has no cycle."""
+"""The package's layers: sim < envs < agents and encoder < training < evaluation. No module
+imports from a layer above its own, imports sit at module level unless a comment says why,
+and the module graph has no cycle."""
 
 import ast
 import pathlib
 
 PACKAGE = pathlib.Path(__file__).parent.parent / "jaxuav"
-LAYERS = {"fields": 0, "sim": 1, "envs": 2, "agents": 3, "training": 4, "evaluation": 5}
+LAYERS = {"fields": 0, "sim": 1, "envs": 2, "agents": 3, "encoder": 3, "training": 4, "evaluation": 5}
 
 
 def _modules():
