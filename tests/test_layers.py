@@ -6,7 +6,7 @@ import ast
 import pathlib
 
 PACKAGE = pathlib.Path(__file__).parent.parent / "jaxuav"
-LAYERS = {"fields": 0, "sim": 1, "envs": 2, "agents": 3, "encoder": 3, "training": 4, "evaluation": 5}
+LAYERS = {"fields": 0, "orbax_logs": 0, "sim": 1, "envs": 2, "agents": 3, "encoder": 3, "training": 4, "evaluation": 5}
 
 
 def _modules():

@@ -17,17 +17,9 @@ user as a `CheckpointError` naming the path.
 from __future__ import annotations
 
 import concurrent.futures
-import contextlib
-import gc
-import io
 import json
-import logging
 import math
 import pathlib
-import sys
-import threading
-import time
-import warnings
 from typing import Any
 
 import jax
@@ -35,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
+from jaxuav.orbax_logs import failed_reads_muted, quiet_read_only
 from jaxuav.training import config as C
 
 FORMAT_VERSION = 1
@@ -291,22 +284,6 @@ def read_config(path, which: str = "best"):
         raise CheckpointError(f"{file}: field 'config' holds no usable config ({e})") from None
 
 
-@contextlib.contextmanager
-def _quiet_read_only():
-    """Drop orbax's warnings that a read-only manager turns off creating and saving: restoring is
-    read-only on purpose, and those warnings on every `eval.py` read like a fault."""
-    def keep(record):
-        msg = record.getMessage()
-        return "CheckpointManagerOptions.read_only=True" not in msg and "Given directory is read only" not in msg
-
-    log = logging.getLogger("absl")
-    log.addFilter(keep)
-    try:
-        yield
-    finally:
-        log.removeFilter(keep)
-
-
 def _checked_meta(where: pathlib.Path) -> dict:
     meta = _meta_at(where)
     if meta.get("format_version") != FORMAT_VERSION:
@@ -318,10 +295,10 @@ def _read_state(d: pathlib.Path, step: int, target: dict, state_args) -> dict:
     """The `state` item of step `step` under manager directory `d`, read with `state_args`
     and checked against the packed `target`; any failure as a CheckpointError naming it."""
     where = d / str(step)
-    with _quiet_read_only():
+    with quiet_read_only():
         mgr = ocp.CheckpointManager(d, item_names=("state", "meta"), options=ocp.CheckpointManagerOptions(read_only=True))
     failure = None
-    with _failed_reads_muted() as muted:
+    with failed_reads_muted() as muted:
         try:
             out = mgr.restore(step, args=ocp.args.Composite(state=state_args))
         except Exception as e:  # orbax raises many types; all of them mean "this checkpoint cannot be used"
@@ -370,67 +347,6 @@ def _first_words(e: Exception, limit: int = 300) -> str:
     return text if len(text) <= limit else text[:limit] + " ..."
 
 
-class _MainThreadStderr(io.TextIOBase):
-    """stderr while a restore runs: the main thread's writes pass; other threads' are dropped
-    (and timed), see `_failed_reads_muted`."""
-
-    def __init__(self, target):
-        self.target = target
-        self.last_drop = time.monotonic()
-
-    def write(self, text):
-        if threading.current_thread() is threading.main_thread():
-            return self.target.write(text)
-        self.last_drop = time.monotonic()
-        return len(text)
-
-    def flush(self):
-        self.target.flush()
-
-    def __getattr__(self, name):
-        return getattr(self.target, name)
-
-    def drain(self, quiet_s: float = 1.0, limit_s: float = 10.0):
-        """Wait until a failed restore's other reads have all reported (no dropped write for
-        `quiet_s`, at most `limit_s`), then collect their coroutines (never awaited, or with an
-        error nobody read) while still muted."""
-        t0 = time.monotonic()
-        while time.monotonic() - self.last_drop < quiet_s and time.monotonic() - t0 < limit_s:
-            time.sleep(0.05)
-        with warnings.catch_warnings():
-            warnings.filterwarnings("ignore", "coroutine .* was never awaited", RuntimeWarning)
-            gc.collect()
-
-
-@contextlib.contextmanager
-def _failed_reads_muted():
-    """When one array of a checkpoint cannot be read, orbax raises and closes its event loop
-    while TensorStore's other reads are still in flight; each of them then prints a traceback
-    from its own thread ("Event loop is closed", thousands of lines) and leaves a coroutine
-    whose error nobody retrieved (printed when it is collected). Under this context those
-    threads' stderr and the unraisable errors of orbax's coroutines are dropped, so a corrupt
-    checkpoint reads as the one-line CheckpointError that `restore` raises. So are asyncio's
-    reports of tasks and futures whose exception nobody retrieved (the only event loop that
-    runs meanwhile is the restore's)."""
-    stderr, unraisable = sys.stderr, sys.unraisablehook
-
-    def hook(u):
-        code = getattr(u.object, "cr_code", None)
-        late = isinstance(u.exc_value, RuntimeError) and str(u.exc_value) == "Event loop is closed"
-        if not late and (code is None or "orbax" not in code.co_filename):
-            unraisable(u)
-
-    def unretrieved(record):
-        return "exception was never retrieved" not in record.getMessage()
-
-    log = logging.getLogger("asyncio")
-    sys.stderr, sys.unraisablehook = _MainThreadStderr(stderr), hook
-    log.addFilter(unretrieved)
-    try:
-        yield sys.stderr
-    finally:
-        sys.stderr, sys.unraisablehook = stderr, unraisable
-        log.removeFilter(unretrieved)
 
 
 def _check_same(target: dict, restored: dict, where) -> None:
