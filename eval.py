@@ -173,7 +173,8 @@ def run(args) -> int:
     arrays = {}
     key = jax.random.PRNGKey(args.seed)
     for src, text in scenes:
-        env = E.CorridorEnv(src, env_cfg)
+        # An agent trained on latents flies every scene through its own frozen encoder.
+        env = E.CorridorEnv(src, env_cfg, encoder=agent.env.encoder if agent is not None else None)
         path = env.world.scene.path
         name = env.world.scene.name
         base, k = name, 2

@@ -362,3 +362,45 @@ def test_cli_bad_scene_exits_2_without_traceback(tmp_path):
                         str(tmp_path / "o")], capture_output=True, text=True, cwd=root, timeout=120)
     assert p.returncode == 2 and "Traceback" not in p.stderr
     assert p.stderr.count("\n") == 1 and "bad.toml" in p.stderr and "length" in p.stderr, p.stderr
+
+
+def test_an_agent_trained_on_latents_replays_them_not_frames(run, family):
+    """`encoder=PATH`: the env's observation is the state and the frozen encoder's latent of
+    the frame it rendered; the replay holds that (under 1 KB a transition), the learner holds
+    no encoder parameter, and an update leaves the encoder's latents as they were."""
+    from jaxuav import fields as F
+    from jaxuav.envs.corridor import CorridorEnv
+    from jaxuav.training import config as C
+    from jaxuav.training import program as T
+
+    out, _, _ = run
+    cfg = C.preset("cpu", scene=str(family), num_drones=2, total_steps=2 * 20, random_steps=8, replay_size=2 * 30,
+                   iters_per_chunk=20, demos=0, encoder=str(out), net=dict(mlp_hidden=16),
+                   env=dict(obs="multimodal", camera=F.to_dict(TINY_CAMERA), max_steps=40),
+                   sac=dict(batch_size=8, n_step=3))
+    trainer = T.make_train(cfg)
+    assert trainer.eval_env.observation_size == {"state": (10 + TINY.latent,)}
+    assert C.derive(cfg).network.image_hw is None  # no CNN: the agent reads vectors
+    ts = trainer.init(jax.random.PRNGKey(0))
+    obs = ts.replay.data["obs"]
+    assert set(obs) == {"state"} and obs["state"].dtype == jnp.float32
+    per_transition = sum(x.nbytes for x in jax.tree.leaves(ts.replay.data)) / (ts.replay.capacity * ts.replay.num_drones)
+    assert per_transition < 1024, per_transition
+    # The latent beside the state is the frozen encoder's code of the frame the camera sees.
+    plain = CorridorEnv(sc.load(family), trainer.eval_env.config)
+    frames = jax.vmap(plain.observe)(ts.env).obs["image"]
+    frozen = E.frozen(out)
+    np.testing.assert_allclose(ts.env.obs["state"][:, 10:], jax.vmap(frozen.encode)(frames), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(ts.env.obs["state"][:, :10], jax.vmap(plain.observe)(ts.env).obs["state"], atol=1e-6)
+    names = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_flatten_with_path(ts.sac)[0]]
+    assert not [n for n in names if "Conv" in n or "cnn" in n.lower()], names
+    probe = frames[0]
+    before = np.asarray(frozen.encode(probe))
+    ts, m = trainer.run_chunk(ts)
+    assert float(m["chunk/learning_fraction"]) > 0 and np.isfinite(float(m["train/critic_loss"]))
+    np.testing.assert_array_equal(np.asarray(frozen.encode(probe)), before)
+    # A frame of another camera than the encoder's is refused before anything compiles.
+    with pytest.raises(ValueError, match="trained on 36 x 64 frames"):
+        T.make_train(C.override(cfg, ["env.camera.height=72", "env.camera.width=128"]))
+    with pytest.raises(ConfigError, match="an encoder reads camera frames"):
+        C.override(cfg, ["env.obs=sensor"])

@@ -234,3 +234,26 @@ def make_autoencoder(config: EncoderConfig) -> AutoEncoder:
         return decode(params, encode(params, image))
 
     return AutoEncoder(config, init, preprocess, encode, decode, reconstruct)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class FrozenEncoder:
+    """A trained encoder with its parameters fixed, as `envs.CorridorEnv(encoder=...)` reads it:
+    `encode(image_u8 [H, W]) -> f32 [latent]`. The parameters are constants of every program
+    that calls it and the output is gradient-stopped, so no loss trains them. `source` says
+    where they came from (a checkpoint's path), for the run's first lines."""
+
+    config: EncoderConfig
+    params: dict
+    source: str = ""
+
+    @property
+    def latent(self) -> int:
+        return self.config.latent
+
+    @property
+    def camera(self) -> Camera:
+        return self.config.camera
+
+    def encode(self, image):
+        return jax.lax.stop_gradient(make_autoencoder(self.config).encode(self.params, image))

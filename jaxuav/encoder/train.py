@@ -32,12 +32,8 @@ mismatched checkpoint is refused with one `EncoderCheckpointError` line naming i
 
 from __future__ import annotations
 
-import contextlib
 import json
-import logging
 import pathlib
-import sys
-import threading
 import time
 from typing import Callable
 
@@ -51,7 +47,8 @@ from matplotlib.figure import Figure
 
 from jaxuav import fields as F
 from jaxuav.encoder.data import make_frames
-from jaxuav.encoder.model import EncoderConfig, make_autoencoder
+from jaxuav.encoder.model import EncoderConfig, FrozenEncoder, make_autoencoder
+from jaxuav.orbax_logs import failed_reads_muted, quiet_read_only
 from jaxuav.sim import scene as sc
 from jaxuav.sim.camera import Camera
 
@@ -262,24 +259,8 @@ def reconstruction_figure(images, targets, recons, config: EncoderConfig, path) 
 
 def _manager(d: pathlib.Path, read_only: bool = False):
     options = ocp.CheckpointManagerOptions(read_only=read_only, create=not read_only)
-    with _quiet():
+    with quiet_read_only():
         return ocp.CheckpointManager(d, item_names=("params", "meta"), options=options)
-
-
-@contextlib.contextmanager
-def _quiet():
-    """Orbax's notes that a read-only manager creates and saves nothing are dropped: reading is
-    read-only on purpose."""
-    def keep(record):
-        msg = record.getMessage()
-        return "read_only=True" not in msg and "read only" not in msg
-
-    log = logging.getLogger("absl")
-    log.addFilter(keep)
-    try:
-        yield
-    finally:
-        log.removeFilter(keep)
 
 
 def save(out_dir, params, meta: dict, step: int) -> pathlib.Path:
@@ -348,7 +329,7 @@ def load(path) -> tuple[EncoderConfig, Camera, dict]:
     abstract = jax.eval_shape(ae.init, jax.random.PRNGKey(0))
     target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), abstract)
     failure = None
-    with _quiet(), _muted_threads():
+    with quiet_read_only(), failed_reads_muted() as muted:
         mgr = _manager(step.parent, read_only=True)
         try:
             restored = mgr.restore(int(step.name), args=ocp.args.Composite(params=ocp.args.StandardRestore(target)))
@@ -356,6 +337,8 @@ def load(path) -> tuple[EncoderConfig, Camera, dict]:
             failure = " ".join(f"{type(e).__name__}: {e}".split(" See full TensorStore details")[0].split())[:300]
         finally:
             mgr.close()
+        if failure is not None:
+            muted.drain()
     if failure is not None:
         raise EncoderCheckpointError(f"{step}: encoder checkpoint is corrupt or does not match its config: {failure}")
     params = restored["params"]
@@ -371,24 +354,8 @@ def load(path) -> tuple[EncoderConfig, Camera, dict]:
     return config, camera, params
 
 
-@contextlib.contextmanager
-def _muted_threads():
-    """When one array cannot be read, orbax raises while TensorStore's other reads are still in
-    flight, and those print tracebacks from their own threads; only the main thread's stderr
-    passes meanwhile, so a corrupt checkpoint reads as the one line `load` raises."""
-    stderr = sys.stderr
-
-    class Main:
-        def write(self, text):
-            if threading.current_thread() is threading.main_thread():
-                return stderr.write(text)
-            return len(text)
-
-        def __getattr__(self, name):
-            return getattr(stderr, name)
-
-    sys.stderr = Main()
-    try:
-        yield
-    finally:
-        sys.stderr = stderr
+def frozen(path) -> FrozenEncoder:
+    """The encoder of a checkpoint (`load`) with its parameters fixed, for an environment to
+    encode its frames with (`envs.CorridorEnv(encoder=...)`)."""
+    config, _, params = load(path)
+    return FrozenEncoder(config, params, str(_step_dir(path)))

@@ -7,7 +7,10 @@
 
 Observation (paper eq. 22-23): `{'state': f32[10]}` = [p (3), v (3), q (4, w first)] (S1);
 multimodal adds `'image': uint8[H, W]`, the forward depth camera in grayscale (S2). Sensor
-mode renders nothing. With `EnvConfig.normalize_state` (default on) p and v are scaled to
+mode renders nothing. With an `encoder` (a frozen image -> latent function, e.g. a pretrained
+`jaxuav.encoder` autoencoder's `encode`), a multimodal observation is `{'state': f32[10 +
+latent]}`: S1 followed by the latent of the frame, which is rendered and encoded inside the
+step and never leaves it. With `EnvConfig.normalize_state` (default on) p and v are scaled to
 about [-1, 1] by the corridor size and v_max: the paper feeds raw values, but a 48-unit tanh
 layer saturates at p_y = 40 m; set it off to be literal.
 
@@ -129,10 +132,13 @@ def _where(c, a, b):
 class CorridorEnv(Env):
     """The corridor POMDP for one drone; vmap `reset`/`step` over drones.
 
-    `scene_or_world` is a path, a `scene.Scene` or a compiled `scene.World`.
+    `scene_or_world` is a path, a `scene.Scene` or a compiled `scene.World`. `encoder`, for a
+    multimodal config: an object with `latent` (int) and `encode(image uint8[H, W]) ->
+    f32[latent]`, a pure function with its parameters fixed (frozen: nothing trains them).
     """
 
-    def __init__(self, scene_or_world, config: EnvConfig | None = None, flight: flight.FlightParams | None = None):
+    def __init__(self, scene_or_world, config: EnvConfig | None = None, flight: flight.FlightParams | None = None,
+                 encoder=None):
         if isinstance(scene_or_world, sc.World):
             world = scene_or_world
         elif isinstance(scene_or_world, sc.Scene):
@@ -142,6 +148,10 @@ class CorridorEnv(Env):
         self.world = world
         self.config = config = EnvConfig() if config is None else config
         self.flight = fp = flight_params(world) if flight is None else flight
+        if encoder is not None and config.obs != "multimodal":
+            raise ValueError(f"an image encoder needs env.obs = 'multimodal', not {config.obs!r}: only a "
+                             "camera has frames to encode")
+        self.encoder = encoder
         c = world.corridor
         self.z_band = config.z_band if config.z_band is not None else (0.0, c.height)
         self.goal = np.array([0.0, c.goal_y, c.start[2]], np.float32)  # d of eq. 26
@@ -150,12 +160,14 @@ class CorridorEnv(Env):
     def replace_config(self, **changes) -> "CorridorEnv":
         """The same compiled world under an `EnvConfig` with `changes` (e.g. the training
         aid `spread_starts`), without compiling the scene again."""
-        return CorridorEnv(self.world, dataclasses.replace(self.config, **changes), self.flight)
+        return CorridorEnv(self.world, dataclasses.replace(self.config, **changes), self.flight, self.encoder)
 
     # ------------------------------------------------------------------ brax Env API
 
     @property
     def observation_size(self):
+        if self.encoder is not None:
+            return {"state": (10 + int(self.encoder.latent),)}
         size = {"state": (10,)}
         if self.config.obs == "multimodal":
             size["image"] = (self.config.camera.height, self.config.camera.width)
@@ -340,7 +352,11 @@ class CorridorEnv(Env):
             spec = self.config.camera
             depth = cam.render_depth(self.world, state.info["layout"], flight.position(drone),
                                      flight.quaternion(drone), spec)
-            obs["image"] = cam.to_grayscale(depth, spec.max_range)
+            image = cam.to_grayscale(depth, spec.max_range)
+            if self.encoder is None:
+                obs["image"] = image
+            else:
+                obs["state"] = jnp.concatenate([obs["state"], self.encoder.encode(image).astype(jnp.float32)])
         return state.replace(obs=obs)
 
     def euler(self, state: State):

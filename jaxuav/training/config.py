@@ -67,6 +67,11 @@ class TrainConfig:
     # are drawn again from the seed at every start and resume, never saved.
     demos: int = static(0, "expert episodes flown into a demonstration buffer at the start; 0: none")
     demo_ratio: float = static(0.5, "with demos: the fraction of each batch's windows drawn from them")
+    # The Aerial Gym recipe (Kulkarni & Alexis 2024): the frame is encoded once when acting and
+    # the replay holds the latent, so the learner never runs a CNN.
+    encoder: str | None = static(None, "multimodal: a trained depth encoder (the --out of python -m jaxuav.encoder "
+                                       "train); the agent learns on its latent and the state. null: the paper's "
+                                       "end-to-end CNN")
     env: EnvConfig = section(EnvConfig, "the environment")
     net: NetworkConfig = section(NetworkConfig, "the actor and critic networks")
     sac: SACConfig = section(SACConfig, "soft actor-critic")
@@ -92,10 +97,16 @@ class TrainConfig:
             return out
         multimodal = self.env.obs == "multimodal"
         cam = self.env.camera
-        if multimodal and min(cam.height, cam.width) < CNN_MIN_SIDE:
+        if self.encoder is not None and not multimodal:
+            out.append(f"encoder = {self.encoder!r} with env.obs = {self.env.obs!r}: an encoder reads camera "
+                       "frames (set env.obs = 'multimodal', or encoder = null)")
+        if self.encoder is not None and (self.net.share_critic_cnn or self.net.actor_reads_critic_cnn):
+            out.append(f"encoder = {self.encoder!r}: the agent has no CNN, so net.share_critic_cnn and "
+                       "net.actor_reads_critic_cnn must be false")
+        if multimodal and self.encoder is None and min(cam.height, cam.width) < CNN_MIN_SIDE:
             out.append(f"env.camera = {cam.height} x {cam.width}: too small for the paper's CNN (Table 1), "
                        f"which needs a height and width of at least {CNN_MIN_SIDE}")
-        if self.net.share_critic_cnn and not multimodal:
+        if self.net.share_critic_cnn and not multimodal and self.encoder is None:
             out.append(f"net.share_critic_cnn = true with env.obs = {self.env.obs!r}: only the multimodal "
                        "critics have a CNN to share (set net.share_critic_cnn = false)")
         if self.sac.burn_in > 0 and self.net.arch != "gtrxl":
@@ -149,7 +160,8 @@ def derive(cfg: TrainConfig, observation_size=None, action_size: int = 3) -> Der
     chunk = cfg.iters_per_chunk * cfg.num_drones
     iterations = -(-cfg.total_steps // chunk) * cfg.iters_per_chunk
     if observation_size is None:
-        multimodal = cfg.env.obs == "multimodal"
+        # With an encoder the agent reads a latent beside the state: no image reaches it.
+        multimodal = cfg.env.obs == "multimodal" and cfg.encoder is None
         image_hw = (cfg.env.camera.height, cfg.env.camera.width) if multimodal else None
     else:
         image = observation_size.get("image") if isinstance(observation_size, dict) else None

@@ -48,6 +48,8 @@ import jax.numpy as jnp
 from brax.envs.base import Env, State, Wrapper
 from flax import struct
 
+from jaxuav import encoder
+from jaxuav import fields as F
 from jaxuav.agents import policy as P
 from jaxuav.agents import sac as S
 from jaxuav.agents.networks import make_networks
@@ -116,13 +118,26 @@ def load_scene(cfg: TrainConfig, scene_text: str | None = None):
                        default_name=pathlib.Path(cfg.scene).stem), scene_text
 
 
+def load_encoder(cfg: TrainConfig):
+    """The frozen depth encoder `cfg.encoder` names, checked against the run's camera; None
+    without one. Raises ValueError (an unreadable checkpoint: EncoderCheckpointError) naming
+    the path."""
+    if cfg.encoder is None:
+        return None
+    frozen = encoder.frozen(cfg.encoder)
+    if frozen.camera != cfg.env.camera:
+        raise ValueError(f"encoder = {cfg.encoder!r}: trained on {frozen.camera.height} x {frozen.camera.width} frames "
+                         f"of camera {F.to_dict(frozen.camera)}, but env.camera is {F.to_dict(cfg.env.camera)}")
+    return frozen
+
+
 def make_env(cfg: TrainConfig, source=None):
-    """The corridor environment of a config (observation mode, episode length, rewards) in
-    its scene: `source` is a parsed `Scene`, or the TOML a run saved (or None) as
-    `load_scene` reads it. Its episodes start at the paper's start (`spread_starts` is for
-    training episodes alone: `make_train` applies it)."""
+    """The corridor environment of a config (observation mode, episode length, rewards, the
+    frozen encoder) in its scene: `source` is a parsed `Scene`, or the TOML a run saved (or
+    None) as `load_scene` reads it. Its episodes start at the paper's start (`spread_starts`
+    is for training episodes alone: `make_train` applies it)."""
     parsed = source if isinstance(source, scene.Scene) else load_scene(cfg, source)[0]
-    return CorridorEnv(parsed, dataclasses.replace(cfg.env, spread_starts=0.0))
+    return CorridorEnv(parsed, dataclasses.replace(cfg.env, spread_starts=0.0), encoder=load_encoder(cfg))
 
 
 def make_train(config: TrainConfig, env: Env | None = None) -> Trainer:
