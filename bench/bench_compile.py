@@ -117,7 +117,7 @@ def main(argv=None):
                     help="time the training chunk only (compile_total_s then leaves out the evaluation)")
     args = ap.parse_args(argv)
     if args.quick:
-        args.drones, args.eval_episodes, args.chunks, args.preset = 4, 2, 1, "cpu"
+        args.drones, args.eval_episodes, args.chunks, args.preset = 4, 2, 1, "cpu_gtrxl"
     dev = jax.devices()[0]
     res = {"device": f"{dev.platform}:{dev.device_kind}", "xla_flags": os.environ.get("XLA_FLAGS", ""),
            "compilation_cache_dir": jax.config.jax_compilation_cache_dir, "rows": []}

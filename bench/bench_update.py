@@ -6,7 +6,7 @@
     python bench/bench_update.py --set net.actor_reads_critic_cnn=true --reps 50
     JAX_PLATFORMS=cpu python bench/bench_update.py --quick         # tiny sizes, a CPU smoke run
 
-`--quick` is the camera agent at tiny sizes (`--preset cpu`, 2 drones, batch 2 x window 4,
+`--quick` is the camera agent at tiny sizes (`--preset cpu_gtrxl`, 2 drones, batch 2 x window 4,
 128 x 128 images, d_model 16, one layer, the CNN all at once) and leaves out train_iteration,
 whose compile is the longest; `--quick --pieces train_iteration` runs that one.
 
@@ -91,7 +91,7 @@ PEAKS = (
     ("H200", (67.0, 495.0, 989.0, 4.8)),
 )
 
-# What --quick sets over `--preset cpu`: the camera agent at tiny sizes, with gpu_images' shared
+# What --quick sets over `--preset cpu_gtrxl`: the camera agent at tiny sizes, with gpu_images' shared
 # CNN. The CNN runs all at once (cnn_chunk 0), so that no piece needs a twin compiled for its
 # counts (half the compiles); `--quick --set net.cnn_chunk=1` checks the twins as well.
 QUICK = ["env.obs=multimodal", f"env.camera.height={N.CNN_MIN_SIDE}", f"env.camera.width={N.CNN_MIN_SIDE}",
@@ -339,10 +339,10 @@ def main(argv=None):
     ap.add_argument("--no-whole", action="store_true",
                     help="skip compiling the CNN-all-at-once twins (their counts are the floors of looped pieces)")
     ap.add_argument("--json", default=None, metavar="PATH", help="write the rows and metadata here")
-    ap.add_argument("--quick", action="store_true", help="tiny sizes (CPU smoke run): --preset cpu and "
+    ap.add_argument("--quick", action="store_true", help="tiny sizes (CPU smoke run): --preset cpu_gtrxl and "
                     + " ".join(QUICK))
     args = ap.parse_args(argv)
-    preset = "cpu" if args.quick else args.preset
+    preset = "cpu_gtrxl" if args.quick else args.preset
     overrides = (QUICK if args.quick else []) + list(args.set)
     if args.quick:
         args.reps, args.warmup = min(args.reps, 2), 0

@@ -8,11 +8,31 @@ from jaxuav import fields as F
 from jaxuav.training import config as C
 
 
+# A 10 m corridor with one cylinder, which the expert flies to the goal: for tests that train
+# or fly whole episodes on the CPU.
+SHORT_SCENE = """
+name = "short"
+[corridor]
+length = 10.0
+width = 4.0
+height = 3.0
+goal_y = 7.0
+start = [0.0, 0.0, 1.0]
+start_jitter = [0.3, 0.3, 0.2]
+
+[[obstacle]]
+kind = "cylinder"
+y = 3.5
+x = 0.3
+radius = 0.4
+"""
+
+
 def probe_config(base: dict, **kw):
-    """The cpu preset under a probe test's sizes `base` (nested like the config tree:
+    """The cpu_gtrxl preset under a probe test's sizes `base` (nested like the config tree:
     `net={"arch": "mlp"}`), changed by `kw`; a section in `kw` adds to the probe's own (its
-    one-step target among them), not to the cpu preset's."""
-    return C.preset("cpu", **F.merge(base, kw))
+    one-step target among them), not to the cpu_gtrxl preset's."""
+    return C.preset("cpu_gtrxl", **F.merge(base, kw))
 
 
 class OneStep(Env):

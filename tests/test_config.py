@@ -41,7 +41,16 @@ def test_every_field_is_declared_once_with_a_kind_and_a_doc():
 
 
 def test_derived_sizes_by_hand():
-    cfg = C.preset("cpu")  # 16 drones, 50 iterations a chunk, window 8, n_step 10, replay 40,000
+    default = C.derive(C.preset("cpu"))  # MLP-SAC: one position a window; half of 64 windows shown
+    assert (default.window, default.sequence_length, default.demo_batch) == (1, 1 + 10, 32)
+    assert C.derive(C.preset("cpu", demo_ratio=0.25)).demo_batch == 16
+    with pytest.raises(F.ConfigError, match=r"demo_ratio = 1.0: expected in \(0, 1\)"):
+        C.preset("cpu", demo_ratio=1.0)
+    with pytest.raises(F.ConfigError, match="demo_ratio = 0.001: 0 of sac.batch_size = 64 windows"):
+        C.preset("cpu", demo_ratio=0.001)
+    with pytest.raises(F.ConfigError, match="demos = -1: expected >= 0"):
+        C.preset("cpu", demos=-1)
+    cfg = C.preset("cpu_gtrxl")  # 16 drones, 50 iterations a chunk, window 8, n_step 10, replay 40,000
     d = C.derive(cfg)
     assert (d.window, d.sequence_length) == (8, 8 + 10)
     assert d.replay_capacity == 40_000 // 16
@@ -64,7 +73,7 @@ def test_json_round_trip_and_print_config(capsys):
 
 
 def test_unknown_fields_are_refused_with_the_nearest_names():
-    cfg = C.preset("cpu")
+    cfg = C.preset("cpu_gtrxl")
     with pytest.raises(F.ConfigError, match=r"unknown field 'env.sprad_starts' \(did you mean env.spread_starts"):
         C.override(cfg, ["env.sprad_starts=0.5"])
     with pytest.raises(F.ConfigError, match=r"unknown field 'sac.learnig_rate' \(did you mean sac.learning_rate"):

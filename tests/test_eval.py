@@ -12,24 +12,9 @@ from jaxuav.training import config as C
 from jaxuav.training import program as T
 from jaxuav.training import runner
 
+from probe_envs import SHORT_SCENE as SHORT
+
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-
-SHORT = """
-name = "short"
-[corridor]
-length = 10.0
-width = 4.0
-height = 3.0
-goal_y = 7.0
-start = [0.0, 0.0, 1.0]
-start_jitter = [0.3, 0.3, 0.2]
-
-[[obstacle]]
-kind = "cylinder"
-y = 3.5
-x = 0.3
-radius = 0.4
-"""
 
 
 def _cli(name):
@@ -44,7 +29,7 @@ def outputs(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("eval")
     scene = tmp / "short.toml"
     scene.write_text(SHORT)
-    cfg = C.preset("cpu", scene=str(scene), num_drones=4, total_steps=4 * 20 * 2, random_steps=40,
+    cfg = C.preset("cpu_gtrxl", scene=str(scene), num_drones=4, total_steps=4 * 20 * 2, random_steps=40,
                    replay_size=4 * 64, iters_per_chunk=20, eval_every=1, eval_episodes=4, env=dict(max_steps=40),
                    net=dict(arch="gtrxl", gtrxl=dict(d_model=16, num_layers=1, num_heads=2)),
                    sac=dict(batch_size=8, window=4))

@@ -17,7 +17,7 @@ from jaxuav.training import config as C
 from jaxuav.training import logs, runner
 from jaxuav.training import program as T
 
-from probe_envs import Lasting, OneStep, Recall, probe_config
+from probe_envs import SHORT_SCENE, Lasting, OneStep, Recall, probe_config
 
 
 def probe_cfg(**kw):
@@ -364,7 +364,7 @@ def test_nan_stops_training_and_keeps_last_good_checkpoint(tmp_path, caplog):
 
 
 def test_config_overrides_and_errors():
-    cfg = C.override(C.preset("cpu"), ["sac.learning_rate=1e-4", "num_drones=4", "env.camera.height=72",
+    cfg = C.override(C.preset("cpu_gtrxl"), ["sac.learning_rate=1e-4", "num_drones=4", "env.camera.height=72",
                                        "env.camera.width=128"])
     assert cfg.sac.learning_rate == 1e-4 and cfg.num_drones == 4 and cfg.env.camera.shape == (72, 128)
     assert C.from_dict(json.loads(C.to_json(cfg))) == cfg
@@ -374,7 +374,7 @@ def test_config_overrides_and_errors():
     with pytest.raises(ValueError, match="unknown field"):
         C.override(cfg, ["sac.lr=1"])
     with pytest.raises(ValueError, match="net.arch = 'ppo'"):
-        C.preset("cpu", net={"arch": "ppo"})
+        C.preset("cpu_gtrxl", net={"arch": "ppo"})
     with pytest.raises(ValueError, match="preset"):
         C.preset("tpu")
     # Values of the wrong type are refused by field name, before any validation compares them.
@@ -511,10 +511,29 @@ def test_cli_default_preset_follows_the_backend_agent_and_obs(tmp_path, monkeypa
     got = [(c.net.arch, c.env.obs, c.sac.grad_updates_per_step, c.num_drones) for c in seen]
     assert got == [("gtrxl", "sensor", 4, 1024), ("mlp", "sensor", 16, 1024), ("mlp", "sensor", 16, 1024),
                    ("mlp", "multimodal", 4, 256), ("mlp", "sensor", 4, 1024), ("gtrxl", "multimodal", 4, 256)]
+    # On the CPU: MLP-SAC with demonstrations by default; GTrXL-SAC or a camera take cpu_gtrxl.
+    seen.clear()
+    monkeypatch.setattr(jax, "default_backend", lambda: "cpu")
+    for i, argv in enumerate([[], ["--agent", "gtrxl"], ["--set", "net.arch=gtrxl"], ["--obs", "multimodal"]]):
+        assert cli.main(argv + ["--out", str(tmp_path / f"cpu{i}")]) == 130
+    got = [(c.net.arch, c.env.obs, c.sac.grad_updates_per_step, c.demos) for c in seen]
+    assert got == [("mlp", "sensor", 4, 16), ("gtrxl", "sensor", 1, 0), ("gtrxl", "sensor", 1, 0),
+                   ("gtrxl", "multimodal", 1, 0)]
 
 
 def test_default_preset_and_replay_checkpointing_by_size():
-    assert C.default_preset("cpu") == "cpu" and C.default_preset("cpu", "multimodal", "mlp") == "cpu"
+    assert C.default_preset("cpu") == "cpu" == C.default_preset("cpu", "sensor", "mlp")
+    assert C.default_preset("cpu", "sensor", "gtrxl") == "cpu_gtrxl" == C.default_preset("cpu", "multimodal", "mlp")
+    # cpu is cpu_gtrxl with MLP-SAC, layer-normalised critics, 4 updates a step at a decaying
+    # learning rate, 16 expert episodes and 96,000 env steps, nothing else.
+    cpu, gtrxl = C.to_dict(C.preset("cpu")), C.to_dict(C.preset("cpu_gtrxl"))
+    assert (cpu.pop("demos"), gtrxl.pop("demos"), cpu.pop("total_steps"), gtrxl.pop("total_steps")) == (16, 0, 96_000, 32_000)
+    assert cpu["net"].pop("arch") == "mlp" and gtrxl["net"].pop("arch") == "gtrxl"
+    assert cpu["net"].pop("critic_layer_norm") and not gtrxl["net"].pop("critic_layer_norm")
+    assert cpu["sac"].pop("grad_updates_per_step") == 4 and gtrxl["sac"].pop("grad_updates_per_step") == 1
+    assert (cpu["sac"].pop("lr_schedule"), cpu["sac"].pop("lr_decay_steps")) == ("exponential", 8_000)
+    gtrxl["sac"].pop("lr_schedule"), gtrxl["sac"].pop("lr_decay_steps")
+    assert cpu == gtrxl
     assert C.default_preset("gpu") == "gpu" and C.default_preset("gpu", "sensor", "gtrxl") == "gpu"
     assert C.default_preset("gpu", "sensor", "mlp") == "gpu_mlp"
     assert C.default_preset("gpu", "multimodal") == "gpu_images" == C.default_preset("gpu", "multimodal", "mlp")
@@ -531,7 +550,7 @@ def test_default_preset_and_replay_checkpointing_by_size():
     images = replay_of(C.preset("gpu_images"))
     assert images.replay.data["obs"]["image"].dtype == np.uint8
     assert 300_000 * 144 * 256 <= ckpt.replay_bytes(images) < 1.05 * 300_000 * 144 * 256
-    cpu = C.preset("cpu")
+    cpu = C.preset("cpu_gtrxl")
     sensor = replay_of(cpu)
     assert ckpt.replay_bytes(sensor) < ckpt.AUTO_REPLAY_BYTES and ckpt.includes_replay(cpu, sensor)
     assert not ckpt.includes_replay(C.preset("gpu_images"), images)
@@ -603,17 +622,17 @@ def test_evaluation_stops_when_its_last_episode_ends_with_the_full_rollouts_metr
 
 
 def test_spread_starts_train_only():
-    tr = T.make_train(C.preset("cpu", env={"spread_starts": 0.25}))
+    tr = T.make_train(C.preset("cpu_gtrxl", env={"spread_starts": 0.25}))
     assert tr.env.env.config.spread_starts == 0.25
     assert tr.eval_env.config.spread_starts == 0.0  # evaluation always flies from the paper's start
     with pytest.raises(ValueError, match="only a CorridorEnv"):
         T.make_train(probe_cfg(env=dict(spread_starts=0.25)), env=OneStep())
     with pytest.raises(ValueError, match="spread_starts"):
-        C.preset("cpu", env={"spread_starts": -0.1})
+        C.preset("cpu_gtrxl", env={"spread_starts": -0.1})
 
 
 def test_reward_coefficients_from_the_config_reach_both_envs():
-    cfg = C.override(C.preset("cpu"), ["env.rewards.r2_progress=1", "env.rewards.collision_penalty=-5"])
+    cfg = C.override(C.preset("cpu_gtrxl"), ["env.rewards.r2_progress=1", "env.rewards.collision_penalty=-5"])
     rewards = cfg.env.rewards
     assert rewards.r2_progress == 1.0 and isinstance(rewards.r2_progress, float)
     assert rewards.collision_penalty == -5.0 and rewards.pass_base == 2.0
@@ -621,9 +640,9 @@ def test_reward_coefficients_from_the_config_reach_both_envs():
     written_before_burn_in = json.loads(C.to_json(cfg))
     del written_before_burn_in["sac"]["burn_in"]
     assert C.from_dict(written_before_burn_in) == cfg
-    old = C.to_dict(C.preset("cpu"))
+    old = C.to_dict(C.preset("cpu_gtrxl"))
     del old["env"]["rewards"]  # a config.json without the section: the paper's rewards
-    assert C.from_dict(old).env.rewards == C.preset("cpu").env.rewards
+    assert C.from_dict(old).env.rewards == C.preset("cpu_gtrxl").env.rewards
     tr = T.make_train(cfg)
     assert tr.env.env.config.rewards == rewards and tr.eval_env.config.rewards == rewards
     with pytest.raises(ValueError, match="env.rewards.r2_progress = 2"):
@@ -639,17 +658,57 @@ def test_network_sizes_follow_the_config():
     net = spec(probe_cfg(net=dict(arch="gtrxl", gtrxl=dict(d_model=64, num_heads=8, num_layers=2))))
     g = net.net.gtrxl
     assert (g.d_model, g.num_heads, g.num_layers, net.ff_dim, net.mem_len) == (64, 8, 2, 256, 2)
-    default = spec(C.preset("cpu"))
+    default = spec(C.preset("cpu_gtrxl"))
     assert (default.net.gtrxl.d_model, default.ff_dim, default.mem_len) == (48, 192, 8)  # paper 5.1: d = 48; ff 4 d
-    assert default.image_hw is None and C.derive(C.preset("cpu", env={"obs": "multimodal"})).network.image_hw == (144, 256)
+    assert default.image_hw is None and C.derive(C.preset("cpu_gtrxl", env={"obs": "multimodal"})).network.image_hw == (144, 256)
     assert not default.net.share_critic_cnn  # Table 2: each critic its own CNN
-    shared = C.override(C.preset("cpu", env={"obs": "multimodal"}), ["net.share_critic_cnn=true"])
+    shared = C.override(C.preset("cpu_gtrxl", env={"obs": "multimodal"}), ["net.share_critic_cnn=true"])
     assert C.derive(shared).network.net.share_critic_cnn
     with pytest.raises(ValueError, match="net.share_critic_cnn = true with env.obs = 'sensor'"):
-        C.override(C.preset("cpu"), ["net.share_critic_cnn=true"])
+        C.override(C.preset("cpu_gtrxl"), ["net.share_critic_cnn=true"])
     assert not default.net.actor_reads_critic_cnn  # Table 1: the actor trains its own CNN
     reads = C.override(shared, ["net.actor_reads_critic_cnn=true"])
     assert C.derive(reads).network.net.actor_reads_critic_cnn
     with pytest.raises(ValueError, match="net.actor_reads_critic_cnn = true with share_critic_cnn = false.*set "
                                          "share_critic_cnn = true"):
-        C.override(C.preset("cpu", env={"obs": "multimodal"}), ["net.actor_reads_critic_cnn=true"])
+        C.override(C.preset("cpu_gtrxl", env={"obs": "multimodal"}), ["net.actor_reads_critic_cnn=true"])
+
+
+def test_demonstrations_are_expert_flights_beside_an_unchanged_run(tmp_path):
+    """`demos`: the expert's episodes, drawn from their own key (the run's env, networks and
+    replay are those of the same run without them), reach the goal, and are replayed."""
+    scene = tmp_path / "short.toml"
+    scene.write_text(SHORT_SCENE)
+    small = dict(scene=str(scene), num_drones=2, total_steps=2 * 30, random_steps=8, replay_size=2 * 30,
+                 iters_per_chunk=30, env=dict(max_steps=40), net=dict(mlp_hidden=16),
+                 sac=dict(batch_size=8, grad_updates_per_step=1, n_step=3))
+    with_demos = T.make_train(C.preset("cpu", demos=3, **small))
+    without = T.make_train(C.preset("cpu", demos=0, **small))
+    key = jax.random.PRNGKey(0)
+    ts, plain = with_demos.init(key), without.init(key)
+    d = ts.demos
+    assert plain.demos is None and d.episodes == 3
+    np.testing.assert_array_equal(d.success, 1.0)  # the expert flies the short corridor
+    ends = np.asarray(d.ends)
+    last = np.asarray(d.data["last"])
+    for e, end in enumerate(ends):
+        assert not last[: end + 1, e].any() and last[end + 1:, e].all()
+        # Each column starts an episode and ends it at the goal: a termination, not a truncation.
+        assert np.asarray(d.data["first"])[0, e] and not np.asarray(d.data["first"])[1:, e].any()
+        assert np.asarray(d.data["terminated"])[end, e] == 1.0 and np.asarray(d.data["truncated"])[end, e] == 0.0
+    assert np.all(np.abs(np.asarray(d.data["action"])) <= with_demos.v_max + 1e-6)
+    # Demonstrations change nothing else of the run's start.
+    for name in ("env", "sac", "replay", "key", "memory"):
+        same = jax.tree.map(lambda a, b: np.array_equal(np.asarray(a), np.asarray(b)),
+                                  getattr(ts, name), getattr(plain, name))
+        assert all(jax.tree.leaves(same)), name
+    # Drawn again at every start from the seed: a resume replays the same demonstrations.
+    again = with_demos.init(key).demos
+    assert all(jax.tree.leaves(jax.tree.map(np.array_equal, d, again)))
+    ts, m = with_demos.run_chunk(ts)
+    assert float(m["chunk/learning_fraction"]) > 0.5 and np.isfinite(float(m["train/critic_loss"]))
+
+
+def test_demonstrations_need_a_corridor_env():
+    with pytest.raises(ValueError, match="demos = 2: only a CorridorEnv"):
+        T.make_train(probe_cfg(demos=2), env=OneStep())

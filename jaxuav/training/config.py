@@ -15,8 +15,10 @@ network's image size, the replay's capacity, the chunk counts) is computed in on
 function, `derive`. A config is never mutated: `override` returns a new one.
 
 Presets:
-    cpu     the default of `python train.py`: sensor-only GTrXL-SAC on env1, sized to finish
-            in minutes on a 2-core CPU
+    cpu     the default of `python train.py`: sensor-only MLP-SAC on env1 with expert
+            demonstrations, sized to reach the goal within 10 minutes on a 2-core CPU
+    cpu_gtrxl  sensor-only GTrXL-SAC on env1 in minutes on a 2-core CPU (no demonstrations;
+            `--agent gtrxl` and `--obs multimodal` take it on the CPU)
     gpu     the recipe that reached 90% eval success on env1 within 5 minutes on one GPU in
             three seeds of three (GTrXL-SAC): 1,024 drones, batch 512 x 4 updates a step, the
             paper's window, n-step targets of 10, reward scale 10, spread starts 0.5
@@ -190,22 +192,37 @@ _GPU = dict(
     sac=dict(batch_size=512, window=16, grad_updates_per_step=4, reward_scale=10.0, n_step=10),
 )
 
+# GTrXL-SAC on the 2-core CPU, the default before `cpu`: reward_scale 10 as in the gpu recipe
+# (at 1, `python train.py` ended passing env1's first obstacle in 0 of 16 eval episodes,
+# hovering to the time limit; at 10, in 16 of 16). 32,000 steps: the 2-core CPU took 6 min 44 s
+# to 7 min 47 s. n_step 10, not eq. 13's one step: over seeds 0-2 the final policy passed two
+# obstacles in each seed; at n_step 1, seed 1 passed the first obstacle in 1 of 16 episodes.
+# Its update costs 164 ms on the 2-core CPU (docs/results.md, "Where a CPU training step goes"):
+# 32,000 env steps are 2,000 updates, too few to reach the goal.
+_CPU_GTRXL = dict(
+    num_drones=16, total_steps=32_000, random_steps=1_000, replay_size=40_000,
+    iters_per_chunk=50, eval_every=5, eval_episodes=16,
+    sac=dict(batch_size=64, window=8, grad_updates_per_step=1, learning_rate=6e-4, reward_scale=10.0,
+             n_step=10),
+)
+
 PRESETS: dict[str, dict[str, Any]] = {
-    # reward_scale 10 as in the gpu recipe: at 1, `python train.py` ended passing env1's first
-    # obstacle in 0 of 16 eval episodes (hovering to the time limit); at 10, in 16 of 16.
-    # 32,000 steps, not 40,000: the 2-core CPU took up to 9 min 54 s for 40,000 and 6 min 44 s
-    # to 7 min 47 s for 32,000; the policy passes the first obstacle in 16 of 16 evaluation
-    # episodes at 32,000 as at 40,000. The replay holds every step.
-    # n_step 10, not the paper's one-step target (eq. 13): over seeds 0-2 the final policy
-    # passed the first obstacle in 16 of 16 episodes and two obstacles in each seed; at
-    # n_step 1, seed 1 ended passing it in 1 of 16, seed 2 passed one obstacle
-    # (docs/results.md, "The default CPU run").
-    "cpu": dict(
-        num_drones=16, total_steps=32_000, random_steps=1_000, replay_size=40_000,
-        iters_per_chunk=50, eval_every=5, eval_episodes=16,
-        sac=dict(batch_size=64, window=8, grad_updates_per_step=1, learning_rate=6e-4, reward_scale=10.0,
-                 n_step=10),
-    ),
+    # The default of `python train.py` (docs/results.md, "The default CPU run"): MLP-SAC with
+    # 16 expert episodes beside online data, half of every batch (RLPD's ratio), 4 updates a
+    # step, layer-normalised critics (RLPD, DroQ) and a learning rate halved every 8,000
+    # updates (24,000 in the run). On the 2-core CPU its final evaluation reached the goal in
+    # 16 of 16 episodes in seeds 6, 7 and 8, which were not used to choose it, in 5.5 minutes.
+    # Without the demonstrations no run reached the goal on the CPU; with plain critics one of
+    # three seeds ended at 81%; at a constant rate the deterministic policy kept falling back
+    # from 100% to 0% for an evaluation (seed 4: at 4 of its last 12, the last two among them).
+    # MLP, not GTrXL-SAC: a GTrXL-SAC update costs 164 ms on the 2-core CPU against 10 ms, so
+    # in 10 minutes only the MLP gets the updates that reach the goal (GTrXL-SAC with the same
+    # demonstrations passed 3 of 4 obstacles at its last evaluation in seeds 0-2, 7.5 minutes).
+    "cpu": F.merge(_CPU_GTRXL, dict(
+        total_steps=96_000, demos=16, net=dict(arch="mlp", critic_layer_norm=True),
+        sac=dict(grad_updates_per_step=4, lr_schedule="exponential", lr_decay_steps=8_000))),
+    # GTrXL-SAC on the CPU (`--agent gtrxl` there).
+    "cpu_gtrxl": _CPU_GTRXL,
     "gpu": _GPU,
     # MLP-SAC at the gpu recipe with 16 updates a step: 90% within 5 minutes in seeds 0-2 (H100:
     # 83.9, 37.1 and 57.5 s, 1.0-1.6M env steps), where at 4 seeds 0 and 1 did and seed 2
@@ -251,10 +268,11 @@ def preset(name: str = "cpu", **overrides) -> TrainConfig:
 
 
 def default_preset(backend: str, obs: str | None = None, arch: str | None = None) -> str:
-    """The preset a run takes when none is named: cpu, or on a GPU backend gpu_images
-    (multimodal), gpu_mlp (sensor, MLP-SAC) or gpu (sensor, GTrXL-SAC)."""
+    """The preset a run takes when none is named: on the CPU, cpu (sensor, MLP-SAC) or
+    cpu_gtrxl (GTrXL-SAC, or a camera); on a GPU backend gpu_images (multimodal), gpu_mlp
+    (sensor, MLP-SAC) or gpu (sensor, GTrXL-SAC)."""
     if backend != "gpu":
-        return "cpu"
+        return "cpu_gtrxl" if arch == "gtrxl" or obs == "multimodal" else "cpu"
     if obs == "multimodal":
         return "gpu_images"
     return "gpu_mlp" if arch == "mlp" else "gpu"
