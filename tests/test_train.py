@@ -712,3 +712,26 @@ def test_demonstrations_are_expert_flights_beside_an_unchanged_run(tmp_path):
 def test_demonstrations_need_a_corridor_env():
     with pytest.raises(ValueError, match="demos = 2: only a CorridorEnv"):
         T.make_train(probe_cfg(demos=2), env=OneStep())
+
+
+def test_a_run_directory_being_trained_is_refused_to_a_second_writer(tmp_path):
+    """Two processes training one run directory would interleave rows and overwrite each
+    other's checkpoints: while one holds the directory's lock, another fit is refused before
+    it writes anything, and the lock adds no file to the run."""
+    import fcntl
+    import os
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "metrics.jsonl").write_text('{"chunk": 0}\n')
+    held = os.open(run, os.O_RDONLY)  # what a running fit holds: another open file description
+    fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    try:
+        before = {p.name: p.read_bytes() for p in run.iterdir()}
+        with pytest.raises(ValueError, match="another process is training this run now"):
+            runner.fit(probe_cfg(), run, env=OneStep())
+        assert {p.name: p.read_bytes() for p in run.iterdir()} == before
+    finally:
+        os.close(held)
+    fd = runner._lock_run_dir(run)  # free again once the holder closes it
+    os.close(fd)

@@ -7,7 +7,9 @@ nesting is written down once, in `training.program`.
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import math
+import os
 import pathlib
 import signal
 import sys
@@ -91,7 +93,7 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
 
     `scene` is the run's `(Scene, text)` as `load_scene` returns it, for a caller that has
     read and checked it already (train.py does, before its banner); without `env`, fit reads it.
-    `say` gets one-line notes on what the run was given (its demonstrations).
+    `say` gets one-line notes on what the run was given (its encoder, its demonstrations).
     """
     out = pathlib.Path(out)
     start_chunk = 0
@@ -112,95 +114,119 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise ValueError(f"{out}: cannot create the run directory ({e.strerror or e})") from None
-    key = jax.random.PRNGKey(cfg.seed)
-    ts = trainer.init(key)
-    if ts.demos is not None and say is not None:
-        say(demos_line(ts.demos, trainer.sizes.demo_batch, cfg.sac.batch_size))
-    (device,) = jax.tree.leaves(ts)[0].devices()  # where init put it: JAX's default device
-    with_replay = ckpt.includes_replay(cfg, ts)
-    metrics_path = out / "metrics.jsonl"
-    rows = []
-    if resume:
-        try:
-            tree, _ = ckpt.restore(out, ckpt.abstract_target(cfg, ts), "last")
-        except ckpt.CheckpointError as e:
-            d, step = ckpt.resolve(out, "last")
-            older = [s for s in ckpt.checkpoint_steps(d) if s < step]
-            if not older:
-                raise
-            raise ckpt.CheckpointError(f"{e}; to resume from the one before, move {d / str(step)} aside "
-                                       f"(the run then goes on from env step {older[-1]})") from None
-        ts = ts.replace(**tree)
-        rows = [r for r in logs.read_metrics(metrics_path) if r["chunk"] < start_chunk]
-    # Every leaf committed to one device, fresh or restored. Orbax commits what it restores
-    # but leaves the MJX state's empty arrays uncommitted, and that mix made the second chunk
-    # compile run_chunk again; and committed inputs lower to another program than the
-    # uncommitted ones of a fresh init, so a resume compiled run_chunk anew where the
-    # persistent cache holds the fresh run's (14 of a resume's 24 s on the 2-core CPU).
-    ts = jax.device_put(ts, device)
-    saver = ckpt.Checkpointer(out, cfg.keep_checkpoints)
-    # Only now, with the checkpoint restored and the run's files readable, is anything of the
-    # run directory written: a refused resume leaves it as it was.
-    (out / "config.json").write_text(C.to_json(cfg))
-    if scene_text is not None:
-        (out / "scene.toml").write_text(scene_text)
-    n_chunks = trainer.sizes.chunks
-    logs.write_rows(metrics_path, rows)
-    steps0 = int(ts.env_steps)
-    writer = logs.tensorboard(out, purge_after=steps0 if resume else None)
-    wall0 = rows[-1]["wall_s"] if rows else 0.0
-    t0 = t_prev = time.perf_counter()
+    # One writer per run: a second process resuming or restarting this directory would
+    # interleave its rows and overwrite the first one's checkpoints.
+    lock = _lock_run_dir(out)
     try:
-        with _interruptible() as interrupt:
-            for c in range(start_chunk, n_chunks):
-                t_chunk = time.perf_counter()
-                ts, m = trainer.run_chunk(ts)
-                m = {k: float(v) for k, v in jax.device_get(m).items()}
-                check_finite(m, f"chunk {c} (env step {int(ts.env_steps)})")
-                if m["chunk/learning_fraction"] == 0.0:  # random actions: no update, so no losses to report
-                    m = {k: v for k, v in m.items() if not k.startswith("train/")}
-                env_steps = int(ts.env_steps)
-                now = time.perf_counter()
-                stopped = ("time_limit" if time_limit_s is not None and now - t0 >= time_limit_s
-                           else "interrupt" if interrupt.requested else None)
-                row = {"chunk": c, "env_steps": env_steps, **m, "time/chunk_s": now - t_chunk}
-                meta = None
-                if (c + 1) % cfg.eval_every == 0 or c == n_chunks - 1 or stopped:
-                    e = {k: float(v) for k, v in jax.device_get(trainer.evaluate(ts.sac.actor, _eval_key(cfg, c))).items()}
-                    if e.get("eval/success_rate") == 0.0:
-                        e.pop("eval/time_to_goal", None)
-                    row.update(e)
-                    row["time/eval_s"] = time.perf_counter() - now
-                    meta = {"config": C.to_dict(cfg), "chunk": c, "env_steps": env_steps, "eval": e,
-                            "replay": with_replay}
-                    if scene_text is not None:
-                        meta["scene_toml"] = scene_text
-                    row["best"] = saver.beats_best(ckpt.eval_score(e))
-                if stopped and c < n_chunks - 1:
-                    row["stopped"] = stopped
-                # The wall-clock after the evaluation, and the rate over everything since the
-                # previous row (its checkpoint and logging too): what a user waits for.
-                now = time.perf_counter()
-                row["wall_s"] = round(wall0 + now - t0, 3)
-                row["env_steps_per_s"] = trainer.sizes.env_steps_per_chunk / max(now - t_prev, 1e-9)
-                t_prev = now
-                rows.append(row)
-                # The row before its checkpoint: a run killed in between resumes from the
-                # previous checkpoint and drops this row, where the other order would leave a
-                # checkpoint whose row was never written.
-                logs.append_row(metrics_path, row)
-                if meta is not None:
-                    saver.save(env_steps, ckpt.state_tree(ts, with_replay), meta, ckpt.eval_score(e))
-                logs.log_scalars(writer, row, env_steps)
-                if progress is not None:
-                    progress(row, n_chunks)
-                if stopped:
-                    break
+        key = jax.random.PRNGKey(cfg.seed)
+        ts = trainer.init(key)
+        enc = getattr(trainer.eval_env, "encoder", None)
+        if enc is not None and say is not None:
+            say(f"encoder: {enc.source}, frozen; the agent reads its {enc.latent}-value latent of each "
+                f"{enc.camera.height} x {enc.camera.width} frame ({enc.config.target} target) beside the state")
+        if ts.demos is not None and say is not None:
+            say(demos_line(ts.demos, trainer.sizes.demo_batch, cfg.sac.batch_size))
+        (device,) = jax.tree.leaves(ts)[0].devices()  # where init put it: JAX's default device
+        with_replay = ckpt.includes_replay(cfg, ts)
+        metrics_path = out / "metrics.jsonl"
+        rows = []
+        if resume:
+            try:
+                tree, _ = ckpt.restore(out, ckpt.abstract_target(cfg, ts), "last")
+            except ckpt.CheckpointError as e:
+                d, step = ckpt.resolve(out, "last")
+                older = [s for s in ckpt.checkpoint_steps(d) if s < step]
+                if not older:
+                    raise
+                raise ckpt.CheckpointError(f"{e}; to resume from the one before, move {d / str(step)} aside "
+                                           f"(the run then goes on from env step {older[-1]})") from None
+            ts = ts.replace(**tree)
+            rows = [r for r in logs.read_metrics(metrics_path) if r["chunk"] < start_chunk]
+        # Every leaf committed to one device, fresh or restored. Orbax commits what it restores
+        # but leaves the MJX state's empty arrays uncommitted, and that mix made the second chunk
+        # compile run_chunk again; and committed inputs lower to another program than the
+        # uncommitted ones of a fresh init, so a resume compiled run_chunk anew where the
+        # persistent cache holds the fresh run's (14 of a resume's 24 s on the 2-core CPU).
+        ts = jax.device_put(ts, device)
+        saver = ckpt.Checkpointer(out, cfg.keep_checkpoints)
+        # Only now, with the checkpoint restored and the run's files readable, is anything of the
+        # run directory written: a refused resume leaves it as it was.
+        (out / "config.json").write_text(C.to_json(cfg))
+        if scene_text is not None:
+            (out / "scene.toml").write_text(scene_text)
+        n_chunks = trainer.sizes.chunks
+        logs.write_rows(metrics_path, rows)
+        steps0 = int(ts.env_steps)
+        writer = logs.tensorboard(out, purge_after=steps0 if resume else None)
+        wall0 = rows[-1]["wall_s"] if rows else 0.0
+        t0 = t_prev = time.perf_counter()
+        try:
+            with _interruptible() as interrupt:
+                for c in range(start_chunk, n_chunks):
+                    t_chunk = time.perf_counter()
+                    ts, m = trainer.run_chunk(ts)
+                    m = {k: float(v) for k, v in jax.device_get(m).items()}
+                    check_finite(m, f"chunk {c} (env step {int(ts.env_steps)})")
+                    if m["chunk/learning_fraction"] == 0.0:  # random actions: no update, so no losses to report
+                        m = {k: v for k, v in m.items() if not k.startswith("train/")}
+                    env_steps = int(ts.env_steps)
+                    now = time.perf_counter()
+                    stopped = ("time_limit" if time_limit_s is not None and now - t0 >= time_limit_s
+                               else "interrupt" if interrupt.requested else None)
+                    row = {"chunk": c, "env_steps": env_steps, **m, "time/chunk_s": now - t_chunk}
+                    meta = None
+                    if (c + 1) % cfg.eval_every == 0 or c == n_chunks - 1 or stopped:
+                        e = {k: float(v) for k, v in jax.device_get(trainer.evaluate(ts.sac.actor, _eval_key(cfg, c))).items()}
+                        if e.get("eval/success_rate") == 0.0:
+                            e.pop("eval/time_to_goal", None)
+                        row.update(e)
+                        row["time/eval_s"] = time.perf_counter() - now
+                        meta = {"config": C.to_dict(cfg), "chunk": c, "env_steps": env_steps, "eval": e,
+                                "replay": with_replay}
+                        if scene_text is not None:
+                            meta["scene_toml"] = scene_text
+                        row["best"] = saver.beats_best(ckpt.eval_score(e))
+                    if stopped and c < n_chunks - 1:
+                        row["stopped"] = stopped
+                    # The wall-clock after the evaluation, and the rate over everything since the
+                    # previous row (its checkpoint and logging too): what a user waits for.
+                    now = time.perf_counter()
+                    row["wall_s"] = round(wall0 + now - t0, 3)
+                    row["env_steps_per_s"] = trainer.sizes.env_steps_per_chunk / max(now - t_prev, 1e-9)
+                    t_prev = now
+                    rows.append(row)
+                    # The row before its checkpoint: a run killed in between resumes from the
+                    # previous checkpoint and drops this row, where the other order would leave a
+                    # checkpoint whose row was never written.
+                    logs.append_row(metrics_path, row)
+                    if meta is not None:
+                        saver.save(env_steps, ckpt.state_tree(ts, with_replay), meta, ckpt.eval_score(e))
+                    logs.log_scalars(writer, row, env_steps)
+                    if progress is not None:
+                        progress(row, n_chunks)
+                    if stopped:
+                        break
+        finally:
+            saver.close()
+            if writer is not None:
+                writer.close()
+        return ts, rows
     finally:
-        saver.close()
-        if writer is not None:
-            writer.close()
-    return ts, rows
+        os.close(lock)
+
+
+def _lock_run_dir(out: pathlib.Path) -> int:
+    """An exclusive advisory lock on the run directory itself (flock on its descriptor: no file
+    is added to the run), held until the returned descriptor is closed. Refuses, in one line,
+    a directory another process is training in."""
+    fd = os.open(out, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise ValueError(f"{out}: another process is training this run now (it holds the run directory's "
+                         "lock); wait for it to end, or train into another --out") from None
+    return fd
 
 
 class _Interrupt:
