@@ -322,6 +322,31 @@ def test_corrupt_checkpoint_is_refused(tmp_path, capfd, caplog):
         ckpt.resolve(tmp_path / "nothing")
 
 
+def test_a_flipped_bit_is_refused_by_the_checkpoints_checksums(tmp_path, capfd, caplog):
+    """One flipped bit in the largest file of a checkpoint's state changed a weight silently;
+    every step directory now records its files' SHA-256, and a restore (whole or partial, as
+    eval.py reads) refuses a file that differs, naming it."""
+    cfg = probe_cfg(total_steps=8 * 40 * 2)
+    runner.fit(cfg, tmp_path / "r", env=OneStep())
+    for which in ("last", "best"):
+        d, step = ckpt.resolve(tmp_path / "r", which)
+        recorded = json.loads((d / str(step) / ckpt.CHECKSUMS).read_text())["sha256"]
+        assert any(k.startswith("state/") for k in recorded) and any(k.startswith("meta/") for k in recorded)
+    ckpt.restore(tmp_path / "r", _abstract(cfg), "last")  # intact: restores
+    d, step = ckpt.resolve(tmp_path / "r", "last")
+    largest = max((f for f in (d / str(step) / "state").rglob("*") if f.is_file()), key=lambda f: f.stat().st_size)
+    data = bytearray(largest.read_bytes())
+    data[len(data) // 2] ^= 0x10
+    largest.write_bytes(bytes(data))
+    rel = str(largest.relative_to(d / str(step)))
+    message = _refused_in_one_line(capfd, caplog, "differs from the checksum",
+                                   lambda: ckpt.restore(tmp_path / "r", _abstract(cfg), "last"))
+    assert rel in message, message
+    abstract_actor = _abstract(cfg)["sac"].actor
+    with pytest.raises(ckpt.CheckpointError, match=f"corrupt: {rel} differs"):
+        ckpt.restore_part(tmp_path / "r", "['sac'].actor", abstract_actor, "last")
+
+
 def test_an_unfinished_step_directory_is_refused_before_anything_is_written(tmp_path):
     """An empty checkpoints/last/<step> (left by hand or a copy cut short) made orbax refuse
     to save that step only after training up to it, with a metrics row already written."""

@@ -17,6 +17,7 @@ user as a `CheckpointError` naming the path.
 from __future__ import annotations
 
 import concurrent.futures
+import hashlib
 import json
 import math
 import pathlib
@@ -109,6 +110,7 @@ class Checkpointer:
         self._writer = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="jaxuav-checkpoint")
         self._pending: concurrent.futures.Future | None = None
         root = pathlib.Path(run_dir).absolute() / "checkpoints"
+        self._root = root
         opts = dict(enable_async_checkpointing=True, create=True)
         self.last = ocp.CheckpointManager(root / "last", options=ocp.CheckpointManagerOptions(max_to_keep=keep, **opts),
                                           item_names=("state", "meta"))
@@ -164,6 +166,9 @@ class Checkpointer:
             self.best.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta)), force=True)
         self.last.wait_until_finished()
         self.best.wait_until_finished()
+        write_checksums(self._root / "last" / str(step))
+        if is_best:
+            write_checksums(self._root / "best" / str(step))
 
     def _finish_pending(self):
         pending, self._pending = self._pending, None
@@ -209,6 +214,54 @@ def resolve(path, which: str = "best") -> tuple[pathlib.Path, int]:
     if p.name in ("last", "best") and p.parent.name == "checkpoints":
         raise CheckpointError(f"{path}: holds no finished checkpoint")
     raise CheckpointError(f"{path}: not a jaxuav checkpoint (expected a run dir, checkpoints/last|best, or a step dir)")
+
+
+CHECKSUMS = "checksums.json"
+
+
+def _digests(step_dir: pathlib.Path) -> dict[str, str]:
+    """SHA-256 of every file of a step directory but the checksum file, by relative path."""
+    out = {}
+    for f in sorted(step_dir.rglob("*")):
+        if f.is_file() and f.name != CHECKSUMS:
+            h = hashlib.sha256()
+            with f.open("rb") as fh:
+                for block in iter(lambda: fh.read(1 << 20), b""):
+                    h.update(block)
+            out[str(f.relative_to(step_dir))] = h.hexdigest()
+    return out
+
+
+def write_checksums(step_dir: pathlib.Path) -> None:
+    """Record the digests of a finished step directory (`checksums.json`, written whole or not
+    at all), so that a file changed or damaged afterwards is refused by `verify`."""
+    step_dir = pathlib.Path(step_dir)
+    tmp = step_dir / (CHECKSUMS + ".tmp")
+    tmp.write_text(json.dumps({"sha256": _digests(step_dir)}, indent=1, sort_keys=True))
+    tmp.replace(step_dir / CHECKSUMS)
+
+
+def verify(step_dir: pathlib.Path) -> None:
+    """CheckpointError naming the first file of `step_dir` that is missing or differs from its
+    recorded digest. A checkpoint written before checksums were recorded (no checksums.json)
+    passes; files the record does not name are not checked."""
+    step_dir = pathlib.Path(step_dir)
+    file = step_dir / CHECKSUMS
+    if not file.exists():
+        return
+    try:
+        want = json.loads(file.read_text())["sha256"]
+        if not isinstance(want, dict):
+            raise TypeError(type(want).__name__)
+    except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError) as e:
+        raise CheckpointError(f"{file}: checkpoint is corrupt: unreadable checksums ({e})") from None
+    have = _digests(step_dir)
+    for rel, digest in sorted(want.items()):
+        if rel not in have:
+            raise CheckpointError(f"{step_dir}: checkpoint is corrupt: {rel} is missing")
+        if have[rel] != digest:
+            raise CheckpointError(f"{step_dir}: checkpoint is corrupt: {rel} differs from the checksum "
+                                  "recorded when it was written")
 
 
 def has_checkpoint(run_dir) -> bool:
@@ -316,6 +369,7 @@ def _read_state(d: pathlib.Path, step: int, target: dict, state_args) -> dict:
 def restore(path, abstract_tree: dict, which: str = "best") -> tuple[dict, dict]:
     """Restore `(state tree, meta)` against `abstract_tree` (e.g. from `jax.eval_shape`)."""
     d, step = resolve(path, which)
+    verify(d / str(step))
     meta = _checked_meta(d / str(step))
     target = jax.tree.map(ocp.utils.to_shape_dtype_struct, _pack(abstract_tree))
     state = _read_state(d, step, target, ocp.args.StandardRestore(target))
@@ -327,6 +381,7 @@ def restore_part(path, prefix: str, abstract, which: str = "best") -> tuple[Any,
     in the saved tree (`"['sac'].actor"` for the actor's parameters), `abstract` its shapes.
     A policy restored this way needs no trainer, replay or environment state."""
     d, step = resolve(path, which)
+    verify(d / str(step))
     meta = _checked_meta(d / str(step))
     device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
     target = {prefix + k: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device)
