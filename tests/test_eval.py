@@ -29,10 +29,11 @@ def outputs(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("eval")
     scene = tmp / "short.toml"
     scene.write_text(SHORT)
-    cfg = C.preset("cpu_gtrxl", scene=str(scene), num_drones=4, total_steps=4 * 20 * 2, random_steps=40,
+    # The default agent (MLP-SAC) at tiny sizes; eval.py on a GTrXL-SAC run (its memory
+    # carried through the rollout) is checked on tests/data/run_v1 in tests/test_config.py.
+    cfg = C.preset("cpu", scene=str(scene), num_drones=4, total_steps=4 * 20 * 2, random_steps=40, demos=0,
                    replay_size=4 * 64, iters_per_chunk=20, eval_every=1, eval_episodes=4, env=dict(max_steps=40),
-                   net=dict(arch="gtrxl", gtrxl=dict(d_model=16, num_layers=1, num_heads=2)),
-                   sac=dict(batch_size=8, window=4))
+                   net=dict(mlp_hidden=16), sac=dict(batch_size=8))
     runner.fit(cfg, tmp / "run")
     ev = _cli("eval")
     assert ev.main([str(tmp / "run"), "--episodes", "3", "--out", str(tmp / "agent")]) == 0
@@ -199,7 +200,7 @@ def test_eval_writes_every_file(outputs, which):
         from jaxuav.training import checkpoint as ckpt
 
         assert s["meta"]["env_steps"] == ckpt.read_meta(outputs / "run", "best")["env_steps"]
-        assert s["meta"]["config"]["net"]["arch"] == "gtrxl" and s["meta"]["which"] == "best"
+        assert s["meta"]["config"]["net"]["arch"] == "mlp" and s["meta"]["which"] == "best"
     else:
         assert row["success_rate"] == 1.0
     # Every episode in exactly one endings row, ending where its recorded path ends.
@@ -274,8 +275,8 @@ def test_notebooks_execute(outputs, monkeypatch):
     import nbformat
     from nbclient import NotebookClient
 
-    monkeypatch.setenv("JAXUAV_EVAL_DIRS", f"gtrxl={outputs / 'agent'},expert={outputs / 'expert'}")
-    monkeypatch.setenv("JAXUAV_RUNS", f"gtrxl={outputs / 'run'},gtrxl={outputs / 'run'}")
+    monkeypatch.setenv("JAXUAV_EVAL_DIRS", f"mlp={outputs / 'agent'},expert={outputs / 'expert'}")
+    monkeypatch.setenv("JAXUAV_RUNS", f"mlp={outputs / 'run'},mlp={outputs / 'run'}")
     for name in ("trajectories", "training_curves"):
         nb = nbformat.read(ROOT / "notebooks" / f"{name}.ipynb", as_version=4)
         NotebookClient(nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(ROOT)}}).execute()
