@@ -29,9 +29,10 @@ def outputs(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("eval")
     scene = tmp / "short.toml"
     scene.write_text(SHORT)
-    # The default agent (MLP-SAC) at tiny sizes; eval.py on a GTrXL-SAC run (its memory
-    # carried through the rollout) is checked on tests/data/run_v1 in tests/test_config.py.
-    cfg = C.preset("cpu", scene=str(scene), num_drones=4, total_steps=4 * 20 * 2, random_steps=40, demos=0,
+    # The default agent (MLP-SAC, with two expert episodes in every batch's half) at tiny
+    # sizes; eval.py on a GTrXL-SAC run (its memory carried through the rollout) is checked on
+    # tests/data/run_v1 in tests/test_config.py.
+    cfg = C.preset("cpu", scene=str(scene), num_drones=4, total_steps=4 * 20 * 2, random_steps=40, demos=2,
                    replay_size=4 * 64, iters_per_chunk=20, eval_every=1, eval_episodes=4, env=dict(max_steps=40),
                    net=dict(mlp_hidden=16), sac=dict(batch_size=8))
     runner.fit(cfg, tmp / "run")
@@ -56,6 +57,9 @@ def test_eval_records_the_checkpoint_it_restored(outputs):
     assert restored(run, "last") == ("last", last[0] / str(last[1]))
     assert restored(run / "checkpoints" / "best", "last") == ("best", best[0] / str(best[1]))
     assert restored(last[0] / str(last[1]), "best") == ("last", last[0] / str(last[1]))
+    # The run learned from batches half of which were its two expert episodes.
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert rows[-1]["chunk/learning_fraction"] > 0 and np.isfinite(rows[-1]["train/critic_loss"])
     s = json.loads((outputs / "agent" / "summary.json").read_text())
     assert s["meta"]["which"] == "best" and s["meta"]["restored"] == str(best[0] / str(best[1]))
 

@@ -701,7 +701,8 @@ def test_network_sizes_follow_the_config():
 
 def test_demonstrations_are_expert_flights_beside_an_unchanged_run(tmp_path):
     """`demos`: the expert's episodes, drawn from their own key (the run's env, networks and
-    replay are those of the same run without them), reach the goal, and are replayed."""
+    replay are those of the same run without them), reach the goal, and are drawn again
+    identically."""
     scene = tmp_path / "short.toml"
     scene.write_text(SHORT_SCENE)
     small = dict(scene=str(scene), num_drones=2, total_steps=2 * 30, random_steps=8, replay_size=2 * 30,
@@ -730,8 +731,7 @@ def test_demonstrations_are_expert_flights_beside_an_unchanged_run(tmp_path):
     # Drawn again at every start from the seed: a resume replays the same demonstrations.
     again = with_demos.init(key).demos
     assert all(jax.tree.leaves(jax.tree.map(np.array_equal, d, again)))
-    ts, m = with_demos.run_chunk(ts)
-    assert float(m["chunk/learning_fraction"]) > 0.5 and np.isfinite(float(m["train/critic_loss"]))
+    # Training on them, chunk after chunk, is the eval.py fixture's run (tests/test_eval.py).
 
 
 def test_demonstrations_need_a_corridor_env():
