@@ -247,6 +247,10 @@ class FrozenEncoder:
     params: dict
     source: str = ""
 
+    def __post_init__(self):
+        # Built once: `encode` runs in every trace of the env's step.
+        object.__setattr__(self, "_ae", make_autoencoder(self.config))
+
     @property
     def latent(self) -> int:
         return self.config.latent
@@ -256,4 +260,4 @@ class FrozenEncoder:
         return self.config.camera
 
     def encode(self, image):
-        return jax.lax.stop_gradient(make_autoencoder(self.config).encode(self.params, image))
+        return jax.lax.stop_gradient(self._ae.encode(self.params, image))

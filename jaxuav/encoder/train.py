@@ -357,5 +357,6 @@ def load(path) -> tuple[EncoderConfig, Camera, dict]:
 def frozen(path) -> FrozenEncoder:
     """The encoder of a checkpoint (`load`) with its parameters fixed, for an environment to
     encode its frames with (`envs.CorridorEnv(encoder=...)`)."""
-    config, _, params = load(path)
-    return FrozenEncoder(config, params, str(_step_dir(path)))
+    step = _step_dir(path)
+    config, _, params = load(step)
+    return FrozenEncoder(config, params, str(step))
