@@ -1,5 +1,7 @@
 """SAC losses against hand-computed values, and learning on problems with known answers."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -155,6 +157,57 @@ def test_n_step_targets_by_hand():
     np.testing.assert_allclose(np.asarray(y)[[0, 2]], [1 + 0.5 * 20, 3 + 0.5 * 4 + 0.25 * 50])
     # n = 1 is eq. 13: r_t + gamma V(s_{t+1}) at all L - 1 positions.
     np.testing.assert_allclose(S.n_step_targets(r, none, no_last, v, 0.5, 1, 1.0), r[:-1] + 0.5 * v[1:])
+
+
+def test_n_step_bootstraps_name_the_record_each_target_reads():
+    """The same 5 records as above: where each target bootstraps from, and with what discount."""
+    r = jnp.array([1.0, 2.0, 3.0, 4.0, 5.0])
+    term, last = jnp.array([0.0, 1.0, 0.0, 0.0, 0.0]), jnp.array([False, False, True, False, False])
+    scaled, record, discount, boot = S.n_step_bootstraps(r, term, last, 0.5, 2, 10.0)
+    np.testing.assert_allclose(scaled[:2], [10 * (1 + 0.5 * 2), 10 * 2.0])
+    # t = 0 and 1 end in the termination (no bootstrap); t = 2 looks its full two steps ahead.
+    assert record.tolist() == [2, 2, 4] and boot.tolist() == [False, False, True]
+    assert float(discount[2]) == 0.25
+
+
+def test_mlp_targets_from_the_bootstrap_records_equal_the_whole_window():
+    """An MLP's critic loss runs its target networks at the one record each target reads, not
+    all 11: the loss and its gradient are those of the pass over the whole window."""
+    spec = NetworkSpec(NetworkConfig(arch="mlp", mlp_hidden=32), mem_len=1, ff_dim=4, action_dim=3)
+    nets = make_networks(spec)
+    assert nets.memoryless
+    cfg = SACConfig(gamma=0.9, n_step=10, reward_scale=10.0)
+    length, batch = 11, 8
+    k = jax.random.split(jax.random.PRNGKey(3), 6)
+    obs = {"state": jax.random.normal(k[0], (batch, length, 10))}
+    window = {"obs": obs, "action": jax.random.uniform(k[1], (batch, length, 3), minval=-1, maxval=1),
+              "reward": jax.random.normal(k[2], (batch, length)),
+              # an end somewhere in most windows: terminations and truncations at random records
+              "terminated": (jax.random.uniform(k[3], (batch, length)) < 0.08).astype(jnp.float32),
+              "last": jax.random.uniform(k[4], (batch, length)) < 0.08,
+              "first": jnp.zeros((batch, length), bool)}
+    window["last"] = window["last"].at[:, 0].set(False)
+    one = jax.tree.map(lambda x: x[0], window)
+    actor = nets.actor_init(k[5], one["obs"])
+    critic = nets.critic_init(k[5], one["obs"], one["action"])
+    target = jax.tree.map(lambda x: 0.9 * x, critic)
+    keys = jax.random.split(jax.random.PRNGKey(7), batch)
+
+    def loss(nets, critic):
+        out = jax.vmap(lambda w, key: S.critic_loss(nets, cfg, 2.0, critic, target, actor, jnp.log(0.3), w, key))(
+            window, keys)
+        return jnp.sum(out[0]), out[1]
+
+    compiled = {name: jax.jit(jax.value_and_grad(lambda c, n=n: loss(n, c), has_aux=True)).lower(critic).compile()
+                for name, n in (("bootstrap", nets), ("whole", dataclasses.replace(nets, memoryless=False)))}
+    (l1, aux1), g1 = compiled["bootstrap"](critic)
+    (l0, aux0), g0 = compiled["whole"](critic)
+    assert float(l1) == pytest.approx(float(l0), rel=1e-5) and float(l0) > 0
+    np.testing.assert_allclose(aux1["target_q"], aux0["target_q"], rtol=1e-5, atol=1e-5)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6), g1, g0)
+    # The loss and its gradient cost under half the whole window's (XLA's own count).
+    flops = {name: c.cost_analysis()["flops"] for name, c in compiled.items()}
+    assert flops["bootstrap"] < 0.5 * flops["whole"], flops
 
 
 def test_n_step_critic_fits_the_positions_with_their_full_lookahead():

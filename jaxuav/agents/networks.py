@@ -522,9 +522,15 @@ def sample_action(key, mean, log_std, v_max):
     log pi(a) = sum_i [log N(u_i; mean_i, std_i) - log v_max_i - log(1 - tanh(u_i)^2)].
     mean, log_std [..., A]; v_max scalar or [A] (dynamic) -> (action [..., A], log_prob [...]).
     """
+    eps = jax.random.normal(key, jnp.shape(mean), jnp.float32)
+    return squashed_gaussian(eps, mean, log_std, v_max)
+
+
+def squashed_gaussian(eps, mean, log_std, v_max):
+    """`sample_action` for given standard-normal draws `eps` [..., A]: a caller that needs the
+    sample at a few of many positions draws the noise of all of them and keeps those."""
     mean = jnp.asarray(mean, jnp.float32)
     log_std = jnp.asarray(log_std, jnp.float32)
-    eps = jax.random.normal(key, mean.shape, jnp.float32)
     u = mean + jnp.exp(log_std) * eps
     gaussian = -0.5 * eps**2 - log_std - 0.5 * np.log(2.0 * np.pi)
     # log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)), stable where tanh saturates.
@@ -559,6 +565,9 @@ class Networks:
     # With actor_reads_critic_cnn: (actor_params, critic_params) -> actor_params whose CNN is
     # the critics'.
     sync_actor_cnn: Callable[..., Any] | None = None
+    # Every output at a record reads that record alone (the MLP): a loss may run the networks
+    # on the records it needs instead of the whole window.
+    memoryless: bool = False
 
 
 NUM_CRITICS = 2
@@ -656,6 +665,7 @@ def make_networks(config: NetworkSpec) -> Networks:
         deterministic_action=deterministic_action,
         critic_features=critic_features,
         sync_actor_cnn=sync_actor_cnn if config.net.actor_reads_critic_cnn else None,
+        memoryless=config.net.arch == "mlp",
     )
 
 

@@ -59,7 +59,7 @@ import numpy as np
 import optax
 from flax import struct
 
-from jaxuav.agents.networks import Networks
+from jaxuav.agents.networks import Networks, squashed_gaussian
 from jaxuav.fields import check, dynamic, static
 
 LR_SCHEDULES = ("constant", "exponential")
@@ -179,34 +179,55 @@ def _position_weights(last, burn_in: int):
     return n / jnp.maximum(jnp.sum(n), 1.0)
 
 
-def n_step_targets(reward, terminated, last, value, gamma, n_step: int, scale):
-    """[L - n_step] critic targets y_t of eq. 13 (n_step = 1) or its n-step form (module
-    docstring) for positions t < L - n_step of one sequence of L records; `value` [L] is
-    V(s_j) = min_i Qbar_i(s_j, a'_j) - alpha log pi(a'_j | s_j) at every record.
-
-    Selects, not products, so a non-finite V at a record no target reaches (the final
-    observation after a termination, a void record past an episode's end) stays out.
-    """
+def n_step_bootstraps(reward, terminated, last, gamma, n_step: int, scale):
+    """What the [L - n_step] targets of `n_step_targets` need besides V, for positions
+    t < L - n_step of one sequence of L records: (c times the discounted reward sum [F], the
+    record j + m each bootstraps from [F] int32, its discount gamma^m [F], whether it
+    bootstraps at all [F] bool: not where the episode terminated first)."""
     fitted = critic_positions(reward.shape[0], n_step)
     t = jnp.arange(fitted)
     ret = jnp.zeros(fitted, jnp.float32)
-    y = jnp.zeros(fitted, jnp.float32)
+    scaled = jnp.zeros(fitted, jnp.float32)
+    record = jnp.zeros(fitted, jnp.int32)
+    discount = jnp.zeros(fitted, jnp.float32)
+    boot = jnp.zeros(fitted, bool)
     going = jnp.ones(fitted, bool)
     for k in range(n_step):
         j = t + k  # the step from record j to j + 1; j + 1 <= L - 1 for every k < n_step
         ret = ret + jnp.where(going, gamma**k * reward[j], 0.0)
         ended = terminated[j] > 0
         stop = going & (ended | (last[j + 1] > 0) | (k == n_step - 1))
-        bootstrap = jnp.where(ended, 0.0, gamma ** (k + 1) * value[j + 1])
-        y = jnp.where(stop, scale * ret + bootstrap, y)
+        scaled = jnp.where(stop, scale * ret, scaled)
+        record = jnp.where(stop, j + 1, record)
+        discount = jnp.where(stop, gamma ** (k + 1), discount)
+        boot = jnp.where(stop, ~ended, boot)
         going = going & ~stop
-    return y
+    return scaled, record, discount, boot
+
+
+def _targets(scaled, discount, boot, value_at_record):
+    """y = c sum + gamma^m V(s_{t+m}) where the target bootstraps, from V at its record.
+
+    Selects, not products, so a non-finite V at a record no target reaches (the final
+    observation after a termination, a void record past an episode's end) stays out."""
+    return scaled + jnp.where(boot, discount * value_at_record, 0.0)
+
+
+def n_step_targets(reward, terminated, last, value, gamma, n_step: int, scale):
+    """[L - n_step] critic targets y_t of eq. 13 (n_step = 1) or its n-step form (module
+    docstring) for positions t < L - n_step of one sequence of L records; `value` [L] is
+    V(s_j) = min_i Qbar_i(s_j, a'_j) - alpha log pi(a'_j | s_j) at every record."""
+    scaled, record, discount, boot = n_step_bootstraps(reward, terminated, last, gamma, n_step, scale)
+    return _targets(scaled, discount, boot, value[record])
 
 
 def critic_loss(nets: Networks, cfg: SACConfig, v_max, critic, target, actor, log_alpha, window, key):
     """Eq. 12-13 on one window, fitted at positions burn_in <= t < L - n_step; returns
     (loss, aux)."""
     obs, act, first = window["obs"], window["action"], window["first"]
+    if nets.memoryless and nets.sync_actor_cnn is None:
+        y = _memoryless_targets(nets, cfg, v_max, target, actor, log_alpha, window, key)
+        return _fitted_loss(nets, cfg, critic, obs, act, first, window["last"], y)
     target_obs = obs
     if nets.sync_actor_cnn is not None:  # actor_reads_critic_cnn
         # The online CNN once over the window: the fitted positions train it, and the actor
@@ -222,11 +243,32 @@ def critic_loss(nets: Networks, cfg: SACConfig, v_max, critic, target, actor, lo
     v_next = jnp.min(q_next, axis=0) - alpha * logp_next
     y = n_step_targets(window["reward"], window["terminated"], window["last"], v_next, cfg.gamma,
                        cfg.n_step, cfg.reward_scale)
+    return _fitted_loss(nets, cfg, critic, obs, act, first, window["last"], y)
+
+
+def _memoryless_targets(nets: Networks, cfg: SACConfig, v_max, target, actor, log_alpha, window, key):
+    """`critic_loss`'s targets for networks without memory (the MLP), with V run at the records
+    the targets bootstrap from (one per fitted position) instead of all L: an MLP's V at a
+    record reads that record alone, so the numbers are those of V over the whole window (the
+    same noise draws included) for 1/L of the target pass (at n-step 10, L = 11)."""
+    scaled, record, discount, boot = n_step_bootstraps(window["reward"], window["terminated"], window["last"],
+                                                       cfg.gamma, cfg.n_step, cfg.reward_scale)
+    at = jax.tree.map(lambda x: x[record], window)
+    mean, log_std = nets.actor_window(actor, at["obs"], at["first"])
+    eps = jax.random.normal(key, window["action"].shape, jnp.float32)[record]
+    a_next, logp_next = squashed_gaussian(eps, mean, log_std, v_max)
+    q_next = nets.critic_two_stream(target, at["obs"], at["action"], a_next, at["first"])  # [2, F]
+    v_next = jnp.min(q_next, axis=0) - jnp.exp(log_alpha) * logp_next
+    return _targets(scaled, discount, boot, v_next)
+
+
+def _fitted_loss(nets: Networks, cfg: SACConfig, critic, obs, act, first, last, y):
+    """Eq. 12's loss and its aux at the fitted positions of one window, against targets y."""
     y = jax.lax.stop_gradient(y)
     # The networks are causal, so Q at the fitted positions needs only the records up to them.
     fitted = y.shape[0]
     q = nets.critic_window(critic, _head(obs, fitted), act[:fitted], first[:fitted])  # [2, L - n_step]
-    valid = _fitted(window["last"][:fitted], cfg.burn_in)
+    valid = _fitted(last[:fitted], cfg.burn_in)
     err = q - y[None]
     loss = 0.5 * jnp.sum(jax.vmap(lambda e: _masked_mean(e * e, valid))(err))
     return loss, {"q": _masked_mean(jnp.mean(q, axis=0), valid), "target_q": _masked_mean(y, valid)}
