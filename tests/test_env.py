@@ -1,5 +1,7 @@
 """CorridorEnv: hand-computed rewards, collision vs MuJoCo, episode rules, no retracing."""
 
+import re
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -392,3 +394,27 @@ size = [1.0, 0.5, 1.0]
     assert 8.0 <= p[3, 1] < 8.04 and -0.04 < clear[3] < 0.0
     # r2 scores the flight up to the event: |p_t - p_{t-1}| / ||d||, d = (0, 8, 1).
     np.testing.assert_allclose(r2, np.linalg.norm(p - np.asarray(p0), axis=1) / np.hypot(8.0, 1.0), rtol=1e-4)
+
+
+@pytest.mark.parametrize("shape", [(), (1,), (2,), (4,), (3, 1)])
+def test_action_shape_is_refused_at_trace_time(env1, shape):
+    """Nothing is compiled: the shape is checked while `step` is traced, in every entry point
+    (vmapped, and through AutoReset, which steps the physics itself)."""
+    auto = E.AutoReset(env1)
+    key = jax.random.PRNGKey(0)
+    s, s_auto = jax.eval_shape(env1.reset, key), jax.eval_shape(auto.reset, key)
+    message = re.escape(f"CorridorEnv.step: action has shape {shape}, expected (3,) (vx, vy, vz in m/s")
+    with pytest.raises(ValueError, match=message):
+        jax.eval_shape(env1.step, s, jnp.zeros(shape))
+    with pytest.raises(ValueError, match=message):
+        jax.eval_shape(auto.step, s_auto, jnp.zeros(shape))
+    batched = jax.tree.map(lambda x: jax.ShapeDtypeStruct((2,) + x.shape, x.dtype), s)
+    with pytest.raises(ValueError, match=message):
+        jax.eval_shape(jax.vmap(env1.step), batched, jnp.zeros((2,) + shape))
+
+
+def test_action_of_shape_3_passes(env1):
+    s = jax.eval_shape(env1.reset, jax.random.PRNGKey(0))
+    out = jax.eval_shape(env1.step, s, jnp.zeros(3))
+    assert out.reward.shape == () and out.obs["state"].shape == (10,)
+

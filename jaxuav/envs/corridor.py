@@ -39,7 +39,8 @@ is checked, so a 0.2 s decision cannot tunnel through a 0.2 m wall, and the firs
 with an event ends the episode there: the terminal state is the drone at that substep (at
 the contact, not 0.2 s of flight past it), the reward scores the flight up to it, and a
 contact or limit in the same substep as the goal crossing is a failure.
-`done` is termination or truncation; `info['truncation']` says which, as in brax.
+`done` is termination or truncation; `info['truncation']` says which, as in brax. An action
+whose shape is not (3,) is refused when `step` is traced.
 
 Collision is exact, not MJX contacts: the drone is a sphere, and every static geom is a
 plane, box, capsule or sphere with an exact signed distance, so "touching" is
@@ -123,6 +124,22 @@ class EpisodeStats:
         # A finite "no geom seen yet" clearance keeps metrics JSON-safe and NaN checks quiet.
         return cls(steps=jnp.int32(0), ret=f, path_length=f, min_clearance=jnp.float32(1e3),
                    passed=jnp.int32(0), success=f, collision=f)
+
+
+ACTION_SHAPE = (3,)
+
+
+def check_action_shape(action) -> None:
+    """Raise ValueError unless `action` (one drone's, inside any vmap) has shape (3,).
+
+    A static check, run when `step` is traced: (1,) and () would otherwise broadcast to all
+    three axes without a word, and (2,), (4,) or (3, 1) fail deep in the PID with a message
+    that never names the action.
+    """
+    shape = tuple(jnp.shape(action))
+    if shape != ACTION_SHAPE:
+        raise ValueError(f"CorridorEnv.step: action has shape {shape}, expected {ACTION_SHAPE} "
+                         "(vx, vy, vz in m/s: the velocity command of paper eq. 24)")
 
 
 def _where(c, a, b):
@@ -247,6 +264,7 @@ class CorridorEnv(Env):
 
     def step_physics(self, state: State, action) -> State:
         """Advance one decision (K substeps) and score it; `obs` is left for `observe`."""
+        check_action_shape(action)
         cfg, world, rp = self.config, self.world, self.config.rewards
         info = state.info
         layout = info["layout"]
