@@ -417,4 +417,104 @@ def test_action_of_shape_3_passes(env1):
     s = jax.eval_shape(env1.reset, jax.random.PRNGKey(0))
     out = jax.eval_shape(env1.step, s, jnp.zeros(3))
     assert out.reward.shape == () and out.obs["state"].shape == (10,)
+    assert out.metrics["episode/non_finite"].shape == ()
 
+
+def test_non_finite_observation_ends_the_episode(env1):
+    """A drone state whose S1 is NaN (as a broken encoder's latent would be) ends the
+    episode in `observe`: terminated, reward r5's -2, the observation zeroed."""
+    s = env1.reset_physics(jax.random.PRNGKey(0))
+    ep = s.info["episode"].replace(steps=jnp.int32(7), ret=jnp.float32(3.5))
+    s = s.replace(reward=jnp.float32(0.5), info={**s.info, "first": jnp.float32(0.0), "episode": ep})
+    nan = s.replace(pipeline_state=s.pipeline_state.replace(
+        data=s.pipeline_state.data.replace(qvel=s.pipeline_state.data.qvel.at[1].set(jnp.nan))))
+    observe = jax.jit(env1.observe)
+    good, bad = observe(s), observe(nan)
+    assert float(good.done) == 0.0 and float(good.metrics["episode/non_finite"]) == 0.0
+    np.testing.assert_array_equal(np.asarray(good.obs["state"]), np.asarray(env1.state_obs(s.pipeline_state)))
+    assert float(bad.done) == 1.0 and float(bad.info["truncation"]) == 0.0
+    assert float(bad.reward) == -2.0 and float(bad.metrics["reward/r5"]) == -2.0
+    np.testing.assert_array_equal(np.asarray(bad.obs["state"]), np.zeros(10))
+    assert float(bad.metrics["episode/non_finite"]) == 1.0 and float(bad.metrics["episode/collision"]) == 0.0
+    # This step's 0.5 is replaced by the penalty in the return, not added to it.
+    assert float(bad.metrics["episode/return"]) == pytest.approx(3.5 - 0.5 - 2.0)
+    assert int(bad.info["episode"].steps) == 7
+
+
+@pytest.fixture(scope="module")
+def guarded_step(env1):
+    """One compiled program for five drones: AutoReset(env1).step, and beside it the same
+    decision through `fly_and_score` (the step without the NaN guard) with its S1."""
+    auto = E.AutoReset(env1)
+
+    def both(s, a):
+        inner = s.replace(info={k: v for k, v in s.info.items() if k != "reset_key"})
+        bare, non_finite = env1.fly_and_score(inner, a)
+        return auto.step(s, a), bare, env1.state_obs(bare.pipeline_state), non_finite
+
+    reset = jax.jit(jax.vmap(auto.reset))
+    return reset(jax.random.split(jax.random.PRNGKey(5), 5)), jax.jit(jax.vmap(both))
+
+
+@pytest.mark.slow
+def test_non_finite_action_or_state_ends_the_episode_as_a_failure(guarded_step):
+    s0, step = guarded_step
+    nan, inf = np.nan, np.inf
+    actions = jnp.array([[0.0, 1.0, 0.0], [nan, nan, nan], [0.0, inf, 0.0], [-inf, 0.5, nan], [0.0, 1.0, 0.0]])
+    # The last drone's body rates (1e20 rad/s) are finite, but not what it flies on from:
+    # the gyroscopic term w x Jw overflows within the first substep.
+    d = s0.pipeline_state.data
+    s0 = s0.replace(pipeline_state=s0.pipeline_state.replace(data=d.replace(qvel=d.qvel.at[4, 3].set(1e20))))
+    s1, _, _, flagged = step(s0, actions)
+    np.testing.assert_array_equal(np.asarray(flagged), [False, True, True, True, True])
+    np.testing.assert_array_equal(np.asarray(s1.done), [0, 1, 1, 1, 1])
+    np.testing.assert_array_equal(np.asarray(s1.info["truncation"]), 0)
+    np.testing.assert_array_equal(np.asarray(s1.metrics["episode/non_finite"]), [0, 1, 1, 1, 1])
+    np.testing.assert_array_equal(np.asarray(s1.metrics["episode/collision"]), 0)
+    np.testing.assert_array_equal(np.asarray(s1.metrics["episode/success"]), 0)
+    # Finite, the crash penalty (r5) alone, and the return is that penalty.
+    np.testing.assert_array_equal(np.asarray(s1.reward)[1:], -2.0)
+    np.testing.assert_array_equal(np.asarray(s1.metrics["reward/r5"])[1:], -2.0)
+    np.testing.assert_array_equal(np.asarray(s1.metrics["episode/return"])[1:], -2.0)
+    for n in ("r1", "r2", "r3", "r4"):
+        np.testing.assert_array_equal(np.asarray(s1.metrics[f"reward/{n}"])[1:], 0.0)
+    assert np.isfinite(np.asarray(s1.reward)).all() and np.isfinite(np.asarray(s1.obs["state"])).all()
+    # The terminal state is the drone before the decision, so nothing NaN is handed on.
+    np.testing.assert_array_equal(np.asarray(s1.obs["state"])[1:4], np.asarray(s0.obs["state"])[1:4])
+    np.testing.assert_array_equal(np.asarray(s1.pipeline_state.data.qpos)[1:],
+                                  np.asarray(s0.pipeline_state.data.qpos)[1:])
+    for leaf in jax.tree.leaves((s1.pipeline_state.data.qpos, s1.pipeline_state.data.qvel[:4], s1.pipeline_state.motor,
+                                 s1.pipeline_state.u, s1.pipeline_state.pid, s1.info["command"], s1.metrics)):
+        assert np.isfinite(np.asarray(leaf)).all()
+    # The next step is a clean reset for the ended drones; the first flies on.
+    s2, _, _, _ = step(s1, actions.at[1:].set(0.0))
+    np.testing.assert_array_equal(np.asarray(s2.info["first"]), [0, 1, 1, 1, 1])
+    np.testing.assert_array_equal(np.asarray(s2.done), 0)
+    np.testing.assert_array_equal(np.asarray(s2.metrics["episode/non_finite"]), 0)
+    np.testing.assert_array_equal(np.asarray(s2.info["episode"].steps), [2, 0, 0, 0, 0])
+    for leaf in jax.tree.leaves((s2.obs, s2.pipeline_state.data.qpos, s2.pipeline_state.data.qvel, s2.pipeline_state.pid)):
+        assert np.isfinite(np.asarray(leaf)).all()
+
+
+@pytest.mark.slow
+def test_finite_steps_are_exactly_those_without_the_guard(guarded_step):
+    """Over eight decisions (a wall crash, an AutoReset, flights forward and back) every
+    finite step equals `fly_and_score`'s bit for bit: the guard selects, it never rounds."""
+    s, step = guarded_step
+    actions = jnp.array([[0.0, 2.0, 0.0], [-2.0, 0.0, 0.0], [0.7, -0.4, -0.2], [1.5, 1.5, 0.5], [0.0, 0.3, -1.0]])
+    compared = crashed = 0
+    for t in range(8):
+        nxt, bare, bare_obs, flagged = step(s, actions * (1.0 - 0.1 * t))
+        flew = np.asarray(s.done) == 0
+        assert not np.asarray(flagged).any()
+        for got, want in [(nxt.pipeline_state.data.qpos, bare.pipeline_state.data.qpos),
+                          (nxt.pipeline_state.data.qvel, bare.pipeline_state.data.qvel),
+                          (nxt.pipeline_state.pid.vel_int, bare.pipeline_state.pid.vel_int),
+                          (nxt.reward, bare.reward), (nxt.done, bare.done), (nxt.info["truncation"], bare.info["truncation"]),
+                          (nxt.info["clearance"], bare.info["clearance"]), (nxt.obs["state"], bare_obs),
+                          *[(nxt.metrics[k], bare.metrics[k]) for k in bare.metrics]]:
+            np.testing.assert_array_equal(np.asarray(got)[flew], np.asarray(want)[flew])
+        compared += int(flew.sum())
+        crashed += int(np.sum(np.asarray(nxt.metrics["episode/collision"])[flew]))
+        s = nxt
+    assert compared >= 30 and crashed >= 1

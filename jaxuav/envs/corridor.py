@@ -25,7 +25,7 @@ Reward (paper eqs. 25-30; `jaxuav/envs/rewards.py`), each term in `metrics['rewa
          writes it (`RewardParams.r2_progress` = 1: the decrease of ||p - d|| instead)
     r3 = 0.03 v_y if v_y > 0 else -0.1
     r4 = -0.1 if ||v|| < v_min else 0
-    r5 = -2 on collision
+    r5 = -2 on collision (and on a non-finite action or state, see Episode)
 plus an optional safety penalty (off by default) when the clearance to the obstacles falls
 below d_safe (paper eq. 31's safety margin over obstacles i = 1..N_b; that clearance is the
 episode's `min_clearance`, always reported). `info['clearance']` is the distance to the
@@ -41,6 +41,13 @@ the contact, not 0.2 s of flight past it), the reward scores the flight up to it
 contact or limit in the same substep as the goal crossing is a failure.
 `done` is termination or truncation; `info['truncation']` says which, as in brax. An action
 whose shape is not (3,) is refused when `step` is traced.
+
+A non-finite action, or a drone state (p, v, q, w, motors, integrators) or observation that
+stops being finite, terminates too, as a failure (`metrics['episode/non_finite']`): without
+this a NaN fails every comparison above, so the episode would fly on as NaN until it was
+truncated and bootstrapped from. Its terminal state is the drone before the decision (finite
+observation, finite reward: r5's crash penalty), so nothing NaN reaches the replay or the
+next reset.
 
 Collision is exact, not MJX contacts: the drone is a sphere, and every static geom is a
 plane, box, capsule or sphere with an exact signed distance, so "touching" is
@@ -117,13 +124,14 @@ class EpisodeStats:
     passed: jax.Array
     success: jax.Array
     collision: jax.Array
+    non_finite: jax.Array
 
     @classmethod
     def zeros(cls):
         f = jnp.float32(0.0)
         # A finite "no geom seen yet" clearance keeps metrics JSON-safe and NaN checks quiet.
         return cls(steps=jnp.int32(0), ret=f, path_length=f, min_clearance=jnp.float32(1e3),
-                   passed=jnp.int32(0), success=f, collision=f)
+                   passed=jnp.int32(0), success=f, collision=f, non_finite=f)
 
 
 ACTION_SHAPE = (3,)
@@ -140,6 +148,12 @@ def check_action_shape(action) -> None:
     if shape != ACTION_SHAPE:
         raise ValueError(f"CorridorEnv.step: action has shape {shape}, expected {ACTION_SHAPE} "
                          "(vx, vy, vz in m/s: the velocity command of paper eq. 24)")
+
+
+def _all_finite(*xs):
+    """One bool: every element of every array in `xs` (pytrees allowed) is finite."""
+    leaves = [x for x in jax.tree.leaves(xs) if jnp.issubdtype(jnp.result_type(x), jnp.inexact)]
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
 
 
 def _where(c, a, b):
@@ -263,8 +277,26 @@ class CorridorEnv(Env):
         return jnp.min(obstacles, axis=-1) if obstacles.shape[-1] else jnp.full(distances.shape[:-1], 1e3)
 
     def step_physics(self, state: State, action) -> State:
-        """Advance one decision (K substeps) and score it; `obs` is left for `observe`."""
+        """Advance one decision (K substeps) and score it; `obs` is left for `observe`.
+
+        A non-finite action or flight ends the episode as a failure (`_end_non_finite`) with
+        the drone as it was before the decision, the last state known finite, so neither the
+        observation nor the replay nor the next reset sees a NaN; the episode's path,
+        clearance and passes stay those of the flight up to it. A finite step is
+        `fly_and_score`'s, unchanged.
+        """
         check_action_shape(action)
+        stepped, non_finite = self.fly_and_score(state, action)
+        failed = self._end_non_finite(
+            stepped.replace(pipeline_state=state.pipeline_state,
+                            info={**stepped.info, "command": jnp.zeros(3, jnp.float32),
+                                  "clearance": state.info["clearance"],
+                                  "episode": state.info["episode"].replace(steps=stepped.info["episode"].steps)}))
+        return _where(non_finite, failed, stepped)
+
+    def fly_and_score(self, state: State, action):
+        """One decision as flown, with no guard against NaN: (the stepped state, whether
+        anything in it is not finite). `step_physics` is this wherever the flag is False."""
         cfg, world, rp = self.config, self.world, self.config.rewards
         info = state.info
         layout = info["layout"]
@@ -314,6 +346,7 @@ class CorridorEnv(Env):
             passed=passed,
             success=success.astype(jnp.float32),
             collision=collision.astype(jnp.float32),
+            non_finite=jnp.float32(0.0),
         )
         info = {
             **info,
@@ -323,7 +356,7 @@ class CorridorEnv(Env):
             "clearance": clear,
             "episode": ep,
         }
-        return state.replace(
+        stepped = state.replace(
             pipeline_state=drone,
             obs={},
             reward=reward.astype(jnp.float32),
@@ -333,6 +366,35 @@ class CorridorEnv(Env):
             info=info,
         )
 
+        # NaN fails every comparison above, so a non-finite flight raises no event and would
+        # fly on as NaN to the step limit. It is checked over the substeps flown (an event
+        # before it ends the episode as that event) and on the drone handed on (its motors, u
+        # and integrators are the decision's end).
+        flown_finite = (jnp.all(jnp.isfinite(trace.pos), -1) & jnp.all(jnp.isfinite(trace.vel), -1)
+                        & jnp.all(jnp.isfinite(trace.quat), -1) & jnp.all(jnp.isfinite(trace.rates), -1))
+        non_finite = (~_all_finite(command) | jnp.any(flown & ~flown_finite)
+                      | ~_all_finite(drone.data.qpos, drone.data.qvel, drone.motor, drone.u, drone.pid))
+        return stepped, non_finite
+
+    def _end_non_finite(self, s: State) -> State:
+        """`s` ended as a non-finite failure: terminated (not truncated), success and
+        collision 0, `episode/non_finite` 1, and its reward replaced by r5's crash penalty.
+
+        The crash penalty because a state that is not finite is a lost vehicle, as a crash is:
+        no cheaper a way out of an episode than hitting a wall (a policy gains nothing by
+        reaching it), and finite, so the critic's target stays finite. `s.info['episode']`
+        holds the statistics to end with, its return not yet counting this step; `s.reward`
+        is discarded.
+        """
+        rp = self.config.rewards
+        penalty = jnp.asarray(rp.collision_penalty, jnp.float32)
+        terms = jnp.zeros(len(REWARD_TERMS), jnp.float32).at[REWARD_TERMS.index("r5")].set(penalty)
+        f0, f1 = jnp.float32(0.0), jnp.float32(1.0)
+        ep = s.info["episode"]
+        ep = ep.replace(ret=ep.ret + penalty, success=f0, collision=f0, non_finite=f1)
+        return s.replace(reward=penalty, done=f1, metrics=self._metrics(terms, ep, f0, f0),
+                         info={**s.info, "truncation": f0, "episode": ep})
+
     def _metrics(self, terms, ep: EpisodeStats, truncated, flown_s):
         """The episode's metrics after a decision; `flown_s` is its time up to the substep
         the decision ended at (the goal crossing's, not the decision's end)."""
@@ -341,6 +403,7 @@ class CorridorEnv(Env):
             "episode/return": ep.ret,
             "episode/success": ep.success,
             "episode/collision": ep.collision,
+            "episode/non_finite": ep.non_finite,
             "episode/timeout": truncated,
             "episode/steps": ep.steps.astype(jnp.float32),
             "episode/time_to_goal": jnp.where(ep.success > 0, flown_s, 0.0).astype(jnp.float32),
@@ -375,7 +438,15 @@ class CorridorEnv(Env):
                 obs["image"] = image
             else:
                 obs["state"] = jnp.concatenate([obs["state"], self.encoder.encode(image).astype(jnp.float32)])
-        return state.replace(obs=obs)
+        # S1 is finite wherever the drone is (`step_physics` ends an episode before it is
+        # not); the latent of an encoder is not, so a non-finite vector ends the episode here,
+        # zeroed so that no NaN reaches the networks. A finite one passes unchanged.
+        finite = _all_finite(obs["state"])
+        obs["state"] = jnp.where(finite, obs["state"], 0.0)
+        state = state.replace(obs=obs)
+        ep = state.info["episode"]
+        failed = self._end_non_finite(state.replace(info={**state.info, "episode": ep.replace(ret=ep.ret - state.reward)}))
+        return _where(finite, state, failed)
 
     def euler(self, state: State):
         return quat_to_euler(flight.quaternion(state.pipeline_state))
