@@ -142,6 +142,11 @@ def test_endings_group_episodes_by_outcome_and_next_obstacle():
     assert evaluate.ending_line("env1", rows[0], 4) == (
         "env1: 2 of 4 ended in a collision before obstacle 3 (window), at x 0.05, y 23.75, z 2.45 on average")
     assert evaluate.ending_line("env1", rows[1], 4).startswith("env1: 1 of 4 ended in a success after the last obstacle")
+    # An episode ended by a NaN action or state is its own outcome, not a timeout or "other".
+    nan_rec = {**rec, "final": {**final, "episode/timeout": np.zeros(4), "episode/non_finite": np.array([0, 0, 0, 1.0])}}
+    (row,) = [r for r in evaluate.endings(nan_rec, env1) if r["outcome"] == "non-finite state"]
+    assert row["episodes"] == 1 and row["next_obstacle"] == 2 and row["end_mean"] == [1.0, 15.0, 1.0]
+    assert evaluate.ending_line("env1", row, 4).startswith("env1: 1 of 4 ended in a non-finite state before obstacle 2")
 
 
 def test_jerk_leaves_out_the_partial_last_step_of_a_terminated_episode():
@@ -188,7 +193,9 @@ def test_eval_writes_every_file(outputs, which):
               "pitch_std_deg", "obstacles_passed_mean"):
         assert k in row, k
     assert row["episodes"] == 3
-    assert abs(row["success_rate"] + row["collision_rate"] + row["timeout_rate"] + row["other_termination_rate"] - 1) < 1e-6
+    assert row["non_finite_rate"] == 0.0
+    assert abs(row["success_rate"] + row["collision_rate"] + row["timeout_rate"] + row["non_finite_rate"]
+               + row["other_termination_rate"] - 1) < 1e-6
     z = np.load(d / "trajectories.npz")
     steps = 40 if which == "agent" else 60
     assert z["short.pos"].shape == (3, steps + 1, 3) and z["short.euler"].shape == (3, steps + 1, 3)

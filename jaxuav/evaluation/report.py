@@ -68,6 +68,11 @@ def trajectories(rec) -> dict:
             "euler": full(euler0, euler)}
 
 
+def _non_finite(f) -> np.ndarray:
+    """Episodes ended by a NaN or infinite action or state; none where `f` predates the metric."""
+    return np.asarray(f.get("episode/non_finite", np.zeros_like(f["episode/success"]))) > 0
+
+
 def summarize(rec, env: CorridorEnv) -> dict:
     """The paper's test statistics over the episodes of one scene flown in `env`, with their
     `endings`."""
@@ -76,6 +81,7 @@ def summarize(rec, env: CorridorEnv) -> dict:
     success = f["episode/success"] > 0
     collision = f["episode/collision"] > 0
     timeout = f["episode/timeout"] > 0
+    non_finite = _non_finite(f)
     tr = trajectories(rec)
     vel = tr["vel"]
     speed = np.linalg.norm(vel, axis=-1)
@@ -99,7 +105,8 @@ def summarize(rec, env: CorridorEnv) -> dict:
         "success_rate": float(success.mean()),
         "collision_rate": float(collision.mean()),
         "timeout_rate": float(timeout.mean()),
-        "other_termination_rate": float((~success & ~collision & ~timeout).mean()),
+        "non_finite_rate": float(non_finite.mean()),
+        "other_termination_rate": float((~success & ~collision & ~timeout & ~non_finite).mean()),
         "time_to_goal_mean_s": float(ttg.mean()) if ttg.size else None,
         "time_to_goal_p95_s": float(np.percentile(ttg, 95)) if ttg.size else None,
         # over successes, like time to goal: a crash cut short is not a shorter path
@@ -129,7 +136,8 @@ def endings(rec, scene) -> list[dict]:
     f = rec["final"]
     outcome = np.where(f["episode/success"] > 0, "success",
                        np.where(f["episode/collision"] > 0, "collision",
-                                np.where(f["episode/timeout"] > 0, "timeout", "other")))
+                                np.where(_non_finite(f), "non-finite state",
+                                         np.where(f["episode/timeout"] > 0, "timeout", "other"))))
     passed = np.asarray(f["episode/obstacles_passed"]).round().astype(int)
     end = rec["pos"][np.arange(passed.size), rec["end_step"]]
     far = np.asarray(rec["layouts"].obstacle_y)[..., 1].reshape(passed.size, -1)  # [episodes, N_b], file order

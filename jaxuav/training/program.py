@@ -60,7 +60,10 @@ from jaxuav.sim import scene
 from jaxuav.training import replay as R
 from jaxuav.training.config import Derived, TrainConfig, derive
 
-EPISODE_KEYS = ("return", "success", "collision", "steps", "obstacles_passed", "path_length", "min_clearance")
+# Each is the mean over the episodes that ended in a chunk (metrics.jsonl); an env without one
+# reports 0. `non_finite`: episodes ended by a NaN or infinite action or state.
+EPISODE_KEYS = ("return", "success", "collision", "non_finite", "steps", "obstacles_passed", "path_length",
+                "min_clearance")
 
 
 class DictObs(Wrapper):
