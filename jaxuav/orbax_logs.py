@@ -16,12 +16,15 @@ import warnings
 
 @contextlib.contextmanager
 def quiet_read_only():
-    """Drop orbax's warnings that a read-only manager turns off creating and saving: restoring
-    is read-only on purpose, and those warnings on every read look like a fault."""
+    """Drop orbax's warnings that a read-only manager turns off creating and saving (restoring
+    is read-only on purpose, and those warnings on every read look like a fault), and that a
+    step directory written by an older orbax has no `_CHECKPOINT_METADATA` (it restores without
+    it)."""
 
     def keep(record):
         msg = record.getMessage()
-        return "read_only=True" not in msg and "Given directory is read only" not in msg
+        return ("read_only=True" not in msg and "Given directory is read only" not in msg
+                and "_CHECKPOINT_METADATA" not in msg)
 
     log = logging.getLogger("absl")
     log.addFilter(keep)

@@ -366,13 +366,49 @@ def _read_state(d: pathlib.Path, step: int, target: dict, state_args) -> dict:
     return out["state"]
 
 
+# Leaves of the saved state that runs of earlier versions did not have, each with the value
+# such a run had in effect (a counter of an ending it could not yet tell apart): a checkpoint
+# without them restores with these, so an older run evaluates and resumes. Any other leaf a
+# checkpoint lacks is a mismatch.
+ADDED_LEAVES = {
+    "['env'].info['episode'].non_finite": 0.0,
+    "['env'].metrics['episode/non_finite']": 0.0,
+}
+
+
+def _saved_keys(step_dir: pathlib.Path) -> set[str] | None:
+    """The key paths the `state` item of a step directory holds, or None where its metadata
+    cannot be read (the restore then reports why)."""
+    try:
+        with quiet_read_only():
+            return set(ocp.PyTreeCheckpointer().metadata(step_dir / "state").item_metadata.keys())
+    except Exception:  # orbax raises many types; the restore that follows names the fault
+        return None
+
+
+def _partial_args(target: dict):
+    """Restore arguments that read `target`'s keys of a checkpoint holding more."""
+    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    target = {k: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device) for k, x in target.items()}
+    return ocp.args.PyTreeRestore(target, restore_args=ocp.checkpoint_utils.construct_restore_args(target),
+                                  partial_restore=True)
+
+
 def restore(path, abstract_tree: dict, which: str = "best") -> tuple[dict, dict]:
-    """Restore `(state tree, meta)` against `abstract_tree` (e.g. from `jax.eval_shape`)."""
+    """Restore `(state tree, meta)` against `abstract_tree` (e.g. from `jax.eval_shape`); the
+    `ADDED_LEAVES` a checkpoint of an earlier version lacks take their values."""
     d, step = resolve(path, which)
     verify(d / str(step))
     meta = _checked_meta(d / str(step))
     target = jax.tree.map(ocp.utils.to_shape_dtype_struct, _pack(abstract_tree))
-    state = _read_state(d, step, target, ocp.args.StandardRestore(target))
+    saved = _saved_keys(d / str(step))
+    added = sorted(k for k in target if k in ADDED_LEAVES and saved is not None and k not in saved)
+    if added:
+        present = {k: x for k, x in target.items() if k not in added}
+        state = _read_state(d, step, present, _partial_args(present))
+        state.update({k: jnp.full(target[k].shape, ADDED_LEAVES[k], target[k].dtype) for k in added})
+    else:
+        state = _read_state(d, step, target, ocp.args.StandardRestore(target))
     return _unpack(abstract_tree, state), meta
 
 
@@ -383,12 +419,8 @@ def restore_part(path, prefix: str, abstract, which: str = "best") -> tuple[Any,
     d, step = resolve(path, which)
     verify(d / str(step))
     meta = _checked_meta(d / str(step))
-    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-    target = {prefix + k: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device)
-              for k, x in _pack(abstract).items()}
-    args = ocp.args.PyTreeRestore(target, restore_args=ocp.checkpoint_utils.construct_restore_args(target),
-                                  partial_restore=True)
-    state = _read_state(d, step, target, args)
+    target = {prefix + k: x for k, x in _pack(abstract).items()}
+    state = _read_state(d, step, target, _partial_args(target))
     return _unpack(abstract, {k[len(prefix):]: v for k, v in state.items()}), meta
 
 
