@@ -225,10 +225,13 @@ def test_best_checkpoint_ranks_success_before_obstacles(tmp_path):
     assert ckpt.resolve(tmp_path, "best")[1] == 3 and ckpt.read_meta(tmp_path, "best")["score"] == [9 / 16, 2.25]
 
 
-def test_checkpoint_written_in_the_background_from_a_copy_and_its_errors_reach_the_caller(tmp_path):
+def test_checkpoint_written_in_the_background_from_a_copy_and_its_errors_reach_the_caller(tmp_path, capfd):
     """`save` copies the arrays before it returns: the next chunk donates their buffers. A
-    write that fails raises at the caller's next save or close, and what was written before
-    stays restorable."""
+    write that fails (a full disk) raises at the caller's next save, in one line naming the
+    step directory, the OS's reason and the checkpoint kept; orbax's temporary directory of
+    that step is removed and what was written before stays restorable."""
+    import errno
+
     import jax.numpy as jnp
 
     score = {"eval/success_rate": 0.0, "eval/obstacles_passed": 1.0}
@@ -241,19 +244,45 @@ def test_checkpoint_written_in_the_background_from_a_copy_and_its_errors_reach_t
     np.testing.assert_array_equal(np.asarray(state["w"]), np.arange(4.0))
 
     real = saver.last.save
+    last = tmp_path / "checkpoints" / "last"
 
     def full_disk(step, *a, **kw):
-        if step == 2:
-            raise OSError(28, "No space left on device")
+        if step == 2:  # what orbax leaves when the disk fills mid-write
+            (last / "2.orbax-checkpoint-tmp" / "state").mkdir(parents=True)
+            (last / "2.orbax-checkpoint-tmp" / "state" / "part").write_bytes(b"\0" * 64)
+            raise OSError(errno.ENOSPC, "No space left on device")
         return real(step, *a, **kw)
 
     saver.last.save = full_disk
+    capfd.readouterr()
     saver.save(2, {"w": jnp.ones(4)}, {"eval": score})  # returns: the write is in the background
-    with pytest.raises(OSError, match="No space left"):
+    with pytest.raises(ckpt.CheckpointError) as e:
         saver.save(3, {"w": jnp.ones(4)}, {"eval": score})
-    saver.close()
-    assert ckpt.checkpoint_steps(tmp_path / "checkpoints" / "last") == [1]
+    assert str(e.value) == (f"cannot write checkpoint {last / '2'}: No space left on device; "
+                            f"the last good checkpoint {last / '1'} is kept")
+    saver.close()  # the failure is reported once, not again on closing
+    assert "Traceback" not in capfd.readouterr().err
+    assert sorted(p.name for p in last.iterdir()) == ["1"]
     assert ckpt.resolve(tmp_path, "last")[1] == 1
+
+
+def test_a_failed_save_names_the_reason_tensorstore_gives_and_no_checkpoint_when_none_is_kept(tmp_path):
+    """TensorStore reports a full disk as a ValueError whose text carries the OS error code;
+    the first checkpoint of a run failing leaves no checkpoint, and the line says so."""
+    saver = ckpt.Checkpointer(tmp_path)
+
+    def full_disk(step, *a, **kw):
+        raise ValueError("RESOURCE_EXHAUSTED: Failed writing: \"x/d/fe0f\": Failed to write 7001 bytes to file 14: "
+                         "No space left on device [os_error_code='28']")
+
+    saver.last.save = full_disk
+    saver.save(5, {"w": np.ones(4)}, {})
+    with pytest.raises(ckpt.CheckpointError) as e:
+        saver.close()
+    last = tmp_path / "checkpoints" / "last"
+    assert str(e.value) == (f"cannot write checkpoint {last / '5'}: No space left on device; "
+                            "no checkpoint was written before it")
+    assert list(last.iterdir()) == []
 
 
 def test_metrics_file_cut_mid_write_loses_only_its_last_line(tmp_path, capsys):

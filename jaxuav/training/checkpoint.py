@@ -17,10 +17,15 @@ user as a `CheckpointError` naming the path.
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import hashlib
 import json
+import logging
 import math
+import os
 import pathlib
+import re
+import shutil
 from typing import Any
 
 import jax
@@ -109,6 +114,7 @@ class Checkpointer:
         check_finished(run_dir)
         self._writer = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="jaxuav-checkpoint")
         self._pending: concurrent.futures.Future | None = None
+        self._failed = False
         root = pathlib.Path(run_dir).absolute() / "checkpoints"
         self._root = root
         opts = dict(enable_async_checkpointing=True, create=True)
@@ -154,6 +160,19 @@ class Checkpointer:
         return is_best
 
     def _write(self, step: int, tree: dict, meta: dict, is_best: bool):
+        with _failed_saves_muted() as muted:
+            try:
+                self._write_both(step, tree, meta, is_best)
+                return
+            except Exception as e:  # orbax and TensorStore raise many types; all mean "not written"
+                failure = e
+                muted.drain()
+        self._failed = True
+        where = _discard(self._root, step)
+        raise CheckpointError(f"cannot write checkpoint {where}: {os_reason(failure)}; "
+                              f"{kept_line(self._root.parent)}") from None
+
+    def _write_both(self, step: int, tree: dict, meta: dict, is_best: bool):
         args = ocp.args.Composite(state=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta))
         self.last.save(step, args=args, force=True)
         if is_best:
@@ -177,16 +196,80 @@ class Checkpointer:
 
     def wait(self):
         self._finish_pending()
-        self.last.wait_until_finished()
-        self.best.wait_until_finished()
+        if not self._failed:  # orbax would raise the failed write's error again
+            self.last.wait_until_finished()
+            self.best.wait_until_finished()
 
     def close(self):
         try:
             self.wait()
         finally:
             self._writer.shutdown(wait=True)
-            self.last.close()
-            self.best.close()
+            with _failed_saves_muted():
+                try:
+                    self.last.close()
+                    self.best.close()
+                except Exception:
+                    if not self._failed:  # else orbax raises the failed write's error again: reported once
+                        raise
+
+
+def os_reason(e: BaseException) -> str:
+    """Why a write failed, as the OS says it ("No space left on device"): an OSError's own
+    text, found in the chain of causes, or the error code TensorStore writes into its message
+    (`[os_error_code='28']`); else the error's first words."""
+    seen = e
+    while seen is not None:
+        if isinstance(seen, OSError) and seen.strerror:
+            return seen.strerror
+        code = re.search(r"os_error_code='(\d+)'", str(seen))
+        if code:
+            return os.strerror(int(code.group(1)))
+        seen = seen.__cause__ or seen.__context__
+    return _first_words(e)
+
+
+def kept_line(run_dir) -> str:
+    """What a run that stops on a failed write keeps: its newest finished checkpoint, by path."""
+    last = pathlib.Path(run_dir).absolute() / "checkpoints" / "last"
+    steps = checkpoint_steps(last)
+    if not steps:
+        return "no checkpoint was written before it"
+    return f"the last good checkpoint {last / str(steps[-1])} is kept"
+
+
+def _discard(root: pathlib.Path, step: int) -> pathlib.Path:
+    """Remove what a failed save of `step` left under the managers' directories (orbax's
+    `<step>.orbax-checkpoint-tmp*` directories, which it never removes, and a step directory
+    it finished without the checksums a whole checkpoint has), so that only whole checkpoints
+    remain. Returns the step directory whose save failed: `best`'s when `last`'s finished."""
+    finished = {name: step in checkpoint_steps(root / name) for name in ("last", "best")}
+    for name in ("last", "best"):
+        d = root / name
+        for leftover in d.glob(f"{step}.orbax-checkpoint-tmp*"):
+            shutil.rmtree(leftover, ignore_errors=True)
+        done = d / str(step)
+        if done.is_dir() and not (done / CHECKSUMS).exists():
+            shutil.rmtree(done, ignore_errors=True)
+    return root / ("best" if finished["last"] and not finished["best"] else "last") / str(step)
+
+
+@contextlib.contextmanager
+def _failed_saves_muted():
+    """A failed save's other reports kept from the user, who gets one line from `_write`:
+    orbax logs the failure at ERROR from each of its threads, and TensorStore's writes still
+    in flight print their tracebacks ("Event loop is closed") as for a failed read."""
+
+    def keep(record):
+        return not (record.levelno >= logging.ERROR and "orbax" in record.pathname)
+
+    log = logging.getLogger("absl")
+    log.addFilter(keep)
+    try:
+        with failed_reads_muted() as muted:
+            yield muted
+    finally:
+        log.removeFilter(keep)
 
 
 def resolve(path, which: str = "best") -> tuple[pathlib.Path, int]:
