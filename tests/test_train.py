@@ -285,6 +285,57 @@ def test_a_failed_save_names_the_reason_tensorstore_gives_and_no_checkpoint_when
     assert list(last.iterdir()) == []
 
 
+class _FullFile:
+    """A file opened for writing on a full disk: created, but every write fails."""
+
+    def __init__(self, f):
+        self.f = f
+
+    def write(self, text):
+        import errno
+
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    def __getattr__(self, name):
+        return getattr(self.f, name)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.f.close()
+
+
+def test_a_full_disk_at_the_start_leaves_no_partial_file_and_no_directory_it_created(tmp_path, monkeypatch):
+    """A disk full at the start's writes gave a raw OSError, an empty config.json and a run
+    directory holding nothing else. Now: one line naming the file and the OS's reason, the
+    directories the run created are gone, and a directory that was there keeps its files as
+    they were, with no temporary file beside them."""
+    cfg = probe_cfg()
+    trainer = T.make_train(cfg, OneStep())  # one trainer for both runs: its init compiles once
+    monkeypatch.setattr(runner, "make_train", lambda *a, **k: trainer)
+    real_open = pathlib.Path.open
+
+    def full_disk(self, mode="r", *a, **kw):
+        f = real_open(self, mode, *a, **kw)
+        return _FullFile(f) if tmp_path in self.parents and ("w" in mode or "a" in mode) else f
+
+    monkeypatch.setattr(pathlib.Path, "open", full_disk)
+    out = tmp_path / "runs" / "r"
+    with pytest.raises(runner.WriteFailed) as e:
+        runner.fit(cfg, out, env=OneStep())
+    assert str(e.value) == f"cannot write {out / 'config.json'}: No space left on device"
+    assert list(tmp_path.iterdir()) == []
+    monkeypatch.setattr(pathlib.Path, "open", real_open)
+    kept = tmp_path / "kept"
+    kept.mkdir()
+    (kept / "config.json").write_bytes(b"{}")
+    monkeypatch.setattr(pathlib.Path, "open", full_disk)
+    with pytest.raises(runner.WriteFailed, match="kept/config.json: No space left on device"):
+        runner.fit(cfg, kept, env=OneStep())
+    assert [(p.name, p.read_bytes()) for p in kept.iterdir()] == [("config.json", b"{}")]
+
+
 def test_metrics_file_cut_mid_write_loses_only_its_last_line(tmp_path, capsys):
     path = tmp_path / "metrics.jsonl"
     rows = [{"chunk": 0, "env_steps": 8}, {"chunk": 1, "env_steps": 16}]

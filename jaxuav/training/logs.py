@@ -4,6 +4,7 @@ TensorBoard events beside it."""
 from __future__ import annotations
 
 import json
+import os
 import pathlib
 import sys
 
@@ -34,9 +35,27 @@ def read_metrics(path) -> list[dict]:
     return rows
 
 
+def write_atomic(path, text: str) -> None:
+    """`path` holding `text`, written whole or not at all: into a temporary file beside it,
+    then renamed over it, so that a full disk leaves the file as it was (or absent), never
+    empty or cut short. An OSError names `path`, not the temporary file."""
+    path = pathlib.Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        with tmp.open("w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        raise OSError(e.errno, e.strerror or str(e), str(path)) from None
+
+
 def write_rows(path, rows: list[dict]) -> None:
-    """metrics.jsonl holding exactly `rows` (a resumed run drops the rows after its checkpoint)."""
-    pathlib.Path(path).write_text("".join(json.dumps(r) + "\n" for r in rows))
+    """metrics.jsonl holding exactly `rows` (a resumed run drops the rows after its checkpoint),
+    written whole or not at all: a resume on a full disk keeps the rows it had."""
+    write_atomic(path, "".join(json.dumps(r) + "\n" for r in rows))
 
 
 def append_row(path, row: dict) -> None:

@@ -11,6 +11,7 @@ import fcntl
 import math
 import os
 import pathlib
+import shutil
 import signal
 import sys
 import threading
@@ -30,6 +31,16 @@ from jaxuav.training.program import load_scene, make_env, make_train
 
 class TrainingDiverged(RuntimeError):
     """A loss became NaN or infinite; the last good checkpoint is kept."""
+
+
+class WriteFailed(RuntimeError):
+    """A file of the run could not be written (a full disk, a read-only directory); the message
+    names the file and the OS's reason in one line."""
+
+
+def write_failed(path, e: OSError, after: str = "") -> WriteFailed:
+    """The one line of an OSError while writing `path`, with what the run keeps (`after`)."""
+    return WriteFailed(f"cannot write {path}: {e.strerror or e}" + (f"; {after}" if after else ""))
 
 
 def check_finite(metrics: dict, where: str) -> None:
@@ -110,14 +121,20 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
         parsed, scene_text = scene if scene is not None else load_scene(cfg, scene_text)
         env = make_env(cfg, parsed)
     trainer = make_train(cfg, env)  # a bad scene or config fails here, before the run directory is touched
+    created = _missing(out / "checkpoints")
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise ValueError(f"{out}: cannot create the run directory ({e.strerror or e})") from None
     # One writer per run: a second process resuming or restarting this directory would
     # interleave its rows and overwrite the first one's checkpoints.
-    lock = _lock_run_dir(out)
     try:
+        lock = _lock_run_dir(out)
+    except BaseException:
+        _remove(created)
+        raise
+    try:
+        started = False
         key = jax.random.PRNGKey(cfg.seed)
         ts = trainer.init(key)
         enc = getattr(trainer.eval_env, "encoder", None)
@@ -150,14 +167,21 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
         ts = jax.device_put(ts, device)
         saver = ckpt.Checkpointer(out, cfg.keep_checkpoints)
         # Only now, with the checkpoint restored and the run's files readable, is anything of the
-        # run directory written: a refused resume leaves it as it was.
-        (out / "config.json").write_text(C.to_json(cfg))
-        if scene_text is not None:
-            (out / "scene.toml").write_text(scene_text)
-        n_chunks = trainer.sizes.chunks
-        logs.write_rows(metrics_path, rows)
+        # run directory written: a refused resume leaves it as it was. Each file is written
+        # whole or not at all, and a run that cannot write them (a full disk) leaves no
+        # directory it created.
         steps0 = int(ts.env_steps)
-        writer = logs.tensorboard(out, purge_after=steps0 if resume else None)
+        try:
+            logs.write_atomic(out / "config.json", C.to_json(cfg))
+            if scene_text is not None:
+                logs.write_atomic(out / "scene.toml", scene_text)
+            logs.write_rows(metrics_path, rows)
+            writer = logs.tensorboard(out, purge_after=steps0 if resume else None)
+        except OSError as e:
+            saver.close()
+            raise write_failed(e.filename or out, e) from None
+        started = True
+        n_chunks = trainer.sizes.chunks
         wall0 = rows[-1]["wall_s"] if rows else 0.0
         t0 = t_prev = time.perf_counter()
         try:
@@ -198,7 +222,10 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
                     # The row before its checkpoint: a run killed in between resumes from the
                     # previous checkpoint and drops this row, where the other order would leave a
                     # checkpoint whose row was never written.
-                    logs.append_row(metrics_path, row)
+                    try:
+                        logs.append_row(metrics_path, row)
+                    except OSError as e:
+                        raise write_failed(metrics_path, e, ckpt.kept_line(out)) from None
                     if meta is not None:
                         saver.save(env_steps, ckpt.state_tree(ts, with_replay), meta, ckpt.eval_score(e))
                     logs.log_scalars(writer, row, env_steps)
@@ -211,8 +238,29 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
             if writer is not None:
                 writer.close()
         return ts, rows
+    except BaseException:
+        if not started:
+            _remove(created)
+        raise
     finally:
         os.close(lock)
+
+
+def _missing(path: pathlib.Path) -> pathlib.Path | None:
+    """The outermost of `path` and its parents that does not exist yet: what creating `path`
+    adds, and what a run that fails before it starts removes again."""
+    top = None
+    for p in (path, *path.parents):
+        if p.exists():
+            break
+        top = p
+    return top
+
+
+def _remove(created: pathlib.Path | None) -> None:
+    """Remove what `_missing` found the run would create (it holds nothing of a run yet)."""
+    if created is not None:
+        shutil.rmtree(created, ignore_errors=True)
 
 
 def _lock_run_dir(out: pathlib.Path) -> int:
