@@ -30,7 +30,7 @@ from jaxuav.training import compile_cache
 from jaxuav.training import config as C
 from jaxuav.training.checkpoint import CheckpointError, has_checkpoint
 from jaxuav.training.program import load_scene
-from jaxuav.training.runner import TrainingDiverged, fit, resume_config
+from jaxuav.training.runner import TrainingDiverged, WriteFailed, fit, resume_config
 
 FIELDS_HELP = f"""config fields (PATH  type  S: static, shapes the program / D: dynamic, a number it reads  = default  meaning):
 {C.help_text()}
@@ -66,6 +66,7 @@ def parse(argv=None):
 def main(argv=None) -> int:
     args = parse(argv)
     compile_cache.enable()
+    out = None
     try:
         if args.minutes is not None and not args.minutes > 0:
             raise ValueError(f"--minutes {args.minutes}: expected > 0")
@@ -133,14 +134,19 @@ def main(argv=None) -> int:
                           say=lambda line: print(line, flush=True))
         finally:
             progress.close()
-    except (SceneError, ConfigError, ValueError, CheckpointError, TrainingDiverged) as e:
+    except (SceneError, ConfigError, ValueError, CheckpointError, TrainingDiverged, WriteFailed) as e:
         print(f"\nerror: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # a file no part of the run names in its own errors
+        print(f"\nerror: {_os_error_line(e)}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
-        print(f"\ninterrupted: the checkpoints saved so far are kept in {out / 'checkpoints'}; "
-              f"continue with: python train.py --out {out} --resume", file=sys.stderr)
+        print(f"\n{_interrupted_line(out)}", file=sys.stderr)
         return 130
-    plots.training_curves([rows], out / "curves.png", labels=[out.name])
+    try:
+        plots.training_curves([rows], out / "curves.png", labels=[out.name])
+    except OSError as e:
+        print(f"warning: {_os_error_line(e)}; the run's checkpoints and metrics are kept", file=sys.stderr)
     last_eval = next((r for r in reversed(rows) if "eval/success_rate" in r), {})
     stopped = rows[-1].get("stopped") if rows else None
     if stopped:
@@ -154,6 +160,21 @@ def main(argv=None) -> int:
     if best:
         print(best)
     return 130 if stopped == "interrupt" else 0
+
+
+def _os_error_line(e: OSError) -> str:
+    """An OSError in one line: the file, then the OS's reason."""
+    return f"{e.filename}: {e.strerror}" if e.filename and e.strerror else f"{e.strerror or e}"
+
+
+def _interrupted_line(out: pathlib.Path | None) -> str:
+    """What a run stopped by a second Ctrl-C keeps, and how to go on from it: a run stopped
+    before its first checkpoint has nothing to resume, so it starts again."""
+    if out is not None and has_checkpoint(out):
+        return (f"interrupted: the checkpoints saved so far are kept in {out / 'checkpoints'}; "
+                f"continue with: python train.py --out {out} --resume")
+    return ("interrupted before the first checkpoint: no checkpoint was written yet, so there is "
+            "nothing to resume; start the run again with the same command")
 
 
 def _best_line(out: pathlib.Path, last_eval: dict) -> str:

@@ -595,9 +595,44 @@ def test_cli_resume_of_a_complete_run_and_a_hard_interrupt(tmp_path, capsys, mon
         raise KeyboardInterrupt
 
     monkeypatch.setattr(cli, "fit", interrupted)
+    # Before the first checkpoint there is nothing to resume, and the line says so.
     assert cli.main(["--out", str(tmp_path / "new")]) == 130
     err = capsys.readouterr().err
-    assert "interrupted" in err and "--resume" in err and "Traceback" not in err
+    assert "interrupted before the first checkpoint: no checkpoint was written yet" in err
+    assert "saved so far" not in err and "--resume" not in err and "Traceback" not in err
+    # After one, the checkpoints are kept and the run resumes from them.
+    assert cli.main(["--out", str(tmp_path / "r"), "--resume", "--steps", "960"]) == 130
+    err = capsys.readouterr().err
+    assert f"the checkpoints saved so far are kept in {tmp_path / 'r' / 'checkpoints'}" in err
+    assert f"continue with: python train.py --out {tmp_path / 'r'} --resume" in err
+
+
+def test_cli_reports_a_full_disk_in_one_line(tmp_path, capsys, monkeypatch):
+    import errno
+
+    cli = _cli()
+    target = tmp_path / "new" / "checkpoints" / "last"
+
+    def full_disk(*a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device", str(target))
+
+    monkeypatch.setattr(cli, "fit", full_disk)
+    assert cli.main(["--out", str(tmp_path / "new")]) == 2
+    err = capsys.readouterr().err
+    assert err.strip() == f"error: {target}: No space left on device"
+
+    def written(cfg, out, **k):
+        return None, [{"chunk": 0, "env_steps": 8}]
+
+    def no_room(*a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "new" / "curves.png"))
+
+    monkeypatch.setattr(cli, "fit", written)
+    monkeypatch.setattr(cli.plots, "training_curves", no_room)
+    assert cli.main(["--out", str(tmp_path / "new")]) == 0
+    err = capsys.readouterr().err
+    assert f"warning: {tmp_path / 'new' / 'curves.png'}: No space left on device; the run's checkpoints" in err
+    assert "Traceback" not in err
 
 
 def test_cli_default_preset_follows_the_backend_agent_and_obs(tmp_path, monkeypatch):
