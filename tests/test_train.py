@@ -635,6 +635,32 @@ def test_cli_reports_a_full_disk_in_one_line(tmp_path, capsys, monkeypatch):
     assert "Traceback" not in err
 
 
+def test_a_checkpoint_whose_config_differs_from_config_json_is_refused_as_mismatched(tmp_path, capsys):
+    """A hand-edited num_drones in the last checkpoint's metadata made `--resume --steps 9600`
+    call the run complete at 8000 and ask for N > 8000; it is refused by field, with both
+    values, before anything is written. total_steps, the one field a resume may change, may
+    differ."""
+    run = tmp_path / "r"
+    run.mkdir()
+    cfg = probe_cfg(total_steps=8000)  # 25 chunks of 320 env steps
+    (run / "config.json").write_text(C.to_json(cfg))
+    saver = ckpt.Checkpointer(run)
+    edited = C.to_dict(cfg)
+    edited["num_drones"] = 16
+    saver.save(8000, {"w": np.ones(3)}, {"config": edited, "chunk": 24, "env_steps": 8000})
+    saver.close()
+    before = (run / "config.json").read_text()
+    assert _cli().main(["--out", str(run), "--resume", "--steps", "9600"]) == 2
+    out, err = capsys.readouterr()
+    assert "complete" not in out
+    assert (f"error: {run / 'checkpoints/last/8000/meta/metadata'}: field 'config.num_drones' = 16 does not "
+            f"match num_drones = 8 in {run / 'config.json'}: a mismatched checkpoint") in err
+    assert (run / "config.json").read_text() == before
+    # The same config but for its total resumes (here: as complete).
+    (run / "config.json").write_text(C.to_json(C.replace_steps(C.from_dict(edited), 4000)))
+    assert runner.resume_config(run, 9600)[0] == C.replace_steps(C.from_dict(edited), 9600)
+
+
 def test_cli_default_preset_follows_the_backend_agent_and_obs(tmp_path, monkeypatch):
     cli = _cli()
     seen = []

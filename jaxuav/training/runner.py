@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import json
 import math
 import os
 import pathlib
@@ -61,6 +62,7 @@ def resume_config(out, total_steps: int | None = None) -> tuple[TrainConfig, dic
     """The config and metadata a resume of the run in `out` continues from (its last
     checkpoint's), with `total_steps` when given: no fewer than the run has done."""
     cfg, meta = ckpt.read_config(out, "last")
+    _check_config_file(out, cfg)
     # Here so that a resume blocked by an unfinished step fails before minutes of compile;
     # the Checkpointer checks again just before the first write, for fresh runs too.
     ckpt.check_finished(out)
@@ -69,6 +71,38 @@ def resume_config(out, total_steps: int | None = None) -> tuple[TrainConfig, dic
     if total_steps < int(meta["env_steps"]):
         raise ValueError(f"total_steps = {total_steps}: the run in {out} is already at {meta['env_steps']} env steps")
     return C.replace_steps(cfg, total_steps), meta
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    """A config's dict as {dotted path: value}."""
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[prefix + k] = v
+    return out
+
+
+def _check_config_file(out: pathlib.Path, cfg: TrainConfig) -> None:
+    """Refuse a resume whose last checkpoint's config differs from the run's config.json in any
+    field but `total_steps` (the one a resume may change): an edited or foreign checkpoint
+    would otherwise resume as another run, and its sizes would make the run look finished or
+    fail to restore. A config.json that is missing or unreadable is no evidence either way: it
+    is written again from the checkpoint's config."""
+    file = out / "config.json"
+    try:
+        written = C.from_dict(json.loads(file.read_text()), str(file))
+    except (OSError, UnicodeDecodeError, ValueError):
+        return
+    saved, kept = _flat(C.to_dict(cfg)), _flat(C.to_dict(written))
+    for path in saved:
+        if path != "total_steps" and saved[path] != kept.get(path):
+            d, step = ckpt.resolve(out, "last")
+            raise ckpt.CheckpointError(
+                f"{d / str(step) / 'meta' / 'metadata'}: field 'config.{path}' = {saved[path]!r} does not match "
+                f"{path} = {kept.get(path)!r} in {file}: a mismatched checkpoint (edited, or another run's); "
+                "put back the run's own, or train it into another --out")
 
 
 def demos_line(demos, demo_batch: int, batch: int) -> str:
