@@ -247,6 +247,11 @@ BAD = {
                                  ["'radius'", "integer of 401 digits"]),
     "unknown corridor field": (BASE.replace("[corridor]\n", "[corridor]\ncolour = 1\n"),
                                ["bad.toml: [corridor]: field 'colour'", "unknown field"]),
+    # Past float32's range a size became inf, and the corridor check then read "spans x [nan, nan]".
+    "past float32 range": (one('kind = "box"\npos = [0.0, 10.0, 1.0]\nsize = [1e39, 0.1, 0.1]\n'),
+                           ["bad.toml: obstacle[0] (box): field 'size': 1e+39 is past float32 range"]),
+    "integer past float32 range": (BASE.replace("length = 40.0", "length = " + "9" * 40),
+                                   ["[corridor]: field 'length': 1e+40 is past float32 range"]),
     "name not a file name": ('name = "a/b"\n' + BASE, ["'name'", "'a/b'"]),
     "empty name": ('name = ""\n' + BASE, ["'name'", "non-empty"]),
     # Openings the drone (0.5 m across) cannot pass, with the field to change.

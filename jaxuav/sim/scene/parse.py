@@ -41,6 +41,9 @@ def _where(path, obstacle=None, field=None) -> str:
     return s
 
 
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
 def _number(path, where_o, name, value, what="a number") -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise SceneError(f"{_where(path, where_o, name)}: expected {what}, got {value!r}")
@@ -51,6 +54,10 @@ def _number(path, where_o, name, value, what="a number") -> float:
                          f"{len(str(abs(value)))} digits") from None
     if not finite:
         raise SceneError(f"{_where(path, where_o, name)}: expected a finite number, got {value!r}")
+    if abs(value) > FLOAT32_MAX:
+        # The world is float32: past its range a value becomes inf, and the checks then see NaN.
+        raise SceneError(f"{_where(path, where_o, name)}: {float(value):g} is past float32 range "
+                         f"(at most {FLOAT32_MAX:.4g} in magnitude)")
     return float(value)
 
 
