@@ -319,6 +319,21 @@ def test_non_utf8_scene_file(tmp_path):
         scene.load(bad)
 
 
+def test_a_scene_without_a_name_is_named_after_its_file(tmp_path):
+    """`my scene.toml` without `name` was refused by "field 'name'", a field it does not have:
+    the name its file gives is made a file name for eval.py's output instead, and one that
+    gives no name at all is refused as the file name's fault."""
+    spaced = tmp_path / "my scene.toml"
+    spaced.write_text(BASE)
+    assert scene.load(spaced).name == "my_scene"
+    assert scene.loads(BASE, "x/corridor (v2).toml").name == "corridor_v2_"
+    with pytest.raises(scene.SceneError) as e:
+        scene.loads(BASE, "x/+++.toml")
+    assert str(e.value) == ("x/+++.toml: no field 'name', and the file name '+++' gives none (it holds no letter "
+                            "or digit); add name = \"...\" of letters, digits, '_', '-' or '.'")
+    assert scene.loads('name = "given"\n' + BASE, "x/+++.toml").name == "given"
+
+
 def test_toml_syntax_error_names_line_and_column():
     with pytest.raises(scene.SceneError) as e:
         scene.loads(BASE + "\n[[obstacle]]\nkind = \n", "syn.toml")

@@ -138,7 +138,7 @@ def loads(text: str, path: str = "<string>", *, drone_radius: float | None = Non
           default_name: str | None = None) -> Scene:
     """Parse and validate scene TOML text (see `load`). `path` names the text in errors and
     `Scene.path`; the scene's name, unless the text gives one, is `default_name` or the
-    stem of `path`."""
+    stem of `path`, made a file name (`name_from_file`)."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
@@ -170,15 +170,33 @@ def loads(text: str, path: str = "<string>", *, drone_radius: float | None = Non
             )
         lo, hi = _parse_table(path, (i, kind), t, OBSTACLE_FIELDS[kind], True, skip=("kind",))
         obstacles.append(Obstacle(i, kind, lo, hi))
-    name = data.get("name", default_name or pathlib.Path(path).stem)
-    if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", name):
-        # It names the scene's figures and rows in eval.py's output, so it must be a file name.
-        raise SceneError(f"{path}: field 'name': expected a non-empty name of letters, digits, '_', '-' or '.', "
-                         f"got {name!r}")
+    if "name" in data:
+        name = data["name"]
+        if not isinstance(name, str) or not re.fullmatch(NAME, name):
+            # It names the scene's figures and rows in eval.py's output, so it must be a file name.
+            raise SceneError(f"{path}: field 'name': expected a non-empty name of letters, digits, '_', '-' or '.', "
+                             f"got {name!r}")
+    else:
+        stem = default_name or pathlib.Path(path).stem
+        name = name_from_file(stem)
+        if name is None:
+            raise SceneError(f"{path}: no field 'name', and the file name {stem!r} gives none (it holds no letter "
+                             f"or digit); add name = \"...\" of letters, digits, '_', '-' or '.'")
     scene = Scene(path=str(path), name=name, corridor=corridor, obstacles=tuple(obstacles),
                   checked_radius=DEFAULT_DRONE_RADIUS if drone_radius is None else float(drone_radius))
     _validate(scene, scene.checked_radius)
     return scene
+
+
+NAME = r"[A-Za-z0-9][A-Za-z0-9_.-]*"
+
+
+def name_from_file(stem: str) -> str | None:
+    """The name of a scene whose file gives none, from its file name: each run of characters
+    a file name in eval.py's output cannot hold becomes '_' ('my scene' -> 'my_scene'), so a
+    file named as users name files loads; None when no letter or digit is left."""
+    name = re.sub(r"^[^A-Za-z0-9]+", "", re.sub(r"[^A-Za-z0-9_.-]+", "_", stem))
+    return name if re.fullmatch(NAME, name) else None
 
 
 def read_text(path) -> str:
