@@ -336,6 +336,24 @@ def test_a_full_disk_at_the_start_leaves_no_partial_file_and_no_directory_it_cre
     assert [(p.name, p.read_bytes()) for p in kept.iterdir()] == [("config.json", b"{}")]
 
 
+def test_a_tensorboard_writer_on_a_full_disk_closes_without_raising(tmp_path, monkeypatch):
+    """Its close raised the OSError over the one line of the error that stopped the run (a
+    metrics row that could not be written), and tensorboardX's exit hook printed it again."""
+    import errno
+
+    record_writer = pytest.importorskip("tensorboardX.record_writer")
+    writer = logs.tensorboard(tmp_path)
+    writer.add_scalar("a/b", 1.0, 0)
+
+    def full_disk(self):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(record_writer.RecordWriter, "flush", full_disk)
+    logs.close_tensorboard(writer)
+    for file_writer in writer.all_writers.values():
+        file_writer.event_writer.close()  # what the exit hook runs
+
+
 def test_metrics_file_cut_mid_write_loses_only_its_last_line(tmp_path, capsys):
     path = tmp_path / "metrics.jsonl"
     rows = [{"chunk": 0, "env_steps": 8}, {"chunk": 1, "env_steps": 16}]

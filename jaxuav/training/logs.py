@@ -80,3 +80,23 @@ def tensorboard(out, purge_after: int | None = None):
     except ImportError:
         return None
     return SummaryWriter(str(out / "tb"), purge_step=None if purge_after is None else purge_after + 1)
+
+
+def close_tensorboard(writer) -> None:
+    """Close a `tensorboard` writer. On a full disk the events it still holds cannot be
+    written; they are dropped (metrics.jsonl holds the same numbers) and its files marked
+    closed, so that neither this close nor the one tensorboardX runs at exit raises over the
+    error that stopped the run."""
+    if writer is None:
+        return
+    try:
+        writer.close()
+    except (OSError, ValueError):  # ValueError: a flush of the file the failed one closed
+        # The rest of tensorboardX's own close, but the flush: its thread stopped (else it
+        # reports a closed queue at exit) and its files marked closed.
+        for file_writer in getattr(writer, "all_writers", {}).values():
+            events = file_writer.event_writer
+            if events._worker is not None:
+                events._worker.stop()
+                events._worker = None
+            events._closed = True

@@ -269,8 +269,7 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
                         break
         finally:
             saver.close()
-            if writer is not None:
-                writer.close()
+            logs.close_tensorboard(writer)
         return ts, rows
     except BaseException:
         if not started:
