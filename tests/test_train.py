@@ -201,6 +201,8 @@ def test_checkpoint_keeps_last_and_best_and_config(tmp_path):
     for text, message in (('{"env_steps": 5}', "field 'config' is missing"),
                           (json.dumps({"config": meta["config"]}), "field 'env_steps' is missing"),
                           (json.dumps({**meta, "env_steps": "many"}), "field 'env_steps' = 'many': expected a count"),
+                          (json.dumps({k: v for k, v in meta.items() if k != "chunk"}), "field 'chunk' is missing"),
+                          (json.dumps({**meta, "chunk": -1}), "field 'chunk' = -1: expected a chunk index"),
                           (json.dumps({**meta, "config": {"num_drones": 0}}), "field 'config' holds no usable config")):
         best_meta.write_text(text)
         with pytest.raises(ckpt.CheckpointError, match=f"best/{last[-1]}/meta/metadata: {message}"):

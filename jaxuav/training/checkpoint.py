@@ -409,11 +409,12 @@ def read_config(path, which: str = "best"):
     d, step = resolve(path, which)
     meta = _meta_at(d / str(step))
     file = d / str(step) / "meta" / "metadata"
-    for key in ("config", "env_steps"):
+    for key in ("config", "env_steps", "chunk"):
         if key not in meta:
             raise CheckpointError(f"{file}: field {key!r} is missing")
-    if not isinstance(meta["env_steps"], int) or isinstance(meta["env_steps"], bool) or meta["env_steps"] < 0:
-        raise CheckpointError(f"{file}: field 'env_steps' = {meta['env_steps']!r}: expected a count of env steps")
+    for key, what in (("env_steps", "a count of env steps"), ("chunk", "a chunk index")):
+        if not isinstance(meta[key], int) or isinstance(meta[key], bool) or meta[key] < 0:
+            raise CheckpointError(f"{file}: field {key!r} = {meta[key]!r}: expected {what}")
     try:
         return C.from_dict(meta["config"]), meta
     except (KeyError, TypeError, ValueError) as e:
