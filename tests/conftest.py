@@ -1,4 +1,13 @@
-"""Test order for pytest-xdist: the slowest files first.
+"""XLA's optimisation level for the suite, and the test order for pytest-xdist: the slowest
+files first.
+
+The suite is bound by XLA's compiles on the CPU, most of which is LLVM optimising code that
+the tests then run for a few steps. At `--xla_backend_optimization_level=0` the slow tests
+that train (tests/test_sac.py's learning tests) took 110 s where they took 184 s at the
+default, on the 2-core CPU: their programs compile in about half the time and the runs are
+too short for the slower code to matter. The suite's numerical checks (parity with MuJoCo C,
+numbers recorded by an earlier version) pass at either level; set XLA_FLAGS with that flag
+to choose another.
 
 pyproject runs `-n 2 --dist loadfile`: each file goes whole to one of two workers, handed out
 in collection order as workers free up. Collected alphabetically, test_train.py (about 5
@@ -7,6 +16,11 @@ other idle. Longest first, the last files handed out are the short ones. The cos
 worker seconds of the whole suite on the 2-core CPU (`pytest --durations=0`); a file not listed
 keeps its place after them.
 """
+
+import os
+
+if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
 
 FILE_SECONDS = {
     "test_eval.py": 330,
