@@ -399,3 +399,80 @@ def test_load_world_checks_the_file_for_its_drone_radius(tmp_path):
         scene.load_world(f, drone_radius=0.35)
     assert scene.load_world(f, drone_radius=0.25).drone_radius == 0.25
     assert scene.load(f, drone_radius=0.3).checked_radius == 0.3 and scene.load(f).checked_radius == 0.25
+
+
+def several(*obstacles: str) -> str:
+    return BASE + "".join("\n[[obstacle]]\n" + o for o in obstacles)
+
+
+CLOSED = {
+    # Each obstacle passes its own checks; together (or, for the sphere, against the walls)
+    # they leave the drone no way to the goal. (obstacles named, y range of the section)
+    "box filling the section at the goal": (
+        several('kind = "box"\npos = [0.0, 34.5, 1.5]\nsize = [4.0, 1.0, 3.0]\n'),
+        "obstacle[0] (box)", (33.75, 34.0)),
+    "two beams whose gaps do not overlap": (
+        several('kind = "beam"\ny = 20.0\nz = 0.6\nthickness = 1.2\n', 'kind = "beam"\ny = 20.2\nz = 2.2\nthickness = 1.6\n'),
+        "obstacle[0] (beam) and obstacle[1] (beam)", (19.55, 19.9)),
+    "three columns side by side": (
+        several(*[f'kind = "cylinder"\ny = 10.0\nx = {x}\nradius = 0.6\n' for x in (-1.3, 0.0, 1.3)]),
+        "obstacle[0] (cylinder), obstacle[1] (cylinder) and obstacle[2] (cylinder)", (9.15, 9.6)),
+    "sphere larger than the section": (
+        several('kind = "sphere"\npos = [0.0, 10.0, 1.5]\nradius = 2.5\n'), "obstacle[0] (sphere)", (7.25, 8.5)),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CLOSED))
+def test_corridor_closed_by_obstacles_together_is_refused(case):
+    text, who, (y_lo, y_hi) = CLOSED[case]
+    with pytest.raises(scene.SceneError) as e:
+        scene.loads(text, "closed.toml")
+    msg = str(e.value)
+    head = "closed.toml: no path from start to goal for the drone's radius 0.25 m: the section at y = "
+    assert msg.startswith(head) and "\n" not in msg, msg
+    y, rest = msg[len(head):].split(" m is closed by ")
+    assert y_lo <= float(y) <= y_hi and rest == who, msg
+
+
+def test_path_check_accepts_narrow_combined_openings_and_the_shipped_scenes():
+    # 0.6 m between three columns, a 0.7 m slot between two beams: 0.1-0.2 m wider than the drone.
+    columns = several(*[f'kind = "cylinder"\ny = 10.0\nx = {x}\nradius = 0.35\n' for x in (-1.3, 0.0, 1.3)])
+    beams = several('kind = "beam"\ny = 20.0\nz = 0.6\nthickness = 1.2\n', 'kind = "beam"\ny = 20.2\nz = 2.3\nthickness = 0.8\n')
+    for text in (columns, beams):
+        assert len(scene.loads(text, "open.toml").obstacles) in (2, 3)
+    # The same columns are closed to a drone 0.1 m wider than the gaps.
+    with pytest.raises(scene.SceneError, match="open.toml: no path from start to goal for the drone's radius 0.35 m"):
+        scene.loads(columns, "open.toml", drone_radius=0.35)
+    for p in SCENES:
+        s = scene.load(p)
+        prims = [scene.EXPAND[o.kind](o.nominal(), s.corridor) for o in s.obstacles]
+        assert scene.closed_section(s.corridor, s.obstacles, prims, scene.DEFAULT_DRONE_RADIUS) is None, p.stem
+
+
+def test_family_whose_draws_close_the_corridor_is_refused():
+    # With both ranges at the same end the beams overlap and leave a slot; drawn apart they
+    # close the section.
+    beam = 'kind = "beam"\ny = {y}\nz = {{ uniform = [0.7, 2.3] }}\nthickness = 1.4\n'
+    fam = scene.loads(several(beam.format(y=20.0), beam.format(y=20.3)), "fam.toml")  # the extremes pass
+    with pytest.raises(scene.SceneError) as e:
+        scene.compile(fam)
+    msg = str(e.value)
+    assert msg.startswith("fam.toml: no path from start to goal for the drone's radius 0.25 m in ")
+    n = int(msg.split(" m in ")[1].split(" of ")[0])
+    assert 1 <= n <= scene.FAMILY_PATH_LAYOUTS and "closed by obstacle[0] (beam) and obstacle[1] (beam)" in msg
+    # Every range at one end closes it too when the beams are at opposite ends of the section.
+    fixed_low = beam.format(y=20.3).replace("{ uniform = [0.7, 2.3] }", "2.3")
+    with pytest.raises(scene.SceneError, match=r"fam.toml: no path .*obstacle\[1\] \(beam\) \(every range at its low end\)"):
+        scene.loads(several(beam.format(y=20.0), fixed_low), "fam.toml")
+
+
+def test_host_signed_distances_match_the_jax_ones():
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(64, 3))
+    quat = G.euler_xyz_quat(jnp.array([0.3, -0.2, 0.7]))
+    for t, size in ((G.SPHERE, [0.4, 0, 0]), (G.CAPSULE, [0.2, 0.6, 0]), (G.BOX, [0.3, 0.5, 0.2]), (G.PLANE, [0, 0, 0.1])):
+        pos, size = jnp.array([0.1, 0.2, -0.3]), jnp.array(size, jnp.float32)
+        want = np.asarray(G.geom_sdf(t, pos, quat, size, jnp.asarray(p, jnp.float32)))
+        got = G.geom_sdf(t, np.asarray(pos, float), np.asarray(quat, float), np.asarray(size, float), p, xp=np)
+        assert isinstance(got, np.ndarray) and np.ptp(got) > 0.5
+        np.testing.assert_allclose(got, want, atol=1e-5)

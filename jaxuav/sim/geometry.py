@@ -36,16 +36,16 @@ def quat_mul(a, b):
     )
 
 
-def quat_conj(q):
-    return q * jnp.array([1.0, -1.0, -1.0, -1.0], dtype=q.dtype)
+def quat_conj(q, xp=jnp):
+    return q * xp.array([1.0, -1.0, -1.0, -1.0], dtype=q.dtype)
 
 
-def quat_rotate(q, v):
+def quat_rotate(q, v, xp=jnp):
     """Rotate v by unit quaternion q: v + 2w (u x v) + 2 u x (u x v)."""
     w = q[..., :1]
     u = q[..., 1:]
-    t = 2.0 * jnp.cross(u, v)
-    return v + w * t + jnp.cross(u, t)
+    t = 2.0 * xp.cross(u, v)
+    return v + w * t + xp.cross(u, t)
 
 
 def cos_tilt(q):
@@ -54,8 +54,8 @@ def cos_tilt(q):
     return 1.0 - 2.0 * (x * x + y * y)
 
 
-def quat_rotate_inv(q, v):
-    return quat_rotate(quat_conj(q), v)
+def quat_rotate_inv(q, v, xp=jnp):
+    return quat_rotate(quat_conj(q, xp), v, xp)
 
 
 def axis_angle_quat(axis, angle):
@@ -110,29 +110,31 @@ def body_euler(q):
     return jnp.stack([roll, -pitch_down, -yaw_left], axis=-1)
 
 
-def geom_sdf(geom_type: int, pos, quat, size, p):
+def geom_sdf(geom_type: int, pos, quat, size, p, xp=jnp):
     """Signed distance from points p [..., 3] to one primitive (negative inside).
 
     `geom_type` is static. A plane is MuJoCo's: the half-space below its local z = 0 is solid.
     Exact for planes, spheres, capsules and boxes, which is what lets the environment detect
     a sphere drone's collision as `sdf < radius` (the test compares it with `mj_collision`).
+    `xp=numpy` computes the same on the host, without a dispatch per operation (the scene's
+    path check evaluates it on grids of varying shape at load time).
     """
-    q = quat_rotate_inv(quat, p - pos)
+    q = quat_rotate_inv(quat, p - pos, xp)
     if geom_type == PLANE:
         return q[..., 2]
     if geom_type == SPHERE:
-        return jnp.linalg.norm(q, axis=-1) - size[0]
+        return xp.linalg.norm(q, axis=-1) - size[0]
     if geom_type == CAPSULE:
         h = size[1]
-        on_axis = jnp.stack(
-            [jnp.zeros_like(q[..., 2]), jnp.zeros_like(q[..., 2]), jnp.clip(q[..., 2], -h, h)],
+        on_axis = xp.stack(
+            [xp.zeros_like(q[..., 2]), xp.zeros_like(q[..., 2]), xp.clip(q[..., 2], -h, h)],
             axis=-1,
         )
-        return jnp.linalg.norm(q - on_axis, axis=-1) - size[0]
+        return xp.linalg.norm(q - on_axis, axis=-1) - size[0]
     if geom_type == BOX:
-        d = jnp.abs(q) - size
-        outside = jnp.linalg.norm(jnp.maximum(d, 0.0), axis=-1)
-        inside = jnp.minimum(jnp.max(d, axis=-1), 0.0)
+        d = xp.abs(q) - size
+        outside = xp.linalg.norm(xp.maximum(d, 0.0), axis=-1)
+        inside = xp.minimum(xp.max(d, axis=-1), 0.0)
         return outside + inside
     raise ValueError(f"geom type {geom_type} has no signed distance here")
 

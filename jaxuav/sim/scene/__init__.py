@@ -24,8 +24,9 @@ The package, by layer (each module imports only those above it):
 
     schema.py    SceneError, FieldSpec and the field schemas, Corridor, Obstacle, Scene
     layout.py    each obstacle kind's primitives (Prim, EXPAND), the walls, Layout
+    path.py      closed_section: the flood fill that finds a corridor with no path to the goal
     parse.py     TOML -> validated Scene (loads, load, load_with_text), scene_path, _validate
-    world.py     World, compile, MJCF text, load_world, the family-start check
+    world.py     World, compile, MJCF text, load_world, the check of a family's draws
     draw.py      matplotlib top and side views (corridor_figure); imports matplotlib only to draw
     cli.py       `python -m jaxuav.sim.scene` (summary, main); __main__.py runs it
 """
@@ -51,12 +52,13 @@ from jaxuav.sim.scene.layout import (
     prim_aabb,
 )
 from jaxuav.sim.scene.parse import SCENES_DIR, load, load_with_text, loads, read_text, scene_path
-from jaxuav.sim.scene.world import FAMILY_CHECK_LAYOUTS, World, compile, load_world
+from jaxuav.sim.scene.path import closed_section
+from jaxuav.sim.scene.world import FAMILY_CHECK_LAYOUTS, FAMILY_PATH_LAYOUTS, World, compile, load_world
 from jaxuav.sim.scene.cli import main, summary
 
 __all__ = [
-    "ARCH_SLICES", "CORRIDOR_FIELDS", "DEFAULT_DRONE_RADIUS", "EPS_SIZE", "EXPAND", "FAMILY_CHECK_LAYOUTS",
+    "ARCH_SLICES", "CORRIDOR_FIELDS", "DEFAULT_DRONE_RADIUS", "EPS_SIZE", "EXPAND", "FAMILY_CHECK_LAYOUTS", "FAMILY_PATH_LAYOUTS",
     "NUM_WALLS", "OBSTACLE_FIELDS", "SCENES_DIR", "WALL_OVERLAP", "Corridor", "FieldSpec", "Layout",
-    "Obstacle", "Prim", "Scene", "SceneError", "World", "compile", "load", "load_with_text", "load_world",
+    "Obstacle", "Prim", "Scene", "SceneError", "World", "closed_section", "compile", "load", "load_with_text", "load_world",
     "loads", "main", "prim_aabb", "read_text", "scene_path", "summary",
 ]

@@ -177,17 +177,18 @@ def _walls(c: Corridor) -> list[Prim]:
 NUM_WALLS = 5
 
 
-def prim_aabb(prim: Prim):
-    """World-frame axis-aligned bounds (lo, hi) of a non-plane primitive."""
+def prim_aabb(prim: Prim, xp=jnp):
+    """World-frame axis-aligned bounds (lo, hi) of a non-plane primitive (`xp=numpy`: of a
+    primitive of numpy arrays, on the host)."""
     if prim.type == G.SPHERE:
         r = prim.size[0]
         return prim.pos - r, prim.pos + r
     if prim.type == G.CAPSULE:
-        axis = G.quat_rotate(prim.quat, jnp.array([0.0, 0.0, 1.0])) * prim.size[1]
-        ext = jnp.abs(axis) + prim.size[0]
+        axis = G.quat_rotate(prim.quat, xp.array([0.0, 0.0, 1.0]), xp) * prim.size[1]
+        ext = xp.abs(axis) + prim.size[0]
         return prim.pos - ext, prim.pos + ext
     # box: |R| s per world axis
-    ext = sum(jnp.abs(G.quat_rotate(prim.quat, e * prim.size[i])) for i, e in enumerate(jnp.eye(3)))
+    ext = sum(xp.abs(G.quat_rotate(prim.quat, e * prim.size[i], xp)) for i, e in enumerate(xp.eye(3)))
     return prim.pos - ext, prim.pos + ext
 
 

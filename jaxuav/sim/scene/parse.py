@@ -13,7 +13,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxuav.sim import geometry as G
-from jaxuav.sim.scene.layout import EXPAND, _expand_scene, prim_aabb
+from jaxuav.sim.scene.layout import EXPAND, prim_aabb
+from jaxuav.sim.scene.path import NO_PATH, closed_section, host
 from jaxuav.sim.scene.schema import (
     CORRIDOR_FIELDS,
     DEFAULT_DRONE_RADIUS,
@@ -376,15 +377,22 @@ def _validate(scene: Scene, r: float | None = None) -> None:
             f"y {c.goal_y:g}; every start must lie before the goal"
         )
     # Check every obstacle at its nominal value and at the low and high ends of its ranges.
+    # Its primitives are taken to the host once: a jnp operation per primitive is dispatched
+    # one by one, which made the check of a 500-obstacle scene take tens of seconds.
+    laid = {"": [], " (at the low end of its ranges)": [], " (at the high end of its ranges)": []}
     for o in scene.obstacles:
         where_o = (o.index, o.kind)
-        for label, vals in (("", o.nominal()), (" (at the low end of its ranges)", o.lo), (" (at the high end of its ranges)", o.hi)):
+        for label, vals in zip(laid, (o.nominal(), o.lo, o.hi)):
+            if label and not o.is_random:  # its ends are its nominal value, checked already
+                laid[label].append(laid[""][-1])
+                continue
             pv = {k: (v.tolist() if v.ndim else float(v)) for k, v in vals.items()}
             for field, why in _check_kind(o, pv, c, r):
                 raise SceneError(f"{_where(path, where_o, field)}: {why}{label}")
-            sub = EXPAND[o.kind]({k: jnp.asarray(v) for k, v in vals.items()}, c)
-            lo = np.min([np.asarray(prim_aabb(q)[0]) for q in sub], axis=0)
-            hi = np.max([np.asarray(prim_aabb(q)[1]) for q in sub], axis=0)
+            sub = [host(q) for q in EXPAND[o.kind]({k: jnp.asarray(v) for k, v in vals.items()}, c)]
+            laid[label].append(sub)
+            lo = np.min([prim_aabb(q, np)[0] for q in sub], axis=0)
+            hi = np.max([prim_aabb(q, np)[1] for q in sub], axis=0)
             inside = (
                 hi[0] > -c.width / 2 and lo[0] < c.width / 2 and hi[2] > 0 and lo[2] < c.height
                 and lo[1] >= c.back_y and hi[1] <= c.length
@@ -398,17 +406,19 @@ def _validate(scene: Scene, r: float | None = None) -> None:
                 )
     # The start (and the corners of its jitter box) must be clear of every obstacle; for a
     # family, `compile` checks sampled layouts too.
-    prims, spans, _ = _expand_scene(scene.obstacles, c, [o.nominal() for o in scene.obstacles])
     corners = _start_corners(c)
-    for o, (a, b) in zip(scene.obstacles, spans):
-        for q in prims[a:b]:
-            d = np.asarray(G.geom_sdf(q.type, q.pos, q.quat, q.size, jnp.asarray(corners, jnp.float32)))
-            if np.min(d) < r:
-                raise SceneError(
-                    f"{_where(path, (o.index, o.kind), 'y' if 'y' in o.lo else 'pos')}: the start "
-                    f"{list(c.start)} (jitter {list(c.start_jitter)}) lies inside or within the drone's "
-                    f"radius {r:g} m of this obstacle"
-                )
+    for o, sub in zip(scene.obstacles, laid[""]):
+        if min(np.min(G.geom_sdf(q.type, q.pos, q.quat, q.size, corners, xp=np)) for q in sub) < r:
+            raise SceneError(
+                f"{_where(path, (o.index, o.kind), 'y' if 'y' in o.lo else 'pos')}: the start "
+                f"{list(c.start)} (jitter {list(c.start_jitter)}) lies inside or within the drone's "
+                f"radius {r:g} m of this obstacle"
+            )
+    # Obstacles that each leave an opening can close the corridor together. A family's
+    # layouts with every range at one end are checked here, drawn ones by `compile`.
+    for (label, prims), end in zip(laid.items(), ("", " (every range at its low end)", " (every range at its high end)")):
+        if (not end or scene.is_family) and (why := closed_section(c, scene.obstacles, prims, r)):
+            raise SceneError(f"{path}: {NO_PATH} for the drone's radius {r:g} m: {why}{end}")
 
 
 def _start_corners(c: Corridor) -> np.ndarray:

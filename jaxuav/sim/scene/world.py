@@ -1,6 +1,6 @@
 """Compiled corridors: `compile(scene)` -> `World` (MuJoCo model, MJX models, nominal layout,
 metadata; `World.sample_layout` draws a family's layouts), its MJCF text, `load_world`, and
-the check that a family's ranges never put an obstacle on the start."""
+the check that a family's draws never put an obstacle on the start or close the corridor."""
 
 from __future__ import annotations
 
@@ -15,15 +15,17 @@ import numpy as np
 from jaxuav.sim import geometry as G
 from jaxuav.sim._mjx import mjx
 from jaxuav.sim.quadrotor import Airframe
-from jaxuav.sim.scene.layout import EXPAND, NUM_WALLS, Layout, _expand_scene, _layout_from
+from jaxuav.sim.scene.layout import EXPAND, NUM_WALLS, Layout, Prim, _expand_scene, _layout_from
 from jaxuav.sim.scene.parse import _start_corners, _validate, _where, load
+from jaxuav.sim.scene.path import NO_PATH, closed_section
 from jaxuav.sim.scene.schema import DEFAULT_DRONE_RADIUS, Corridor, Obstacle, Scene, SceneError
 
 
-# ----------------------------------------------------------------------------- family start
+# ----------------------------------------------------------------------------- family draws
 
 
 FAMILY_CHECK_LAYOUTS = 128
+FAMILY_PATH_LAYOUTS = 8  # of them, as whole layouts, for the path check (0.03-0.05 s each)
 
 
 def _draw(o: Obstacle, key) -> dict:
@@ -36,25 +38,38 @@ def _draw(o: Obstacle, key) -> dict:
     return p
 
 
-def _check_family_start(world: "World") -> None:
-    """Refuse a family whose ranges can put an obstacle on the start: `_validate` sees the
-    nominal layout and the ends of each range, not what lies between (a sphere whose y
-    ranges across the start); FAMILY_CHECK_LAYOUTS draws of each ranged obstacle do."""
+def _check_family(world: "World") -> None:
+    """Refuse a family whose ranges can put an obstacle on the start, or leave no path from
+    start to goal: `_validate` sees the nominal layout and the ends of each range, not what
+    lies between (a sphere whose y ranges across the start; two beams, each drawn anywhere
+    in the section, close it where their gaps do not overlap). FAMILY_CHECK_LAYOUTS draws of
+    each ranged obstacle are checked against the start, and the first FAMILY_PATH_LAYOUTS
+    of them, as whole layouts, for a path."""
     sc, c = world.scene, world.corridor
     corners = jnp.asarray(_start_corners(c), jnp.float32)
     rng = np.random.default_rng(0)
+    drawn = []  # per obstacle, its primitives with arrays [FAMILY_PATH_LAYOUTS, ...]
     for o in sc.obstacles:
+        types = [q.type for q in EXPAND[o.kind](o.nominal(), c)]
         ranged = sorted(k for k in o.lo if not np.array_equal(o.lo[k], o.hi[k]))
         if not ranged:
+            arrays = [(q.pos, q.quat, q.size) for q in EXPAND[o.kind](o.nominal(), c)]
+            drawn.append([Prim(t, *(np.broadcast_to(np.asarray(v), (FAMILY_PATH_LAYOUTS,) + np.shape(v)) for v in a))
+                          for t, a in zip(types, arrays)])
             continue
         draws = {k: (o.lo[k] + (o.hi[k] - o.lo[k]) * rng.random((FAMILY_CHECK_LAYOUTS,) + np.shape(o.lo[k]))
                      ).astype(np.float32) for k in o.lo}
 
-        def clearance(p, o=o):
+        def expand(p, o=o):
             prims = EXPAND[o.kind](p, c)
-            return jnp.min(jnp.stack([jnp.min(G.geom_sdf(q.type, q.pos, q.quat, q.size, corners)) for q in prims]))
+            near = jnp.min(jnp.stack([jnp.min(G.geom_sdf(q.type, q.pos, q.quat, q.size, corners)) for q in prims]))
+            return near, [(q.pos, q.quat, q.size) for q in prims]
 
-        near = np.asarray(jax.vmap(clearance)(draws)) < world.drone_radius
+        # vmap without jit: one dispatch per operation for all draws, where compiling them
+        # would take seconds.
+        clearance, arrays = jax.vmap(expand)(draws)
+        drawn.append([Prim(t, *(np.asarray(v)[:FAMILY_PATH_LAYOUTS] for v in a)) for t, a in zip(types, arrays)])
+        near = np.asarray(clearance) < world.drone_radius
         if near.any():
             raise SceneError(
                 f"{_where(sc.path, (o.index, o.kind), ranged[0])}: in {int(near.sum())} of "
@@ -62,7 +77,16 @@ def _check_family_start(world: "World") -> None:
                 f"{list(c.start)} (jitter {list(c.start_jitter)}) or within the drone's radius "
                 f"{world.drone_radius:g} m of it; narrow its ranges ({', '.join(ranged)})"
             )
-
+    closed = []
+    for i in range(FAMILY_PATH_LAYOUTS):
+        prims = [[Prim(q.type, q.pos[i], q.quat[i], q.size[i]) for q in sub] for sub in drawn]
+        if why := closed_section(c, sc.obstacles, prims, world.drone_radius):
+            closed.append((i, why))
+    if closed:
+        raise SceneError(
+            f"{sc.path}: {NO_PATH} for the drone's radius {world.drone_radius:g} m in {len(closed)} of "
+            f"{FAMILY_PATH_LAYOUTS} drawn layouts; in layout {closed[0][0]}: {closed[0][1]}"
+        )
 
 
 # ----------------------------------------------------------------------------- World
@@ -261,7 +285,7 @@ def compile(
         airframe=airframe,
     )
     if scene.is_family:
-        _check_family_start(world)
+        _check_family(world)
     return world
 
 
