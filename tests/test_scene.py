@@ -476,3 +476,34 @@ def test_host_signed_distances_match_the_jax_ones():
         got = G.geom_sdf(t, np.asarray(pos, float), np.asarray(quat, float), np.asarray(size, float), p, xp=np)
         assert isinstance(got, np.ndarray) and np.ptp(got) > 0.5
         np.testing.assert_allclose(got, want, atol=1e-5)
+
+
+def test_costly_geometry_is_warned_of_with_the_estimate(worlds, recwarn):
+    assert max(w.num_geoms for w in worlds.values()) == scene.SHIPPED_GEOMS
+    assert not [w for w in recwarn if issubclass(w.category, scene.SceneCostWarning)]  # none for a shipped scene
+    assert scene.step_compile_seconds(13) == pytest.approx(21.7) and scene.step_compile_seconds(204) == pytest.approx(86.6)
+    # 100 spheres (one geom each) in a 200 m corridor: 105 static geoms.
+    spheres = "".join(f'\n[[obstacle]]\nkind = "sphere"\npos = [{(-1) ** i * 0.8}, {5.0 + 1.9 * i:.1f}, 1.5]\nradius = 0.3\n'
+                      for i in range(100))
+    text = BASE.replace("length = 40.0", "length = 200.0").replace("goal_y = 35.0", "goal_y = 195.0") + spheres
+    with pytest.warns(scene.SceneCostWarning) as w:
+        world = scene.compile(scene.loads(text, "many.toml"))
+    msg = str(w[0].message)
+    assert world.num_geoms == 105 > scene.COSTLY_GEOMS and "\n" not in msg
+    assert msg.startswith("many.toml: 105 static geoms (100 obstacles; the shipped scenes have at most 24): "
+                          "compiling the environment's step takes about 53 s on a 2-core CPU, 2x env1's"), msg
+    assert msg.endswith("cost about 8x env1's"), msg
+
+
+def test_cli_warns_of_a_long_drawing_and_reports_progress(tmp_path, capsys, monkeypatch, worlds):
+    # The estimate for the 20,000 samples that once drew for minutes without a word:
+    # 9 primitives a layout at 5 ms each.
+    assert scene.draw_seconds(worlds["random"], 20000) == pytest.approx(900.0)
+    assert scene.draw_seconds(worlds["random"], 64) < scene.cli.SLOW_DRAW_S  # a few dozen: no word
+    png = tmp_path / "r.png"
+    monkeypatch.setattr("jaxuav.sim.scene.cli.DRAW_PRIM_S", 2.0)  # as if each primitive took 2 s
+    assert scene.main(["random", "--png", str(png), "--samples", "3"]) == 0
+    err = capsys.readouterr().err.splitlines()
+    assert err[0] == ("warning: --samples 3: drawing 3 layouts of 9 primitives takes about 54 s (18000 ms a layout "
+                      "on a 2-core CPU); a few dozen show a family's spread as well")
+    assert err[1:] == [f"drawing: {i} of 6 layout views" for i in range(1, 7)]

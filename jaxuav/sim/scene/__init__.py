@@ -39,6 +39,7 @@ from jaxuav.sim.scene.schema import (
     FieldSpec,
     Obstacle,
     Scene,
+    SceneCostWarning,
     SceneError,
 )
 from jaxuav.sim.scene.layout import (
@@ -53,12 +54,16 @@ from jaxuav.sim.scene.layout import (
 )
 from jaxuav.sim.scene.parse import SCENES_DIR, load, load_with_text, loads, read_text, scene_path
 from jaxuav.sim.scene.path import closed_section
-from jaxuav.sim.scene.world import FAMILY_CHECK_LAYOUTS, FAMILY_PATH_LAYOUTS, World, compile, load_world
-from jaxuav.sim.scene.cli import main, summary
+from jaxuav.sim.scene.world import (
+    COSTLY_GEOMS, FAMILY_CHECK_LAYOUTS, FAMILY_PATH_LAYOUTS, SHIPPED_GEOMS, World, compile, load_world,
+    step_compile_seconds,
+)
+from jaxuav.sim.scene.cli import draw_seconds, main, summary
 
 __all__ = [
-    "ARCH_SLICES", "CORRIDOR_FIELDS", "DEFAULT_DRONE_RADIUS", "EPS_SIZE", "EXPAND", "FAMILY_CHECK_LAYOUTS", "FAMILY_PATH_LAYOUTS",
-    "NUM_WALLS", "OBSTACLE_FIELDS", "SCENES_DIR", "WALL_OVERLAP", "Corridor", "FieldSpec", "Layout",
-    "Obstacle", "Prim", "Scene", "SceneError", "World", "closed_section", "compile", "load", "load_with_text", "load_world",
-    "loads", "main", "prim_aabb", "read_text", "scene_path", "summary",
+    "ARCH_SLICES", "CORRIDOR_FIELDS", "COSTLY_GEOMS", "DEFAULT_DRONE_RADIUS", "EPS_SIZE", "EXPAND",
+    "FAMILY_CHECK_LAYOUTS", "FAMILY_PATH_LAYOUTS", "NUM_WALLS", "OBSTACLE_FIELDS", "SCENES_DIR", "SHIPPED_GEOMS",
+    "WALL_OVERLAP", "Corridor", "FieldSpec", "Layout", "Obstacle", "Prim", "Scene", "SceneCostWarning", "SceneError",
+    "World", "closed_section", "compile", "draw_seconds", "load", "load_with_text", "load_world", "loads", "main",
+    "prim_aabb", "read_text", "scene_path", "step_compile_seconds", "summary",
 ]

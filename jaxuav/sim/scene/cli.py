@@ -16,6 +16,7 @@ import mujoco
 import numpy as np
 
 from jaxuav.sim.scene.draw import corridor_figure
+from jaxuav.sim.scene.layout import NUM_WALLS
 from jaxuav.sim.scene.parse import scene_path
 from jaxuav.sim.scene.schema import OBSTACLE_FIELDS, SceneError
 from jaxuav.sim.scene.world import World, _fmt, load_world
@@ -45,6 +46,23 @@ def _describe(lo, hi) -> str:
     return f"U[{_fmt(lo).replace(' ', ',')} .. {_fmt(hi).replace(' ', ',')}]"
 
 
+# Drawing one obstacle primitive of one sampled layout in both views, saving included: 200
+# layouts of random.toml (9 primitives each) took 9 s on the 2-core CPU.
+DRAW_PRIM_S = 0.005
+SLOW_DRAW_S = 30.0  # a drawing estimated to take longer is announced, and reports progress
+
+
+def draw_seconds(world: World, samples: int) -> float:
+    """About how long (s, on the 2-core CPU) `--samples` takes to draw that many layouts."""
+    return samples * (world.num_geoms - NUM_WALLS) * DRAW_PRIM_S
+
+
+def _report_drawing(done: int, total: int) -> None:
+    """A `corridor_figure` progress callback: a line on stderr at every tenth of the work."""
+    if done % max(1, total // 10) == 0 or done == total:
+        print(f"drawing: {done} of {total} layout views", file=sys.stderr, flush=True)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m jaxuav.sim.scene", description="Inspect a corridor scene file.")
     ap.add_argument("file", help="scene TOML file (or a name in scenes/, e.g. env1)")
@@ -71,10 +89,18 @@ def main(argv=None) -> int:
             print(f"wrote {args.mjcf}")
         if args.png:
             layouts = None
+            progress = None
             if args.samples:
+                estimate = draw_seconds(world, args.samples)
+                if estimate > SLOW_DRAW_S:
+                    print(f"warning: --samples {args.samples}: drawing {args.samples} layouts of "
+                          f"{world.num_geoms - NUM_WALLS} primitives takes about {estimate:.0f} s "
+                          f"({1e3 * estimate / args.samples:.0f} ms a layout on a 2-core CPU); a few dozen "
+                          f"show a family's spread as well", file=sys.stderr, flush=True)
+                    progress = _report_drawing
                 keys = jax.random.split(jax.random.PRNGKey(0), args.samples)
                 layouts = jax.vmap(world.sample_layout)(keys)
-            corridor_figure(world, layouts=layouts, path=args.png)
+            corridor_figure(world, layouts=layouts, path=args.png, progress=progress)
             print(f"wrote {args.png}")
     except OSError as e:
         print(f"error: cannot write {e.filename}: {e.strerror}", file=sys.stderr)

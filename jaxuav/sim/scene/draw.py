@@ -99,11 +99,13 @@ def _layout_at(layouts, i):
     return jax.tree.map(lambda a: np.asarray(a)[i], layouts)
 
 
-def corridor_figure(world, layouts=None, trajectories=None, path=None, title=None):
+def corridor_figure(world, layouts=None, trajectories=None, path=None, title=None, progress=None):
     """Top and side views of a corridor, optionally several layouts and trajectories over it.
 
     `layouts`: a batched Layout (leading axis) drawn translucent; `trajectories`: positions
-    [E, T, 3] (NaN-padded after an episode's end) or a list of [T_i, 3] arrays.
+    [E, T, 3] (NaN-padded after an episode's end) or a list of [T_i, 3] arrays. `progress`,
+    if given, is called with (layouts drawn, layouts to draw) after each layout of each view:
+    thousands of layouts take minutes.
     """
     import matplotlib.pyplot as plt  # only to draw, as in `draw_corridor`
 
@@ -115,8 +117,11 @@ def corridor_figure(world, layouts=None, trajectories=None, path=None, title=Non
             draw_corridor(ax, world, None, view)
         else:
             n = np.asarray(layouts.geom_pos).shape[0]
+            done = 0 if view == "top" else n
             for i in range(n):
                 draw_corridor(ax, world, _layout_at(layouts, i), view, alpha=max(0.08, 0.6 / n), bounds=i == 0)
+                if progress is not None:
+                    progress(done + i + 1, 2 * n)
         if trajectories is not None:
             h, v = _VIEWS[view][:2]
             for tr in trajectories:

@@ -16,6 +16,10 @@ class SceneError(ValueError):
     """Bad scene input; the message names file, obstacle index and kind, and field."""
 
 
+class SceneCostWarning(UserWarning):
+    """A scene valid but costly: its geometry makes compiling and stepping it unusually slow."""
+
+
 @dataclass(frozen=True)
 class FieldSpec:
     dim: int = 0  # 0 = scalar, else a vector of this length

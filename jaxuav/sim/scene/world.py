@@ -4,6 +4,7 @@ the check that a family's draws never put an obstacle on the start or close the 
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from typing import Any
 
@@ -18,11 +19,18 @@ from jaxuav.sim.quadrotor import Airframe
 from jaxuav.sim.scene.layout import EXPAND, NUM_WALLS, Layout, Prim, _expand_scene, _layout_from
 from jaxuav.sim.scene.parse import _start_corners, _validate, _where, load
 from jaxuav.sim.scene.path import NO_PATH, closed_section
-from jaxuav.sim.scene.schema import DEFAULT_DRONE_RADIUS, Corridor, Obstacle, Scene, SceneError
+from jaxuav.sim.scene.schema import DEFAULT_DRONE_RADIUS, Corridor, Obstacle, Scene, SceneCostWarning, SceneError
 
 
 # ----------------------------------------------------------------------------- family draws
 
+
+# Compiling the vmapped `CorridorEnv.step` on the 2-core CPU, (static geoms, seconds): env1,
+# and a corridor of 100 obstacles. Every signed distance and ray runs over every geom, so
+# the time grows along the line through the two.
+STEP_COMPILE_MEASURED = ((13, 21.7), (204, 86.6))
+SHIPPED_GEOMS = 24  # the most static geoms of a shipped scene (env3)
+COSTLY_GEOMS = 4 * SHIPPED_GEOMS  # well beyond what has been trained on: warned of
 
 FAMILY_CHECK_LAYOUTS = 128
 FAMILY_PATH_LAYOUTS = 8  # of them, as whole layouts, for the path check (0.03-0.05 s each)
@@ -36,6 +44,26 @@ def _draw(o: Obstacle, key) -> dict:
         hi = jnp.asarray(o.hi[name], jnp.float32)
         p[name] = lo + (hi - lo) * jax.random.uniform(k, lo.shape)
     return p
+
+
+def step_compile_seconds(num_geoms: int) -> float:
+    """About how long (s, on the 2-core CPU) compiling the environment's step takes."""
+    (g0, s0), (g1, s1) = STEP_COMPILE_MEASURED
+    return s0 + (s1 - s0) / (g1 - g0) * (num_geoms - g0)
+
+
+def _warn_if_costly(world: "World") -> None:
+    """Warn, in one line with the estimate, of a scene whose geom count makes its programs
+    slow to compile and to run: training compiles several, each over every geom."""
+    n = world.num_geoms
+    if n > COSTLY_GEOMS:
+        g0, s0 = STEP_COMPILE_MEASURED[0]
+        est = step_compile_seconds(n)
+        warnings.warn(
+            f"{world.scene.path}: {n} static geoms ({world.num_obstacles} obstacles; the shipped scenes have at "
+            f"most {SHIPPED_GEOMS}): compiling the environment's step takes about {est:.0f} s on a 2-core CPU, "
+            f"{est / s0:.0f}x env1's, and every step's distances and rays cost about {n / g0:.0f}x env1's",
+            SceneCostWarning, stacklevel=3)
 
 
 def _check_family(world: "World") -> None:
@@ -284,6 +312,7 @@ def compile(
         drone_radius=float(drone_radius),
         airframe=airframe,
     )
+    _warn_if_costly(world)
     if scene.is_family:
         _check_family(world)
     return world
