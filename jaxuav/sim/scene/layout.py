@@ -9,6 +9,7 @@ from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from jaxuav.sim import geometry as G
@@ -192,25 +193,40 @@ def prim_aabb(prim: Prim, xp=jnp):
     return prim.pos - ext, prim.pos + ext
 
 
-def _rbound(prim: Prim):
+def _rbound(prim: Prim, xp=jnp):
     if prim.type == G.PLANE:
-        return jnp.float32(0.0)
+        return xp.float32(0.0)
     if prim.type == G.SPHERE:
         return prim.size[0]
     if prim.type == G.CAPSULE:
         return prim.size[0] + prim.size[1]
-    return jnp.linalg.norm(prim.size)
+    return xp.linalg.norm(prim.size)
 
 
-def _aabb_local(prim: Prim):
+def _aabb_local(prim: Prim, xp=jnp):
     """MuJoCo's geom_aabb row (local centre, local half sizes) for a non-plane primitive."""
     s = prim.size
-    z = jnp.zeros(3, jnp.float32)
+    z = xp.zeros(3, xp.float32)
     if prim.type == G.SPHERE:
-        return jnp.concatenate([z, jnp.stack([s[0], s[0], s[0]])])
+        return xp.concatenate([z, xp.stack([s[0], s[0], s[0]])])
     if prim.type == G.CAPSULE:
-        return jnp.concatenate([z, jnp.stack([s[0], s[0], s[0] + s[1]])])
-    return jnp.concatenate([z, s])
+        return xp.concatenate([z, xp.stack([s[0], s[0], s[0] + s[1]])])
+    return xp.concatenate([z, s])
+
+
+def _xp(prims: list[Prim]):
+    """numpy for primitives of values, jnp for traced ones (`World.sample_layout` under jit).
+
+    `compile` builds the nominal layout outside any trace, where each jnp operation is
+    dispatched alone and a stack of N arrays is an XLA program compiled anew for each N:
+    that made compiling a scene of 500 obstacles take minutes, on the host it takes seconds.
+    """
+    traced = any(isinstance(v, jax.core.Tracer) for q in prims for v in (q.pos, q.quat, q.size))
+    return jnp if traced else np
+
+
+def _on(xp, q: Prim) -> Prim:
+    return q if xp is jnp else Prim(q.type, *(np.asarray(v) for v in (q.pos, q.quat, q.size)))
 
 
 @struct.dataclass
@@ -234,25 +250,34 @@ class Layout:
 def _expand_scene(obstacles, corridor: Corridor, params: list[dict]) -> tuple[list[Prim], list[tuple[int, int]], jax.Array]:
     prims = _walls(corridor)
     spans = []
-    ys = []
     for o, p in zip(obstacles, params):
         sub = EXPAND[o.kind](p, corridor)
         spans.append((len(prims), len(prims) + len(sub)))
         prims.extend(sub)
-        lo = jnp.min(jnp.stack([prim_aabb(q)[0][1] for q in sub]))
-        hi = jnp.max(jnp.stack([prim_aabb(q)[1][1] for q in sub]))
-        ys.append(jnp.stack([lo, hi]))
-    obstacle_y = jnp.stack(ys) if ys else jnp.zeros((0, 2), jnp.float32)
+    xp = _xp(prims)
+    prims = [_on(xp, q) for q in prims]
+    ys = []
+    for a, b in spans:
+        lo = xp.min(xp.stack([prim_aabb(q, xp)[0][1] for q in prims[a:b]]))
+        hi = xp.max(xp.stack([prim_aabb(q, xp)[1][1] for q in prims[a:b]]))
+        ys.append(xp.stack([lo, hi]))
+    obstacle_y = jnp.asarray(xp.stack(ys) if ys else xp.zeros((0, 2), xp.float32), jnp.float32)
     return prims, spans, obstacle_y
 
 
 def _layout_from(prims: list[Prim], obstacle_y) -> Layout:
-    planes_aabb = jnp.array([0.0, 0.0, -5e9, 1e10, 1e10, 5e9], jnp.float32)
+    xp = _xp(prims)
+    prims = [_on(xp, q) for q in prims]
+    planes_aabb = xp.array([0.0, 0.0, -5e9, 1e10, 1e10, 5e9], xp.float32)
+
+    def stack(rows):
+        return jnp.asarray(xp.stack(rows), jnp.float32)
+
     return Layout(
-        geom_pos=jnp.stack([p.pos for p in prims]).astype(jnp.float32),
-        geom_quat=jnp.stack([p.quat for p in prims]).astype(jnp.float32),
-        geom_size=jnp.stack([p.size for p in prims]).astype(jnp.float32),
-        geom_rbound=jnp.stack([_rbound(p) for p in prims]).astype(jnp.float32),
-        geom_aabb=jnp.stack([planes_aabb if p.type == G.PLANE else _aabb_local(p) for p in prims]).astype(jnp.float32),
-        obstacle_y=obstacle_y.astype(jnp.float32),
+        geom_pos=stack([p.pos for p in prims]),
+        geom_quat=stack([p.quat for p in prims]),
+        geom_size=stack([p.size for p in prims]),
+        geom_rbound=stack([_rbound(p, xp) for p in prims]),
+        geom_aabb=stack([planes_aabb if p.type == G.PLANE else _aabb_local(p, xp) for p in prims]),
+        obstacle_y=jnp.asarray(obstacle_y, jnp.float32),
     )
