@@ -225,8 +225,13 @@ def _xp(prims: list[Prim]):
     return jnp if traced else np
 
 
+def host(q: Prim) -> Prim:
+    """The primitive with numpy arrays, for checks on the host."""
+    return Prim(int(q.type), *(np.asarray(v) for v in (q.pos, q.quat, q.size)))
+
+
 def _on(xp, q: Prim) -> Prim:
-    return q if xp is jnp else Prim(q.type, *(np.asarray(v) for v in (q.pos, q.quat, q.size)))
+    return q if xp is jnp else host(q)
 
 
 @struct.dataclass

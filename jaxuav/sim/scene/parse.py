@@ -1,6 +1,7 @@
 """Scene files: TOML text -> validated `Scene` (`loads`, `load`, `load_with_text`), finding
 a file by name or path (`scene_path`, `SCENES_DIR`), and the checks `_validate` makes that a
-drone sphere can fly the corridor, its start and every obstacle's opening."""
+drone sphere can fly the corridor: its start, every obstacle's opening, and a path from the
+start to the goal past all of them (`path.closed_section`)."""
 
 from __future__ import annotations
 
@@ -13,8 +14,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxuav.sim import geometry as G
-from jaxuav.sim.scene.layout import EXPAND, prim_aabb
-from jaxuav.sim.scene.path import NO_PATH, closed_section, host
+from jaxuav.sim.scene.layout import EXPAND, host, prim_aabb
+from jaxuav.sim.scene.path import NO_PATH, closed_section
 from jaxuav.sim.scene.schema import (
     CORRIDOR_FIELDS,
     DEFAULT_DRONE_RADIUS,

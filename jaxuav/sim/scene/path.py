@@ -31,16 +31,11 @@ import numpy as np
 from scipy import ndimage
 
 from jaxuav.sim import geometry as G
-from jaxuav.sim.scene.layout import Prim, prim_aabb
+from jaxuav.sim.scene.layout import host, prim_aabb
 from jaxuav.sim.scene.schema import Corridor
 
 CELL = 0.05  # m between cell centres across the section: fine against the drone's 0.5 m
 NO_PATH = "no path from start to goal"  # how every refusal of the check begins, after the file
-
-
-def host(q: Prim) -> Prim:
-    """The primitive with numpy (float64) arrays."""
-    return Prim(int(q.type), *(np.asarray(v, np.float64) for v in (q.pos, q.quat, q.size)))
 
 
 def _grid(n_from: float, n_to: float, step: float) -> np.ndarray:
