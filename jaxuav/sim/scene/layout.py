@@ -218,8 +218,8 @@ def _xp(prims: list[Prim]):
     """numpy for primitives of values, jnp for traced ones (`World.sample_layout` under jit).
 
     `compile` builds the nominal layout outside any trace, where each jnp operation is
-    dispatched alone and a stack of N arrays is an XLA program compiled anew for each N:
-    that made compiling a scene of 500 obstacles take minutes, on the host it takes seconds.
+    dispatched alone and a stack of N arrays is an XLA program compiled anew for each N: for
+    500 obstacles (1,006 geoms) 22 s in jnp, 1.7 s in numpy (2-core CPU).
     """
     traced = any(isinstance(v, jax.core.Tracer) for q in prims for v in (q.pos, q.quat, q.size))
     return jnp if traced else np

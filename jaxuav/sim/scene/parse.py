@@ -378,8 +378,8 @@ def _validate(scene: Scene, r: float | None = None) -> None:
             f"y {c.goal_y:g}; every start must lie before the goal"
         )
     # Check every obstacle at its nominal value and at the low and high ends of its ranges.
-    # Its primitives are taken to the host once: a jnp operation per primitive is dispatched
-    # one by one, which made the check of a 500-obstacle scene take tens of seconds.
+    # Its primitives are taken to the host once: outside a trace every jnp operation is
+    # dispatched alone, tens of seconds over the primitives of 500 obstacles.
     laid = {"": [], " (at the low end of its ranges)": [], " (at the high end of its ranges)": []}
     for o in scene.obstacles:
         where_o = (o.index, o.kind)

@@ -33,7 +33,7 @@ SHIPPED_GEOMS = 24  # the most static geoms of a shipped scene (env3)
 COSTLY_GEOMS = 4 * SHIPPED_GEOMS  # well beyond what has been trained on: warned of
 
 FAMILY_CHECK_LAYOUTS = 128
-FAMILY_PATH_LAYOUTS = 8  # of them, as whole layouts, for the path check (0.03-0.05 s each)
+FAMILY_PATH_LAYOUTS = 8  # the first of those draws, as whole layouts, for the path check (0.03 s each)
 
 
 def _draw(o: Obstacle, key) -> dict:
@@ -78,12 +78,12 @@ def _check_family(world: "World") -> None:
     rng = np.random.default_rng(0)
     drawn = []  # per obstacle, its primitives with arrays [FAMILY_PATH_LAYOUTS, ...]
     for o in sc.obstacles:
-        types = [q.type for q in EXPAND[o.kind](o.nominal(), c)]
+        nominal = EXPAND[o.kind](o.nominal(), c)
+        types = [q.type for q in nominal]
         ranged = sorted(k for k in o.lo if not np.array_equal(o.lo[k], o.hi[k]))
         if not ranged:
-            arrays = [(q.pos, q.quat, q.size) for q in EXPAND[o.kind](o.nominal(), c)]
-            drawn.append([Prim(t, *(np.broadcast_to(np.asarray(v), (FAMILY_PATH_LAYOUTS,) + np.shape(v)) for v in a))
-                          for t, a in zip(types, arrays)])
+            drawn.append([Prim(q.type, *(np.broadcast_to(np.asarray(v), (FAMILY_PATH_LAYOUTS,) + np.shape(v))
+                                         for v in (q.pos, q.quat, q.size))) for q in nominal])
             continue
         draws = {k: (o.lo[k] + (o.hi[k] - o.lo[k]) * rng.random((FAMILY_CHECK_LAYOUTS,) + np.shape(o.lo[k]))
                      ).astype(np.float32) for k in o.lo}
