@@ -447,6 +447,12 @@ def test_path_check_accepts_narrow_combined_openings_and_the_shipped_scenes():
         s = scene.load(p)
         prims = [scene.EXPAND[o.kind](o.nominal(), s.corridor) for o in s.obstacles]
         assert scene.closed_section(s.corridor, s.obstacles, prims, scene.DEFAULT_DRONE_RADIUS) is None, p.stem
+    # A section of 1 km x 1 km would be 4e8 cells a slice on the 5 cm grid; it is gridded
+    # coarser, within the cell budget, and the sphere of 30 m leaves room around it.
+    big = BASE.replace("length = 40.0", "length = 1000.0").replace("width = 4.0", "width = 1000.0").replace(
+        "height = 3.0", "height = 1000.0").replace("goal_y = 35.0", "goal_y = 900.0")
+    assert scene.loads(several('kind = "sphere"\npos = [0.0, 50.0, 40.0]\nradius = 30.0\n').replace(BASE, big),
+                       "big.toml").corridor.width == 1000.0
 
 
 def test_family_whose_draws_close_the_corridor_is_refused():

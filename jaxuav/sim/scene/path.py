@@ -17,7 +17,8 @@ must reach the goal slice through free cells that touch by a face, an edge or a 
 merged into one: every cell of them is free, so they connect whatever lies on both sides.
 
 Resolution: an opening wider than the drone's diameter by a cell is always found; one wider
-by less may be missed (refused). Between two free cells the sphere stays within half a
+by less may be missed (refused). Past `MAX_CELLS` cells (a section of tens of metres, or
+obstacles over a kilometre of corridor) the section's cells grow to stay within it. Between two free cells the sphere stays within half a
 cell's diagonal (6 cm) of free, so the grid may pass a drone a few cm larger than r where
 it grazes a corner: the check finds closed corridors, it does not replace the kinds' own
 opening checks.
@@ -35,6 +36,9 @@ from jaxuav.sim.scene.layout import host, prim_aabb
 from jaxuav.sim.scene.schema import Corridor
 
 CELL = 0.05  # m between cell centres across the section: fine against the drone's 0.5 m
+# At most this many cells (about 10 bytes each): a larger section, or obstacles spread over
+# a longer corridor, is gridded coarser across the section.
+MAX_CELLS = 16_000_000
 NO_PATH = "no path from start to goal"  # how every refusal of the check begins, after the file
 
 
@@ -52,9 +56,10 @@ def closed_section(c: Corridor, obstacles, prims, r: float) -> str | None:
     W, H = c.width, c.height
     if W <= 2 * r or H <= 2 * r:
         return f"the section {W:g} x {H:g} m is too small for the drone ({2 * r:g} m across)"
-    xs, zs = _grid(-W / 2 + r, W / 2 - r, CELL), _grid(r, H - r, CELL)
-    ys = _grid(c.back_y + r, c.goal_y, min(2 * CELL, r))
     flat = [(k, host(q)) for k, sub in enumerate(prims) for q in sub]
+    if not flat:
+        return None
+    ys = _grid(c.back_y + r, c.goal_y, min(2 * CELL, r))
     # What each primitive can block: its bounds grown by the drone's radius.
     reach = [(lo - r, hi + r) for lo, hi in (prim_aabb(q, np) for _, q in flat)]
 
@@ -68,16 +73,18 @@ def closed_section(c: Corridor, obstacles, prims, r: float) -> str | None:
     keep[[start_s, -1]] = True
     start_s = int(np.sum(keep[:start_s]))
     ys = ys[keep]
+    cell = max(CELL, math.sqrt((W - 2 * r) * (H - 2 * r) * len(ys) / MAX_CELLS))
+    xs, zs = _grid(-W / 2 + r, W / 2 - r, cell), _grid(r, H - r, cell)
 
-    nearest = np.full((len(ys), len(xs), len(zs)), np.inf)
-    owner = np.full(nearest.shape, -1)
+    nearest = np.full((len(ys), len(xs), len(zs)), np.inf, np.float32)
+    owner = np.full(nearest.shape, -1, np.int32)
     for (k, q), (lo, hi) in zip(flat, reach):
         (a, b), (i, j), (m, n) = ((np.searchsorted(g, lo[e]), np.searchsorted(g, hi[e], "right"))
                                   for e, g in ((1, ys), (0, xs), (2, zs)))
         if a == b or i == j or m == n:
             continue
         pts = np.stack(np.meshgrid(ys[a:b], xs[i:j], zs[m:n], indexing="ij"), -1)[..., [1, 0, 2]]
-        d = G.geom_sdf(q.type, q.pos, q.quat, q.size, pts, xp=np)
+        d = G.geom_sdf(q.type, q.pos, q.quat, q.size, pts, xp=np).astype(np.float32)
         box = (slice(a, b), slice(i, j), slice(m, n))
         closer = d < nearest[box]
         nearest[box] = np.where(closer, d, nearest[box])
