@@ -914,7 +914,8 @@ def test_a_run_directory_being_trained_is_refused_to_a_second_writer(tmp_path):
     fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
     try:
         before = {p.name: p.read_bytes() for p in run.iterdir()}
-        with pytest.raises(ValueError, match="another process is training this run now"):
+        # The holder is named by its process id (here this one, through another descriptor).
+        with pytest.raises(ValueError, match=f"{run}: process {os.getpid()} is training this run now"):
             runner.fit(probe_cfg(), run, env=OneStep())
         assert {p.name: p.read_bytes() for p in run.iterdir()} == before
     finally:

@@ -305,9 +305,29 @@ def _lock_run_dir(out: pathlib.Path) -> int:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
         os.close(fd)
-        raise ValueError(f"{out}: another process is training this run now (it holds the run directory's "
+        holder = _lock_holder(out)
+        who = f"process {holder}" if holder is not None else "another process"
+        raise ValueError(f"{out}: {who} is training this run now (it holds the run directory's "
                          "lock); wait for it to end, or train into another --out") from None
     return fd
+
+
+def _lock_holder(out: pathlib.Path) -> int | None:
+    """The process id holding the flock on `out`, from Linux's /proc/locks (`N: FLOCK ADVISORY
+    WRITE PID MAJ:MIN:INODE START END`); None where that table is not there or does not say.
+    A lock cannot go stale: the kernel drops it with the last descriptor of the process that
+    took it, however that process ends."""
+    st = os.stat(out)
+    where = f"{os.major(st.st_dev):02x}:{os.minor(st.st_dev):02x}:{st.st_ino}"
+    try:
+        table = pathlib.Path("/proc/locks").read_text()
+    except OSError:
+        return None
+    for line in table.splitlines():
+        f = line.split()
+        if len(f) >= 6 and f[1] == "FLOCK" and f[5] == where and f[4].isdigit():
+            return int(f[4])
+    return None
 
 
 class _Interrupt:
