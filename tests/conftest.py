@@ -4,8 +4,9 @@ files first.
 The suite is bound by XLA's compiles on the CPU, most of which is LLVM optimising code that
 the tests then run for a few steps. At `--xla_backend_optimization_level=0` the slow tests
 that train (tests/test_sac.py's learning tests) took 110 s where they took 184 s at the
-default, on the 2-core CPU: their programs compile in about half the time and the runs are
-too short for the slower code to matter. The suite's numerical checks (parity with MuJoCo C,
+default, on the 2-core CPU: their programs compile in about half the time and their runs
+are short. Tests that run long programs (the encoder's tiny training, the expert's whole
+flights) take longer at level 0, and the costs below are level 0's. The suite's numerical checks (parity with MuJoCo C,
 numbers recorded by an earlier version) pass at either level; set XLA_FLAGS with that flag
 to choose another.
 
@@ -13,7 +14,7 @@ pyproject runs `-n 2 --dist loadfile`: each file goes whole to one of two worker
 in collection order as workers free up. Collected alphabetically, test_train.py (about 5
 minutes on the 2-core CI) came last, so a run could end with one worker busy on it and the
 other idle. Longest first, the last files handed out are the short ones. The costs are
-worker seconds of the whole suite on the 2-core CPU (`pytest --durations=0`); a file not listed
+worker seconds of each file on the 2-core CPU (from `pytest --durations`); a file not listed
 keeps its place after them.
 """
 
@@ -23,17 +24,17 @@ if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
 
 FILE_SECONDS = {
-    "test_eval.py": 330,
-    "test_env.py": 270,
-    "test_sac.py": 245,
-    "test_networks.py": 240,
-    "test_train.py": 215,
-    "test_expert.py": 135,
-    "test_config.py": 135,
-    "test_smoke.py": 120,
-    "test_scene.py": 75,
-    "test_encoder.py": 65,
-    "test_flight.py": 65,
+    "test_eval.py": 350,
+    "test_env.py": 310,
+    "test_encoder.py": 300,
+    "test_train.py": 260,
+    "test_expert.py": 220,
+    "test_sac.py": 220,
+    "test_networks.py": 220,
+    "test_smoke.py": 150,
+    "test_config.py": 130,
+    "test_flight.py": 130,
+    "test_scene.py": 100,
     "test_gtrxl.py": 30,
     "test_camera.py": 25,
 }
