@@ -37,6 +37,7 @@ FILE_SECONDS = {
     "test_scene.py": 100,
     "test_gtrxl.py": 30,
     "test_camera.py": 25,
+    "test_packaging.py": 5,
 }
 
 
