@@ -286,11 +286,14 @@ def test_notebooks_execute(outputs, monkeypatch):
     import nbformat
     from nbclient import NotebookClient
 
+    """Both notebooks run from notebooks/, where a path relative to the repository's root
+    (tests/data/run_v1, a run directory in the repository) is found as from the root."""
     monkeypatch.setenv("JAXUAV_EVAL_DIRS", f"mlp={outputs / 'agent'},expert={outputs / 'expert'}")
-    monkeypatch.setenv("JAXUAV_RUNS", f"mlp={outputs / 'run'},mlp={outputs / 'run'}")
+    monkeypatch.setenv("JAXUAV_RUNS", f"mlp={outputs / 'run'},mlp={outputs / 'run'},v1=tests/data/run_v1")
     for name in ("trajectories", "training_curves"):
         nb = nbformat.read(ROOT / "notebooks" / f"{name}.ipynb", as_version=4)
-        NotebookClient(nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(ROOT)}}).execute()
+        NotebookClient(nb, timeout=300, kernel_name="python3",
+                       resources={"metadata": {"path": str(ROOT / "notebooks")}}).execute()
         outputs_seen = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
         assert any(o.get("output_type") == "display_data" for o in outputs_seen), name
         assert not any(o.get("output_type") == "error" for o in outputs_seen), name

@@ -89,3 +89,29 @@ def test_family_trajectories_are_drawn_over_the_layouts_flown():
     for a, b in zip(drawn, want):
         np.testing.assert_allclose(a, b, atol=1e-6)
     plt.close("all")
+
+
+def test_notebook_paths_are_found_from_the_repository_root(tmp_path, monkeypatch):
+    """From another directory (a notebook runs in notebooks/), a path relative to the
+    repository's root is found there; a missing run or evaluation is named in one line."""
+    monkeypatch.chdir(tmp_path)
+    rows = plots.load_metrics("tests/data/run_v1")
+    assert rows and rows[-1]["env_steps"] == 40
+    assert plots.repo_path("tests/data/run_v1").is_absolute()
+    assert plots.repo_path("elsewhere/run") == plots.pathlib.Path("elsewhere/run")
+    with pytest.raises(FileNotFoundError, match=r"^runs/none: no metrics.jsonl there \(a run directory of train.py"):
+        plots.load_metrics("runs/none")
+    with pytest.raises(FileNotFoundError, match=r"^eval/none: no eval.py output there"):
+        plots.load_eval("eval/none")
+
+
+def test_evaluations_of_different_scenes_are_compared_on_the_common_ones():
+    """Evaluations that flew different scenes compare on the scenes all flew; one that was
+    not flown by every policy is refused by name, not with a KeyError."""
+    pos = {"pos": np.zeros((1, 3, 3))}
+    evals = {"a": {"arrays": {"env1": pos, "env2": pos}}, "b": {"arrays": {"env2": pos, "env3": pos}}}
+    assert plots.common_scenes(evals) == ["env2"]
+    with pytest.raises(ValueError, match=r"scene 'env1' was not flown by b \(flew env2, env3\); scenes flown by all: \['env2'\]"):
+        plots.compare_trajectories(evals, "env1")
+    with pytest.raises(ValueError, match="scene 'env3' was not flown by a"):
+        plots.compare_series(evals, "env3", "pos")

@@ -168,9 +168,23 @@ def _paletted(images, grays: int = 192):
 # ----------------------------------------------------------------------------- notebooks
 
 
+def repo_path(path) -> pathlib.Path:
+    """`path` as given, or, when it is relative and not found from the working directory,
+    from the repository's root (where `train.py` writes `runs/`): so that a notebook started
+    from `notebooks/` finds `runs/...` as the README's commands wrote it."""
+    p = pathlib.Path(path)
+    if not p.exists() and not p.is_absolute() and (sc.SCENES_DIR.parent / p).exists():
+        return sc.SCENES_DIR.parent / p
+    return p
+
+
 def load_eval(eval_dir) -> dict:
-    """An eval.py output dir -> {'summary': dict, 'arrays': {scene: {field: array}}}."""
-    d = pathlib.Path(eval_dir)
+    """An eval.py output dir -> {'summary': dict, 'arrays': {scene: {field: array}}}.
+    A relative path is looked up from the repository's root too (`repo_path`)."""
+    d = repo_path(eval_dir)
+    if not (d / "summary.json").is_file() or not (d / "trajectories.npz").is_file():
+        raise FileNotFoundError(f"{eval_dir}: no eval.py output there (summary.json and trajectories.npz; "
+                                "write one with `python eval.py RUN --out DIR`)")
     summary = json.loads((d / "summary.json").read_text())
     arrays = {}
     with np.load(d / "trajectories.npz") as z:
@@ -182,12 +196,30 @@ def load_eval(eval_dir) -> dict:
 
 def load_metrics(path) -> list[dict]:
     """A train metrics.jsonl (or its run dir) -> list of rows, read as a resume reads them
-    (`logs.read_metrics`: a line cut off mid-write by a running or killed run is dropped)."""
-    p = pathlib.Path(path)
+    (`logs.read_metrics`: a line cut off mid-write by a running or killed run is dropped).
+    A relative path is looked up from the repository's root too (`repo_path`)."""
+    p = repo_path(path)
     p = p / "metrics.jsonl" if p.is_dir() else p
     if not p.is_file():
-        raise FileNotFoundError(f"{p}: no metrics.jsonl there")
+        raise FileNotFoundError(f"{path}: no metrics.jsonl there (a run directory of train.py; "
+                                "train one with `python train.py --out DIR`)")
     return read_metrics(p)
+
+
+def common_scenes(evals: dict) -> list[str]:
+    """The scenes every evaluation in `evals` (label -> load_eval(...)) flew, in the first's
+    order: the ones `compare_trajectories` and `compare_series` can draw for all of them."""
+    flown = [set(ev["arrays"]) for ev in evals.values()]
+    first = next(iter(evals.values()))["arrays"] if evals else {}
+    return [s for s in first if all(s in f for f in flown)]
+
+
+def _check_scene(evals: dict, scene: str) -> None:
+    missing = {label: sorted(ev["arrays"]) for label, ev in evals.items() if scene not in ev["arrays"]}
+    if missing:
+        raise ValueError(f"scene {scene!r} was not flown by " + "; ".join(f"{k} (flew {', '.join(v) or 'nothing'})"
+                                                                          for k, v in missing.items())
+                         + f"; scenes flown by all: {common_scenes(evals) or 'none'}")
 
 
 def compare_trajectories(evals: dict, scene: str, world=None, path=None):
@@ -195,8 +227,10 @@ def compare_trajectories(evals: dict, scene: str, world=None, path=None):
 
     `evals`: label -> load_eval(...) result. A family's trajectories are drawn over the
     layouts the first policy's episodes flew (translucent, one per episode; the same draws
-    for every policy evaluated with the same --seed), not over its nominal corridor.
+    for every policy evaluated with the same --seed), not over its nominal corridor. Every
+    policy must have flown `scene` (`common_scenes`).
     """
+    _check_scene(evals, scene)
     if world is None:
         row = next(iter(evals.values()))["summary"]["scenes"][scene]
         if "scene_toml" in row:  # the corridor as flown, wherever its file has gone
@@ -229,6 +263,7 @@ def compare_trajectories(evals: dict, scene: str, world=None, path=None):
 def compare_series(evals: dict, scene: str, field: str, path=None, episode: int = 0):
     """One episode per policy: position, velocity or attitude vs step (Figs. 14, 18)."""
     labels = {"pos": POSITION_LABELS, "vel": VELOCITY_LABELS, "euler": EULER_LABELS}[field]
+    _check_scene(evals, scene)
     series = {}
     for label, ev in evals.items():
         a = ev["arrays"][scene][field]
