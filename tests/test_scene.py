@@ -513,3 +513,35 @@ def test_cli_warns_of_a_long_drawing_and_reports_progress(tmp_path, capsys, monk
     assert err[0] == ("warning: --samples 3: drawing 3 layouts of 9 primitives takes about 54 s (18000 ms a layout "
                       "on a 2-core CPU); a few dozen show a family's spread as well")
     assert err[1:] == [f"drawing: {i} of 6 layout views" for i in range(1, 7)]
+
+
+def test_scene_work_runs_on_the_host_and_the_world_lives_on_the_default_device():
+    """Loading and compiling a scene runs its eager operations on the CPU (on a GPU each
+    compiles a kernel of its own, 0.3 s apiece) and leaves the World's layout on the default
+    device. Checked with two CPU devices, the second standing in for an accelerator: every
+    kernel the scene's work compiled is the first device's (but MJX's own `put_model`
+    staging), and the layout is the second's. (`mjx.put_model` places the MJX models on
+    `jax.devices()[0]`, the accelerator on a GPU machine, whatever the default.)"""
+    import os
+    import subprocess
+    import sys
+    import textwrap
+
+    code = textwrap.dedent("""
+        import jax, jax.extend
+        jax.config.update("jax_default_device", jax.devices()[1])
+        from jaxuav.sim import scene
+        w = scene.compile(scene.load("scenes/env1.toml"))
+        kernels = [(str(d), e.hlo_modules()[0].name) for e in jax.extend.backend.get_backend().live_executables()
+                   for d in e.local_devices()]
+        ours = [name for d, name in kernels if d == "cpu:1" and name != "jit_stage"]
+        kept = {str(d) for a in jax.tree.leaves(w.nominal) for d in a.devices()}
+        print(sum(d == "cpu:0" for d, _ in kernels), len(ours), ",".join(sorted(kept)))
+    """)
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                         cwd=pathlib.Path(__file__).resolve().parent.parent, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    on_host, on_default, kept = out.stdout.split()
+    assert int(on_host) >= 30 and int(on_default) == 0, out.stdout  # env1's 38 eager operations, on the host
+    assert kept == "cpu:1", out.stdout

@@ -4,6 +4,7 @@ corridor's geom slots built from them."""
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 from typing import Any, Callable
 
@@ -223,6 +224,31 @@ def _xp(prims: list[Prim]):
     """
     traced = any(isinstance(v, jax.core.Tracer) for q in prims for v in (q.pos, q.quat, q.size))
     return jnp if traced else np
+
+
+@contextlib.contextmanager
+def on_host():
+    """Eager jax operations on the CPU, for the one-off work of loading and compiling a scene.
+
+    Expanding obstacles and checking a scene run the layout code eagerly, one dispatch per
+    operation, and each new operation compiles a kernel for the default device first:
+    loading and compiling `scenes/random.toml` compiles 114 of them (env1: 38), about 0.3 s
+    each on an H100 (its encoder training spent 36 s on them, against 22 s compiling its
+    training program), milliseconds each on the CPU.
+    Arrays made inside are the CPU's; `to_default_device` moves what a World keeps. Without
+    a CPU backend (JAX_PLATFORMS naming only an accelerator) the work stays where it is."""
+    try:
+        cpu = jax.devices("cpu")[0]
+    except RuntimeError:
+        yield
+        return
+    with jax.default_device(cpu):
+        yield
+
+
+def to_default_device(tree):
+    """`tree`'s arrays on the default device, uncommitted (as arrays made there are)."""
+    return jax.tree.map(lambda a: jnp.asarray(np.asarray(a)), tree)
 
 
 def host(q: Prim) -> Prim:

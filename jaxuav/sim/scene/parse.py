@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxuav.sim import geometry as G
-from jaxuav.sim.scene.layout import EXPAND, host, prim_aabb
+from jaxuav.sim.scene.layout import EXPAND, host, on_host, prim_aabb
 from jaxuav.sim.scene.path import NO_PATH, closed_section
 from jaxuav.sim.scene.schema import (
     CORRIDOR_FIELDS,
@@ -186,7 +186,8 @@ def loads(text: str, path: str = "<string>", *, drone_radius: float | None = Non
                              f"or digit); add name = \"...\" of letters, digits, '_', '-' or '.'")
     scene = Scene(path=str(path), name=name, corridor=corridor, obstacles=tuple(obstacles),
                   checked_radius=DEFAULT_DRONE_RADIUS if drone_radius is None else float(drone_radius))
-    _validate(scene, scene.checked_radius)
+    with on_host():
+        _validate(scene, scene.checked_radius)
     return scene
 
 

@@ -16,7 +16,8 @@ import numpy as np
 from jaxuav.sim import geometry as G
 from jaxuav.sim._mjx import mjx
 from jaxuav.sim.quadrotor import Airframe
-from jaxuav.sim.scene.layout import EXPAND, NUM_WALLS, Layout, Prim, _expand_scene, _layout_from
+from jaxuav.sim.scene.layout import (EXPAND, NUM_WALLS, Layout, Prim, _expand_scene, _layout_from, on_host,
+                                     to_default_device)
 from jaxuav.sim.scene.parse import _start_corners, _validate, _where, load
 from jaxuav.sim.scene.path import NO_PATH, closed_section
 from jaxuav.sim.scene.schema import DEFAULT_DRONE_RADIUS, Corridor, Obstacle, Scene, SceneCostWarning, SceneError
@@ -270,29 +271,33 @@ def compile(
     than the one `load` checked the scene's openings and start against (`checked_radius`,
     DEFAULT_DRONE_RADIUS by default) checks the scene again for it.
     """
-    if drone_radius != scene.checked_radius:
-        _validate(scene, drone_radius)
+    # The expansion and checks on the CPU (`on_host`); the layout the World keeps, and its
+    # MJX models, on the default device.
+    with on_host():
+        if drone_radius != scene.checked_radius:
+            _validate(scene, drone_radius)
 
-    airframe = Airframe() if airframe is None else airframe
-    prims, spans, obstacle_y = _expand_scene(scene.obstacles, scene.corridor, [
-        {k: jnp.asarray(v, jnp.float32) for k, v in o.nominal().items()} for o in scene.obstacles
-    ])
-    types = tuple(p.type for p in prims)
-    nominal = _layout_from(prims, obstacle_y)
-    xml = _mjcf_text(scene, types, nominal, drone_radius, airframe, sim_dt, integrator)
-    try:
-        mj_model = mujoco.MjModel.from_xml_string(xml)
-    except ValueError as e:
-        raise SceneError(f"{scene.path}: MuJoCo rejected the compiled model: {e}") from None
-    n = len(types)
-    # Geoms of a layout move; MuJoCo's "same frame as body" shortcut would pin them.
-    mj_model.geom_sameframe[:n] = 0
-    # MuJoCo normalises quaternions and recomputes bounds; keep the layout its exact mirror.
-    nominal = nominal.replace(
-        geom_quat=jnp.asarray(mj_model.geom_quat[:n], jnp.float32),
-        geom_rbound=jnp.asarray(mj_model.geom_rbound[:n], jnp.float32),
-        geom_aabb=jnp.asarray(mj_model.geom_aabb[:n], jnp.float32),
-    )
+        airframe = Airframe() if airframe is None else airframe
+        prims, spans, obstacle_y = _expand_scene(scene.obstacles, scene.corridor, [
+            {k: jnp.asarray(v, jnp.float32) for k, v in o.nominal().items()} for o in scene.obstacles
+        ])
+        types = tuple(p.type for p in prims)
+        nominal = _layout_from(prims, obstacle_y)
+        xml = _mjcf_text(scene, types, nominal, drone_radius, airframe, sim_dt, integrator)
+        try:
+            mj_model = mujoco.MjModel.from_xml_string(xml)
+        except ValueError as e:
+            raise SceneError(f"{scene.path}: MuJoCo rejected the compiled model: {e}") from None
+        n = len(types)
+        # Geoms of a layout move; MuJoCo's "same frame as body" shortcut would pin them.
+        mj_model.geom_sameframe[:n] = 0
+        # MuJoCo normalises quaternions and recomputes bounds; keep the layout its exact mirror.
+        nominal = nominal.replace(
+            geom_quat=jnp.asarray(mj_model.geom_quat[:n], jnp.float32),
+            geom_rbound=jnp.asarray(mj_model.geom_rbound[:n], jnp.float32),
+            geom_aabb=jnp.asarray(mj_model.geom_aabb[:n], jnp.float32),
+        )
+    nominal = to_default_device(nominal)
     mjx_model = mjx.put_model(mj_model)
     free = mujoco.MjModel.from_xml_string(xml)
     free.geom_sameframe[:n] = 0
@@ -314,7 +319,8 @@ def compile(
     )
     _warn_if_costly(world)
     if scene.is_family:
-        _check_family(world)
+        with on_host():
+            _check_family(world)
     return world
 
 
