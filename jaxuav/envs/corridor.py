@@ -361,8 +361,9 @@ class CorridorEnv(Env):
             obs={},
             reward=reward.astype(jnp.float32),
             done=done.astype(jnp.float32),
-            metrics=self._metrics(terms, ep, truncated.astype(jnp.float32),
-                                  (ep.steps - 1) * self.decision_dt + (k + 1) * self.flight.sim_dt),
+            metrics={**state.metrics,
+                     **self._metrics(terms, ep, truncated.astype(jnp.float32),
+                                     (ep.steps - 1) * self.decision_dt + (k + 1) * self.flight.sim_dt)},
             info=info,
         )
 
@@ -392,12 +393,13 @@ class CorridorEnv(Env):
         f0, f1 = jnp.float32(0.0), jnp.float32(1.0)
         ep = s.info["episode"]
         ep = ep.replace(ret=ep.ret + penalty, success=f0, collision=f0, non_finite=f1)
-        return s.replace(reward=penalty, done=f1, metrics=self._metrics(terms, ep, f0, f0),
+        return s.replace(reward=penalty, done=f1, metrics={**s.metrics, **self._metrics(terms, ep, f0, f0)},
                          info={**s.info, "truncation": f0, "episode": ep})
 
     def _metrics(self, terms, ep: EpisodeStats, truncated, flown_s):
         """The episode's metrics after a decision; `flown_s` is its time up to the substep
-        the decision ended at (the goal crossing's, not the decision's end)."""
+        the decision ended at (the goal crossing's, not the decision's end). A step updates
+        these keys of `state.metrics` and keeps the rest (a wrapper's own, brax's 'reward')."""
         m = {f"reward/{n}": terms[i] for i, n in enumerate(REWARD_TERMS)}
         m.update({
             "episode/return": ep.ret,
@@ -484,6 +486,8 @@ class AutoReset(Wrapper):
         split = isinstance(env, CorridorEnv)
         stepped = env.step_physics(inner, action) if split else env.step(inner, action)
         fresh = env.reset_physics(k_env) if split else env.reset(k_env)
+        # A reset updates the env's metrics too, and keeps the keys a wrapper added.
+        fresh = fresh.replace(metrics={**stepped.metrics, **fresh.metrics})
         stepped = self._mark(stepped, 0.0, state.info["reset_key"])
         fresh = self._mark(fresh, 1.0, k_next)
         new = _where(state.done > 0, fresh, stepped)
