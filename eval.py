@@ -182,7 +182,7 @@ def run(args) -> int:
             name, k = f"{base}-{k}", k + 1
         if args.policy == "agent":
             _check_compatible(agent, env, path)
-            policy = deterministic_policy(agent.nets, agent.actor, env.v_max)
+            policy = deterministic_policy(agent.nets, agent.actor, env.action_limit)
         else:
             policy = expert_policy(env)
         rec = report.fly(env, policy, jax.random.fold_in(key, len(arrays)), args.episodes)

@@ -174,7 +174,7 @@ def _final_rollout(cfg, tr, actor, tag, episodes: int = 16):
 
     pathlib.Path(out).mkdir(parents=True, exist_ok=True)
     env = T.make_env(cfg)
-    policy = deterministic_policy(tr.nets, actor, env.v_max)
+    policy = deterministic_policy(tr.nets, actor, env.action_limit)
     rec = report.fly(env, policy, jax.random.PRNGKey(7), episodes)
     paths = report.trajectories(rec)["pos"]
     plots.corridor_figure(env.world, trajectories=list(paths), path=pathlib.Path(out, f"traj_{tag}.png"),

@@ -16,7 +16,11 @@ layer saturates at p_y = 40 m; set it off to be literal.
 
 Action (paper eq. 24): the velocity command [vx, vy, vz] in m/s; values beyond
 [-v_max, v_max] are clipped per axis by the PID (`control`). The agents' tanh-squashed
-Gaussian already emits m/s (networks scale by v_max).
+Gaussian already emits m/s (networks scale by `action_limit`, here v_max). With
+`EnvConfig.unit_actions` an action is in [-1, 1] per axis and the command is v_max times
+it (what a policy of brax's agents emits): `action_limit` is then 1, the agents and the
+expert emit unit actions, and the flight is the one of the m/s command v_max * action,
+bit for bit.
 
 Reward (paper eqs. 25-30; `jaxuav/envs/rewards.py`), each term in `metrics['reward/r1'..'reward/r5']`:
     r1 = 2 (1 + n_p / N_b) when obstacle n_p (1-based, counted in the order their far edges
@@ -91,6 +95,8 @@ class EnvConfig:
     z_band: tuple[float, float] | None = static(None, "(z_min, z_max) altitude band; null: the corridor's floor to ceiling")
     attitude_limit: float = dynamic(float(np.deg2rad(60.0)), "tilt (rad) past which an episode terminates (loss of control)")
     normalize_state: bool = static(True, "scale p and v to about [-1, 1] by the corridor size and v_max (false: raw, as the paper)")
+    unit_actions: bool = static(False, "actions in [-1, 1] per axis, scaled by v_max to the velocity command, and the "
+                                       "agents' in [-1, 1] (false: m/s, as paper eq. 24)")
     # Obstacles behind such a start count as passed, so r1 keeps each obstacle's own index
     # and no pass is paid twice. Evaluation always starts at the paper's start.
     spread_starts: float = static(0.0, "fraction of training episodes started at rest at a random clear point "
@@ -137,8 +143,9 @@ class EpisodeStats:
 ACTION_SHAPE = (3,)
 
 
-def check_action_shape(action) -> None:
-    """Raise ValueError unless `action` (one drone's, inside any vmap) has shape (3,).
+def check_action_shape(action, unit: bool = False) -> None:
+    """Raise ValueError unless `action` (one drone's, inside any vmap) has shape (3,); `unit`:
+    the env takes unit actions (`EnvConfig.unit_actions`), which the message says.
 
     A static check, run when `step` is traced: (1,) and () would otherwise broadcast to all
     three axes without a word, and (2,), (4,) or (3, 1) fail deep in the PID with a message
@@ -146,8 +153,9 @@ def check_action_shape(action) -> None:
     """
     shape = tuple(jnp.shape(action))
     if shape != ACTION_SHAPE:
+        units = "in [-1, 1], times v_max" if unit else "in m/s"
         raise ValueError(f"CorridorEnv.step: action has shape {shape}, expected {ACTION_SHAPE} "
-                         "(vx, vy, vz in m/s: the velocity command of paper eq. 24)")
+                         f"(vx, vy, vz {units}: the velocity command of paper eq. 24)")
 
 
 def _all_finite(*xs):
@@ -214,7 +222,30 @@ class CorridorEnv(Env):
 
     @property
     def v_max(self) -> float:
+        """The PID's speed limit per axis, m/s: commands beyond it are clipped."""
         return float(self.flight.v_max)
+
+    @property
+    def dt(self) -> float:
+        """Seconds between decisions: one `step` flies K physics substeps of `flight.sim_dt`."""
+        return self.decision_dt
+
+    @property
+    def action_scale(self) -> float:
+        """Metres a second of velocity command per unit of action: v_max with
+        `unit_actions`, else 1 (the action is the command)."""
+        return self.v_max if self.config.unit_actions else 1.0
+
+    @property
+    def action_limit(self) -> float:
+        """The bound of each axis of a useful action, where the agents' tanh squashes to: 1
+        with `unit_actions`, else v_max m/s (the PID clips what lies beyond)."""
+        return 1.0 if self.config.unit_actions else self.v_max
+
+    def command(self, action):
+        """The velocity command [vx, vy, vz] (m/s, before the PID's clipping) of an action."""
+        command = jnp.asarray(action, jnp.float32)
+        return command * jnp.float32(self.v_max) if self.config.unit_actions else command
 
     def reset(self, rng) -> State:
         return self.observe(self.reset_physics(rng))
@@ -285,7 +316,7 @@ class CorridorEnv(Env):
         clearance and passes stay those of the flight up to it. A finite step is
         `fly_and_score`'s, unchanged.
         """
-        check_action_shape(action)
+        check_action_shape(action, self.config.unit_actions)
         stepped, non_finite = self.fly_and_score(state, action)
         failed = self._end_non_finite(
             stepped.replace(pipeline_state=state.pipeline_state,
@@ -300,7 +331,7 @@ class CorridorEnv(Env):
         cfg, world, rp = self.config, self.world, self.config.rewards
         info = state.info
         layout = info["layout"]
-        command = jnp.asarray(action, jnp.float32)
+        command = self.command(action)
         drone, trace = flight.fly_substeps(world, layout, state.pipeline_state, command, self.flight)
 
         # Every substep is checked, and the first one that ends the episode ends it there: a

@@ -2,7 +2,8 @@
 
 It proves every corridor is passable with the real dynamics and gives evaluation a
 baseline row. It knows the layout (a privileged expert), and uses the same action
-interface as the agents: a velocity command in m/s.
+interface as the agents: a velocity command in m/s (or, with `EnvConfig.unit_actions`,
+that command over v_max).
 
 Planning is a dynamic programme over y-slices (Viterbi, min-sum): slice s holds a grid of
 (x, z) cells; a cell's cost rewards clearance (signed distance to the nearest geom minus
@@ -123,6 +124,8 @@ def expert_policy(env, config: ExpertConfig = ExpertConfig()):
         return plan(env.world, state.info["layout"], config)
 
     def step(plan_: Plan, state, first):
-        return act(plan_, flight.position(state.pipeline_state), env.v_max, config), plan_
+        # In the env's own units: m/s, or with unit actions the command over v_max.
+        command = act(plan_, flight.position(state.pipeline_state), env.v_max, config)
+        return command / env.action_scale, plan_
 
     return init, step

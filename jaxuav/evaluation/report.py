@@ -8,6 +8,7 @@ by `evaluation.restore.load`) or `envs.expert.expert_policy`.
 
 from __future__ import annotations
 
+import functools
 import json
 import pathlib
 
@@ -25,11 +26,12 @@ class EvalError(RuntimeError):
     """Evaluation cannot run as asked (checkpoint/scene mismatch, unwritable output)."""
 
 
-def _record(s, a, s2):
-    """What eval.py keeps of each decision of an episode."""
+def _record(s, a, s2, action_scale: float = 1.0):
+    """What eval.py keeps of each decision of an episode; `command` in m/s, the action
+    times the env's `action_scale`."""
     d = s2.pipeline_state
     return {
-        "pos": flight.position(d), "vel": flight.velocity(d), "quat": flight.quaternion(d), "command": a,
+        "pos": flight.position(d), "vel": flight.velocity(d), "quat": flight.quaternion(d), "command": a * action_scale,
         "reward": s2.reward, "reward_terms": jnp.stack([s2.metrics[f"reward/{n}"] for n in REWARD_TERMS]),
         "done": s2.done, "truncation": s2.info["truncation"], "clearance": s2.info["clearance"],
     }
@@ -41,7 +43,8 @@ def fly(env: CorridorEnv, policy, key, episodes: int) -> dict:
     env.config.max_steps (`valid` False past an episode's end), `end_step` [E] each episode's
     first done step (T - 1 if none), `final` the episode metrics there, the starts
     (`pos0`, `vel0`, `quat0`) and `layouts` as flown."""
-    run = jax.jit(lambda k: rollout(env, policy, k, episodes, env.config.max_steps, record=_record))
+    record = functools.partial(_record, action_scale=env.action_scale)
+    run = jax.jit(lambda k: rollout(env, policy, k, episodes, env.config.max_steps, record=record))
     out = run(key)
     rec = {k: np.asarray(v) for k, v in out["records"].items()}
     rec["valid"] = np.asarray(out["valid"])

@@ -37,7 +37,8 @@ class Policy:
 
     @property
     def v_max(self) -> float:
-        return self.env.v_max
+        """The bound the actor's actions are scaled to (`CorridorEnv.action_limit`)."""
+        return self.env.action_limit
 
     def policy(self):
         """`(init, act)` of the deterministic policy, for `envs.rollout.rollout`."""

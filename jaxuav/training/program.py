@@ -102,7 +102,7 @@ class Trainer:
     env: Env  # AutoReset-wrapped, per drone
     eval_env: Env  # per episode, no auto reset
     nets: Any
-    v_max: float
+    v_max: float  # the action bound of every axis (the env's `action_limit`)
     init: Callable
     run_chunk: Callable
     evaluate: Callable
@@ -148,7 +148,9 @@ def make_train(config: TrainConfig, env: Env | None = None) -> Trainer:
     brax Env with a dict or array observation will do)."""
     cfg = config
     base = make_env(cfg) if env is None else env
-    v_max = float(getattr(base, "v_max", 1.0))
+    # The bound the actor's tanh scales to: the env's `action_limit` (v_max m/s for a
+    # CorridorEnv, 1 with its unit actions), 1 for a brax env that has none.
+    v_max = float(getattr(base, "action_limit", 1.0))
     eval_env = base if isinstance(base.observation_size, dict) else DictObs(base)
     train_env = AutoReset(eval_env)
     spread = cfg.env.spread_starts
