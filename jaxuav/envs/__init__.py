@@ -1,3 +1,8 @@
 """The corridor POMDP (paper 4.1) as a brax Env (`corridor`), its reward (`rewards`), a
-scripted expert that plans through any layout (`expert`), and one rollout of a batch of
-episodes under a policy (`rollout`). Built on `jaxuav.sim`; knows nothing of the agents."""
+scripted expert that plans through any layout (`expert`), one rollout of a batch of
+episodes under a policy (`rollout`), and environments by name (`registry`: `make`,
+`registered`). Built on `jaxuav.sim`; knows nothing of the agents."""
+
+from jaxuav.envs.registry import make, registered
+
+__all__ = ["make", "registered"]
