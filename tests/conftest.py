@@ -35,6 +35,7 @@ FILE_SECONDS = {
     "test_config.py": 130,
     "test_flight.py": 130,
     "test_scene.py": 100,
+    "test_brax.py": 40,
     "test_gtrxl.py": 30,
     "test_camera.py": 25,
     "test_packaging.py": 5,

@@ -3,6 +3,7 @@ scripted expert that plans through any layout (`expert`), one rollout of a batch
 episodes under a policy (`rollout`), and environments by name (`registry`: `make`,
 `registered`). Built on `jaxuav.sim`; knows nothing of the agents."""
 
+from jaxuav.envs.corridor import AutoReset, CorridorEnv, EnvConfig, ForBrax
 from jaxuav.envs.registry import make, registered
 
-__all__ = ["make", "registered"]
+__all__ = ["AutoReset", "CorridorEnv", "EnvConfig", "ForBrax", "make", "registered"]

@@ -1,9 +1,29 @@
 """CorridorEnv: the paper's POMDP (section 4.1) as a brax `Env`, one drone per call.
 
-    env = CorridorEnv("scenes/env1.toml", EnvConfig(obs="multimodal"))
+    env = CorridorEnv("scenes/env1.toml", EnvConfig(obs="multimodal"))   # or envs.make("env1", obs="multimodal")
     env = AutoReset(env)                       # fresh start/layout after every episode end
     state = jax.vmap(env.reset)(keys)          # N drones, each in its own world
     state = jax.jit(jax.vmap(env.step))(state, actions)
+
+    benv = brax.envs.training.wrap(ForBrax(env), episode_length=200)   # brax's own wrappers
+    state = benv.reset(keys)                   # batched by brax's VmapWrapper
+
+Auto reset, ours or brax's. `AutoReset` (what `jaxuav.training` uses) starts every episode
+afresh, a new start jitter and, for a family scene, a new layout, drawn from a key it carries;
+the state where `done` is set keeps the episode's last observation (a truncated transition
+bootstraps from it, the replay stores it) and the next step is the reset (its action void);
+physics and reset are selected before the camera renders, once a step; the step limit is
+`EnvConfig.max_steps`. brax's `envs.training.wrap` (VmapWrapper, EpisodeWrapper,
+AutoResetWrapper: what brax's PPO and SAC build) needs `ForBrax(env)`, which keeps the
+episode in `pipeline_state` where brax's reset restores it. brax's reset restores the state
+each drone's first `reset` drew, for the whole run: the same start and the same layout,
+episode after episode (for `random.toml`, one layout per drone; for `spread_starts`, one start
+per drone). The state where `done` is set already holds that first observation, so the
+episode's last one is lost, and the step limit is the wrapper's `episode_length`
+(`info['truncation']` = 1 there, `done` = 1; `max_steps` is not applied). Use `AutoReset` for
+training on fresh layouts and starts and wherever a truncated episode must bootstrap from its
+last observation; `ForBrax` for brax's agents and tools, which build their wrappers
+themselves. `dt` is the decision period in seconds.
 
 Observation (paper eq. 22-23): `{'state': f32[10]}` = [p (3), v (3), q (4, w first)] (S1);
 multimodal adds `'image': uint8[H, W]`, the forward depth camera in grayscale (S2). Sensor
@@ -142,6 +162,10 @@ class EpisodeStats:
 
 ACTION_SHAPE = (3,)
 
+# `info` keys of brax's training wrappers (AutoResetWrapper's first state, EpisodeWrapper's
+# episode sums), under which a bare CorridorEnv's episodes would be wrong: see `ForBrax`.
+BRAX_TRAINING_KEYS = ("first_pipeline_state", "first_obs", "episode_metrics", "episode_done")
+
 
 def check_action_shape(action, unit: bool = False) -> None:
     """Raise ValueError unless `action` (one drone's, inside any vmap) has shape (3,); `unit`:
@@ -251,6 +275,14 @@ class CorridorEnv(Env):
         return self.observe(self.reset_physics(rng))
 
     def step(self, state: State, action) -> State:
+        brax_keys = sorted(k for k in BRAX_TRAINING_KEYS if k in state.info)
+        if brax_keys:
+            # Refused where it is traced: under brax's AutoResetWrapper every episode after
+            # the first would fly on from a stale `info` (its layout, statistics and step
+            # count), and EpisodeWrapper would read this env's own truncation as termination.
+            raise ValueError(f"CorridorEnv.step: the state carries brax training-wrapper keys {brax_keys}, but brax's "
+                             "AutoResetWrapper restores only pipeline_state and obs and this env keeps its episode in "
+                             "info: wrap ForBrax(env) instead (brax.envs.training.wrap(ForBrax(env), episode_length=...))")
         return self.observe(self.step_physics(state, action))
 
     # ------------------------------------------------------------------ pieces
@@ -495,6 +527,9 @@ class AutoReset(Wrapper):
     first state, so a family draws a fresh layout and every reset a fresh start. For a
     CorridorEnv, physics and reset are selected before rendering, so the camera runs once a
     step. Adds `info['first']` and, where the env lacks it, `info['truncation']`.
+
+    brax's own `AutoResetWrapper` (under `ForBrax`) restores instead the first state that
+    each drone's `reset` drew, for the whole run; see the module docstring for which to use.
     """
 
     def _mark(self, state: State, first, key) -> State:
@@ -523,3 +558,89 @@ class AutoReset(Wrapper):
         fresh = self._mark(fresh, 1.0, k_next)
         new = _where(state.done > 0, fresh, stepped)
         return env.observe(new) if split else new
+
+
+# A step count no episode reaches: `ForBrax` leaves the step limit to brax's EpisodeWrapper.
+NO_STEP_LIMIT = int(np.iinfo(np.int32).max)
+
+
+@struct.dataclass
+class EpisodeState:
+    """`ForBrax`'s pipeline_state: all of a CorridorEnv episode that a reset replaces.
+
+    drone  CorridorEnv's pipeline_state (`flight.DroneState`)
+    info   CorridorEnv's info: 'layout', 'episode' (EpisodeStats), 'command', 'clearance',
+           'first' and 'truncation'
+    """
+
+    drone: flight.DroneState
+    info: dict
+
+
+class ForBrax(Wrapper):
+    """A CorridorEnv as brax's training wrappers expect an env to be:
+
+        env = brax.envs.training.wrap(ForBrax(CorridorEnv(...)), episode_length=200)
+
+    brax's `AutoResetWrapper` starts an episode again by restoring `pipeline_state` and `obs`
+    alone, from the `reset` it cached (`info['first_pipeline_state']`, `info['first_obs']`),
+    and `EpisodeWrapper` owns the step limit: it sets `info['truncation'] = (steps >=
+    episode_length) * (1 - done)`, so that an env's own truncation, at that step or another,
+    would read as a termination. CorridorEnv keeps its episode (layout, EpisodeStats with
+    the step count, command, clearance) in `info`, where our `AutoReset` resets it and the
+    training program, the expert, evaluation and checkpoints read it. So this adapter, not
+    the env, moves it: its `pipeline_state` is an `EpisodeState` of the drone and the env's
+    info, which brax's reset then restores whole (layout, start and statistics at zero), and
+    it flies the env without its `max_steps`, so that `done` is termination alone and
+    EpisodeWrapper's `episode_length` is the only truncation. `info` holds the wrappers'
+    keys and `truncation`; metrics are updated, never replaced. `metrics['episode/timeout']`
+    stays 0 here: a timeout is EpisodeWrapper's `info['truncation']`.
+
+    A step from a state that is already done holds it (reward 0): under `action_repeat` > 1
+    EpisodeWrapper steps on past a termination inside one of its steps, and a crashed drone
+    must not fly on. `render` draws the depth camera's frames of a trajectory.
+    """
+
+    def __init__(self, env: CorridorEnv):
+        if not isinstance(env, CorridorEnv):
+            raise TypeError(f"ForBrax adapts a CorridorEnv, not a {type(env).__name__}: other brax Envs go to "
+                            "brax.envs.training.wrap as they are")
+        super().__init__(env.replace_config(max_steps=NO_STEP_LIMIT))
+        self._renders = {}
+
+    def reset(self, rng) -> State:
+        s = self.env.reset(rng)
+        return s.replace(pipeline_state=EpisodeState(s.pipeline_state, s.info),
+                         info={"truncation": s.info["truncation"]})
+
+    def step(self, state: State, action) -> State:
+        ep = state.pipeline_state
+        s = self.env.step(state.replace(pipeline_state=ep.drone, info=ep.info), action)
+        stepped = s.replace(pipeline_state=EpisodeState(s.pipeline_state, s.info),
+                            info={**state.info, "truncation": s.info["truncation"]})
+        return self.hold_done(state, stepped)
+
+    @staticmethod
+    def hold_done(state: State, stepped: State) -> State:
+        """`stepped`, or `state` itself with reward 0 where it is already done (one drone's)."""
+        return _where(state.done > 0, state.replace(reward=jnp.zeros_like(state.reward)), stepped)
+
+    def render(self, trajectory, camera: cam.Camera | None = None) -> list[np.ndarray]:
+        """The forward depth camera's grayscale frames, uint8 [H, W], one for each
+        `EpisodeState` of `trajectory` (one drone's `pipeline_state`s, brax's convention),
+        through `camera` (default: the env's, what a multimodal agent sees)."""
+        spec = self.env.config.camera if camera is None else camera
+        if spec not in self._renders:
+            world = self.env.world
+
+            def frame(drone, layout):
+                return cam.render_gray(world, layout, flight.position(drone), flight.quaternion(drone), spec)
+
+            self._renders[spec] = jax.jit(jax.vmap(frame))
+        states = list(trajectory)
+        if not states:
+            return []
+        # Stacked on the host: a device stack of each of mjx.Data's leaves costs a dispatch apiece.
+        stacked = jax.tree.map(lambda *x: np.stack([np.asarray(v) for v in x]), *states)
+        return list(np.asarray(self._renders[spec](stacked.drone, stacked.info["layout"])))
+
