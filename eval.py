@@ -8,9 +8,13 @@ Restores the checkpoint (best, or --which last) with its saved config and scene,
 deterministic episodes per scene in parallel (start jitter, fresh layouts for families) and
 writes into --out (default <run>/eval/best-<env steps>, with -all-scenes or -<scene names>,
 -<N>ep, -seed<S>, -<M>steps and -spread<F> when those are chosen): summary.json,
-trajectories.npz, and per scene <scene>_views.png (top and side with every trajectory),
-<scene>_position.png, <scene>_velocity.png, <scene>_attitude.png and <scene>_episode.gif
-(camera frames beside the moving top view).
+trajectories.npz, and per scene <scene>_views.png (top and side views with every trajectory
+coloured by how it ended, a marker where it ended, the obstacles numbered as the endings
+name them, and an x-z cross-section of each window, arch, U-channel and inclined cylinder
+with where the episodes crossed it), <scene>_position.png, <scene>_velocity.png,
+<scene>_attitude.png and <scene>_episode.gif (the first failed episode, else the first: the
+depth camera beside the moving top and side views, captioned with what the policy
+observes).
 
     python eval.py runs/env1-gtrxl-sensor-s0 --which last --spread-starts 1
 
@@ -216,23 +220,38 @@ def _check_compatible(agent, env, path):
 def _figures(env, rec, name, out, gif: bool):
     tr = report.trajectories(rec)
     world = env.world
-    layouts = rec["layouts"]
-    lay0 = jax.tree.map(lambda a: a[0], layouts)
-    fam = world.scene.is_family
-    plots.corridor_figure(world, layouts=layouts if fam else None, trajectories=list(tr["pos"]),
-                          path=out / f"{name}_views.png", title=f"{name}: {rec['pos'].shape[0]} episodes")
+    ep = report.episode_arrays(rec)
+    plots.views_figure(world, ep, out / f"{name}_views.png", title=f"{name}: {rec['pos'].shape[0]} episodes")
     plots.time_series({"position": tr["pos"]}, plots.POSITION_LABELS, f"{name}: position", out / f"{name}_position.png")
     plots.time_series({"velocity": tr["vel"]}, plots.VELOCITY_LABELS, f"{name}: velocity", out / f"{name}_velocity.png")
     plots.time_series({"attitude": np.rad2deg(tr["euler"])}, plots.EULER_LABELS, f"{name}: attitude",
                       out / f"{name}_attitude.png")
     if gif:
-        pos = tr["pos"][0]
+        # The first episode that failed, if one did: the GIF is there to show how.
+        outcome = plots.episode_outcomes(ep)
+        e = int(np.argmax(outcome != "success")) if (outcome != "success").any() else 0
+        lay = jax.tree.map(lambda a: a[e], rec["layouts"])
+        pos = tr["pos"][e]
         n = int(np.isfinite(pos[:, 0]).sum())
-        quat = np.concatenate([rec["quat0"][:1], rec["quat"][0]], 0)[:n]
+        quat = np.concatenate([rec["quat0"][e : e + 1], rec["quat"][e]], 0)[:n]
         spec = env.config.camera if env.config.obs == "multimodal" else camera.Camera(height=72, width=128)
-        frames = jax.jit(jax.vmap(lambda p, q: camera.render_gray(world, lay0, p, q, spec)))(
-            jnp.asarray(pos[:n]), jnp.asarray(quat))
-        plots.episode_gif(world, lay0, pos[:n], np.asarray(frames), out / f"{name}_episode.gif")
+        frames = np.asarray(jax.jit(jax.vmap(lambda p, q: camera.render_gray(world, lay, p, q, spec)))(
+            jnp.asarray(pos[:n]), jnp.asarray(quat)))
+        which = "the first that failed" if outcome[e] != "success" else "none failed"
+        plots.episode_gif(world, lay, pos[:n], frames, out / f"{name}_episode.gif", observes=observes(env),
+                          max_range=spec.max_range,
+                          title=f"{name}: episode {e} of {outcome.size}, {outcome[e]} ({which})")
+
+
+def observes(env) -> str:
+    """What the policy flying `env` observes, for the episode GIF's caption."""
+    state = "state S1 (position, velocity, attitude)"
+    if env.config.obs != "multimodal":
+        return f"{state} only; the camera is drawn for reference, the policy never sees it"
+    spec = env.config.camera
+    if env.encoder is None:
+        return f"{state} + this depth image ({spec.height} x {spec.width})"
+    return f"{state} + a {env.encoder.latent}-value encoder latent of this depth image ({spec.height} x {spec.width})"
 
 
 def _table(summary, policy):

@@ -179,6 +179,24 @@ def test_jerk_leaves_out_the_partial_last_step_of_a_terminated_episode():
     assert evaluate.summarize(truncated, env)["mean_jerk_mps3"] == pytest.approx(3.75 / 2, rel=1e-4)
 
 
+def test_the_gif_caption_says_what_the_policy_observes():
+    import types
+
+    from jaxuav.sim.camera import Camera
+
+    observes = _cli("eval").observes
+    cam = Camera(height=72, width=128)
+
+    def env(obs, encoder=None):
+        return types.SimpleNamespace(config=types.SimpleNamespace(obs=obs, camera=cam), encoder=encoder)
+
+    state = "state S1 (position, velocity, attitude)"
+    assert observes(env("sensor")) == f"{state} only; the camera is drawn for reference, the policy never sees it"
+    assert observes(env("multimodal")) == f"{state} + this depth image (72 x 128)"
+    assert observes(env("multimodal", types.SimpleNamespace(latent=16))) == (
+        f"{state} + a 16-value encoder latent of this depth image (72 x 128)")
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("which", ["agent", "expert"])
 def test_eval_writes_every_file(outputs, which):

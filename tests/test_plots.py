@@ -1,5 +1,6 @@
 """plots: the GIF's shared palette keeps the camera's grays gray and the plot's colours true;
-metrics of a run still writing are read."""
+metrics of a run still writing are read; what the training curves, the views and the GIF
+draw (labels, limits, markers, numbers, cross-sections, captions)."""
 
 import json
 
@@ -50,7 +51,7 @@ def test_seed_curves_cover_each_seed_only_over_the_steps_it_ran():
     b = [{"env_steps": s, "eval/success_rate": v} for s, v in ((1, 0.0), (2, 1.0))]
     import matplotlib.pyplot as plt
 
-    axis = [k for k, _ in plots.CURVES].index("eval/success_rate")
+    axis = [p.title for p in plots.PANELS].index("success")
     for runs in ([a, b], [b, a]):
         fig = plots.training_curves(runs, groups=["g", "g"])
         line = fig.axes[axis].lines[0]
@@ -88,6 +89,14 @@ def test_family_trajectories_are_drawn_over_the_layouts_flown():
     assert len(drawn) == len(want) > 0
     for a, b in zip(drawn, want):
         np.testing.assert_allclose(a, b, atol=1e-6)
+    # The views of a file without each layout's obstacle extents (older than them) find them
+    # from the primitives: the window's section spans the two layouts' planes.
+    flags = {k: np.zeros(2, np.float32) for k in ("success", "collision")}
+    fig = plots.views_figure(world, {**arrays, **flags})
+    mid = np.asarray(layouts.obstacle_y)[:, 2].mean(-1)
+    assert [ax.get_title() for ax in fig.axes[2:] if ax.axison] == [
+        f"obstacle 3 (window): x-z at y = {mid.min():.1f} to {mid.max():.1f} m"]
+    assert [t.get_text() for t in fig.legends[0].get_texts()][0] == "other: 2 of 2"
     plt.close("all")
 
 
@@ -115,3 +124,176 @@ def test_evaluations_of_different_scenes_are_compared_on_the_common_ones():
         plots.compare_trajectories(evals, "env1")
     with pytest.raises(ValueError, match="scene 'env3' was not flown by a"):
         plots.compare_series(evals, "env3", "pos")
+
+
+def _rows(chunks=12, every=3):
+    """Metrics rows of a run of `chunks` chunks of 100 env steps, evaluated every `every`."""
+    rows = []
+    for c in range(chunks):
+        r = {"chunk": c, "env_steps": 100 * (c + 1), "episode/return": float(c), "episode/success": c / 20,
+             "episode/obstacles_passed": c / 4, "train/critic_loss": 1.0 / (c + 1), "train/actor_loss": -float(c),
+             "train/alpha": 0.2 / (c + 1), "train/q": 0.5 * c, "train/target_q": 0.5 * c + 0.1}
+        if (c + 1) % every == 0:
+            r.update({"eval/success_rate": 0.0 if c < 6 else 0.25, "eval/obstacles_passed": c / 3})
+        rows.append(r)
+    return rows
+
+
+def test_training_curves_label_every_panel_and_mark_each_evaluation():
+    import matplotlib.pyplot as plt
+
+    rows = _rows()
+    rows[4]["chunk/episodes"] = 0.0  # no episode ended in chunk 4: its episode means are no values
+    fig = plots.training_curves([rows], obstacles=4)
+    panels = {p.title: ax for p, ax in zip(plots.PANELS, fig.axes)}
+    assert len(panels) == 12
+    for p, ax in zip(plots.PANELS, fig.axes):
+        assert ax.get_xlabel() == "env steps (all drones)" and ax.get_ylabel() == (
+            f"{p.ylabel} (of 4)" if p.total else p.ylabel), p.title
+    for title in ("success", "first obstacle passed", "collisions"):
+        assert panels[title].get_ylim() == (0.0, 1.0), title  # rates on [0, 1], never autoscaled
+    train, evals = panels["success"].lines
+    assert train.get_marker() == "None" and 500 not in train.get_xdata() and len(train.get_xdata()) == 11
+    assert len(panels["Q values"].lines[0].get_xdata()) == 12  # the learner's are the chunk's updates'
+    from jaxuav.training import logs
+
+    assert sorted(logs.scalars(rows[4])) == ["chunk/episodes", "train/actor_loss", "train/alpha",
+                                             "train/critic_loss", "train/q", "train/target_q"]
+    assert evals.get_marker() == "o" and evals.get_linestyle() == "--"
+    np.testing.assert_array_equal(evals.get_xdata(), [300, 600, 900, 1200])
+    np.testing.assert_array_equal(evals.get_ydata(), [0, 0, 0.25, 0.25])
+    # The obstacles passed against the corridor's 4, drawn and named.
+    ax = panels["obstacles passed"]
+    assert any(np.array_equal(line.get_ydata(), [4, 4]) for line in ax.lines)
+    assert "all 4 obstacles" in [t.get_text() for t in ax.texts] and ax.get_ylim()[1] > 4
+    assert panels["critic loss (eqs. 12-13)"].get_yscale() == "log" == panels["entropy temperature (eq. 16)"].get_yscale()
+    assert panels["actor loss (eq. 14)"].get_yscale() == "linear"
+    q, target = panels["Q values"].lines
+    np.testing.assert_allclose(target.get_ydata() - q.get_ydata(), 0.1)
+    assert target.get_linestyle() == ":"
+    # A panel whose metric the rows lack says so rather than standing empty.
+    assert [t.get_text() for t in panels["time to goal (eval successes)"].texts] == ["not in these metrics"]
+    assert [t.get_text() for t in fig.legends[0].get_texts()] == [
+        "run 0", "training (chunk mean)", "evaluation (deterministic), a marker each", "critic target y"]
+    plt.close(fig)
+
+
+# Three obstacles, two of them (a window and an arch) with an opening neither view shows.
+OPENINGS = """
+name = "openings"
+[corridor]
+length = 10.0
+width = 3.0
+height = 2.0
+goal_y = 8.0
+start = [0.0, 0.0, 1.0]
+
+[[obstacle]]
+kind = "cylinder"
+y = 2.0
+x = 1.0
+radius = 0.3
+
+[[obstacle]]
+kind = "window"
+y = 5.0
+center = [0.0, 1.0]
+size = [0.8, 0.8]
+depth = 0.4
+
+[[obstacle]]
+kind = "arch"
+y = 7.0
+width = 1.0
+height = 1.0
+depth = 0.3
+"""
+
+
+@pytest.fixture(scope="module")
+def openings():
+    from jaxuav.sim import scene as sc
+
+    return sc.compile(sc.loads(OPENINGS, "openings.toml"))
+
+
+def _episodes():
+    """A success straight down the middle (x 0, z 1), a collision just short of the window
+    at (0.9, 4.7, 1.6), and a timeout hovering at (-0.5, 1, 1): pos [3, 20, 3], NaN after."""
+    pos = np.full((3, 20, 3), np.nan)
+    pos[0, :, 1] = np.linspace(0.0, 8.0, 20)
+    pos[0, :, 0], pos[0, :, 2] = 0.0, 1.0
+    pos[1, :10] = np.linspace([0.0, 0.0, 1.0], [0.9, 4.7, 1.6], 10)
+    pos[2, :5] = np.linspace([0.0, 0.0, 1.0], [-0.5, 1.0, 1.0], 5)
+    flags = {"success": [1, 0, 0], "collision": [0, 1, 0], "timeout": [0, 0, 1], "non_finite": [0, 0, 0]}
+    return {"pos": pos, **{k: np.asarray(v, np.float32) for k, v in flags.items()}}
+
+
+def test_views_number_the_obstacles_as_the_endings_do_and_cut_the_openings(openings):
+    import types
+
+    import matplotlib.pyplot as plt
+
+    from jaxuav.evaluation import report
+
+    world, ep = openings, _episodes()
+    fig = plots.views_figure(world, ep)
+    top, side, *sections = fig.axes
+    assert [t.get_text() for t in top.texts] == ["1 cylinder", "2 window", "3 arch"]
+    assert [t.get_text() for t in side.texts] == ["1", "2", "3"]
+    # One cross-section per obstacle with an opening, named as the endings name them.
+    cut = [ax for ax in sections if ax.axison]
+    assert [ax.get_title() for ax in cut] == ["obstacle 2 (window): x-z at y = 5.0 m", "obstacle 3 (arch): x-z at y = 7.0 m"]
+    n = np.isfinite(ep["pos"][:, :, 0]).sum(1)
+    rec = {"final": {"episode/success": ep["success"], "episode/collision": ep["collision"],
+                     "episode/timeout": ep["timeout"], "episode/obstacles_passed": np.array([3.0, 1.0, 0.0])},
+           "pos": ep["pos"][:, 1:], "end_step": n - 2,
+           "layouts": types.SimpleNamespace(obstacle_y=np.broadcast_to(world.nominal.obstacle_y, (3, 3, 2)))}
+    crash = next(r for r in report.endings(rec, world.scene) if r["outcome"] == "collision")
+    assert "before obstacle 2 (window)" in report.ending_line("openings", crash, 3)
+    # The window's cut: open at its centre, solid beside it.
+    window = cut[0]
+    alpha = window.images[0].get_array()[..., 3]
+    x = np.linspace(-1.5, 1.5, alpha.shape[1] + 1)[:-1] + 1.5 / alpha.shape[1]
+    z = np.linspace(0.0, 2.0, alpha.shape[0] + 1)[:-1] + 1.0 / alpha.shape[0]
+    assert alpha[np.abs(z - 1.0).argmin(), np.abs(x).argmin()] == 0.0
+    assert alpha[np.abs(z - 1.0).argmin(), np.abs(x + 1.2).argmin()] == pytest.approx(0.9)
+    # Where each episode ended, by its marker; the success crossed the window's plane at (0, 1)
+    # and the collision, 0.1 m short of the window, is marked in its section too.
+    def marked(ax, marker):
+        return [np.c_[line.get_xdata(), line.get_ydata()] for line in ax.lines if line.get_marker() == marker]
+
+    (star,), (x_mark,), (square,) = (marked(top, m) for m in ("*", "X", "s"))
+    np.testing.assert_allclose(star, [[8.0, 0.0]])
+    np.testing.assert_allclose(x_mark, [[4.7, 0.9]])
+    np.testing.assert_allclose(square, [[1.0, -0.5]])
+    np.testing.assert_allclose(marked(side, "X")[0], [[4.7, 1.6]])
+    np.testing.assert_allclose(np.concatenate(marked(window, "o")), [[0.0, 1.0]], atol=1e-9)
+    np.testing.assert_allclose(np.concatenate(marked(window, "X")), [[0.9, 1.6]])
+    assert marked(cut[1], "X") == []  # the arch is 2 m further on
+    assert [t.get_text() for t in fig.legends[0].get_texts()] == [
+        "success: 1 of 3", "collision: 1 of 3", "timeout: 1 of 3", "start", "goal line",
+        "obstacle (numbered as in the scene file)", "where an episode crossed the section's plane",
+        "limit of the drone's centre (radius 0.25 m)"]
+    plt.close(fig)
+
+
+def test_episode_gif_shows_both_views_and_says_what_the_policy_observes(openings, tmp_path, monkeypatch):
+    from PIL import Image as PILImage
+
+    figures = []
+    close = plots.plt.close
+    monkeypatch.setattr(plots.plt, "close", lambda fig=None: figures.append(fig))
+    pos = _episodes()["pos"][1, :10]
+    frames = np.zeros((10, 8, 12), np.uint8)
+    n = plots.episode_gif(openings, None, pos, frames, tmp_path / "e.gif", every=4, observes="state only",
+                          title="openings: episode 1")
+    assert n == len([0, 4, 8, 9]) == PILImage.open(tmp_path / "e.gif").n_frames
+    (fig,) = figures
+    cam, top, side = fig.axes
+    assert (top.get_ylabel(), side.get_ylabel()) == ("top view\nx [m]", "side view\nz [m]")
+    assert "policy observes: state only" in [t.get_text() for t in fig.texts]
+    assert fig.get_suptitle() == "openings: episode 1"
+    trail = side.lines[-2]  # the side view's trail, at the last frame: y and z of every step
+    np.testing.assert_allclose(np.c_[trail.get_xdata(), trail.get_ydata()], pos[:, [1, 2]])
+    close(fig)

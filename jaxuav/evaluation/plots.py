@@ -8,12 +8,15 @@ too; they are re-exported here under the same names.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import pathlib
+import tomllib
 import types
 
 # The backend is the caller's: pyplot picks it at the first figure, not at import, so headless
 # runs fall back to Agg and notebooks draw inline.
+import jax
 import matplotlib.pyplot as plt
 import numpy as np
 from PIL import Image
@@ -22,60 +25,158 @@ from jaxuav.sim import scene as sc
 from jaxuav.sim.scene.draw import (  # noqa: F401  (re-exported: plots.corridor_figure etc.)
     _VIEWS,
     convex_hull,
+    corridor_axes,
     corridor_figure,
     draw_corridor,
+    draw_section,
+    each_layout,
+    label_obstacles,
+    obstacle_y,
     prim_points,
 )
-from jaxuav.training.logs import read_metrics
+from jaxuav.evaluation import report
+from jaxuav.training.logs import has_episode_means, read_metrics
+
 
 def _series(rows, key):
-    pts = [(r["env_steps"], r[key]) for r in rows if key in r and r[key] == r[key]]
+    """(env steps, values) of `key` over the rows that hold it (not NaN); an `episode/` mean
+    only where the chunk ended episodes (`logs.has_episode_means`)."""
+    chunk_means = key.startswith("episode/")
+    pts = [(r["env_steps"], r[key]) for r in rows
+           if key in r and r[key] == r[key] and (not chunk_means or has_episode_means(r))]
     if not pts:
         return np.zeros(0), np.zeros(0)
     x, y = zip(*pts)
     return np.asarray(x, float), np.asarray(y, float)
 
 
-CURVES = (("episode/return", "episode return (train)"), ("episode/success", "success (train episodes)"),
-          ("eval/success_rate", "eval success (deterministic)"), ("eval/obstacles_passed", "obstacles passed (eval)"))
+@dataclasses.dataclass(frozen=True)
+class Panel:
+    """One panel of `training_curves`: its title, its y axis and the metrics drawn in it,
+    each (metrics key, what it is: 'train' for a chunk's mean over its training episodes or
+    updates, 'eval' for a deterministic evaluation, drawn with markers at the points there
+    are)."""
+
+    title: str
+    ylabel: str
+    series: tuple
+    ylim: tuple | None = None  # fixed limits (rates: [0, 1]), else autoscaled
+    log: bool = False  # a log y axis while every value is positive
+    total: bool = False  # the corridor's obstacle count bounds it (`training_curves(obstacles=)`)
 
 
-def training_curves(runs, path=None, labels=None, groups=None):
-    """Reward and success curves vs env steps (paper Figs. 12, 15, 16).
+PANELS = (
+    Panel("return", "return per episode (sum of rewards)", (("episode/return", "train"), ("eval/return", "eval"))),
+    Panel("success", "success rate", (("episode/success", "train"), ("eval/success_rate", "eval")), ylim=(0.0, 1.0)),
+    Panel("obstacles passed", "obstacles passed per episode", (("episode/obstacles_passed", "train"),
+                                                               ("eval/obstacles_passed", "eval")), total=True),
+    Panel("first obstacle passed", "fraction of eval episodes", (("eval/first_obstacle_rate", "eval"),),
+          ylim=(0.0, 1.0)),
+    Panel("collisions", "collision rate", (("episode/collision", "train"), ("eval/collision", "eval")),
+          ylim=(0.0, 1.0)),
+    Panel("closest approach", "min clearance per episode [m]", (("episode/min_clearance", "train"),
+                                                                ("eval/min_clearance", "eval"))),
+    Panel("episode length", "decisions per episode", (("episode/steps", "train"), ("eval/steps", "eval"))),
+    Panel("time to goal (eval successes)", "time to goal [s]", (("eval/time_to_goal", "eval"),)),
+    # The learner's, as agents.sac reports them: means over a chunk's updates.
+    Panel("critic loss (eqs. 12-13)", "J_Q: 1/2 squared TD error", (("train/critic_loss", "train"),), log=True),
+    Panel("actor loss (eq. 14)", "J_pi: alpha log pi - min Q", (("train/actor_loss", "train"),)),
+    Panel("entropy temperature (eq. 16)", "alpha", (("train/alpha", "train"),), log=True),
+    Panel("Q values", "Q(s, a) and its target y (batch means)", (("train/q", "train"), ("train/target_q", "target"))),
+)
+# Every (key, title) curves.png draws; TensorBoard's scalars hold each of them (`logs.log_scalars`).
+CURVES = tuple((k, p.title) for p in PANELS for k, _ in p.series)
+_STYLE = {"train": dict(ls="-", lw=1.2), "eval": dict(ls="--", lw=1.0, marker="o", ms=4),
+          "target": dict(ls=":", lw=1.4)}
+_STYLE_LABEL = {"train": "training (chunk mean)", "eval": "evaluation (deterministic), a marker each",
+                "target": "critic target y"}
 
-    `runs`: list of metric-row lists (metrics.jsonl of each run). Runs sharing a `groups`
-    label are drawn as their mean with a min-max band over seeds.
+
+def training_curves(runs, path=None, labels=None, groups=None, obstacles: int | None = None):
+    """Training curves vs env steps (paper Figs. 12, 15, 16): returns, success, obstacles
+    passed, how episodes end, and the learner's losses, alpha and Q values (`PANELS`).
+
+    `runs`: list of metric-row lists (metrics.jsonl of each run), one colour per `groups`
+    label; runs sharing one are drawn as their mean with a min-max band over seeds.
+    Training series are lines, evaluation series dashed with a marker at each evaluation.
+    `obstacles`: the corridor's obstacle count, drawn as the obstacles panel's bound
+    (`run_obstacles` reads it from a run directory).
     """
     labels = labels or [f"run {i}" for i in range(len(runs))]
     groups = groups or labels
-    fig, axes = plt.subplots(1, len(CURVES), figsize=(4.5 * len(CURVES), 3.4), constrained_layout=True)
-    for ax, (key, title) in zip(axes, CURVES):
-        for g in dict.fromkeys(groups):
-            members = [r for r, gg in zip(runs, groups) if gg == g]
-            series = [_series(r, key) for r in members]
-            series = [s for s in series if len(s[0])]
-            if not series:
-                continue
-            # Every seed's points, each seed drawn only over the steps it ran: a seed that stopped
-            # early is neither held at its last value nor cuts the others short.
-            grid = np.unique(np.concatenate([x for x, _ in series]))
-            ys = np.stack([np.where((grid >= x[0]) & (grid <= x[-1]), np.interp(grid, x, y), np.nan)
-                           for x, y in series])
-            (line,) = ax.plot(grid, np.nanmean(ys, 0), marker="o" if len(grid) < 3 else None,  # one eval is a point
-                              label=f"{g}" + (f" ({len(series)} seeds)" if len(series) > 1 else ""))
-            if len(series) > 1:
-                ax.fill_between(grid, np.nanmin(ys, 0), np.nanmax(ys, 0), color=line.get_color(), alpha=0.2)
-        ax.set_title(title, fontsize=10)
-        ax.set_xlabel("env steps")
-        ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 3))
-        ax.grid(alpha=0.3)
-    drawn = [ax for ax in axes if ax.lines]  # the legend goes on the first panel with a curve
-    if drawn:
-        drawn[0].legend(fontsize=8)
+    ncols = 4
+    nrows = -(-len(PANELS) // ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(4.2 * ncols, 3.0 * nrows + 0.6), layout="constrained")
+    axes = axes.reshape(-1)
+    colours = {g: f"C{i}" for i, g in enumerate(dict.fromkeys(groups))}
+    seeds = {g: 0 for g in colours}
+    styles = set()
+    for ax, panel in zip(axes, PANELS):
+        for key, kind in panel.series:
+            for g, colour in colours.items():
+                series = [_series(r, key) for r, gg in zip(runs, groups) if gg == g]
+                series = [s for s in series if len(s[0])]
+                if not series:
+                    continue
+                styles.add(kind)
+                seeds[g] = max(seeds[g], len(series))
+                # Every seed's points, each seed drawn only over the steps it ran: a seed that
+                # stopped early is neither held at its last value nor cuts the others short.
+                grid = np.unique(np.concatenate([x for x, _ in series]))
+                ys = np.stack([np.where((grid >= x[0]) & (grid <= x[-1]), np.interp(grid, x, y), np.nan)
+                               for x, y in series])
+                style = dict(_STYLE[kind])
+                if len(grid) < 3:  # a training series of one or two chunks is points too
+                    style.setdefault("marker", "o")
+                    style.setdefault("ms", 3)
+                # Markers at 0 and 1 of a rate drawn whole, not cut by the panel's edge.
+                ax.plot(grid, np.nanmean(ys, 0), color=colour, clip_on=panel.ylim is None, **style)
+                if len(series) > 1:
+                    ax.fill_between(grid, np.nanmin(ys, 0), np.nanmax(ys, 0), color=colour, alpha=0.15, lw=0)
+        _finish_panel(ax, panel, obstacles)
+    for ax in axes[len(PANELS):]:
+        ax.set_axis_off()
+    from matplotlib.lines import Line2D
+
+    handles = [Line2D([], [], color=c, lw=2, label=g + (f" ({seeds[g]} seeds)" if seeds[g] > 1 else ""))
+               for g, c in colours.items()]
+    handles += [Line2D([], [], color="0.3", label=_STYLE_LABEL[k], **_STYLE[k]) for k in _STYLE if k in styles]
+    if handles:
+        fig.legend(handles=handles, loc="outside upper center", ncols=min(len(handles), 6), fontsize=9, frameon=False)
     if path is not None:
         fig.savefig(path, dpi=110)
         plt.close(fig)
     return fig
+
+
+def _finish_panel(ax, panel: Panel, obstacles: int | None):
+    ax.set_title(panel.title, fontsize=10)
+    ax.set_xlabel("env steps (all drones)")
+    ax.set_ylabel(panel.ylabel)
+    ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 3))
+    ax.grid(alpha=0.3)
+    if panel.total and obstacles:
+        ax.axhline(obstacles, color="0.3", ls=":", lw=1)
+        ax.text(0.02, obstacles, f"all {obstacles} obstacles", transform=ax.get_yaxis_transform(),
+                va="bottom", fontsize=8, color="0.3")
+        ax.set_ylim(0.0, obstacles * 1.12)
+        ax.set_ylabel(f"{panel.ylabel} (of {obstacles})")
+    if panel.ylim is not None:
+        ax.set_ylim(*panel.ylim)
+    drawn = [y for line in ax.lines for y in np.asarray(line.get_ydata(), float) if np.isfinite(y)]
+    if panel.log and drawn and min(drawn) > 0:
+        ax.set_yscale("log")
+    if not drawn:
+        ax.text(0.5, 0.5, "not in these metrics", transform=ax.transAxes, ha="center", va="center",
+                fontsize=9, color="0.5")
+
+
+def run_obstacles(run_dir) -> int | None:
+    """The obstacle count of the corridor a run trained on (its scene.toml), None without one."""
+    p = pathlib.Path(run_dir) / "scene.toml"
+    if not p.is_file():
+        return None
+    return len(tomllib.loads(p.read_text()).get("obstacle", []))
 
 
 def time_series(series: dict, ylabels, title, path=None, episodes=None):
@@ -103,33 +204,74 @@ VELOCITY_LABELS = ("vx [m/s]", "vy [m/s]", "vz [m/s]")
 EULER_LABELS = ("roll [deg]", "pitch [deg]", "yaw [deg]")
 
 
-def episode_gif(world, layout, pos, frames, path, every: int = 2, fps: int = 10):
-    """Animated GIF: grayscale camera frames beside the moving top view of one episode.
+def episode_gif(world, layout, pos, frames, path, every: int = 2, fps: int = 10,
+                observes: str = "state only (the camera is shown for reference)", max_range: float | None = None,
+                title: str | None = None):
+    """Animated GIF of one episode: the grayscale depth camera beside the moving top and side
+    views, captioned with what the policy observes (`observes`: a sensor-only policy never
+    sees the camera, which is drawn only to show what lies ahead).
 
-    pos [T, 3] (NaN after the end), frames uint8 [T, H, W].
+    pos [T, 3] (NaN after the end), frames uint8 [T, H, W] (near bright, black at
+    `max_range` m and beyond, when given). The views are stretched across (not to scale):
+    at a corridor's true proportions they would be thin strips beside the camera.
     """
     valid = np.isfinite(pos[:, 0])
     n = int(valid.sum())
     images = []
-    fig, (ax_cam, ax_top) = plt.subplots(1, 2, figsize=(10, 2.8), gridspec_kw=dict(width_ratios=[1, 2.2]),
-                                         constrained_layout=True)
-    draw_corridor(ax_top, world, layout, "top")
-    (trail,) = ax_top.plot([], [], color="tab:blue", lw=1)
-    (dot,) = ax_top.plot([], [], "o", color="tab:blue", ms=5)
-    im = ax_cam.imshow(frames[0], cmap="gray", vmin=0, vmax=255)
+    fig = plt.figure(figsize=(11, 4.0), layout="constrained")
+    c = world.corridor
+    grid = fig.add_gridspec(2, 2, width_ratios=[1, 2.3], height_ratios=[c.width, c.height])
+    ax_cam = fig.add_subplot(grid[:, 0])
+    views = {"top": fig.add_subplot(grid[0, 1]), "side": fig.add_subplot(grid[1, 1])}
+    marks = {}
+    for view, ax in views.items():
+        ax.set_ylabel(f"{view} view\n{_VIEWS[view][3]}")
+        draw_corridor(ax, world, layout, view)
+        ax.set_aspect("auto")
+        label_obstacles(ax, world, None if layout is None else _one(layout), kinds=False)
+        h, v = _VIEWS[view][:2]
+        (trail,) = ax.plot([], [], color="tab:blue", lw=1, animated=True)
+        (dot,) = ax.plot([], [], "o", color="tab:blue", ms=5, animated=True)
+        marks[view] = (trail, dot, h, v)
+    views["top"].set_xlabel("")
+    views["side"].set_xlabel("y [m]  (both views stretched across: not to scale)")
+    im = ax_cam.imshow(frames[0], cmap="gray", vmin=0, vmax=255, animated=True)
     ax_cam.set_axis_off()
-    title = ax_cam.set_title("", fontsize=9)
+    cam_title = ax_cam.set_title("", fontsize=9)
+    cam_title.set_animated(True)
+    far = f"; black: {max_range:g} m or more" if max_range is not None else ""
+    ax_cam.text(0.5, -0.04, f"depth camera: near is bright{far}", transform=ax_cam.transAxes, ha="center",
+                va="top", fontsize=8)
+    fig.text(0.5, 0.005, f"policy observes: {observes}", ha="center", va="bottom", fontsize=10, weight="bold")
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.get_layout_engine().set(rect=(0, 0.06, 1, 0.94))  # the caption's line kept clear
+    cam_title.set_text(f"camera, decision {n - 1} of {n - 1}")  # the widest title the layout must fit
+    # The still parts drawn once, and each frame only the camera, the trails, the dots and the
+    # title over them (blitting): redrawing every tick label took most of the GIF's time.
+    fig.canvas.draw()
+    fig.set_layout_engine("none")
+    background = fig.canvas.copy_from_bbox(fig.bbox)
+    moving = [im, cam_title] + [a for trail, dot, _, _ in marks.values() for a in (trail, dot)]
     for t in list(range(0, n, every)) + [n - 1]:
         im.set_data(frames[t])
-        trail.set_data(pos[: t + 1, 1], pos[: t + 1, 0])
-        dot.set_data([pos[t, 1]], [pos[t, 0]])
-        title.set_text(f"camera, step {t}")
-        fig.canvas.draw()
+        for trail, dot, h, v in marks.values():
+            trail.set_data(pos[: t + 1, h], pos[: t + 1, v])
+            dot.set_data([pos[t, h]], [pos[t, v]])
+        cam_title.set_text(f"camera, decision {t} of {n - 1}")
+        fig.canvas.restore_region(background)
+        for a in moving:
+            fig.draw_artist(a)
         images.append(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())
     plt.close(fig)
     frames_p = _paletted(images)
     frames_p[0].save(path, save_all=True, append_images=frames_p[1:], duration=int(1000 / fps), loop=0)
     return len(frames_p)
+
+
+def _one(layout):
+    """One layout as a batch of one (`label_obstacles` takes a batch or None)."""
+    return jax.tree.map(lambda a: np.asarray(a)[None], layout)
 
 
 def _paletted(images, grays: int = 192):
@@ -152,13 +294,20 @@ def _paletted(images, grays: int = 192):
     ramp = np.round(np.linspace(0, 255, grays)).astype(np.uint8)
     table = np.concatenate([np.repeat(ramp[:, None], 3, 1), extra])
     table = np.concatenate([table, np.zeros((256 - len(table), 3), np.uint8)]).reshape(-1).tolist()
+    # The nearest entry of each distinct colour, found once: the frames repeat a few thousand
+    # colours over hundreds of thousands of pixels.
+    def key(c):
+        c = c.astype(np.int32)
+        return (c[..., 0] << 16) | (c[..., 1] << 8) | c[..., 2]
+
+    keys = key(uniq)  # sorted: np.unique sorts the rows lexicographically
+    if n:
+        nearest = ((uniq[:, None, :].astype(np.int32) - extra[None].astype(np.int32)) ** 2).sum(-1).argmin(1)
     out = []
     for a16, m in zip(wide, coloured):
         idx = np.round(a16.mean(-1) * ((grays - 1) / 255)).astype(np.uint8)
         if n and m.any():
-            c = a16[m].astype(np.int32)
-            d = ((c[:, None, :] - extra[None].astype(np.int32)) ** 2).sum(-1)
-            idx[m] = grays + d.argmin(1)
+            idx[m] = grays + nearest[np.searchsorted(keys, key(a16[m]))]
         im = Image.fromarray(idx, "P")
         im.putpalette(table)
         out.append(im)
@@ -256,6 +405,117 @@ def compare_trajectories(evals: dict, scene: str, world=None, path=None):
     axes[0].legend(fontsize=8, loc="upper right")
     if path is not None:
         fig.savefig(path, dpi=110)
+        plt.close(fig)
+    return fig
+
+
+# How each ending is drawn in `views_figure`: its trajectories' colour and the marker at
+# each episode's last position (a success's is where it crossed the goal line).
+OUTCOME_STYLE = {
+    "success": dict(color="tab:green", marker="*", ms=12),
+    "collision": dict(color="tab:red", marker="X", ms=9),
+    "non-finite state": dict(color="tab:purple", marker="D", ms=7),
+    "timeout": dict(color="tab:orange", marker="s", ms=7),
+    "other": dict(color="tab:brown", marker="v", ms=8),
+}
+OBSTACLE_COLOUR = "0.6"  # grey, so that no ending's colour is read as an obstacle
+
+
+def episode_layouts(world, ep: dict):
+    """The layouts one scene's episodes flew (trajectories.npz's `layout_*`), batched as
+    `draw_corridor` takes them, or None for a scene without ranges (its nominal layout)."""
+    if not world.scene.is_family or "layout_geom_pos" not in ep:
+        return None
+    oy = ep.get("layout_obstacle_y")
+    return types.SimpleNamespace(geom_pos=ep["layout_geom_pos"], geom_quat=ep["layout_geom_quat"],
+                                 geom_size=ep["layout_geom_size"], obstacle_y=oy)
+
+
+def episode_outcomes(ep: dict) -> np.ndarray:
+    """Each episode's ending (`report.OUTCOMES`) from trajectories.npz's flags; a file older
+    than its timeout and non_finite flags calls those 'other'."""
+    none = np.zeros_like(ep["success"])
+    return report.outcomes(ep["success"], ep["collision"], ep.get("non_finite", none), ep.get("timeout", none))
+
+
+def last_positions(pos: np.ndarray) -> np.ndarray:
+    """[E, 3] each episode's last position of `pos` [E, T, 3] (NaN after its end)."""
+    n = np.isfinite(pos[..., 0]).sum(axis=1)
+    return pos[np.arange(pos.shape[0]), np.maximum(n - 1, 0)]
+
+
+def plane_crossing(pos: np.ndarray, y: float) -> np.ndarray | None:
+    """Where one trajectory [T, 3] first crosses the plane at `y` going forward, (x, z)
+    interpolated between its decisions; None if it never does."""
+    a, b = pos[:-1, 1], pos[1:, 1]
+    hit = np.flatnonzero((a < y) & (b >= y))
+    if not hit.size:
+        return None
+    t = hit[0]
+    f = (y - a[t]) / (b[t] - a[t])
+    p = pos[t] + f * (pos[t + 1] - pos[t])
+    return np.array([p[0], p[2]])
+
+
+def views_figure(world, ep: dict, path=None, title: str | None = None, near: float = 0.5):
+    """One scene's evaluation over its corridor: the top and side views with each episode's
+    trajectory coloured by how it ended and a marker where it ended (`OUTCOME_STYLE`), the
+    obstacles numbered as `report.endings` names them, and the x-z cross-section of each
+    obstacle whose opening those views hide (`draw.SECTION_KINDS`) with a dot where each
+    episode crossed its plane and the ending marker of each that ended within `near` m of
+    that obstacle's y extent.
+
+    `ep`: one scene's trajectories.npz entries without the scene prefix (`load_eval`'s
+    `arrays[scene]`, `report.npz_arrays`): `pos` [E, T, 3], the ending flags and the layouts.
+    """
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    pos = np.asarray(ep["pos"], float)
+    outcome = episode_outcomes(ep)
+    ends = last_positions(pos)
+    layouts = episode_layouts(world, ep)
+    each = each_layout(world, layouts)
+    fig, top, side, sections = corridor_axes(world)
+    for ax, view in ((top, "top"), (side, "side")):
+        for i, lay in enumerate(each):
+            draw_corridor(ax, world, lay, view, color=OBSTACLE_COLOUR, alpha=max(0.08, 0.7 / len(each)), bounds=i == 0)
+        h, v = _VIEWS[view][:2]
+        for e in range(pos.shape[0]):
+            ax.plot(pos[e, :, h], pos[e, :, v], color=OUTCOME_STYLE[outcome[e]]["color"], lw=0.9, alpha=0.7)
+        for o, st in OUTCOME_STYLE.items():
+            sel = outcome == o
+            if sel.any():
+                ax.plot(ends[sel, h], ends[sel, v], ls="none", mec="k", mew=0.6, zorder=4, clip_on=False, **st)
+        label_obstacles(ax, world, layouts, kinds=view == "top")
+        c = world.corridor.start
+        ax.plot([c[1]], [c[0] if view == "top" else c[2]], "k^", ms=6, zorder=4)
+    for i, ax in sections.items():
+        draw_section(ax, world, layouts, i, color=OBSTACLE_COLOUR)
+        oy = np.stack([obstacle_y(world, each[e if len(each) > 1 else 0])[i] for e in range(pos.shape[0])])
+        for e in range(pos.shape[0]):
+            st = OUTCOME_STYLE[outcome[e]]
+            p = plane_crossing(pos[e], oy[e].mean())
+            if p is not None:
+                ax.plot(*p, "o", color=st["color"], ms=4, mec="k", mew=0.3, zorder=3)
+            if outcome[e] != "success" and oy[e, 0] - near <= ends[e, 1] <= oy[e, 1] + near:
+                ax.plot(ends[e, 0], ends[e, 2], ls="none", mec="k", mew=0.6, zorder=4, clip_on=False, **st)
+    top.set_xlabel("")  # the side view's, below it, names the same y; here it hid the numbers
+    counts = {o: int((outcome == o).sum()) for o in OUTCOME_STYLE}
+    handles = [Line2D([], [], lw=1.2, mec="k", mew=0.6, label=f"{o}: {n} of {outcome.size}",
+                      **{**OUTCOME_STYLE[o], "ms": 8}) for o, n in counts.items() if n]
+    handles += [Line2D([], [], ls="none", marker="^", color="k", label="start"),
+                Line2D([], [], ls="--", color="tab:green", lw=1, label="goal line"),
+                Patch(fc=OBSTACLE_COLOUR, alpha=0.7, label="obstacle (numbered as in the scene file)")]
+    if sections:
+        handles += [Line2D([], [], ls="none", marker="o", color="0.4", ms=4,
+                           label="where an episode crossed the section's plane"),
+                    Line2D([], [], ls="--", color="0.25", lw=0.8,
+                           label=f"limit of the drone's centre (radius {world.drone_radius:g} m)")]
+    fig.legend(handles=handles, loc="outside lower center", ncols=min(4, len(handles)), fontsize=8, frameon=False)
+    fig.suptitle(title or f"{world.scene.name}: {outcome.size} episodes", fontsize=11)
+    if path is not None:
+        fig.savefig(path, dpi=120)
         plt.close(fig)
     return fig
 

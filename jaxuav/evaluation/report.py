@@ -126,6 +126,17 @@ def summarize(rec, env: CorridorEnv) -> dict:
     }
 
 
+OUTCOMES = ("success", "collision", "non-finite state", "timeout", "other")
+
+
+def outcomes(success, collision, non_finite, timeout) -> np.ndarray:
+    """Each episode's ending, one of OUTCOMES, from its final flags [E] (> 0: set): the first
+    that holds in that order (a collision at the step limit is a collision). 'other' is an
+    episode that left the corridor's bounds or ended by a rule none of the flags name."""
+    flags = [np.asarray(x) > 0 for x in (success, collision, non_finite, timeout)]
+    return np.select(flags, OUTCOMES[:4], OUTCOMES[4])
+
+
 def endings(rec, scene) -> list[dict]:
     """Where the episodes ended, one row per (outcome, obstacles passed, next obstacle): how
     many, and the mean and range of their final positions [x, y, z]. Obstacles count in the
@@ -137,10 +148,7 @@ def endings(rec, scene) -> list[dict]:
     `scene.Scene` flown, `rec["layouts"]` the episodes' layouts. Rows run from the most
     episodes to the fewest."""
     f = rec["final"]
-    outcome = np.where(f["episode/success"] > 0, "success",
-                       np.where(f["episode/collision"] > 0, "collision",
-                                np.where(_non_finite(f), "non-finite state",
-                                         np.where(f["episode/timeout"] > 0, "timeout", "other"))))
+    outcome = outcomes(f["episode/success"], f["episode/collision"], _non_finite(f), f["episode/timeout"])
     passed = np.asarray(f["episode/obstacles_passed"]).round().astype(int)
     end = rec["pos"][np.arange(passed.size), rec["end_step"]]
     far = np.asarray(rec["layouts"].obstacle_y)[..., 1].reshape(passed.size, -1)  # [episodes, N_b], file order
@@ -172,8 +180,14 @@ def ending_line(name: str, row: dict, episodes: int) -> str:
 
 
 def npz_arrays(name: str, rec) -> dict:
-    """trajectories.npz entries of one scene, keys '<scene>.<field>'; per-step fields [E, T]
-    past an episode's end are NaN (done and truncation 0), like `trajectories`' positions."""
+    """trajectories.npz entries of one scene: `episode_arrays` under keys '<scene>.<field>'."""
+    return {f"{name}.{k}": v for k, v in episode_arrays(rec).items()}
+
+
+def episode_arrays(rec) -> dict:
+    """One scene's recorded episodes as trajectories.npz keeps them, by field; per-step fields
+    [E, T] past an episode's end are NaN (done and truncation 0), like `trajectories`'
+    positions."""
     tr = trajectories(rec)
     valid = rec["valid"].astype(bool)
 
@@ -182,7 +196,7 @@ def npz_arrays(name: str, rec) -> dict:
         x[~valid] = fill
         return x
 
-    d = {
+    return {
         "pos": tr["pos"], "vel": tr["vel"], "euler": tr["euler"],
         "command": blank(rec["command"], np.nan), "reward": blank(rec["reward"], np.nan),
         "reward_terms": blank(rec["reward_terms"], np.nan), "done": blank(rec["done"], 0.0),
@@ -190,13 +204,15 @@ def npz_arrays(name: str, rec) -> dict:
         "clearance": blank(rec["clearance"], np.nan),
         "success": rec["final"]["episode/success"].astype(np.float32),
         "collision": rec["final"]["episode/collision"].astype(np.float32),
+        "timeout": rec["final"]["episode/timeout"].astype(np.float32),
+        "non_finite": _non_finite(rec["final"]).astype(np.float32),
         # Each episode's obstacles as flown (a family draws new ones per episode), to draw
-        # the trajectories over (`plots.compare_trajectories`).
+        # the trajectories over (`plots.compare_trajectories`, `plots.views_figure`).
         "layout_geom_pos": np.asarray(rec["layouts"].geom_pos, np.float32),
         "layout_geom_quat": np.asarray(rec["layouts"].geom_quat, np.float32),
         "layout_geom_size": np.asarray(rec["layouts"].geom_size, np.float32),
+        "layout_obstacle_y": np.asarray(rec["layouts"].obstacle_y, np.float32),
     }
-    return {f"{name}.{k}": v for k, v in d.items()}
 
 
 def write_summary(path, summary: dict):

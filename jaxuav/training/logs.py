@@ -64,12 +64,25 @@ def append_row(path, row: dict) -> None:
 
 
 def log_scalars(writer, row: dict, step: int) -> None:
-    """The row's float metrics (those named `group/name`) as TensorBoard scalars at `step`."""
+    """The row's `scalars` as TensorBoard scalars at `step`."""
     if writer is None:
         return
-    for k, v in row.items():
-        if isinstance(v, float) and "/" in k:
-            writer.add_scalar(k, v, step)
+    for k, v in scalars(row).items():
+        writer.add_scalar(k, v, step)
+
+
+def has_episode_means(row: dict) -> bool:
+    """Whether the row's `episode/` metrics are means over episodes: a chunk in which no
+    episode ended writes 0 for each (program.run_chunk), which is no episode's value."""
+    return row.get("chunk/episodes", 1.0) > 0
+
+
+def scalars(row: dict) -> dict:
+    """The row's float metrics, those named `group/name`, but the `episode/` ones of a chunk
+    in which no episode ended: what TensorBoard is given (every curve
+    `evaluation.plots.training_curves` draws is one)."""
+    means = has_episode_means(row)
+    return {k: v for k, v in row.items() if isinstance(v, float) and "/" in k and (means or not k.startswith("episode/"))}
 
 
 def tensorboard(out, purge_after: int | None = None):
