@@ -14,7 +14,8 @@ name them, and an x-z cross-section of each window, arch, U-channel and inclined
 with where the episodes crossed it), <scene>_position.png, <scene>_velocity.png,
 <scene>_attitude.png and <scene>_episode.gif (the first failed episode, else the first: the
 depth camera beside the moving top and side views, captioned with what the policy
-observes).
+observes), and, when tensorboardX is installed, the summary's numbers and the views (and
+the GIF's last camera frame) as TensorBoard events in tb/.
 
     python eval.py runs/env1-gtrxl-sensor-s0 --which last --spread-starts 1
 
@@ -32,6 +33,7 @@ import sys
 import jax
 import jax.numpy as jnp
 import numpy as np
+from PIL import Image
 
 from jaxuav.agents.policy import deterministic_policy
 from jaxuav.envs import corridor as E
@@ -43,6 +45,7 @@ from jaxuav.sim import scene as sc
 from jaxuav.sim.scene import SceneError
 from jaxuav.training import checkpoint as ckpt
 from jaxuav.training import compile_cache
+from jaxuav.training import logs
 from jaxuav.training.checkpoint import CheckpointError
 
 SUMMARY_COLUMNS = (("success_rate", "success", "{:.2f}"), ("collision_rate", "collide", "{:.2f}"),
@@ -174,7 +177,7 @@ def run(args) -> int:
         raise EvalError(f"cannot write to output dir {out}: {e.strerror}") from None
 
     summary = {"meta": info, "scenes": {}}
-    arrays = {}
+    arrays, images = {}, {}
     key = jax.random.PRNGKey(args.seed)
     for src, text in scenes:
         # An agent trained on latents flies every scene through its own frozen encoder.
@@ -195,9 +198,10 @@ def run(args) -> int:
         row = {"scene": str(path), **report.summarize(rec, env)}
         summary["scenes"][name] = {**row, "scene_toml": text}
         arrays.update(report.npz_arrays(name, rec))
-        _figures(env, rec, name, out, gif=not args.no_gif)
+        images[name] = _figures(env, rec, name, out, gif=not args.no_gif)
     np.savez_compressed(out / "trajectories.npz", **arrays)
     report.write_summary(out / "summary.json", summary)
+    _tensorboard(out, summary, images, int(info.get("env_steps") or 0))
     _table(summary, info.get("policy", ""))
     print(f"wrote {out}/summary.json, trajectories.npz and figures")
     return 0
@@ -217,11 +221,14 @@ def _check_compatible(agent, env, path):
         raise EvalError(f"scene {path}: the checkpoint's actor cannot read its observations: {e}") from None
 
 
-def _figures(env, rec, name, out, gif: bool):
+def _figures(env, rec, name, out, gif: bool) -> dict:
+    """The scene's figures in `out`; returns the images TensorBoard gets, by tag: the views
+    and, with the GIF, the last camera frame of its episode."""
     tr = report.trajectories(rec)
     world = env.world
     ep = report.episode_arrays(rec)
     plots.views_figure(world, ep, out / f"{name}_views.png", title=f"{name}: {rec['pos'].shape[0]} episodes")
+    images = {"views": out / f"{name}_views.png"}
     plots.time_series({"position": tr["pos"]}, plots.POSITION_LABELS, f"{name}: position", out / f"{name}_position.png")
     plots.time_series({"velocity": tr["vel"]}, plots.VELOCITY_LABELS, f"{name}: velocity", out / f"{name}_velocity.png")
     plots.time_series({"attitude": np.rad2deg(tr["euler"])}, plots.EULER_LABELS, f"{name}: attitude",
@@ -241,6 +248,31 @@ def _figures(env, rec, name, out, gif: bool):
         plots.episode_gif(world, lay, pos[:n], frames, out / f"{name}_episode.gif", observes=observes(env),
                           max_range=spec.max_range,
                           title=f"{name}: episode {e} of {outcome.size}, {outcome[e]} ({which})")
+        images["last_camera_frame"] = frames[-1]
+    return images
+
+
+def _tensorboard(out: pathlib.Path, summary: dict, images: dict, step: int) -> None:
+    """The evaluation in TensorBoard, in `out`/tb (a run of its own beside the training's
+    under `tensorboard --logdir runs`): per scene its summary's numbers as scalars and its
+    images, at the checkpoint's env steps. An evaluation rewrites its folder, so the events of
+    an earlier one there are removed first. Nothing without tensorboardX."""
+    for old in (out / "tb").glob("events.out.tfevents.*"):
+        old.unlink()
+    writer = logs.tensorboard(out)
+    if writer is None:
+        return
+    try:
+        for name, row in summary["scenes"].items():
+            for k, v in row.items():
+                if isinstance(v, (int, float)) and not isinstance(v, bool):
+                    writer.add_scalar(f"{name}/{k}", float(v), step)
+            for tag, image in images[name].items():
+                if isinstance(image, pathlib.Path):
+                    image = np.asarray(Image.open(image).convert("RGB"))
+                logs.log_image(writer, f"{name}/{tag}", image, step)
+    finally:
+        logs.close_tensorboard(writer)
 
 
 def observes(env) -> str:

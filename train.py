@@ -8,7 +8,8 @@
     python train.py --minutes 10                     # stop (with a checkpoint) after 10 minutes
 
 Writes into --out: config.json, metrics.jsonl, checkpoints/{last,best}/, curves.png (and
-TensorBoard logs under tb/ when tensorboardX is installed). Any config field below can be set
+TensorBoard logs under tb/ when tensorboardX is installed: tensorboard --logdir runs; with
+--wandb PROJECT the same in Weights & Biases). Any config field below can be set
 with --set PATH=VALUE (values read as JSON: true, null, [1, 2]; a whole section as an object,
 --set 'sac={"gamma": 0.98}'); --print-config prints the resolved config and exits.
 """
@@ -28,6 +29,7 @@ from jaxuav.sim.scene import SCENES_DIR, SceneError, scene_path
 from jaxuav.training import checkpoint as ckpt
 from jaxuav.training import compile_cache
 from jaxuav.training import config as C
+from jaxuav.training import logs
 from jaxuav.training.checkpoint import CheckpointError, has_checkpoint
 from jaxuav.training.program import load_scene
 from jaxuav.training.runner import TrainingDiverged, WriteFailed, fit, resume_config
@@ -60,6 +62,10 @@ def parse(argv=None):
                     help="stop at the first chunk past this wall-clock limit (compiling included), "
                          "with a checkpoint there; --resume continues the run")
     ap.add_argument("--no-progress", action="store_true", help="print one line per chunk instead of a progress bar")
+    ap.add_argument("--wandb", metavar="PROJECT", default=None,
+                    help="also log the config, every metric and the evaluation images to this Weights & Biases "
+                         "project (needs the wandb package: pip install 'jaxuav[wandb]'); a resume logs into "
+                         "the same W&B run")
     return ap.parse_args(argv)
 
 
@@ -70,6 +76,8 @@ def main(argv=None) -> int:
     try:
         if args.minutes is not None and not args.minutes > 0:
             raise ValueError(f"--minutes {args.minutes}: expected > 0")
+        if args.wandb is not None:
+            logs.require_wandb(args.wandb)  # before minutes of compiling, not after
         flags = {k: v for k, v in dict(scene=args.scene, num_drones=args.num_drones, total_steps=args.steps,
                                         seed=args.seed).items() if v is not None}
         if "scene" in flags:
@@ -131,7 +139,7 @@ def main(argv=None) -> int:
         try:
             _, rows = fit(cfg, out, resume=args.resume, progress=progress, time_limit_s=limit,
                           total_steps=args.steps if args.resume else None, scene=scene,
-                          say=lambda line: print(line, flush=True))
+                          say=lambda line: print(line, flush=True), wandb=args.wandb)
         finally:
             progress.close()
     except (SceneError, ConfigError, ValueError, CheckpointError, TrainingDiverged, WriteFailed) as e:

@@ -232,6 +232,16 @@ def test_eval_writes_every_file(outputs, which):
         assert s["meta"]["config"]["net"]["arch"] == "mlp" and s["meta"]["which"] == "best"
     else:
         assert row["success_rate"] == 1.0
+    # TensorBoard: the summary's numbers and the figures, at the checkpoint's env steps.
+    if (d / "tb").is_dir():  # tensorboardX installed
+        import tb_events
+        from PIL import Image
+
+        step = s["meta"].get("env_steps") or 0
+        assert tb_events.scalars(d / "tb")["short/success_rate"] == {step: row["success_rate"]}
+        w, h = Image.open(d / "short_views.png").size
+        assert tb_events.images(d / "tb") == {"short/views": {step: (h, w, 3)},
+                                             "short/last_camera_frame": {step: (72, 128, 3)}}
     # Every episode in exactly one endings row, ending where its recorded path ends.
     assert sum(e["episodes"] for e in row["endings"]) == 3
     ends = np.array([p[np.isfinite(p[:, 0])][-1] for p in z["short.pos"]])

@@ -9,6 +9,7 @@ import signal
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -184,6 +185,10 @@ def test_checkpoint_keeps_last_and_best_and_config(tmp_path):
     shutil.move(tmp_path / "r/checkpoints/last" / str(last[-1]), tmp_path / "aside")
     _, again = runner.fit(cfg, tmp_path / "r", resume=True, env=OneStep())
     assert _strip(again) == _strip(rows) and again[-1]["best"]
+    if (tmp_path / "r/tb").is_dir():  # two writers there, the config once (tensorboardX installed)
+        import tb_events
+
+        assert len(tb_events.hparams(tmp_path / "r/tb")) == 1
     assert _strip(logs.read_metrics(tmp_path / "r/metrics.jsonl")) == _strip(rows)
     assert ckpt.resolve(tmp_path / "r", "best")[1] == ckpt.resolve(tmp_path / "r", "last")[1] == last[-1]
     # An unreadable best is refused by its file, not as a bare JSON error.
@@ -773,6 +778,19 @@ def test_chunk_reward_per_step_counts_flown_steps_only():
     assert float(m["episode/return"]) < 0.9  # random actions on [-1, 1]: far from the best return, 1
 
 
+def test_a_rollouts_last_states_are_those_each_episode_acted_from_last():
+    """Episodes of L = 1 to 3 steps (obs (L, t)): each one's last state is the one at t = L - 1,
+    from which it took its final step (training's evaluation shows its camera frame)."""
+    from jaxuav.envs.rollout import rollout
+
+    policy = (lambda s: jnp.zeros(()), lambda carry, s, first: (jnp.zeros(1), carry))
+    out = jax.jit(lambda k: rollout(Lasting(3), policy, k, 16, 12))(jax.random.PRNGKey(5))
+    length, t = np.asarray(out["last"].obs["state"]).T
+    assert set(length.tolist()) == {1.0, 2.0, 3.0}
+    np.testing.assert_array_equal(t, length - 1)
+    np.testing.assert_array_equal(out["end_step"], length - 1)
+
+
 @pytest.mark.slow
 def test_evaluation_stops_when_its_last_episode_ends_with_the_full_rollouts_metrics():
     # Episodes of 1-3 steps under a 12-step limit: the rollout stops at the longest one, and
@@ -922,3 +940,125 @@ def test_a_run_directory_being_trained_is_refused_to_a_second_writer(tmp_path):
         os.close(held)
     fd = runner._lock_run_dir(run)  # free again once the holder closes it
     os.close(fd)
+
+
+class FakeWandb:
+    """A stand-in for the wandb module: records what a run gives it."""
+
+    def __init__(self):
+        self.inits, self.configs, self.logs, self.axes, self.finished = [], [], [], [], 0
+        fake = self
+
+        class Config:
+            def update(self, values, allow_val_change=False):
+                fake.configs.append((dict(values), allow_val_change))
+
+        class Run:
+            config = Config()
+
+            def log(self, values):
+                fake.logs.append(values)
+
+            def define_metric(self, name, step_metric=None):
+                fake.axes.append((name, step_metric))
+
+            def finish(self):
+                fake.finished += 1
+
+        self.Run = Run
+
+    def init(self, **kw):
+        self.inits.append(kw)
+        return self.Run()
+
+    class Image:
+        def __init__(self, data):
+            self.data = np.asarray(data)
+
+
+def test_tensorboard_and_wandb_get_the_config_every_curve_and_the_eval_frames(tmp_path, monkeypatch):
+    """TensorBoard holds the config as hparams (and as text), every curve of curves.png the
+    rows hold as scalars at the rows' env steps, and the frame each evaluation returns as an
+    image; W&B, through a stand-in module, the same."""
+    import sys
+
+    import tb_events
+    from jaxuav.evaluation import plots
+
+    pytest.importorskip("tensorboardX")
+    frame = np.arange(12, dtype=np.uint8).reshape(3, 4) * 20
+    make_train = runner.make_train
+
+    def with_frame(cfg, env=None):  # a probe env has no camera: its evaluation is given a frame
+        tr = make_train(cfg, env)
+        evaluate = tr.evaluate
+        return dataclasses.replace(tr, evaluate=lambda actor, key: {**evaluate(actor, key), T.EVAL_FRAME: frame})
+
+    monkeypatch.setattr(runner, "make_train", with_frame)
+    wandb = FakeWandb()
+    monkeypatch.setitem(sys.modules, "wandb", wandb)
+    cfg = probe_cfg()
+    run = tmp_path / "r"
+    _, rows = runner.fit(cfg, run, env=OneStep(), wandb="proj")
+
+    (hp,) = tb_events.hparams(run / "tb")
+    flat = logs.flat_hparams(C.to_dict(cfg))
+    assert hp == {k: float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else v
+                  for k, v in flat.items()}
+    assert hp["net.arch"] == "mlp" and hp["sac.batch_size"] == 32.0 and hp["env.max_steps"] == 2.0
+    assert tb_events.tags(run / "tb").count("config/text_summary") == 1
+    scalars = tb_events.scalars(run / "tb")
+    drawn = [k for k, _ in plots.CURVES if any(k in r for r in rows)]
+    assert {"episode/return", "eval/return", "train/critic_loss", "train/alpha", "train/q"} <= set(drawn)
+    for k in drawn:
+        want = {r["env_steps"]: r[k] for r in rows if k in r}
+        assert scalars[k] == pytest.approx(want, rel=1e-6), k
+    evals = [r["env_steps"] for r in rows if "eval/return" in r]
+    assert evals == [8 * 40 * 2, 8 * 40 * 4]
+    assert tb_events.images(run / "tb")[T.EVAL_FRAME] == {s: (3, 4, 3) for s in evals}
+    assert all(T.EVAL_FRAME not in r for r in rows)  # an image, not a metric
+
+    (init,) = wandb.inits
+    assert init["project"] == "proj" and init["name"] == "r" and wandb.configs == [(flat, True)]
+    assert init["id"] == (run / logs.WANDB_ID_FILE).read_text().strip() and wandb.finished == 1
+    logged = [v for v in wandb.logs if "episode/return" in v]
+    assert [v["env_steps"] for v in logged] == [r["env_steps"] for r in rows]
+    assert all(v[k] == r[k] for v, r in zip(logged, rows) for k in drawn if k in r)
+    images = [v for v in wandb.logs if T.EVAL_FRAME in v]
+    assert [v["env_steps"] for v in images] == evals
+    np.testing.assert_array_equal(images[0][T.EVAL_FRAME].data, frame)
+    assert ("train/*", "env_steps") in wandb.axes and ("eval/*", "env_steps") in wandb.axes
+
+
+def test_a_resume_writes_no_second_hparams_and_logs_into_the_same_wandb_run(tmp_path, monkeypatch):
+    """The second writer of a run's tb/ (its resume) adds no hparams; the resume's W&B run is
+    the first one's (its id kept in the run directory), a new run's another."""
+    import sys
+
+    import tb_events
+
+    pytest.importorskip("tensorboardX")
+    for i in range(2):
+        logs.close_tensorboard(logs.tensorboard(tmp_path, hparams={"seed": 3, "net.arch": "mlp"}))
+        # Apart from the next writer's, which within the same second takes the same file name.
+        (written,) = set((tmp_path / "tb").glob("events.out.tfevents.*")) - set((tmp_path / "tb").glob("*.run*"))
+        written.rename(written.with_name(f"{written.name}.run{i}"))
+    assert len(list((tmp_path / "tb").glob("events.out.tfevents.*"))) == 2
+    assert tb_events.hparams(tmp_path / "tb") == [{"seed": 3.0, "net.arch": "mlp"}]
+    wandb = FakeWandb()
+    monkeypatch.setitem(sys.modules, "wandb", wandb)
+    for resume in (False, True, False):
+        logs.wandb_run(tmp_path, "proj", {}, resume)
+    first, resumed, fresh = wandb.inits
+    assert resumed["id"] == first["id"] != fresh["id"] and resumed["resume"] == "allow"
+
+
+def test_cli_refuses_wandb_without_the_package_in_one_line(tmp_path, capsys, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "wandb", None)  # import wandb raises ImportError
+    cli = _cli()
+    assert cli.main(["--wandb", "proj", "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert "error: --wandb proj: the wandb package is not installed; install it with pip install 'jaxuav[wandb]'" in err
+    assert not (tmp_path / "r").exists()

@@ -33,6 +33,8 @@ def rollout(env, policy, key, episodes: int, max_steps: int, record: Callable | 
         end_step   [E] int: the index of its done step (the last decision run if none)
         decisions  scalar int: decisions run (the loop stops when every episode has ended)
         initial    the reset states [E]
+        last       the states [E] each episode acted from last: before its done step (an
+                   ended episode is held there), else its state at the limit
     and with `record(state, action, next_state) -> dict of arrays`, `records`: each of them
     [E, max_steps, ...], with `valid` [E, max_steps] False at the steps after an episode's end
     and past `decisions` (their records are not the episode's).
@@ -80,7 +82,7 @@ def rollout(env, policy, key, episodes: int, max_steps: int, record: Callable | 
     # An episode still running at the limit reports its last state's metrics.
     final = jax.tree.map(lambda f, v: jnp.where(alive, v, f), final, s.metrics)
     out = {"final": final, "ended": ~alive, "return": ret, "end_step": jnp.where(alive, t - 1, end_step),
-           "decisions": t, "initial": s0}
+           "decisions": t, "initial": s0, "last": s}
     if record is not None:
         out["records"] = jax.tree.map(lambda b: jnp.swapaxes(b, 0, 1), buffers)
         out["valid"] = valid.T

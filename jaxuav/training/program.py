@@ -60,6 +60,9 @@ from jaxuav.sim import scene
 from jaxuav.training import replay as R
 from jaxuav.training.config import Derived, TrainConfig, derive
 
+# The image `evaluate` adds to its metrics when the policy observes depth images (uint8 [H, W]).
+EVAL_FRAME = "eval/last_frame_seen"
+
 # Each is the mean over the episodes that ended in a chunk (metrics.jsonl); an env without one
 # reports 0. `non_finite`: episodes ended by a NaN or infinite action or state.
 EPISODE_KEYS = ("return", "success", "collision", "non_finite", "steps", "obstacles_passed", "path_length",
@@ -302,6 +305,12 @@ def make_train(config: TrainConfig, env: Env | None = None) -> Trainer:
             m["eval/time_to_goal"] = jnp.sum(final["episode/time_to_goal"] * won) / jnp.maximum(jnp.sum(won), 1.0)
         m["eval/ended_fraction"] = jnp.mean(out["ended"].astype(jnp.float32))
         m["eval/decisions"] = out["decisions"].astype(jnp.float32)
+        image = out["last"].obs.get("image")
+        if image is not None:
+            # The last frame the first failed episode (else the first episode) acted on: what the
+            # policy saw before it crashed, at no cost (a slice of the rollout's final states).
+            failed = final["episode/success"] == 0 if "episode/success" in final else jnp.ones(image.shape[0], bool)
+            m[EVAL_FRAME] = image[jnp.argmax(failed)]
         return m
 
     return Trainer(

@@ -27,7 +27,7 @@ from jaxuav.training import checkpoint as ckpt
 from jaxuav.training import config as C
 from jaxuav.training import logs
 from jaxuav.training.config import TrainConfig
-from jaxuav.training.program import load_scene, make_env, make_train
+from jaxuav.training.program import EVAL_FRAME, load_scene, make_env, make_train
 
 
 class TrainingDiverged(RuntimeError):
@@ -115,7 +115,7 @@ def demos_line(demos, demo_batch: int, batch: int) -> str:
 
 def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None = None, env: Env | None = None,
         time_limit_s: float | None = None, total_steps: int | None = None, scene=None,
-        say: Callable[[str], None] | None = None):
+        say: Callable[[str], None] | None = None, wandb: str | None = None):
     """Train `cfg` into run directory `out` (config.json, metrics.jsonl, checkpoints, curves.png).
 
     With `resume`, the config and state come from the run's last checkpoint and training
@@ -139,6 +139,14 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
     `scene` is the run's `(Scene, text)` as `load_scene` returns it, for a caller that has
     read and checked it already (train.py does, before its banner); without `env`, fit reads it.
     `say` gets one-line notes on what the run was given (its encoder, its demonstrations).
+
+    Each row's `group/name` metrics also go to TensorBoard under `out`/tb when tensorboardX
+    is installed, and to the W&B project `wandb` when given (`logs.RunLogs`): the config as
+    hparams, and at each evaluation of a policy that observes depth images the last frame its
+    first failed episode acted on (`program.EVAL_FRAME`). A `wandb` project without the
+    wandb package, or whose W&B run cannot start, is refused (`logs.WandbMissing`) before
+    the first chunk, undoing the start like any other failure there (train.py checks for
+    the package before it compiles anything).
     """
     out = pathlib.Path(out)
     start_chunk = 0
@@ -210,10 +218,17 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
             if scene_text is not None:
                 logs.write_atomic(out / "scene.toml", scene_text)
             logs.write_rows(metrics_path, rows)
-            writer = logs.tensorboard(out, purge_after=steps0 if resume else None)
+            hparams = logs.flat_hparams(C.to_dict(cfg))
+            writer = logs.tensorboard(out, purge_after=steps0 if resume else None, hparams=hparams)
         except OSError as e:
             saver.close()
             raise write_failed(e.filename or out, e) from None
+        try:
+            run_logs = logs.RunLogs(writer, logs.wandb_run(out, wandb, hparams, resume) if wandb else None)
+        except (logs.WandbMissing, OSError) as e:
+            saver.close()
+            logs.close_tensorboard(writer)
+            raise (write_failed(e.filename or out, e) if isinstance(e, OSError) else e) from None
         started = True
         n_chunks = trainer.sizes.chunks
         wall0 = rows[-1]["wall_s"] if rows else 0.0
@@ -232,9 +247,11 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
                     stopped = ("time_limit" if time_limit_s is not None and now - t0 >= time_limit_s
                                else "interrupt" if interrupt.requested else None)
                     row = {"chunk": c, "env_steps": env_steps, **m, "time/chunk_s": now - t_chunk}
-                    meta = None
+                    meta = frame = None
                     if (c + 1) % cfg.eval_every == 0 or c == n_chunks - 1 or stopped:
-                        e = {k: float(v) for k, v in jax.device_get(trainer.evaluate(ts.sac.actor, _eval_key(cfg, c))).items()}
+                        e = dict(jax.device_get(trainer.evaluate(ts.sac.actor, _eval_key(cfg, c))))
+                        frame = e.pop(EVAL_FRAME, None)
+                        e = {k: float(v) for k, v in e.items()}
                         if e.get("eval/success_rate") == 0.0:
                             e.pop("eval/time_to_goal", None)
                         row.update(e)
@@ -262,14 +279,16 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
                         raise write_failed(metrics_path, e, ckpt.kept_line(out)) from None
                     if meta is not None:
                         saver.save(env_steps, ckpt.state_tree(ts, with_replay), meta, ckpt.eval_score(e))
-                    logs.log_scalars(writer, row, env_steps)
+                    run_logs.scalars(row, env_steps)
+                    if frame is not None:
+                        run_logs.image(EVAL_FRAME, frame, env_steps)
                     if progress is not None:
                         progress(row, n_chunks)
                     if stopped:
                         break
         finally:
             saver.close()
-            logs.close_tensorboard(writer)
+            run_logs.close()
         return ts, rows
     except BaseException:
         if not started:
