@@ -44,9 +44,10 @@ def test_every_imported_package_is_declared():
     providers = md.packages_distributions()
     undeclared = {}
     for name in sorted(third_party):
-        dists = {canonicalize_name(d) for d in providers.get(name, [])}
+        # An optional package that is not installed here (wandb) is known by its own name.
+        dists = {canonicalize_name(d) for d in providers.get(name, [name])}
         if not dists & declared:
-            undeclared[name] = sorted(dists) or ["(not installed)"]
+            undeclared[name] = sorted(dists)
     assert not undeclared, f"imported but not declared in pyproject.toml: {undeclared}"
 
 
