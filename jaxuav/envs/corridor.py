@@ -478,17 +478,25 @@ class CorridorEnv(Env):
         })
         return m
 
-    def state_obs(self, drone):
-        """S1 = [p, v, q] (paper eq. 22), scaled when `normalize_state`."""
-        p = flight.position(drone)
-        v = flight.velocity(drone)
-        q = flight.quaternion(drone)
+    def state_scaling(self) -> tuple[np.ndarray, np.ndarray]:
+        """(offset, scale), [10] each, of S1 as the agent reads it: ([p, v, q] - offset) / scale
+        in float32. With `normalize_state`, p relative to the corridor's centre in units of its
+        half width, half length (to goal_y) and half height, and v in units of v_max, each
+        about [-1, 1]; without, the identity (zeros and ones)."""
+        offset, scale = np.zeros(10), np.ones(10)
         if self.config.normalize_state:
             c = self.world.corridor
             half = 0.5 * c.goal_y
-            p = (p - jnp.array([0.0, half, 0.5 * c.height])) / jnp.array([0.5 * c.width, half, 0.5 * c.height])
-            v = v / self.v_max
-        return jnp.concatenate([p, v, q]).astype(jnp.float32)
+            offset[:3] = [0.0, half, 0.5 * c.height]
+            scale[:3] = [0.5 * c.width, half, 0.5 * c.height]
+            scale[3:6] = self.v_max
+        return offset, scale
+
+    def state_obs(self, drone):
+        """S1 = [p, v, q] (paper eq. 22), scaled by `state_scaling`."""
+        s1 = jnp.concatenate([flight.position(drone), flight.velocity(drone), flight.quaternion(drone)])
+        offset, scale = (jnp.asarray(a, jnp.float32) for a in self.state_scaling())
+        return ((s1 - offset) / scale).astype(jnp.float32)
 
     def observe(self, state: State) -> State:
         """Fill `obs` from the drone state: S1, and in multimodal mode the camera image."""
