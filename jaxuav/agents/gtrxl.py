@@ -106,10 +106,13 @@ class Memory:
 
 
 def init_memory(config: GTrXLConfig, mem_len: int) -> Memory:
-    """An empty memory (no valid slots) for ``GTrXL.step``; batch it with ``jax.tree.map``."""
+    """An empty memory (no valid slots) for ``GTrXL.step``; batch it with ``jax.tree.map``.
+
+    Host arrays, constants wherever they are traced: built with jnp outside a trace, each leaf
+    would compile a program of its own (0.4 s of a policy's restore on a CPU)."""
     return Memory(
-        tokens=jnp.zeros((config.num_layers, mem_len, config.d_model), jnp.float32),
-        valid=jnp.zeros((mem_len,), bool),
+        tokens=np.zeros((config.num_layers, mem_len, config.d_model), np.float32),
+        valid=np.zeros((mem_len,), bool),
     )
 
 
