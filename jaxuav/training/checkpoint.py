@@ -6,12 +6,20 @@ A run directory holds:
     checkpoints/last/N/    the last `keep` checkpoints (N = env steps)
     checkpoints/best/N/    the one with the best evaluation success so far
 
-Each checkpoint has two items: `state` (SAC parameters, targets, alpha, optimiser states,
+Each checkpoint has three items: `state` (SAC parameters, targets, alpha, optimiser states,
 the batched environment state, the actor's memory, the RNG key, counters, and the replay if
-asked) and `meta` (JSON: config, chunk, env steps, eval metrics, whether the replay is in).
-Restoring is always against an abstract target built from the saved config, so a structure,
-shape or dtype mismatch fails loudly instead of half-restoring, and any failure reaches the
-user as a `CheckpointError` naming the path.
+asked), `meta` (JSON: config, chunk, env steps, eval metrics, whether the replay is in, and
+`policy`, what the actor reads and emits: `policy_meta`) and `policy` (the actor's parameters
+alone, nested as flax holds them under `actor`: `policy_tree`), which plain orbax reads
+
+    ocp.StandardCheckpointer().restore(step_dir / "policy")["actor"]["params"]["head"]["kernel"]
+
+and `evaluation.restore.load_policy` restores without reading the training state. The three
+are written together and renamed into place at once, so a step directory holds all or none.
+Checkpoints written before the `policy` item hold the same parameters at `['sac'].actor` of
+`state` (`restore_part`). Restoring is always against an abstract target built from the saved
+config, so a structure, shape or dtype mismatch fails loudly instead of half-restoring, and
+any failure reaches the user as a `CheckpointError` naming the path.
 """
 
 from __future__ import annotations
@@ -71,6 +79,39 @@ def state_tree(ts, include_replay: bool) -> dict:
     return tree
 
 
+POLICY = "policy"  # the item holding the actor's parameters alone
+POLICY_FORMAT = 1  # of `policy_meta`'s record
+
+
+def policy_tree(ts) -> dict:
+    """The `policy` item of a TrainState: `{'actor': the actor's parameters}`, nested."""
+    return {"actor": ts.sac.actor}
+
+
+def policy_meta(obs, action_size: int, v_max: float, state_scaling=None, decision_dt: float | None = None) -> dict:
+    """What the `policy` item's actor reads and emits, as JSON for the checkpoint's metadata:
+    the observation of one drone (`obs`: a dict of arrays or their shapes, e.g. `{'state':
+    f32[10]}`), the action's size and bound `v_max` (m/s), the env's scaling of the state
+    (`CorridorEnv.state_scaling`: (offset, scale) of its leading entries, or None) and the
+    seconds between decisions."""
+    out = {"format": POLICY_FORMAT,
+           "observation": {k: {"shape": [int(n) for n in x.shape], "dtype": str(jnp.dtype(x.dtype))}
+                           for k, x in sorted(obs.items())},
+           "action": {"shape": [int(action_size)], "units": "m/s", "low": -float(v_max), "high": float(v_max)},
+           "v_max": float(v_max), "decision_dt": None if decision_dt is None else float(decision_dt),
+           "state_scaling": None}
+    if state_scaling is not None:
+        offset, scale = (np.asarray(a).tolist() for a in state_scaling)
+        out["state_scaling"] = {"offset": offset, "scale": scale}
+    return out
+
+
+def policy_observation(record: dict) -> dict:
+    """One drone's observation as `policy_meta` recorded it: {name: jax.ShapeDtypeStruct}."""
+    return {k: jax.ShapeDtypeStruct(tuple(int(n) for n in x["shape"]), jnp.dtype(x["dtype"]))
+            for k, x in record["observation"].items()}
+
+
 def abstract_target(cfg, ts) -> dict:
     """The shapes and dtypes that `restore` fills for this run: `state_tree` of a TrainState,
     concrete or from `jax.eval_shape`, with the replay where `includes_replay` says."""
@@ -100,6 +141,9 @@ def eval_score(e: dict) -> tuple[float, float]:
     return float(e.get("eval/success_rate", 0.0)), float(e.get("eval/obstacles_passed", 0.0))
 
 
+ITEMS = ("state", "meta", POLICY)  # a step directory's items
+
+
 class Checkpointer:
     """Keeps the last `keep` checkpoints and the best by eval success.
 
@@ -119,9 +163,9 @@ class Checkpointer:
         self._root = root
         opts = dict(enable_async_checkpointing=True, create=True)
         self.last = ocp.CheckpointManager(root / "last", options=ocp.CheckpointManagerOptions(max_to_keep=keep, **opts),
-                                          item_names=("state", "meta"))
+                                          item_names=ITEMS)
         self.best = ocp.CheckpointManager(root / "best", options=ocp.CheckpointManagerOptions(max_to_keep=1, **opts),
-                                          item_names=("state", "meta"))
+                                          item_names=ITEMS)
         steps = self.best.all_steps()
         self.best_score: tuple[float, float] | None = None
         if steps:
@@ -145,24 +189,28 @@ class Checkpointer:
         to the later checkpoint: the same score after more training."""
         return score is not None and (self.best_score is None or tuple(score) >= self.best_score)
 
-    def save(self, step: int, tree: dict, meta: dict, score: tuple[float, float] | None = None) -> bool:
+    def save(self, step: int, tree: dict, meta: dict, score: tuple[float, float] | None = None,
+             policy: dict | None = None) -> bool:
         """Save to `last`; also to `best` when `score` (`eval_score`) beats the best so far.
-        Returns is-best. The arrays are copied to host memory before this returns (the next
-        chunk donates the device buffers they came from; a device-side copy would compile a
-        program per leaf shape) and written in the background."""
+        Returns is-best. `policy` (`policy_tree`) is written as the `policy` item, in the same
+        step directory and rename as the state. The arrays are copied to host memory before
+        this returns (the next chunk donates the device buffers they came from; a device-side
+        copy would compile a program per leaf shape) and written in the background."""
         self._finish_pending()
         meta = {**meta, "format_version": FORMAT_VERSION, "score": None if score is None else list(score)}
         tree = {k: np.array(x) for k, x in _pack(tree).items()}
+        if policy is not None:
+            policy = jax.tree.map(np.array, policy)
         is_best = self.beats_best(score)
         if is_best:
             self.best_score = tuple(score)
-        self._pending = self._writer.submit(self._write, step, tree, meta, is_best)
+        self._pending = self._writer.submit(self._write, step, tree, meta, is_best, policy)
         return is_best
 
-    def _write(self, step: int, tree: dict, meta: dict, is_best: bool):
+    def _write(self, step: int, tree: dict, meta: dict, is_best: bool, policy: dict | None):
         with _failed_saves_muted() as muted:
             try:
-                self._write_both(step, tree, meta, is_best)
+                self._write_both(step, tree, meta, is_best, policy)
                 return
             except Exception as e:  # orbax and TensorStore raise many types; all mean "not written"
                 failure = e
@@ -172,8 +220,11 @@ class Checkpointer:
         raise CheckpointError(f"cannot write checkpoint {where}: {os_reason(failure)}; "
                               f"{kept_line(self._root.parent)}") from None
 
-    def _write_both(self, step: int, tree: dict, meta: dict, is_best: bool):
-        args = ocp.args.Composite(state=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta))
+    def _write_both(self, step: int, tree: dict, meta: dict, is_best: bool, policy: dict | None):
+        items = dict(state=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta))
+        if policy is not None:
+            items[POLICY] = ocp.args.StandardSave(policy)
+        args = ocp.args.Composite(**items)
         self.last.save(step, args=args, force=True)
         if is_best:
             self.best.wait_until_finished()
@@ -182,7 +233,7 @@ class Checkpointer:
             for old in self.best.all_steps():
                 if old >= step:
                     self.best.delete(old)
-            self.best.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta)), force=True)
+            self.best.save(step, args=args, force=True)
         self.last.wait_until_finished()
         self.best.wait_until_finished()
         write_checksums(self._root / "last" / str(step))
@@ -302,10 +353,12 @@ def resolve(path, which: str = "best") -> tuple[pathlib.Path, int]:
 CHECKSUMS = "checksums.json"
 
 
-def _digests(step_dir: pathlib.Path) -> dict[str, str]:
-    """SHA-256 of every file of a step directory but the checksum file, by relative path."""
+def _digests(step_dir: pathlib.Path, items: tuple[str, ...] | None = None) -> dict[str, str]:
+    """SHA-256 of every file of a step directory but the checksum file, by relative path (with
+    `items`, of the files in those items' directories alone)."""
     out = {}
-    for f in sorted(step_dir.rglob("*")):
+    files = step_dir.rglob("*") if items is None else (f for i in items for f in (step_dir / i).rglob("*"))
+    for f in sorted(files):
         if f.is_file() and f.name != CHECKSUMS:
             h = hashlib.sha256()
             with f.open("rb") as fh:
@@ -324,10 +377,12 @@ def write_checksums(step_dir: pathlib.Path) -> None:
     tmp.replace(step_dir / CHECKSUMS)
 
 
-def verify(step_dir: pathlib.Path) -> None:
+def verify(step_dir: pathlib.Path, items: tuple[str, ...] | None = None) -> None:
     """CheckpointError naming the first file of `step_dir` that is missing or differs from its
-    recorded digest. A checkpoint written before checksums were recorded (no checksums.json)
-    passes; files the record does not name are not checked."""
+    recorded digest; with `items` (e.g. `("meta", "policy")`), of those items' files alone, so
+    that reading the policy does not hash the training state. A checkpoint written before
+    checksums were recorded (no checksums.json) passes; files the record does not name are not
+    checked."""
     step_dir = pathlib.Path(step_dir)
     file = step_dir / CHECKSUMS
     if not file.exists():
@@ -338,7 +393,9 @@ def verify(step_dir: pathlib.Path) -> None:
             raise TypeError(type(want).__name__)
     except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError) as e:
         raise CheckpointError(f"{file}: checkpoint is corrupt: unreadable checksums ({e})") from None
-    have = _digests(step_dir)
+    have = _digests(step_dir, items)
+    if items is not None:
+        want = {rel: d for rel, d in want.items() if pathlib.PurePath(rel).parts[0] in items}
     for rel, digest in sorted(want.items()):
         if rel not in have:
             raise CheckpointError(f"{step_dir}: checkpoint is corrupt: {rel} is missing")
@@ -506,6 +563,50 @@ def restore_part(path, prefix: str, abstract, which: str = "best") -> tuple[Any,
     target = {prefix + k: x for k, x in _pack(abstract).items()}
     state = _read_state(d, step, target, _partial_args(target))
     return _unpack(abstract, {k[len(prefix):]: v for k, v in state.items()}), meta
+
+
+def policy_record(step_dir) -> dict | None:
+    """The metadata's `policy_meta` record of a step directory that holds the `policy` item;
+    None for a checkpoint written before it (which holds neither). CheckpointError naming a
+    record this version cannot read."""
+    step_dir = pathlib.Path(step_dir)
+    meta = _meta_at(step_dir)
+    if not (step_dir / POLICY).is_dir() or "policy" not in meta:
+        return None
+    record, file = meta["policy"], step_dir / "meta" / "metadata"
+    try:
+        if record["format"] != POLICY_FORMAT:
+            raise CheckpointError(f"{file}: field 'policy.format' = {record['format']!r}: this version reads "
+                                  f"format {POLICY_FORMAT}")
+        policy_observation(record)
+        float(record["v_max"]), int(record["action"]["shape"][0])
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{file}: field 'policy' holds no usable policy record ({type(e).__name__}: {e})") from None
+    return record
+
+
+def restore_policy(step_dir) -> Any:
+    """The actor's parameters from a step directory's `policy` item, nested as saved (host
+    arrays), reading and hashing nothing of the training state. Their shapes are checked
+    where the networks read them (`evaluation.restore.load_policy`'s step): tracing the
+    actor's init for them would take longer than the restore itself (0.5-1.4 s on a CPU)."""
+    step_dir = pathlib.Path(step_dir)
+    verify(step_dir, ("meta", POLICY))
+    _checked_meta(step_dir)
+    where = step_dir / POLICY
+    failure = None
+    with quiet_read_only(), failed_reads_muted() as muted:
+        try:
+            with ocp.StandardCheckpointer() as reader:
+                out = reader.restore(where)
+        except Exception as e:  # orbax raises many types; all of them mean "this policy cannot be used"
+            failure = _first_words(e)
+            muted.drain()
+    if failure is not None:
+        raise CheckpointError(f"{where}: the policy is corrupt or unreadable: {failure}")
+    if not isinstance(out, dict) or not isinstance(out.get("actor"), dict):
+        raise CheckpointError(f"{where}: holds no 'actor' parameters")
+    return out["actor"]
 
 
 def _first_words(e: Exception, limit: int = 300) -> str:

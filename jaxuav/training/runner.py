@@ -207,6 +207,13 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
         # uncommitted ones of a fresh init, so a resume compiled run_chunk anew where the
         # persistent cache holds the fresh run's (14 of a resume's 24 s on the 2-core CPU).
         ts = jax.device_put(ts, device)
+        # What the policy item's actor reads (one drone's observation) and emits, for a reader
+        # that builds no env (`evaluation.restore.load_policy`, `python -m jaxuav.export`).
+        scaling = getattr(trainer.eval_env, "state_scaling", None)
+        policy = ckpt.policy_meta(jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), ts.env.obs),
+                                  trainer.sizes.network.action_dim, trainer.v_max,
+                                  scaling() if scaling is not None else None,
+                                  getattr(trainer.eval_env, "decision_dt", None))
         saver = ckpt.Checkpointer(out, cfg.keep_checkpoints)
         # Only now, with the checkpoint restored and the run's files readable, is anything of the
         # run directory written: a refused resume leaves it as it was. Each file is written
@@ -257,7 +264,7 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
                         row.update(e)
                         row["time/eval_s"] = time.perf_counter() - now
                         meta = {"config": C.to_dict(cfg), "chunk": c, "env_steps": env_steps, "eval": e,
-                                "replay": with_replay}
+                                "replay": with_replay, "policy": policy}
                         if scene_text is not None:
                             meta["scene_toml"] = scene_text
                         row["best"] = saver.beats_best(ckpt.eval_score(e))
@@ -278,7 +285,8 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
                     except OSError as e:
                         raise write_failed(metrics_path, e, ckpt.kept_line(out)) from None
                     if meta is not None:
-                        saver.save(env_steps, ckpt.state_tree(ts, with_replay), meta, ckpt.eval_score(e))
+                        saver.save(env_steps, ckpt.state_tree(ts, with_replay), meta, ckpt.eval_score(e),
+                                   ckpt.policy_tree(ts))
                     run_logs.scalars(row, env_steps)
                     if frame is not None:
                         run_logs.image(EVAL_FRAME, frame, env_steps)
