@@ -15,11 +15,12 @@ PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
 
 
 def _requirements(extras=True):
+    """The declared requirements; an extra that names another (`jaxuav[export]`) is not one."""
     reqs = [Requirement(r) for r in PYPROJECT["dependencies"]]
     if extras:
         for group in PYPROJECT["optional-dependencies"].values():
             reqs += [Requirement(r) for r in group]
-    return reqs
+    return [r for r in reqs if canonicalize_name(r.name) != "jaxuav"]
 
 
 def _imported_modules(paths):
@@ -71,7 +72,9 @@ def test_the_lock_pins_every_requirement_inside_its_range():
             name, _, version = spec.partition("==")
             assert version, f"requirements.lock: {line!r} is not pinned with =="
             pins[canonicalize_name(name)] = version
-    locked = [r for r in _requirements(extras=False)] + [Requirement(r) for r in PYPROJECT["optional-dependencies"]["dev"]]
+    extras = PYPROJECT["optional-dependencies"]
+    locked = _requirements(extras=False) + [Requirement(r) for r in extras["dev"] + extras["export"]
+                                             if not r.startswith("jaxuav")]
     outside = {str(r): pins.get(canonicalize_name(r.name)) for r in locked
                if canonicalize_name(r.name) not in pins or not r.specifier.contains(pins[canonicalize_name(r.name)])}
     assert not outside, f"requirements.lock misses or pins outside the range: {outside}"

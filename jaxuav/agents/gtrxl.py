@@ -305,7 +305,9 @@ class GTrXL(nn.Module):
         for index in range(self.config.num_layers):
             e, out = body(e, _layer_slice(per_layer, index))
             outs.append(out)
-        return e, jax.tree.map(lambda *leaves: jnp.stack(leaves), *outs)
+        # Concatenated, not `jnp.stack`ed: the same array, but jnp.stack is a primitive of its own
+        # since JAX 0.10, which ONNX conversion (jax2onnx 0.13, `jaxuav.export`) does not know.
+        return e, jax.tree.map(lambda *leaves: jnp.concatenate([x[None] for x in leaves]), *outs)
 
     def __call__(self, x, first):
         """Window path: x [T, d], first [T] bool -> [T, d]."""
