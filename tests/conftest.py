@@ -24,7 +24,7 @@ if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
 
 FILE_SECONDS = {
-    "test_eval.py": 350,
+    "test_eval.py": 375,
     "test_env.py": 310,
     "test_encoder.py": 300,
     "test_train.py": 260,

@@ -5,6 +5,7 @@ import dataclasses
 import json
 import pathlib
 
+import jax
 import numpy as np
 import pytest
 
@@ -364,3 +365,213 @@ def test_eval_errors(tmp_path, outputs, capsys):
     assert ev.main([str(bad), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
     assert "corrupt" in err and "Traceback" not in err
+
+
+V1_RUN = ROOT / "tests" / "data" / "run_v1"  # a GTrXL-SAC run of jaxuav 0.1.0: no policy item
+
+
+def _random_inputs(inputs, rng):
+    """One array per (name, ShapeDtypeStruct) of `export.signature`: normal floats, uniform
+    bytes (a depth image), bools of either value (a GTrXL memory's valid slots)."""
+    out = []
+    for _, s in inputs:
+        if s.dtype == bool:
+            out.append(rng.random(s.shape) < 0.5)
+        elif s.dtype == np.uint8:
+            out.append(rng.integers(0, 256, s.shape, dtype=np.uint8))
+        else:
+            out.append(rng.standard_normal(s.shape).astype(s.dtype))
+    return out
+
+
+@pytest.mark.slow
+def test_load_policy_reads_the_policy_item_alone_in_under_a_second(outputs, tmp_path):
+    """Every checkpoint holds the actor's parameters as a nested item that plain orbax reads;
+    `jaxuav.load_policy` restores them (equal to the training state's) with the policy's
+    record, reading nothing else: a corrupt training state does not stop it, a corrupt
+    policy item is refused in one line, and so are parameters of another config, at the
+    step's first trace."""
+    import shutil
+    import time
+
+    import orbax.checkpoint as ocp
+
+    import jaxuav
+    from jaxuav.evaluation import restore
+    from jaxuav.training import checkpoint as ckpt
+
+    run = outputs / "run"
+    d, step = ckpt.resolve(run, "best")
+    step_dir = d / str(step)
+    with ocp.StandardCheckpointer() as reader:
+        plain = reader.restore(step_dir / "policy")
+    assert set(plain) == {"actor"} and plain["actor"]["params"]["fc_0"]["kernel"].shape == (10, 16)
+    t0 = time.perf_counter()
+    policy = jaxuav.load_policy(run)
+    seconds = time.perf_counter() - t0
+    print(f"load_policy: {seconds:.3f} s (MLP-SAC, CPU, in a warm process)")
+    assert seconds < 1.0 and policy.source == "policy" and policy.step_dir == step_dir
+    state = restore.load(run)  # the actor of the training state, with the run's env
+    for a, b in zip(jax.tree.leaves(state.actor), jax.tree.leaves(policy.actor)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(jax.tree.leaves(plain["actor"])[0], np.asarray(jax.tree.leaves(policy.actor)[0]))
+    assert policy.observation == {"state": jax.ShapeDtypeStruct((10,), np.float32)} and policy.init == ()
+    assert policy.v_max == state.v_max == 2.0 and policy.spec["decision_dt"] == state.env.decision_dt
+    offset, scale = state.env.state_scaling()  # SHORT: 4 m wide, goal at y 7, 3 m high
+    assert policy.spec["state_scaling"] == {"offset": offset.tolist(), "scale": scale.tolist()}
+    assert offset.tolist()[:3] == [0.0, 3.5, 1.5] and scale.tolist()[:6] == [2.0, 3.5, 1.5, 2.0, 2.0, 2.0]
+    assert policy.spec["action"] == {"shape": [3], "units": "m/s", "low": -2.0, "high": 2.0}
+    bad = tmp_path / "run"
+    shutil.copytree(run, bad)
+    for f in (bad / "checkpoints").rglob("state/**/*"):
+        if f.is_file() and f.stat().st_size > 64:
+            f.write_bytes(b"corrupt!" * 16)
+    assert jaxuav.load_policy(bad).source == "policy"
+    (target,) = [f for f in (bad / "checkpoints" / "best" / str(step) / "policy").rglob("*")
+                 if f.is_file() and f.stat().st_size > 64][:1]
+    target.write_bytes(b"corrupt!" * 16)
+    with pytest.raises(ckpt.CheckpointError, match="checkpoint is corrupt: policy/.* differs from the checksum"):
+        jaxuav.load_policy(bad)
+    other = tmp_path / "other"  # the config of a wider MLP beside this one's parameters
+    shutil.copytree(run / "checkpoints" / "best" / str(step), other / str(step))
+    (other / str(step) / ckpt.CHECKSUMS).unlink()
+    meta = json.loads((other / str(step) / "meta" / "metadata").read_text())
+    meta["config"]["net"]["mlp_hidden"] = 32
+    (other / str(step) / "meta" / "metadata").write_text(json.dumps(meta))
+    wider = jaxuav.load_policy(other / str(step))
+    with pytest.raises(ckpt.CheckpointError, match=r"policy: the policy does not match this config/code: .*"
+                                                   r"fc_0.*\(10, 32\).*\(10, 16\)"):
+        jax.eval_shape(wider.step, wider.init, wider.observation)
+
+
+class _Drift:
+    """A brax-style env of the corridor's observation and action without its physics (so a
+    rollout compiles in a moment): the state decays and the action pushes it, obs['state']
+    <- 0.8 obs['state'] + 0.1 [a, a, a, 0], so every action reaches the next observation."""
+
+    observation_size = {"state": (10,)}
+    action_size = 3
+
+    def reset(self, rng):
+        from brax.envs.base import State
+
+        obs = {"state": jax.random.normal(rng, (10,))}
+        zero = jax.numpy.float32(0.0)
+        return State(pipeline_state=None, obs=obs, reward=zero, done=zero, metrics={"episode/return": zero})
+
+    def step(self, state, action):
+        push = jax.numpy.concatenate([action, action, action, jax.numpy.zeros(1)])
+        return state.replace(obs={"state": 0.8 * state.obs["state"] + 0.1 * push})
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("agent", ["mlp", "gtrxl"])
+def test_load_policy_step_flies_as_evals_rollout(outputs, agent):
+    """The jitted `step` from `init`, one drone and one decision at a time, gives the actions
+    that envs.rollout gives under `load`'s policy, eval.py's (its first flag, vmap over
+    episodes and while loop), the GTrXL's memory carried; the 0.1.0 GTrXL run, which holds no
+    policy item, loads from its training state."""
+    import jaxuav
+    from jaxuav.envs.rollout import rollout
+    from jaxuav.evaluation import restore
+
+    run = outputs / "run" if agent == "mlp" else V1_RUN
+    policy = jaxuav.load_policy(run)
+    assert policy.source == ("policy" if agent == "mlp" else "state") and policy.config.net.arch == agent
+    steps = 6
+    out = rollout(_Drift(), restore.load(run).policy(), jax.random.PRNGKey(3), 2, steps,
+                  record=lambda s, a, nxt: {"obs": s.obs, "action": a})
+    assert np.all(out["valid"])
+    step = jax.jit(policy.step)
+    for e in range(2):
+        memory = policy.init
+        for t in range(steps):
+            memory, action = step(memory, {"state": out["records"]["obs"]["state"][e, t]})
+            np.testing.assert_allclose(action, out["records"]["action"][e, t], atol=1e-6)
+    actions = np.asarray(out["records"]["action"])
+    assert np.all(np.abs(actions) <= policy.v_max) and np.ptp(actions[0], axis=0).min() > 1e-4  # not constant
+    if agent == "gtrxl":  # the memory took part: its window of 2 filled
+        assert memory.valid.tolist() == [True, True] and np.any(np.asarray(memory.tokens) != 0)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("agent", ["mlp", "gtrxl"])
+def test_export_runs_as_jax_does(outputs, tmp_path, agent, capsys):
+    """`python -m jaxuav.export` writes ONNX that onnxruntime runs to JAX's outputs (action and
+    next memory) on 100 random inputs within 1e-4, and StableHLO that `jax.export` runs to
+    them exactly; each with a sidecar naming its inputs and outputs. Prints the ONNX file's
+    size and onnxruntime's time a step on this CPU."""
+    import shutil
+    import time
+
+    import onnxruntime as ort
+
+    import jaxuav
+    from jaxuav import export as X
+    from jaxuav.export import cli
+
+    run = tmp_path / "run"
+    shutil.copytree(outputs / "run" if agent == "mlp" else V1_RUN, run)
+    policy = jaxuav.load_policy(run)
+    inputs, outputs_ = X.signature(policy)
+    names = [n for n, _ in inputs]
+    if agent == "mlp":
+        assert names == ["obs.state"] and [n for n, _ in outputs_] == ["action"]
+    else:  # 1 layer, d_model 8, window 2
+        assert names == ["obs.state", "memory.tokens", "memory.valid"]
+        assert [(n, s.shape, s.dtype) for n, s in outputs_] == [
+            ("action", (3,), np.float32), ("next_memory.tokens", (1, 2, 8), np.float32),
+            ("next_memory.valid", (2,), np.bool_)]
+    assert cli.main([str(run), "--format", "onnx"]) == 0
+    onnx_file = run / "export" / f"best-{policy.step_dir.name}.onnx"
+    assert str(onnx_file) in capsys.readouterr().out
+    hlo_file = tmp_path / "policy.stablehlo"
+    assert cli.main([str(run / "checkpoints" / "best"), "--format", "stablehlo", "--out", str(hlo_file)]) == 0
+    side = json.loads(onnx_file.with_name(onnx_file.name + ".json").read_text())
+    assert [r["name"] for r in side["inputs"]] == names and side["action"]["units"] == "m/s"
+    assert side["initial_memory"] == ({} if agent == "mlp" else {"memory.tokens": 0.0, "memory.valid": False})
+    assert json.loads(hlo_file.with_name("policy.stablehlo.json").read_text())["inputs"] == side["inputs"]
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    session = ort.InferenceSession(str(onnx_file), options, providers=["CPUExecutionProvider"])
+    assert [i.name for i in session.get_inputs()] == names
+    exported = jax.export.deserialize(bytearray(hlo_file.read_bytes()))
+    want_fn = jax.jit(X.flat_step(policy))
+    rng = np.random.default_rng(0)
+    worst = 0.0
+    for _ in range(100):
+        args = _random_inputs(inputs, rng)
+        want = [np.asarray(x) for x in want_fn(*args)]
+        got = session.run(None, dict(zip(names, args)))
+        for w, g, h in zip(want, got, exported.call(*args)):
+            assert g.dtype == w.dtype and g.shape == w.shape
+            worst = max(worst, float(np.max(np.abs(g.astype(np.float64) - w))))
+            np.testing.assert_array_equal(np.asarray(h), w)
+    assert worst <= 1e-4
+    feed = dict(zip(names, args))
+    for _ in range(20):
+        session.run(None, feed)
+    times = []
+    for _ in range(200):
+        t0 = time.perf_counter()
+        session.run(None, feed)
+        times.append(time.perf_counter() - t0)
+    latency, size = float(np.median(times)), onnx_file.stat().st_size
+    print(f"\n{agent}: ONNX {size / 1024:.1f} KiB, onnxruntime {latency * 1e6:.0f} us a step (median of 200, "
+          f"1 thread, this CPU); StableHLO {hlo_file.stat().st_size / 1024:.1f} KiB; max |onnx - jax| {worst:.1e}")
+    assert 1024 < size < 10 * 2**20 and 0 < latency < 0.05
+
+
+@pytest.mark.slow
+def test_export_errors_are_one_line(tmp_path, outputs, capsys):
+    from jaxuav.export import cli
+
+    assert cli.main([str(tmp_path / "missing"), "--format", "onnx"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "no such checkpoint" in err and err.count("\n") == 1
+    assert cli.main([str(outputs / "run"), "--format", "onnx", "--platform", "cuda"]) == 2
+    assert "--platform is for --format stablehlo" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        cli.main([str(outputs / "run"), "--format", "tflite"])
+    assert e.value.code == 2 and "invalid choice: 'tflite'" in capsys.readouterr().err

@@ -436,7 +436,7 @@ def test_a_flipped_bit_is_refused_by_the_checkpoints_checksums(tmp_path, capfd, 
     for which in ("last", "best"):
         d, step = ckpt.resolve(tmp_path / "r", which)
         recorded = json.loads((d / str(step) / ckpt.CHECKSUMS).read_text())["sha256"]
-        assert any(k.startswith("state/") for k in recorded) and any(k.startswith("meta/") for k in recorded)
+        assert {"state", "meta", "policy"} <= {k.split("/")[0] for k in recorded}
     ckpt.restore(tmp_path / "r", _abstract(cfg), "last")  # intact: restores
     d, step = ckpt.resolve(tmp_path / "r", "last")
     largest = max((f for f in (d / str(step) / "state").rglob("*") if f.is_file()), key=lambda f: f.stat().st_size)
