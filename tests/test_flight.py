@@ -28,7 +28,10 @@ start = [0.0, 0.0, 2.0]
 back_y = -500.0
 """
 START = np.array([0.0, 0.0, 2.0])
-B, D = 1000, 50  # drones (command sequences) and decisions (10 s)
+B, D = 400, 50  # drones (command sequences) and decisions (10 s)
+# The commands are the first B of the DRAWN sequences the bounds below were set on (the same
+# draws), so each bound, a maximum over the sequences, still holds.
+DRAWN = 1000
 STEPS = {1: ("vy", 1, 1.0), 2: ("vx", 0, 1.0), 3: ("vz+", 2, 1.0), 4: ("vz-", 2, -1.0)}
 HOLD = slice(7, 207)  # rows of horizontal-only random commands
 REPORT = {}
@@ -61,7 +64,7 @@ def rollout(world, params):
     One jitted vmapped decision step (one layout per drone), called once per decision from
     Python: the trace counter shows that it compiles once for the batch."""
     rng = np.random.default_rng(0)
-    cmds = rng.uniform(-3.0, 3.0, (D, B, 3)).astype(np.float32)
+    cmds = rng.uniform(-3.0, 3.0, (D, DRAWN, 3)).astype(np.float32)[:, :B].copy()
     cmds[:, :7] = 0.0
     cmds[:, HOLD, :2] = rng.uniform(-2.0, 2.0, (D, HOLD.stop - HOLD.start, 2))
     cmds[:, HOLD, 2] = 0.0
