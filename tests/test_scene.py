@@ -517,7 +517,7 @@ def test_cli_warns_of_a_long_drawing_and_reports_progress(tmp_path, capsys, monk
 
 def test_scene_work_runs_on_the_host_and_the_world_lives_on_the_default_device():
     """Loading and compiling a scene runs its eager operations on the CPU (on a GPU each
-    compiles a kernel of its own, 0.3 s apiece) and leaves the World's layout on the default
+    compiles a kernel of its own) and leaves the World's layout on the default
     device. Checked with two CPU devices, the second standing in for an accelerator: every
     kernel the scene's work compiled is the first device's (but MJX's own `put_model`
     staging), and the layout is the second's. (`mjx.put_model` places the MJX models on

@@ -232,9 +232,8 @@ def on_host():
 
     Expanding obstacles and checking a scene run the layout code eagerly, one dispatch per
     operation, and each new operation compiles a kernel for the default device first:
-    loading and compiling `scenes/random.toml` compiles 114 of them (env1: 38), about 0.3 s
-    each on an H100 (its encoder training spent 36 s on them, against 22 s compiling its
-    training program), milliseconds each on the CPU.
+    loading and compiling `scenes/random.toml` compiles 114 of them (env1: 38). On an H100,
+    under a profiler, that load and compile took 12.2 s, against a few seconds on a CPU.
     Arrays made inside are the CPU's; `to_default_device` moves what a World keeps. Without
     a CPU backend (JAX_PLATFORMS naming only an accelerator) the work stays where it is."""
     try:
