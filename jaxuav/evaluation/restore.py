@@ -64,7 +64,8 @@ class LoadedPolicy:
     obs is one drone's observation as `observation` gives it (`{'state': f32[10]}`, S1 of
     paper eq. 22 scaled as `spec['state_scaling']` says; multimodal adds `'image':
     uint8[H, W]`); action is the velocity command [vx, vy, vz] in m/s within [-v_max, v_max]
-    (paper eq. 24), the tanh-Gaussian's squashed mean. The memory is the GTrXL's (its layers'
+    (paper eq. 24), the tanh-Gaussian's squashed mean; for a run with `env.unit_actions`,
+    in [-1, 1] and `v_max` 1 (`spec['action']['units']` says which). The memory is the GTrXL's (its layers'
     inputs over the last `sac.window` steps and which of them belong to this episode), or
     `()` for the memoryless MLP.
     """
@@ -127,7 +128,8 @@ def load_policy(checkpoint, which: str = "best") -> LoadedPolicy:
         old = load(step_dir)
         env = old.env
         observation = jax.eval_shape(env.reset, _KEY).obs
-        spec = ckpt.policy_meta(observation, env.action_size, env.v_max, env.state_scaling(), env.decision_dt)
+        spec = ckpt.policy_meta(observation, env.action_size, env.action_limit, env.state_scaling(), env.decision_dt,
+                                ckpt.UNIT_ACTIONS if env.config.unit_actions else "m/s")
         nets, actor, source = old.nets, old.actor, "state"
     else:
         observation = ckpt.policy_observation(spec)

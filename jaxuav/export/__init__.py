@@ -44,7 +44,8 @@ MEANING = {
     "obs.image": "the forward depth camera in grayscale, 0 near to 255 at the camera's max range (paper S2)",
     "tokens": "each GTrXL layer's input over the previous steps, oldest first (paper eq. 17's M)",
     "valid": "which of those steps belong to this episode",
-    "action": "the velocity command [vx, vy, vz] in m/s, world frame, within [-v_max, v_max] (paper eq. 24)",
+    "action": "the velocity command [vx, vy, vz], world frame (paper eq. 24), in the units and bounds of the "
+              "sidecar's 'action' (m/s within [-v_max, v_max], or for a run with env.unit_actions [-1, 1], times v_max)",
 }
 
 

@@ -88,16 +88,21 @@ def policy_tree(ts) -> dict:
     return {"actor": ts.sac.actor}
 
 
-def policy_meta(obs, action_size: int, v_max: float, state_scaling=None, decision_dt: float | None = None) -> dict:
+UNIT_ACTIONS = "[-1, 1], times v_max m/s"  # the units of `EnvConfig.unit_actions`' actions
+
+
+def policy_meta(obs, action_size: int, v_max: float, state_scaling=None, decision_dt: float | None = None,
+                units: str = "m/s") -> dict:
     """What the `policy` item's actor reads and emits, as JSON for the checkpoint's metadata:
     the observation of one drone (`obs`: a dict of arrays or their shapes, e.g. `{'state':
-    f32[10]}`), the action's size and bound `v_max` (m/s), the env's scaling of the state
-    (`CorridorEnv.state_scaling`: (offset, scale) of its leading entries, or None) and the
-    seconds between decisions."""
+    f32[10]}`), the action's size and bound `v_max` (what the actor's tanh scales to: the
+    env's `action_limit`, m/s, or 1 with `units` UNIT_ACTIONS), the env's scaling of the
+    state (`CorridorEnv.state_scaling`: (offset, scale) of its leading entries, or None) and
+    the seconds between decisions."""
     out = {"format": POLICY_FORMAT,
            "observation": {k: {"shape": [int(n) for n in x.shape], "dtype": str(jnp.dtype(x.dtype))}
                            for k, x in sorted(obs.items())},
-           "action": {"shape": [int(action_size)], "units": "m/s", "low": -float(v_max), "high": float(v_max)},
+           "action": {"shape": [int(action_size)], "units": units, "low": -float(v_max), "high": float(v_max)},
            "v_max": float(v_max), "decision_dt": None if decision_dt is None else float(decision_dt),
            "state_scaling": None}
     if state_scaling is not None:

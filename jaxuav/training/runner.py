@@ -213,7 +213,8 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
         policy = ckpt.policy_meta(jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), ts.env.obs),
                                   trainer.sizes.network.action_dim, trainer.v_max,
                                   scaling() if scaling is not None else None,
-                                  getattr(trainer.eval_env, "decision_dt", None))
+                                  getattr(trainer.eval_env, "decision_dt", None),
+                                  ckpt.UNIT_ACTIONS if cfg.env.unit_actions else "m/s")
         saver = ckpt.Checkpointer(out, cfg.keep_checkpoints)
         # Only now, with the checkpoint restored and the run's files readable, is anything of the
         # run directory written: a refused resume leaves it as it was. Each file is written
