@@ -17,7 +17,7 @@ def __getattr__(name):
     # `load_policy` is imported on first use, so that `import jaxuav` stays cheap and the
     # package root imports nothing of the layers above it until asked.
     if name == "load_policy":
-        from jaxuav.evaluation.restore import load_policy
+        from jaxuav.evaluation.restore import load_policy  # on first use (see above)
 
         return load_policy
     raise AttributeError(f"module 'jaxuav' has no attribute {name!r}")

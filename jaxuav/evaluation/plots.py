@@ -18,6 +18,8 @@ import types
 # runs fall back to Agg and notebooks draw inline.
 import jax
 import matplotlib.pyplot as plt
+from matplotlib.lines import Line2D
+from matplotlib.patches import Patch
 import numpy as np
 from PIL import Image
 
@@ -136,8 +138,6 @@ def training_curves(runs, path=None, labels=None, groups=None, obstacles: int | 
         _finish_panel(ax, panel, obstacles)
     for ax in axes[len(PANELS):]:
         ax.set_axis_off()
-    from matplotlib.lines import Line2D
-
     handles = [Line2D([], [], color=c, lw=2, label=g + (f" ({seeds[g]} seeds)" if seeds[g] > 1 else ""))
                for g, c in colours.items()]
     handles += [Line2D([], [], color="0.3", label=_STYLE_LABEL[k], **_STYLE[k]) for k in _STYLE if k in styles]
@@ -468,9 +468,6 @@ def views_figure(world, ep: dict, path=None, title: str | None = None, near: flo
     `ep`: one scene's trajectories.npz entries without the scene prefix (`load_eval`'s
     `arrays[scene]`, `report.npz_arrays`): `pos` [E, T, 3], the ending flags and the layouts.
     """
-    from matplotlib.lines import Line2D
-    from matplotlib.patches import Patch
-
     pos = np.asarray(ep["pos"], float)
     outcome = episode_outcomes(ep)
     ends = last_positions(pos)

@@ -30,6 +30,7 @@ from typing import Callable
 
 import jax
 import jax.numpy as jnp
+from jax.extend.core import jaxpr_as_fun
 import numpy as np
 
 from jaxuav.evaluation.restore import LoadedPolicy
@@ -138,8 +139,9 @@ def _jax2onnx() -> Callable:
     (`to_onnx`), so those are imported and the rest marked done; a jax2onnx without these
     internals imports all of them, slower but the same."""
     try:
+        # optional (the export extra), and slow to import: only for --format onnx
         from jax2onnx import to_onnx as convert
-        from jax2onnx.plugins import plugin_system
+        from jax2onnx.plugins import plugin_system  # as the line above
     except ImportError as e:
         raise ExportError(f"ONNX export needs jax2onnx ({e}): pip install 'jaxuav[export]'") from None
     if hasattr(plugin_system, "_import_tree") and not getattr(plugin_system, "_already_imported_plugins", True):
@@ -170,7 +172,6 @@ def to_onnx(policy: LoadedPolicy):
     that ONNX rejects on the unbatched [10] input (Gemm takes rank 2 alone) and that has no
     vmap rule."""
     convert = _jax2onnx()
-    from jax.extend.core import jaxpr_as_fun
 
     inputs, outputs = signature(policy)
     args = [s for _, s in inputs]

@@ -10,6 +10,8 @@ import pathlib
 import secrets
 import sys
 
+import numpy as np
+
 
 def read_metrics(path) -> list[dict]:
     """The rows of a run's metrics.jsonl ([] when there is none). An unfinished last line (a
@@ -126,7 +128,7 @@ def log_hparams(writer, hparams: dict) -> None:
     """`hparams` in the run's own event file, where the HParams dashboard pairs them with the
     run's HPARAM_METRICS (tensorboardX's `add_hparams` writes them into a new run of their
     own instead, one more per call), and as a text summary 'config'."""
-    from tensorboardX.summary import hparams as hparams_summary
+    from tensorboardX.summary import hparams as hparams_summary  # where a writer exists: tensorboardX's import is slow
 
     experiment, session_start, _ = hparams_summary(hparams, {k: None for k in HPARAM_METRICS})
     writer.file_writer.add_summary(experiment)
@@ -139,8 +141,6 @@ def log_image(writer, tag: str, image, step: int) -> None:
     """One image (uint8 [H, W] grayscale or [H, W, 3] RGB) at `step`."""
     if writer is None:
         return
-    import numpy as np
-
     image = np.asarray(image)
     writer.add_image(tag, image, step, dataformats="HW" if image.ndim == 2 else "HWC")
 
@@ -152,7 +152,7 @@ class WandbMissing(ValueError):
 def require_wandb(project: str):
     """The wandb module, or WandbMissing in one line saying how to install it."""
     try:
-        import wandb
+        import wandb  # optional (the wandb extra): imported only when asked for
     except ImportError:
         raise WandbMissing(f"--wandb {project}: the wandb package is not installed; install it with "
                            "pip install 'jaxuav[wandb]' (or pip install wandb), or leave out --wandb") from None
@@ -200,7 +200,7 @@ class RunLogs:
     def image(self, tag: str, image, step: int) -> None:
         log_image(self.writer, tag, image, step)
         if self.wandb is not None:
-            import wandb
+            import wandb  # present: this run's W&B run was started with it
 
             self._against_env_steps({tag: None})
             self.wandb.log({"env_steps": step, tag: wandb.Image(image)})

@@ -162,7 +162,7 @@ def draw_section(ax, world, layouts=None, index: int = 0, color="0.55"):
     grown by the drone's radius) dashed. Over several layouts of a family, each point is
     shaded by the fraction of layouts in which it is solid, each layout cut at its own y,
     and the limit is the nominal layout's. Returns the planes' y [layouts]."""
-    from matplotlib.colors import to_rgb
+    from matplotlib.colors import to_rgb  # only to draw, as in `draw_corridor`
 
     lo, hi = world.bounds
     each = each_layout(world, layouts)
