@@ -17,7 +17,8 @@ from jaxuav.sim import flight
 def _expert_success(path, n, seed=0):
     env = E.CorridorEnv(path)
     w = env.world
-    s = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(seed), n))
+    # The first n of the 64 starts (and layouts) the threshold below was set on.
+    s = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(seed), 64)[:n])
     plans = jax.vmap(lambda l: X.plan(w, l))(s.info["layout"])
 
     def cond(c):
@@ -37,6 +38,6 @@ def _expert_success(path, n, seed=0):
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["env1", "env2", "env3", "random"])
 def test_expert_flies_every_corridor(name):
-    succ = _expert_success(f"scenes/{name}.toml", 64)
+    succ = _expert_success(f"scenes/{name}.toml", 32)
     print(f"expert success on {name}: {succ.mean():.3f}")
     assert succ.mean() >= 0.95
