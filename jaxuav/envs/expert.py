@@ -40,7 +40,10 @@ class ExpertConfig:
     move_weight: float = 2.0
     max_shift: int = 2  # cells per slice, each axis
     lookahead: float = 0.8  # m
-    cruise: float = 1.5  # m/s along y
+    # m/s along y on straight stretches: the default v_max. At 1.5 m/s the expert needed
+    # 39.7 s of an episode's 40 on a draw of random.toml, and ran out of time in corridors
+    # of 44 m and more.
+    cruise: float = 2.0
     lateral_gain: float = 2.0  # 1/s
     turn_slowdown: float = 1.0  # v_y = cruise / (1 + turn_slowdown * slope)
 
