@@ -25,7 +25,8 @@ The package, by layer (each module imports only those above it):
     schema.py    SceneError, FieldSpec and the field schemas, Corridor, Obstacle, Scene
     layout.py    each obstacle kind's primitives (Prim, EXPAND), the walls, Layout
     path.py      closed_section: the flood fill that finds a corridor with no path to the goal
-    parse.py     TOML -> validated Scene (loads, load, load_with_text), scene_path, _validate
+    parse.py     TOML -> validated Scene (loads, load, load_with_text), scene_path, suites of
+                 scenes (suite_path, suite_scenes, suites), _validate
     world.py     World, compile, MJCF text, load_world, the check of a family's draws
     draw.py      matplotlib top and side views (corridor_figure); imports matplotlib only to draw
     cli.py       `python -m jaxuav.sim.scene` (summary, main); __main__.py runs it
@@ -52,7 +53,8 @@ from jaxuav.sim.scene.layout import (
     Prim,
     prim_aabb,
 )
-from jaxuav.sim.scene.parse import SCENES_DIR, load, load_with_text, loads, read_text, scene_path
+from jaxuav.sim.scene.parse import (SCENES_DIR, load, load_with_text, loads, read_text, scene_path, suite_path,
+                                    suite_scenes, suites)
 from jaxuav.sim.scene.path import closed_section
 from jaxuav.sim.scene.world import (
     COSTLY_GEOMS, FAMILY_CHECK_LAYOUTS, FAMILY_PATH_LAYOUTS, SHIPPED_GEOMS, World, compile, load_world,
@@ -65,5 +67,5 @@ __all__ = [
     "FAMILY_CHECK_LAYOUTS", "FAMILY_PATH_LAYOUTS", "NUM_WALLS", "OBSTACLE_FIELDS", "SCENES_DIR", "SHIPPED_GEOMS",
     "WALL_OVERLAP", "Corridor", "FieldSpec", "Layout", "Obstacle", "Prim", "Scene", "SceneCostWarning", "SceneError",
     "World", "closed_section", "compile", "draw_seconds", "load", "load_with_text", "load_world", "loads", "main",
-    "prim_aabb", "read_text", "scene_path", "step_compile_seconds", "summary",
+    "prim_aabb", "read_text", "scene_path", "step_compile_seconds", "suite_path", "suite_scenes", "suites", "summary",
 ]

@@ -1,7 +1,8 @@
 """Scene files: TOML text -> validated `Scene` (`loads`, `load`, `load_with_text`), finding
-a file by name or path (`scene_path`, `SCENES_DIR`), and the checks `_validate` makes that a
-drone sphere can fly the corridor: its start, every obstacle's opening, and a path from the
-start to the goal past all of them (`path.closed_section`)."""
+a file by name or path (`scene_path`, `SCENES_DIR`) and a suite of them (`suite_path`,
+`suite_scenes`, `suites`), and the checks `_validate` makes that a drone sphere can fly the
+corridor: its start, every obstacle's opening, and a path from the start to the goal past
+all of them (`path.closed_section`)."""
 
 from __future__ import annotations
 
@@ -250,6 +251,35 @@ def scene_path(name_or_path) -> pathlib.Path:
         if not q.is_absolute() and (SCENES_DIR.parent / q).exists():
             return SCENES_DIR.parent / q
     return p  # not found: the error names the path as given
+
+
+def suites() -> list[str]:
+    """The names of the suites in the repository's scenes/: its folders of .toml files."""
+    return sorted(d.name for d in SCENES_DIR.iterdir() if d.is_dir() and any(d.glob("*.toml")))
+
+
+def suite_path(name_or_path) -> pathlib.Path:
+    """A suite of corridors, a folder of .toml scene files: by path (from the working
+    directory, else from the repository's root, as `scene_path`), or by bare name from the
+    repository's scenes/ ('heldout': scenes/heldout). Raises SceneError in one line naming
+    what was asked and the suites there are."""
+    p = pathlib.Path(name_or_path)
+    tried = [p] if p.is_absolute() else [p, SCENES_DIR.parent / p]
+    if len(p.parts) == 1 and not p.exists():
+        tried.insert(0, SCENES_DIR / p)
+    for d in tried:
+        if d.is_dir():
+            if not any(d.glob("*.toml")):
+                raise SceneError(f"suite {str(name_or_path)!r}: {d} holds no .toml scene files")
+            return d
+    raise SceneError(f"suite {str(name_or_path)!r}: no such suite (a folder of .toml scene files, or one of "
+                     f"{SCENES_DIR}'s: {', '.join(suites()) or 'none'})")
+
+
+def suite_scenes(name_or_path) -> list[pathlib.Path]:
+    """The scene files of a suite (`suite_path`), in file-name order; its subfolders are
+    not part of it."""
+    return sorted(suite_path(name_or_path).glob("*.toml"))
 
 
 # ----------------------------------------------------------------------------- validation
