@@ -3,6 +3,7 @@
     python eval.py runs/env1-gtrxl-sensor-s0                     # its training scene
     python eval.py runs/env1-gtrxl-sensor-s0 --all-scenes --episodes 64
     python eval.py --policy expert --scene scenes/env3.toml --out eval/expert-env3
+    python eval.py runs/env1-gtrxl-sensor-s0 --suite heldout --episodes 64
 
 Restores the checkpoint (best, or --which last) with its saved config and scene, runs N
 deterministic episodes per scene in parallel (start jitter, fresh layouts for families) and
@@ -15,7 +16,10 @@ with where the episodes crossed it), <scene>_position.png, <scene>_velocity.png,
 <scene>_attitude.png and <scene>_episode.gif (the first failed episode, else the first: the
 depth camera beside the moving top and side views, captioned with what the policy
 observes), and, when tensorboardX is installed, the summary's numbers and the views (and
-the GIF's last camera frame) as TensorBoard events in tb/.
+the GIF's last camera frame) as TensorBoard events in tb/. `--suite` flies every corridor
+of a suite (a folder of scenes/, e.g. scenes/heldout, or any folder of .toml files) and
+writes its table, suite.md and suite.json: per corridor the outcome rates, obstacles passed
+and time to goal, and their mean row.
 
     python eval.py runs/env1-gtrxl-sensor-s0 --which last --spread-starts 1
 
@@ -66,6 +70,8 @@ def parse(argv=None):
     scenes = ap.add_mutually_exclusive_group()
     scenes.add_argument("--scene", action="append", default=[], help="scene file or name (repeatable)")
     scenes.add_argument("--all-scenes", action="store_true", help="every scene in scenes/")
+    scenes.add_argument("--suite", metavar="NAME|DIR", help="every corridor of a suite: a folder of scenes/ (e.g. "
+                                                            "heldout) or a folder of .toml files; writes suite.md and suite.json")
     ap.add_argument("--episodes", type=int, default=DEFAULTS["episodes"])
     ap.add_argument("--seed", type=int, default=DEFAULTS["seed"])
     ap.add_argument("--out", default=None, help="output dir (default <run>/eval/<best|last>-<env steps>, or "
@@ -156,13 +162,10 @@ def run(args) -> int:
         env_cfg = dataclasses.replace(env_cfg, max_steps=args.max_steps)
     env_cfg = dataclasses.replace(env_cfg, spread_starts=args.spread_starts)
     info["spread_starts"] = args.spread_starts
-    named = ""
-    if args.all_scenes:
-        scenes = [str(p) for p in sorted(sc.SCENES_DIR.glob("*.toml"))]
-        named = "all-scenes"
-    elif args.scene:
-        scenes = [str(sc.scene_path(s)) for s in args.scene]
-        named = "-".join(pathlib.Path(s).stem for s in scenes)
+    scenes, named = _scenes_asked(args, scenes)
+    if args.suite:
+        suite = sc.suite_path(args.suite)
+        info["suite"] = {"name": suite.name, "path": str(suite.absolute())}
     # Every scene read and checked before the output directory exists: a bad one leaves none.
     scenes = [src if isinstance(src, tuple) else sc.load_with_text(src) for src in scenes]
     out = pathlib.Path(args.out) if args.out else _default_out(args, named, restored)
@@ -202,9 +205,27 @@ def run(args) -> int:
     np.savez_compressed(out / "trajectories.npz", **arrays)
     report.write_summary(out / "summary.json", summary)
     _tensorboard(out, summary, images, int(info.get("env_steps") or 0))
-    _table(summary, info.get("policy", ""))
+    if args.suite:
+        _suite_table(summary, out)
+    else:
+        _table(summary, info.get("policy", ""))
+    _endings(summary)
     print(f"wrote {out}/summary.json, trajectories.npz and figures")
     return 0
+
+
+def _scenes_asked(args, own: list) -> tuple[list, str]:
+    """The scenes to fly (`own`, the run's or the expert's default, unless --scene,
+    --all-scenes or --suite names others) and how the output folder names them ("" for
+    `own`)."""
+    if args.all_scenes:
+        return [str(p) for p in sorted(sc.SCENES_DIR.glob("*.toml"))], "all-scenes"
+    if args.suite:
+        return [str(p) for p in sc.suite_scenes(args.suite)], f"suite-{sc.suite_path(args.suite).name}"
+    if args.scene:
+        scenes = [str(sc.scene_path(s)) for s in args.scene]
+        return scenes, "-".join(pathlib.Path(s).stem for s in scenes)
+    return own, ""
 
 
 def _check_compatible(agent, env, path):
@@ -295,7 +316,23 @@ def _table(summary, policy):
     for name, s in summary["scenes"].items():
         cells = "".join(f"{(c[2].format(s[c[0]]) if s[c[0]] is not None else '-'):>10}" for c in cols)
         print(f"{name:<{w}}{cells}")
-    # Where the failures ended, so that a policy stuck at one obstacle says which and how.
+
+
+def _suite_table(summary, out):
+    """Print the suite's table and write it as suite.md and suite.json."""
+    meta = summary["meta"]
+    table = report.suite_table(summary["scenes"])
+    episodes = next(iter(summary["scenes"].values()))["episodes"]
+    suite = meta["suite"]
+    title = f"Suite {suite['name']}: {meta['policy']}, {episodes} episodes per corridor"
+    text = report.suite_markdown(table, title)
+    (out / "suite.md").write_text(text)
+    report.write_summary(out / "suite.json", {**suite, "policy": meta["policy"], "episodes": episodes, **table})
+    print("\n" + text, end="")
+
+
+def _endings(summary):
+    """Where the failures ended, so that a policy stuck at one obstacle says which and how."""
     for name, s in summary["scenes"].items():
         for e in s["endings"]:
             if e["outcome"] != "success":

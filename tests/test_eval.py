@@ -16,6 +16,13 @@ from jaxuav.training import runner
 from probe_envs import SHORT_SCENE as SHORT
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
+# A second corridor for the expert's suite: SHORT with a sphere after the cylinder.
+TWO = SHORT.replace('name = "short"', 'name = "two"') + """
+[[obstacle]]
+kind = "sphere"
+pos = [-0.5, 5.5, 1.5]
+radius = 0.4
+"""
 
 
 def _cli(name):
@@ -39,7 +46,13 @@ def outputs(tmp_path_factory):
     runner.fit(cfg, tmp / "run")
     ev = _cli("eval")
     assert ev.main([str(tmp / "run"), "--episodes", "3", "--out", str(tmp / "agent")]) == 0
-    assert ev.main(["--policy", "expert", "--scene", str(scene), "--episodes", "3", "--max-steps", "60",
+    # The expert flies a suite of two corridors: SHORT and TWO.
+    suite = tmp / "suite"
+    suite.mkdir()
+    (suite / "short.toml").write_text(SHORT)
+    (suite / "two.toml").write_text(TWO)
+    (suite / "notes.md").write_text("not a scene: the suite is its .toml files")
+    assert ev.main(["--policy", "expert", "--suite", str(suite), "--episodes", "3", "--max-steps", "60",
                     "--out", str(tmp / "expert")]) == 0
     return tmp
 
@@ -262,6 +275,37 @@ def test_eval_writes_every_file(outputs, which):
         assert row["path_length_mean_m"] == pytest.approx(steps_len[ok].mean(), rel=1e-4)
     else:
         assert row["path_length_mean_m"] is None
+
+
+@pytest.mark.slow
+def test_eval_suite_table_agrees_with_its_summary(outputs):
+    """The expert's suite of two corridors (one obstacle, two): suite.json's rows are
+    summary.json's figures, each with its corridor's obstacle count; the mean row is their
+    mean; suite.md holds the same rows; and each corridor has its views."""
+    d = outputs / "expert"
+    summary = json.loads((d / "summary.json").read_text())
+    table = json.loads((d / "suite.json").read_text())
+    assert summary["meta"]["suite"] == {"name": "suite", "path": str(outputs / "suite")}
+    assert (table["name"], table["policy"], table["episodes"]) == ("suite", "expert", 3)
+    rows = table["corridors"]
+    assert [r["corridor"] for r in rows] == ["short", "two"] == list(summary["scenes"])
+    for r, total in zip(rows, (1, 2)):
+        s = summary["scenes"][r["corridor"]]
+        assert r["obstacles"] == s["obstacles"] == total
+        for k in ("success_rate", "collision_rate", "timeout_rate", "obstacles_passed_mean", "time_to_goal_mean_s"):
+            assert r[k] == s[k], k
+        assert r["other_rate"] == pytest.approx(1 - s["success_rate"] - s["collision_rate"] - s["timeout_rate"])
+        assert r["obstacles_passed_share"] == pytest.approx(s["obstacles_passed_mean"] / total)
+        assert (d / f"{r['corridor']}_views.png").stat().st_size > 0
+    assert [r["success_rate"] for r in rows] == [1.0, 1.0]  # the expert clears both in 60 decisions
+    for k in ("success_rate", "collision_rate", "timeout_rate", "other_rate", "obstacles_passed_mean", "obstacles",
+              "obstacles_passed_share", "time_to_goal_mean_s"):
+        assert table["mean"][k] == pytest.approx(np.mean([r[k] for r in rows])), k
+    assert table["mean"]["obstacles"] == 1.5 and table["mean"]["time_to_goal_corridors"] == 2
+    md = (d / "suite.md").read_text().splitlines()
+    assert md[0] == "# Suite suite: expert, 3 episodes per corridor"
+    assert [ln.split(" | ")[0] for ln in md[4:]] == ["| short", "| two", "| **mean**"]
+    assert md[5].split(" | ")[5:7] == [f"{rows[1]['obstacles_passed_mean']:.2f} of 2", "100%"]
 
 
 @pytest.mark.slow

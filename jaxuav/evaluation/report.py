@@ -3,7 +3,8 @@
 `fly` runs `episodes` of a policy in parallel (each its own start and, for a family, its own
 layout) with `envs.rollout.rollout`, the rollout training's evaluation uses too, and returns
 numpy records. A policy is `agents.policy.deterministic_policy` of a trained actor (restored
-by `evaluation.restore.load`) or `envs.expert.expert_policy`.
+by `evaluation.restore.load`) or `envs.expert.expert_policy`. `suite_table` and
+`suite_markdown` make a suite's table (`eval.py --suite`) from its corridors' summaries.
 """
 
 from __future__ import annotations
@@ -121,6 +122,7 @@ def summarize(rec, env: CorridorEnv) -> dict:
         "roll_std_deg": stat(np.nanstd(np.rad2deg(euler[..., 0]), axis=1)),
         "pitch_std_deg": stat(np.nanstd(np.rad2deg(euler[..., 1]), axis=1)),
         "obstacles_passed_mean": float(f["episode/obstacles_passed"].mean()),
+        "obstacles": len(env.world.scene.obstacles),
         "return_mean": float(f["episode/return"].mean()),
         "endings": endings(rec, env.world.scene),
     }
@@ -213,6 +215,58 @@ def episode_arrays(rec) -> dict:
         "layout_geom_size": np.asarray(rec["layouts"].geom_size, np.float32),
         "layout_obstacle_y": np.asarray(rec["layouts"].obstacle_y, np.float32),
     }
+
+
+SUITE_RATES = ("success_rate", "collision_rate", "timeout_rate", "other_rate")
+
+
+def suite_table(scenes: dict) -> dict:
+    """A suite's table from `summarize`'s rows of its corridors (keyed by name, in order):
+    per corridor its outcome rates (`other_rate`: a non-finite state, leaving the corridor or
+    its altitude band, a tilt past the limit), the obstacles passed (mean over episodes) of its
+    `obstacles`, that share, and the mean time to goal over its successes; and the mean row,
+    each column's mean over the corridors. A corridor without a success has no time to goal,
+    nor one without obstacles a share: the mean row's are over the others, and
+    `time_to_goal_corridors` says over how many."""
+    rows = []
+    for name, s in scenes.items():
+        n = s["obstacles"]
+        rows.append({
+            "corridor": name, "episodes": s["episodes"],
+            "success_rate": s["success_rate"], "collision_rate": s["collision_rate"], "timeout_rate": s["timeout_rate"],
+            "other_rate": s["non_finite_rate"] + s["other_termination_rate"],
+            "obstacles_passed_mean": s["obstacles_passed_mean"], "obstacles": n,
+            "obstacles_passed_share": s["obstacles_passed_mean"] / n if n else None,
+            "time_to_goal_mean_s": s["time_to_goal_mean_s"],
+        })
+
+    def mean(key):
+        v = [r[key] for r in rows if r[key] is not None]
+        return (float(np.mean(v)) if v else None), len(v)
+
+    row = {k: mean(k)[0] for k in (*SUITE_RATES, "obstacles_passed_mean", "obstacles", "obstacles_passed_share")}
+    row["time_to_goal_mean_s"], row["time_to_goal_corridors"] = mean("time_to_goal_mean_s")
+    return {"corridors": rows, "mean": {"corridor": "mean", **row}}
+
+
+def suite_markdown(table: dict, title: str) -> str:
+    """`suite_table`'s table as a markdown section headed `title`."""
+    def cells(r, count_format):
+        passed = f"{r['obstacles_passed_mean']:.2f} of {r['obstacles']:{count_format}}"
+        share = "-" if r["obstacles_passed_share"] is None else f"{r['obstacles_passed_share']:.0%}"
+        ttg = "-" if r["time_to_goal_mean_s"] is None else f"{r['time_to_goal_mean_s']:.1f}"
+        return [f"{r[k]:.2f}" for k in SUITE_RATES] + [passed, share, ttg]
+
+    lines = [f"# {title}", "",
+             "| corridor | success | collision | timeout | other | obstacles passed | share passed | time to goal s |",
+             "|---|---|---|---|---|---|---|---|"]
+    lines += ["| " + " | ".join([r["corridor"], *cells(r, "d")]) + " |" for r in table["corridors"]]
+    m, n = table["mean"], len(table["corridors"])
+    last = cells(m, ".2f")
+    if m["time_to_goal_corridors"] < n and m["time_to_goal_mean_s"] is not None:
+        last[-1] += f" ({m['time_to_goal_corridors']} of {n} corridors)"
+    lines.append("| **mean** | " + " | ".join(last) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def write_summary(path, summary: dict):
