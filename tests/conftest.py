@@ -36,6 +36,7 @@ FILE_SECONDS = {
     "test_flight.py": 130,
     "test_scene.py": 100,
     "test_brax.py": 40,
+    "test_suite.py": 25,
     "test_gtrxl.py": 30,
     "test_camera.py": 25,
     "test_packaging.py": 5,
