@@ -255,6 +255,8 @@ def scene_path(name_or_path) -> pathlib.Path:
 
 def suites() -> list[str]:
     """The names of the suites in the repository's scenes/: its folders of .toml files."""
+    if not SCENES_DIR.is_dir():
+        return []
     return sorted(d.name for d in SCENES_DIR.iterdir() if d.is_dir() and any(d.glob("*.toml")))
 
 
