@@ -210,7 +210,7 @@ def run(args) -> int:
     else:
         _table(summary, info.get("policy", ""))
     _endings(summary)
-    print(f"wrote {out}/summary.json, trajectories.npz and figures")
+    print(f"wrote {out}/summary.json, {'suite.md, suite.json, ' if args.suite else ''}trajectories.npz and figures")
     return 0
 
 
