@@ -103,6 +103,9 @@ step compile_cpu_quick cpu 1200 cold 'python bench/bench_compile.py --quick --ag
 step compile_cpu_preset cpu 1800 cold 'python bench/bench_compile.py --preset cpu_gtrxl --agents gtrxl --layouts scan unrolled --drones 16 --chunks 3 --eval-episodes 16'
 # Compilation cache
 step cache_cpu cpu 1200 cold 'python train.py --steps 1600 --out $D/cold --no-progress && python train.py --steps 1600 --out $D/warm --no-progress'
+# The scripted expert on the held-out suite and the training families
+step expert_heldout cpu 3600 shared 'python eval.py --policy expert --suite heldout --episodes 64 --no-gif --out $D/heldout'
+step expert_families cpu 2400 shared 'python eval.py --policy expert --suite families --episodes 256 --no-gif --out $D/families'
 
 # --only: every name must be a step.
 if [ -n "$only" ]; then
