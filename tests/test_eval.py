@@ -253,9 +253,12 @@ def test_eval_writes_every_file(outputs, which):
 
         step = s["meta"].get("env_steps") or 0
         assert tb_events.scalars(d / "tb")["short/success_rate"] == {step: row["success_rate"]}
-        w, h = Image.open(d / "short_views.png").size
-        assert tb_events.images(d / "tb") == {"short/views": {step: (h, w, 3)},
-                                             "short/last_camera_frame": {step: (72, 128, 3)}}
+        images = {}
+        for name in s["scenes"]:  # the expert's: both corridors of its suite
+            w, h = Image.open(d / f"{name}_views.png").size
+            images |= {f"{name}/views": {step: (h, w, 3)}, f"{name}/last_camera_frame": {step: (72, 128, 3)}}
+        assert len(images) == (2 if which == "agent" else 4)
+        assert tb_events.images(d / "tb") == images
     # Every episode in exactly one endings row, ending where its recorded path ends.
     assert sum(e["episodes"] for e in row["endings"]) == 3
     ends = np.array([p[np.isfinite(p[:, 0])][-1] for p in z["short.pos"]])
