@@ -20,7 +20,7 @@ import sys
 from jaxuav import fields as F
 from jaxuav.encoder.model import EncoderConfig
 from jaxuav.encoder.train import EncoderCheckpointError, train
-from jaxuav.sim.scene import SceneError, scene_path
+from jaxuav.sim.scene import SceneError, check_trainable, scene_path
 
 FIELDS = F.paths(EncoderConfig)
 
@@ -81,6 +81,7 @@ def main(argv=None) -> int:
         path = scene_path(args.scene)
         if not path.is_file():
             raise SceneError(f"{args.scene}: no such scene file")
+        check_trainable(path, "--scene")
         train(path, config, args.out)
     except (F.ConfigError, SceneError, EncoderCheckpointError, ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -26,7 +26,8 @@ The package, by layer (each module imports only those above it):
     layout.py    each obstacle kind's primitives (Prim, EXPAND), the walls, Layout
     path.py      closed_section: the flood fill that finds a corridor with no path to the goal
     parse.py     TOML -> validated Scene (loads, load, load_with_text), scene_path, suites of
-                 scenes (suite_path, suite_scenes, suites), _validate
+                 scenes (suite_path, suite_scenes, suites), EVALUATION_ONLY and
+                 check_trainable, _validate
     world.py     World, compile, MJCF text, load_world, the check of a family's draws
     draw.py      matplotlib top and side views (corridor_figure); imports matplotlib only to draw
     cli.py       `python -m jaxuav.sim.scene` (summary, main); __main__.py runs it
@@ -53,8 +54,8 @@ from jaxuav.sim.scene.layout import (
     Prim,
     prim_aabb,
 )
-from jaxuav.sim.scene.parse import (SCENES_DIR, load, load_with_text, loads, read_text, scene_path, suite_path,
-                                    suite_scenes, suites)
+from jaxuav.sim.scene.parse import (EVALUATION_ONLY, SCENES_DIR, check_trainable, evaluation_only, load, load_with_text,
+                                    loads, read_text, scene_path, suite_path, suite_scenes, suites)
 from jaxuav.sim.scene.path import closed_section
 from jaxuav.sim.scene.world import (
     COSTLY_GEOMS, FAMILY_CHECK_LAYOUTS, FAMILY_PATH_LAYOUTS, SHIPPED_GEOMS, World, compile, load_world,
@@ -63,9 +64,10 @@ from jaxuav.sim.scene.world import (
 from jaxuav.sim.scene.cli import draw_seconds, main, summary
 
 __all__ = [
-    "ARCH_SLICES", "CORRIDOR_FIELDS", "COSTLY_GEOMS", "DEFAULT_DRONE_RADIUS", "EPS_SIZE", "EXPAND",
+    "ARCH_SLICES", "CORRIDOR_FIELDS", "COSTLY_GEOMS", "DEFAULT_DRONE_RADIUS", "EPS_SIZE", "EVALUATION_ONLY", "EXPAND",
     "FAMILY_CHECK_LAYOUTS", "FAMILY_PATH_LAYOUTS", "NUM_WALLS", "OBSTACLE_FIELDS", "SCENES_DIR", "SHIPPED_GEOMS",
     "WALL_OVERLAP", "Corridor", "FieldSpec", "Layout", "Obstacle", "Prim", "Scene", "SceneCostWarning", "SceneError",
-    "World", "closed_section", "compile", "draw_seconds", "load", "load_with_text", "load_world", "loads", "main",
-    "prim_aabb", "read_text", "scene_path", "step_compile_seconds", "suite_path", "suite_scenes", "suites", "summary",
+    "World", "check_trainable", "closed_section", "compile", "draw_seconds", "evaluation_only", "load",
+    "load_with_text", "load_world", "loads", "main", "prim_aabb", "read_text", "scene_path", "step_compile_seconds",
+    "suite_path", "suite_scenes", "suites", "summary",
 ]

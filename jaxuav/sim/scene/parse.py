@@ -1,6 +1,7 @@
 """Scene files: TOML text -> validated `Scene` (`loads`, `load`, `load_with_text`), finding
 a file by name or path (`scene_path`, `SCENES_DIR`) and a suite of them (`suite_path`,
-`suite_scenes`, `suites`), and the checks `_validate` makes that a drone sphere can fly the
+`suite_scenes`, `suites`), the folders for evaluation only (`EVALUATION_ONLY`,
+`check_trainable`), and the checks `_validate` makes that a drone sphere can fly the
 corridor: its start, every obstacle's opening, and a path from the start to the goal past
 all of them (`path.closed_section`)."""
 
@@ -251,6 +252,29 @@ def scene_path(name_or_path) -> pathlib.Path:
         if not q.is_absolute() and (SCENES_DIR.parent / q).exists():
             return SCENES_DIR.parent / q
     return p  # not found: the error names the path as given
+
+
+# Folders of scenes for evaluation only (the held-out suite: its README.md says why).
+# Training refuses their files (`check_trainable`); evaluation flies them by path or suite.
+EVALUATION_ONLY = (SCENES_DIR / "heldout",)
+
+
+def evaluation_only(path) -> pathlib.Path | None:
+    """The EVALUATION_ONLY folder that holds the scene file `path` (found as `scene_path`
+    finds it), or None."""
+    p = scene_path(path).resolve()
+    return next((d for d in EVALUATION_ONLY if p.is_relative_to(d.resolve())), None)
+
+
+def check_trainable(path, what: str = "scene") -> None:
+    """Refuse, in one line naming `what` and the file, a scene from a folder of scenes for
+    evaluation only: a policy trained (or anything chosen) on it would make its figures
+    measure memory, not generalisation."""
+    folder = evaluation_only(path)
+    if folder is not None:
+        shown = folder.relative_to(SCENES_DIR.parent) if folder.is_relative_to(SCENES_DIR.parent) else folder
+        raise SceneError(f"{what} = {str(path)!r}: a corridor of {shown}/, a suite for evaluation only (its "
+                         f"README.md says why); train on scenes/*.toml or a family of scenes/families/")
 
 
 def suites() -> list[str]:
