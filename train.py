@@ -164,6 +164,9 @@ def main(argv=None) -> int:
     print(f"\ndone: {rows[-1]['env_steps'] if rows else 0} env steps; eval success {last_eval.get('eval/success_rate', float('nan')):.2f}, "
           f"first obstacle passed in {last_eval.get('eval/first_obstacle_rate', float('nan')):.0%} of eval episodes; "
           f"checkpoints in {out / 'checkpoints'}, curves in {out / 'curves.png'}")
+    if "eval_scenes/success_rate" in last_eval:
+        print(f"eval_scenes: success {last_eval['eval_scenes/success_rate']:.2f} over their corridors, "
+              f"{last_eval['eval_scenes/obstacles_passed_share']:.0%} of their obstacles passed")
     best = _best_line(out, last_eval)
     if best:
         print(best)
@@ -250,6 +253,9 @@ def _describe(row, short=False) -> str:
     if "eval/success_rate" in row:
         s += (f" | eval success {row['eval/success_rate']:.2f}, obstacles {row['eval/obstacles_passed']:.2f}, "
               f"first obstacle {row['eval/first_obstacle_rate']:.2f}")
+    if "eval_scenes/success_rate" in row:
+        s += (f" | eval_scenes success {row['eval_scenes/success_rate']:.2f}, "
+              f"obstacles {row['eval_scenes/obstacles_passed_share']:.0%}")
     return f"step {row['env_steps']}: " + s
 
 

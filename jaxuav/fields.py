@@ -111,6 +111,8 @@ def _value(name: str, type_: str, v):
         type_ = type_[: -len(" | None")]
     if type_.startswith("tuple["):
         items = [t.strip() for t in type_[len("tuple["):-1].split(",")]
+        if items == ["str", "..."] and isinstance(v, str):
+            v = [v]  # `--set eval_scenes=heldout`: a name where a list of names goes is a list of one
         if not isinstance(v, (list, tuple)):
             raise ConfigError([f"{name} = {v!r}: expected a list"])
         if items[-1] != "...":

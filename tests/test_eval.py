@@ -40,18 +40,19 @@ def outputs(tmp_path_factory):
     # The default agent (MLP-SAC, with two expert episodes in every batch's half) at tiny
     # sizes; eval.py on a GTrXL-SAC run (its memory carried through the rollout) is checked on
     # tests/data/run_v1 in tests/test_config.py.
-    cfg = C.preset("cpu", scene=str(scene), num_drones=4, total_steps=4 * 20 * 2, random_steps=40, demos=2,
-                   replay_size=4 * 64, iters_per_chunk=20, eval_every=1, eval_episodes=4, env=dict(max_steps=40),
-                   net=dict(mlp_hidden=16), sac=dict(batch_size=8))
-    runner.fit(cfg, tmp / "run")
-    ev = _cli("eval")
-    assert ev.main([str(tmp / "run"), "--episodes", "3", "--out", str(tmp / "agent")]) == 0
-    # The expert flies a suite of two corridors: SHORT and TWO.
+    # A suite of two corridors, SHORT and TWO: the run evaluates on it beside its own scene
+    # (SHORT again), and the expert flies it.
     suite = tmp / "suite"
     suite.mkdir()
     (suite / "short.toml").write_text(SHORT)
     (suite / "two.toml").write_text(TWO)
     (suite / "notes.md").write_text("not a scene: the suite is its .toml files")
+    cfg = C.preset("cpu", scene=str(scene), num_drones=4, total_steps=4 * 20 * 2, random_steps=40, demos=2,
+                   replay_size=4 * 64, iters_per_chunk=20, eval_every=1, eval_episodes=4, env=dict(max_steps=40),
+                   net=dict(mlp_hidden=16), sac=dict(batch_size=8), eval_scenes=(str(suite),))
+    runner.fit(cfg, tmp / "run")
+    ev = _cli("eval")
+    assert ev.main([str(tmp / "run"), "--episodes", "3", "--out", str(tmp / "agent")]) == 0
     assert ev.main(["--policy", "expert", "--suite", str(suite), "--episodes", "3", "--max-steps", "60",
                     "--out", str(tmp / "expert")]) == 0
     return tmp
@@ -76,6 +77,39 @@ def test_eval_records_the_checkpoint_it_restored(outputs):
     assert rows[-1]["chunk/learning_fraction"] > 0 and np.isfinite(rows[-1]["train/critic_loss"])
     s = json.loads((outputs / "agent" / "summary.json").read_text())
     assert s["meta"]["which"] == "best" and s["meta"]["restored"] == str(best[0] / str(best[1]))
+
+
+@pytest.mark.slow
+def test_training_evaluates_on_its_eval_scenes_beside_its_own(outputs, tmp_path):
+    """The run's eval_scenes (a suite: SHORT, its own corridor, and TWO) are flown at every
+    evaluation with the evaluation's key: SHORT's rows equal the training scene's own
+    evaluation, the means are over both corridors (TWO's share of its two obstacles), the
+    checkpoint keeps their texts for a resume, and curves.png draws their mean."""
+    from jaxuav.evaluation import plots
+    from jaxuav.training import checkpoint as ckpt
+
+    run = outputs / "run"
+    rows = [r for r in map(json.loads, (run / "metrics.jsonl").read_text().splitlines()) if "eval/success_rate" in r]
+    assert len(rows) == 2
+    for r in rows:
+        for k in ("success_rate", "obstacles_passed", "collision"):
+            assert r[f"eval_scenes/short/{k}"] == r[f"eval/{k}"], k
+        for k in ("success_rate", "collision"):
+            assert r[f"eval_scenes/{k}"] == pytest.approx((r[f"eval_scenes/short/{k}"] + r[f"eval_scenes/two/{k}"]) / 2)
+        share = (r["eval_scenes/short/obstacles_passed"] / 1 + r["eval_scenes/two/obstacles_passed"] / 2) / 2
+        assert r["eval_scenes/obstacles_passed_share"] == pytest.approx(share)
+        assert 0.0 < r["time/eval_scenes_s"] < r["time/eval_s"]
+    meta = ckpt.read_meta(run, "last")
+    assert meta["eval_scenes_toml"] == {"short": SHORT, "two": TWO}
+    assert meta["eval"]["eval_scenes/two/success_rate"] == rows[-1]["eval_scenes/two/success_rate"]
+    # What a resume evaluates on: the copies, whatever became of the files.
+    again = T.load_eval_scenes(C.from_dict(meta["config"]), meta["eval_scenes_toml"])
+    assert list(again) == ["short", "two"] and [len(s.obstacles) for s, _ in again.values()] == [1, 2]
+    fig = plots.training_curves([rows], labels=["run"])
+    success = next(ax for ax in fig.axes if ax.get_title() == "success")
+    drawn = [(list(line.get_xdata()), list(line.get_ydata())) for line in success.lines]
+    assert ([r["env_steps"] for r in rows], [r["eval_scenes/success_rate"] for r in rows]) in drawn
+    assert ([r["env_steps"] for r in rows], [r["eval/success_rate"] for r in rows]) in drawn
 
 
 @pytest.mark.slow

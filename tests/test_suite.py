@@ -60,9 +60,10 @@ def test_heldout_and_families_compile_and_each_set_holds_every_kind(capsys):
 
 def test_no_training_path_names_a_heldout_corridor():
     """Training reads the scene its config names (every preset's, the default's) or a file
-    given by path: a held-out corridor's bare name finds nothing (bare names are looked up in
-    scenes/ only), `--all-scenes` leaves the suite out, no training or family file names the
-    suite, and no training scene is a copy of a held-out corridor."""
+    given by path, which `scene.check_trainable` refuses from the suite (tested below): a
+    held-out corridor's bare name finds nothing (bare names are looked up in scenes/ only),
+    `--all-scenes` leaves the suite out, no training source or family file names the suite,
+    and no training scene is a copy of a held-out corridor."""
     assert {"families", "heldout"} <= set(sc.suites())
     for name in C.PRESETS:
         scene = sc.scene_path(C.preset(name).scene).resolve()
@@ -129,3 +130,62 @@ def test_eval_refuses_a_suite_that_does_not_exist(tmp_path, capsys):
     scenes, named = ev._scenes_asked(args, [])
     assert scenes == [str(p) for p in HELDOUT]
     assert ev._default_out(args, named) == pathlib.Path("eval/expert-suite-heldout-64ep")
+
+
+def test_training_refuses_a_corridor_for_evaluation_only(tmp_path, capsys):
+    """train.py and the encoder's trainer refuse a held-out corridor as their scene in one
+    line, before anything is written; the training scenes and families pass."""
+    from jaxuav.encoder import cli as encoder_cli
+    from jaxuav.training import program as T
+
+    slalom = ROOT / "scenes" / "heldout" / "slalom.toml"
+    with pytest.raises(sc.SceneError, match="a suite for evaluation only"):
+        T.load_scene(C.preset("cpu", scene=str(slalom)))
+    for path in TRAINING:
+        sc.check_trainable(path)
+    spec = importlib.util.spec_from_file_location("train_cli", ROOT / "train.py")
+    train = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(train)
+    assert train.main(["--scene", str(slalom), "--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err
+    assert err.strip().count("\n") == 0 and "scenes/heldout/, a suite for evaluation only" in err
+    assert encoder_cli.main(["train", "--scene", str(slalom), "--out", str(tmp_path / "enc")]) == 2
+    assert "--scene = " in capsys.readouterr().err
+    assert not (tmp_path / "run").exists() and not (tmp_path / "enc").exists()
+
+
+def test_eval_scenes_resolve_files_names_and_suites_and_refuse_by_name():
+    """eval_scenes entries: a suite name expands to its files in order, named by their stems;
+    a bare name where a list goes is a list of one; best_on names what it ranks by and
+    refuses a suite for evaluation only; two scenes of one name are refused."""
+    from jaxuav.training import program as T
+
+    cfg = C.override(C.preset("cpu"), ["eval_scenes=heldout"])
+    assert cfg.eval_scenes == ("heldout",)
+    scenes = T.load_eval_scenes(cfg)
+    assert list(scenes) == [p.stem for p in HELDOUT]
+    assert [text for _, text in scenes.values()] == [p.read_text() for p in HELDOUT]
+    mixed = T.load_eval_scenes(C.preset("cpu", eval_scenes=("env2", "scenes/families", "scenes/env3.toml")))
+    assert list(mixed) == ["env2", *(p.stem for p in FAMILIES), "env3"]
+    with pytest.raises(sc.SceneError, match="choosing checkpoints on it tunes on it"):
+        T.load_eval_scenes(C.preset("cpu", eval_scenes=("families", "heldout"), best_on="eval_scenes"))
+    assert len(T.load_eval_scenes(C.preset("cpu", eval_scenes=("families",), best_on="eval_scenes"))) == len(FAMILIES)
+    with pytest.raises(sc.SceneError, match="two scenes named 'env1'"):
+        T.load_eval_scenes(C.preset("cpu", eval_scenes=("env1", "scenes/env1.toml")))
+    with pytest.raises(sc.SceneError, match="no such suite"):
+        T.load_eval_scenes(C.preset("cpu", eval_scenes=("no_such_thing",)))
+    with pytest.raises(C.ConfigError, match="best_on = 'eval_scenes' with no eval_scenes"):
+        C.preset("cpu", best_on="eval_scenes")
+    with pytest.raises(C.ConfigError, match="best_on = 'heldout': expected 'scene' or 'eval_scenes'"):
+        C.preset("cpu", best_on="heldout")
+
+
+def test_best_checkpoint_on_eval_scenes_ranks_their_mean():
+    """best_on = 'eval_scenes' ranks by their mean success, then their share of obstacles
+    passed; the default ranks by the training scene's evaluation."""
+    from jaxuav.training import checkpoint as ckpt
+
+    e = {"eval/success_rate": 1.0, "eval/obstacles_passed": 4.0, "eval_scenes/success_rate": 0.25,
+         "eval_scenes/obstacles_passed_share": 0.5}
+    assert ckpt.eval_score(e) == (1.0, 4.0)
+    assert ckpt.eval_score(e, "eval_scenes") == (0.25, 0.5)

@@ -57,7 +57,7 @@ class Panel:
     """One panel of `training_curves`: its title, its y axis and the metrics drawn in it,
     each (metrics key, what it is: 'train' for a chunk's mean over its training episodes or
     updates, 'eval' for a deterministic evaluation, drawn with markers at the points there
-    are)."""
+    are, 'eval_scenes' for the mean of the evaluations on a run's `eval_scenes`)."""
 
     title: str
     ylabel: str
@@ -69,13 +69,14 @@ class Panel:
 
 PANELS = (
     Panel("return", "return per episode (sum of rewards)", (("episode/return", "train"), ("eval/return", "eval"))),
-    Panel("success", "success rate", (("episode/success", "train"), ("eval/success_rate", "eval")), ylim=(0.0, 1.0)),
+    Panel("success", "success rate", (("episode/success", "train"), ("eval/success_rate", "eval"),
+                                      ("eval_scenes/success_rate", "eval_scenes")), ylim=(0.0, 1.0)),
     Panel("obstacles passed", "obstacles passed per episode", (("episode/obstacles_passed", "train"),
                                                                ("eval/obstacles_passed", "eval")), total=True),
     Panel("first obstacle passed", "fraction of eval episodes", (("eval/first_obstacle_rate", "eval"),),
           ylim=(0.0, 1.0)),
-    Panel("collisions", "collision rate", (("episode/collision", "train"), ("eval/collision", "eval")),
-          ylim=(0.0, 1.0)),
+    Panel("collisions", "collision rate", (("episode/collision", "train"), ("eval/collision", "eval"),
+                                           ("eval_scenes/collision", "eval_scenes")), ylim=(0.0, 1.0)),
     Panel("closest approach", "min clearance per episode [m]", (("episode/min_clearance", "train"),
                                                                 ("eval/min_clearance", "eval"))),
     Panel("episode length", "decisions per episode", (("episode/steps", "train"), ("eval/steps", "eval"))),
@@ -89,9 +90,9 @@ PANELS = (
 # Every (key, title) curves.png draws; TensorBoard's scalars hold each of them (`logs.log_scalars`).
 CURVES = tuple((k, p.title) for p in PANELS for k, _ in p.series)
 _STYLE = {"train": dict(ls="-", lw=1.2), "eval": dict(ls="--", lw=1.0, marker="o", ms=4),
-          "target": dict(ls=":", lw=1.4)}
+          "eval_scenes": dict(ls="-.", lw=1.0, marker="s", ms=4), "target": dict(ls=":", lw=1.4)}
 _STYLE_LABEL = {"train": "training (chunk mean)", "eval": "evaluation (deterministic), a marker each",
-                "target": "critic target y"}
+                "eval_scenes": "evaluation on eval_scenes (their mean)", "target": "critic target y"}
 
 
 def training_curves(runs, path=None, labels=None, groups=None, obstacles: int | None = None):

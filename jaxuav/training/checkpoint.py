@@ -140,9 +140,13 @@ def _unpack(abstract, packed: dict):
     return jax.tree_util.tree_unflatten(treedef, leaves)
 
 
-def eval_score(e: dict) -> tuple[float, float]:
+def eval_score(e: dict, on: str = "scene") -> tuple[float, float]:
     """The best checkpoint's order: eval success rate first; obstacles passed only between equal
-    rates (a weighted sum would let more obstacles outrank more successes)."""
+    rates (a weighted sum would let more obstacles outrank more successes). `on` (config
+    `best_on`): the training scene's evaluation, or the mean over `eval_scenes` (their success
+    rate, then the share of each one's obstacles passed)."""
+    if on == "eval_scenes":
+        return float(e.get("eval_scenes/success_rate", 0.0)), float(e.get("eval_scenes/obstacles_passed_share", 0.0))
     return float(e.get("eval/success_rate", 0.0)), float(e.get("eval/obstacles_passed", 0.0))
 
 
@@ -150,7 +154,8 @@ ITEMS = ("state", "meta", POLICY)  # a step directory's items
 
 
 class Checkpointer:
-    """Keeps the last `keep` checkpoints and the best by eval success.
+    """Keeps the last `keep` checkpoints and the best by eval success (`eval_score` on
+    `best_on`).
 
     `save` returns once the state is copied; a background thread writes it (orbax's own
     asynchronous save still spends 0.2-1 s of the caller's time a checkpoint on a 2-core CPU
@@ -159,7 +164,7 @@ class Checkpointer:
     next `save`, `wait` or `close`, so a failed write stops the run with the checkpoints
     written before it kept."""
 
-    def __init__(self, run_dir, keep: int = 3):
+    def __init__(self, run_dir, keep: int = 3, best_on: str = "scene"):
         check_finished(run_dir)
         self._writer = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="jaxuav-checkpoint")
         self._pending: concurrent.futures.Future | None = None
@@ -180,7 +185,7 @@ class Checkpointer:
                 e = _meta_at(step_dir).get("eval")
                 # The best's rank comes from its evaluation, not a stored number, so runs saved
                 # under an earlier scoring rule rank by this one too.
-                self.best_score = eval_score(e)
+                self.best_score = eval_score(e, best_on)
             except CheckpointError as err:
                 self.close()
                 raise CheckpointError(f"{err}{aside}") from None

@@ -62,6 +62,12 @@ class TrainConfig:
     iters_per_chunk: int = static(50, "vectorised env steps per jitted call: the logging granularity")
     eval_every: int = static(5, "chunks between evaluations (and checkpoints)")
     eval_episodes: int = static(16, "deterministic evaluation episodes, in parallel")
+    # Generalisation beside training: corridors the policy is not trained on, flown at every
+    # evaluation with the run's env config (training.program.scene_evaluations).
+    eval_scenes: tuple[str, ...] = static((), "scenes also flown at every evaluation: files, names in scenes/ or "
+                                              "suites (a folder of scenes/, or any folder of .toml files)")
+    best_on: str = static("scene", "the best checkpoint by the evaluation of 'scene' (the training scene) or of "
+                                   "'eval_scenes' (their mean; not with a suite for evaluation only)")
     keep_checkpoints: int = static(3, "checkpoints kept in checkpoints/last")
     checkpoint_replay: bool | None = static(None, "checkpoints hold the replay; null: when it is at most 64 MiB")
     # RLPD's symmetric sampling (Ball et al. 2023): prior data beside online data in every
@@ -114,6 +120,10 @@ class TrainConfig:
         if self.sac.burn_in > 0 and self.net.arch != "gtrxl":
             out.append(f"sac.burn_in = {self.sac.burn_in}: only the GTrXL agent has a history to burn in "
                        f"(net.arch = {self.net.arch!r}); use 0")
+        if self.best_on not in ("scene", "eval_scenes"):
+            out.append(f"best_on = {self.best_on!r}: expected 'scene' or 'eval_scenes'")
+        elif self.best_on == "eval_scenes" and not self.eval_scenes:
+            out.append("best_on = 'eval_scenes' with no eval_scenes: name the scenes to choose the best checkpoint on")
         if self.demos and not 0.0 < self.demo_ratio < 1.0:
             out.append(f"demo_ratio = {self.demo_ratio}: expected in (0, 1), a share of each batch beside "
                        "online data")

@@ -39,7 +39,9 @@ apart from the env through the replay to the critic target.
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
+import os
 import pathlib
 from typing import Any, Callable
 
@@ -118,10 +120,42 @@ def load_scene(cfg: TrainConfig, scene_text: str | None = None):
     saved, so that resuming or evaluating a run flies its own corridor whatever became of that
     file. Raises SceneError naming which."""
     if scene_text is None:
+        scene.check_trainable(cfg.scene)
         return scene.load_with_text(cfg.scene)
     # An error in the copy is the copy's, not the file's, which may have changed since.
     return scene.loads(scene_text, f"{cfg.scene} (the copy saved with the run)",
                        default_name=pathlib.Path(cfg.scene).stem), scene_text
+
+
+def load_eval_scenes(cfg: TrainConfig, texts: dict[str, str] | None = None) -> dict[str, tuple]:
+    """`cfg.eval_scenes` as {name: (Scene, TOML text)}, in order: each entry a scene file, a
+    name in scenes/ or a suite (`scene.suite_scenes`: its files in name order), named by its
+    file's stem; or the copies a run saved (`texts`, checkpoint metadata `eval_scenes_toml`),
+    so that a resumed run evaluates on the corridors it began with. Raises SceneError naming
+    the entry: a missing or bad file, two scenes of one name, or, with `best_on =
+    'eval_scenes'`, a scene for evaluation only (choosing checkpoints on it is tuning on it)."""
+    if texts is not None:
+        return {name: (scene.loads(text, f"eval_scenes: {name} (the copy saved with the run)", default_name=name), text)
+                for name, text in texts.items()}
+    paths = []
+    for entry in cfg.eval_scenes:
+        found = scene.scene_path(entry)
+        # Not a scene file: a suite (whose error names the suites there are).
+        suite = not found.is_file() and pathlib.Path(entry).suffix != ".toml"
+        paths += [(entry, f) for f in scene.suite_scenes(entry)] if suite else [(entry, found)]
+    out = {}
+    for entry, path in paths:
+        name = path.stem
+        if name in out:
+            raise scene.SceneError(f"eval_scenes = {list(cfg.eval_scenes)}: two scenes named {name!r} "
+                                   f"({entry!r} gives {path}); rename one")
+        if cfg.best_on == "eval_scenes" and scene.evaluation_only(path) is not None:
+            folder = scene.evaluation_only(path)
+            raise scene.SceneError(f"best_on = 'eval_scenes' with eval_scenes entry {entry!r}: {path} is in {folder}, "
+                                   "a suite for evaluation only, and choosing checkpoints on it tunes on it; choose "
+                                   "on other corridors (e.g. a family of scenes/families/) or set best_on = 'scene'")
+        out[name] = scene.load_with_text(path)
+    return out
 
 
 def load_encoder(cfg: TrainConfig):
@@ -286,9 +320,22 @@ def make_train(config: TrainConfig, env: Env | None = None) -> Trainer:
                 m[k] = jnp.sum(v * outs["learning"]) / learned
         return ts, m
 
+    return Trainer(
+        config=cfg, sizes=sizes, env=train_env, eval_env=eval_env, nets=nets, v_max=v_max,
+        init=jax.jit(init),
+        run_chunk=jax.jit(run_chunk, donate_argnums=0),
+        evaluate=jax.jit(make_evaluate(cfg, nets, v_max, eval_env)),
+        act=act,
+    )
+
+
+def make_evaluate(cfg: TrainConfig, nets, v_max: float, eval_env: Env) -> Callable:
+    """`evaluate(actor, key) -> metrics`, not jitted: the deterministic policy of `nets`
+    flies `cfg.eval_episodes` episodes of `eval_env` in parallel, metrics at each one's first
+    done (`envs.rollout.rollout`, which stops when the last episode ends). `make_train` jits
+    it for the training scene, `scene_evaluations` for each of `cfg.eval_scenes`."""
+
     def evaluate(actor, key):
-        """Deterministic policy, `eval_episodes` episodes in parallel, metrics at first done
-        (`envs.rollout.rollout`, which stops when the last episode ends)."""
         out = rollout(eval_env, P.deterministic_policy(nets, actor, v_max), key, cfg.eval_episodes,
                       cfg.env.max_steps)
         final = out["final"]
@@ -313,12 +360,50 @@ def make_train(config: TrainConfig, env: Env | None = None) -> Trainer:
             m[EVAL_FRAME] = image[jnp.argmax(failed)]
         return m
 
-    return Trainer(
-        config=cfg, sizes=sizes, env=train_env, eval_env=eval_env, nets=nets, v_max=v_max,
-        init=jax.jit(init),
-        run_chunk=jax.jit(run_chunk, donate_argnums=0),
-        evaluate=jax.jit(evaluate),
-        act=act,
-    )
+    return evaluate
 
 
+def scene_evaluations(trainer: Trainer, scenes: dict[str, tuple]) -> Callable:
+    """`evaluate(actor, key) -> metrics` over `scenes` (`load_eval_scenes`): each corridor
+    flown by `make_evaluate`'s rollout with the run's env config and evaluation episodes, in a
+    program of its own (a world's geoms are constants of its program), all compiled at the
+    first evaluation. Per corridor NAME,
+    `eval_scenes/NAME/success_rate`, `.../obstacles_passed`, `.../collision` and, where an
+    episode reached the goal, `.../time_to_goal`; and over the corridors, the means
+    `eval_scenes/success_rate`, `eval_scenes/collision` and `eval_scenes/obstacles_passed_share`
+    (each corridor's obstacles passed over its obstacle count, so that corridors of 4 and 8
+    obstacles weigh alike). Host side: a loop over the corridors between chunks."""
+    cfg = trainer.config
+    flights = {}
+    for name, (parsed, _) in scenes.items():
+        env = make_env(cfg, parsed)
+        obs = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs
+        want = jax.eval_shape(trainer.eval_env.reset, jax.random.PRNGKey(0)).obs
+        shapes = jax.tree.map(lambda x: x.shape, obs)
+        if shapes != jax.tree.map(lambda x: x.shape, want):
+            raise ValueError(f"eval_scenes: {name} gives observations {shapes}, the policy reads "
+                             f"{jax.tree.map(lambda x: x.shape, want)}")
+        flights[name] = (jax.jit(make_evaluate(cfg, trainer.nets, trainer.v_max, env)), len(parsed.obstacles))
+    compiled = {}
+
+    def evaluate(actor, key) -> dict:
+        if not compiled:
+            # Every corridor's program at the first evaluation, XLA's compiles in threads: they
+            # run outside the GIL, so a host of many cores compiles the corridors side by side.
+            with concurrent.futures.ThreadPoolExecutor(min(len(flights), os.cpu_count() or 1)) as pool:
+                lowered = {name: fly.lower(actor, key) for name, (fly, _) in flights.items()}
+                compiled.update(zip(lowered, pool.map(lambda low: low.compile(), lowered.values())))
+        m, shares = {}, []
+        for name, (_, obstacles) in flights.items():
+            e = jax.device_get(compiled[name](actor, key))
+            for k in ("success_rate", "obstacles_passed", "collision"):
+                m[f"eval_scenes/{name}/{k}"] = float(e[f"eval/{k}"])
+            if float(e["eval/success_rate"]) > 0.0:
+                m[f"eval_scenes/{name}/time_to_goal"] = float(e["eval/time_to_goal"])
+            shares.append(float(e["eval/obstacles_passed"]) / obstacles if obstacles else 1.0)
+        for k in ("success_rate", "collision"):
+            m[f"eval_scenes/{k}"] = sum(m[f"eval_scenes/{n}/{k}"] for n in flights) / len(flights)
+        m["eval_scenes/obstacles_passed_share"] = sum(shares) / len(shares)
+        return m
+
+    return evaluate

@@ -27,7 +27,7 @@ from jaxuav.training import checkpoint as ckpt
 from jaxuav.training import config as C
 from jaxuav.training import logs
 from jaxuav.training.config import TrainConfig
-from jaxuav.training.program import EVAL_FRAME, load_scene, make_env, make_train
+from jaxuav.training.program import EVAL_FRAME, load_eval_scenes, load_scene, make_env, make_train, scene_evaluations
 
 
 class TrainingDiverged(RuntimeError):
@@ -163,6 +163,8 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
         parsed, scene_text = scene if scene is not None else load_scene(cfg, scene_text)
         env = make_env(cfg, parsed)
     trainer = make_train(cfg, env)  # a bad scene or config fails here, before the run directory is touched
+    eval_scenes = load_eval_scenes(cfg, meta.get("eval_scenes_toml") if resume else None)
+    evaluate_scenes = scene_evaluations(trainer, eval_scenes) if eval_scenes else None
     created = _missing(out / "checkpoints")
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -215,7 +217,7 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
                                   scaling() if scaling is not None else None,
                                   getattr(trainer.eval_env, "decision_dt", None),
                                   ckpt.UNIT_ACTIONS if cfg.env.unit_actions else "m/s")
-        saver = ckpt.Checkpointer(out, cfg.keep_checkpoints)
+        saver = ckpt.Checkpointer(out, cfg.keep_checkpoints, cfg.best_on)
         # Only now, with the checkpoint restored and the run's files readable, is anything of the
         # run directory written: a refused resume leaves it as it was. Each file is written
         # whole or not at all, and a run that cannot write them (a full disk) leaves no
@@ -262,13 +264,19 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
                         e = {k: float(v) for k, v in e.items()}
                         if e.get("eval/success_rate") == 0.0:
                             e.pop("eval/time_to_goal", None)
+                        if evaluate_scenes is not None:
+                            t_scenes = time.perf_counter()
+                            e.update(evaluate_scenes(ts.sac.actor, _eval_key(cfg, c)))
+                            row["time/eval_scenes_s"] = time.perf_counter() - t_scenes
                         row.update(e)
                         row["time/eval_s"] = time.perf_counter() - now
                         meta = {"config": C.to_dict(cfg), "chunk": c, "env_steps": env_steps, "eval": e,
                                 "replay": with_replay, "policy": policy}
                         if scene_text is not None:
                             meta["scene_toml"] = scene_text
-                        row["best"] = saver.beats_best(ckpt.eval_score(e))
+                        if eval_scenes:
+                            meta["eval_scenes_toml"] = {name: text for name, (_, text) in eval_scenes.items()}
+                        row["best"] = saver.beats_best(ckpt.eval_score(e, cfg.best_on))
                     if stopped and c < n_chunks - 1:
                         row["stopped"] = stopped
                     # The wall-clock after the evaluation, and the rate over everything since the
@@ -286,7 +294,7 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
                     except OSError as e:
                         raise write_failed(metrics_path, e, ckpt.kept_line(out)) from None
                     if meta is not None:
-                        saver.save(env_steps, ckpt.state_tree(ts, with_replay), meta, ckpt.eval_score(e),
+                        saver.save(env_steps, ckpt.state_tree(ts, with_replay), meta, ckpt.eval_score(e, cfg.best_on),
                                    ckpt.policy_tree(ts))
                     run_logs.scalars(row, env_steps)
                     if frame is not None:
