@@ -25,6 +25,8 @@ The package, by layer (each module imports only those above it):
     schema.py    SceneError, FieldSpec and the field schemas, Corridor, Obstacle, Scene
     layout.py    each obstacle kind's primitives (Prim, EXPAND), the walls, Layout
     path.py      closed_section: the flood fill that finds a corridor with no path to the goal
+    pool.py      a [pool]'s draw: which obstacles a layout holds, their order and places along
+                 y, the parking of the others (draw, place, PARK_GAP)
     parse.py     TOML -> validated Scene (loads, load, load_with_text), scene_path, suites of
                  scenes (suite_path, suite_scenes, suites), EVALUATION_ONLY and
                  check_trainable, _validate
@@ -39,7 +41,9 @@ from jaxuav.sim.scene.schema import (
     OBSTACLE_FIELDS,
     Corridor,
     FieldSpec,
+    POOL_ORDERS,
     Obstacle,
+    Pool,
     Scene,
     SceneCostWarning,
     SceneError,
@@ -57,6 +61,7 @@ from jaxuav.sim.scene.layout import (
 from jaxuav.sim.scene.parse import (EVALUATION_ONLY, SCENES_DIR, check_trainable, evaluation_only, load, load_with_text,
                                     loads, read_text, scene_path, suite_path, suite_scenes, suites)
 from jaxuav.sim.scene.path import closed_section
+from jaxuav.sim.scene.pool import PARK_GAP, geom_obstacle
 from jaxuav.sim.scene.world import (
     COSTLY_GEOMS, FAMILY_CHECK_LAYOUTS, FAMILY_PATH_LAYOUTS, SHIPPED_GEOMS, World, compile, load_world,
     step_compile_seconds,
@@ -65,9 +70,9 @@ from jaxuav.sim.scene.cli import draw_seconds, main, summary
 
 __all__ = [
     "ARCH_SLICES", "CORRIDOR_FIELDS", "COSTLY_GEOMS", "DEFAULT_DRONE_RADIUS", "EPS_SIZE", "EVALUATION_ONLY", "EXPAND",
-    "FAMILY_CHECK_LAYOUTS", "FAMILY_PATH_LAYOUTS", "NUM_WALLS", "OBSTACLE_FIELDS", "SCENES_DIR", "SHIPPED_GEOMS",
-    "WALL_OVERLAP", "Corridor", "FieldSpec", "Layout", "Obstacle", "Prim", "Scene", "SceneCostWarning", "SceneError",
-    "World", "check_trainable", "closed_section", "compile", "draw_seconds", "evaluation_only", "load",
-    "load_with_text", "load_world", "loads", "main", "prim_aabb", "read_text", "scene_path", "step_compile_seconds",
-    "suite_path", "suite_scenes", "suites", "summary",
+    "FAMILY_CHECK_LAYOUTS", "FAMILY_PATH_LAYOUTS", "NUM_WALLS", "OBSTACLE_FIELDS", "PARK_GAP", "POOL_ORDERS",
+    "SCENES_DIR", "SHIPPED_GEOMS", "WALL_OVERLAP", "Corridor", "FieldSpec", "Layout", "Obstacle", "Pool", "Prim",
+    "Scene", "SceneCostWarning", "SceneError", "World", "check_trainable", "closed_section", "compile", "draw_seconds",
+    "evaluation_only", "geom_obstacle", "load", "load_with_text", "load_world", "loads", "main", "prim_aabb",
+    "read_text", "scene_path", "step_compile_seconds", "suite_path", "suite_scenes", "suites", "summary",
 ]

@@ -266,7 +266,8 @@ class Layout:
     geom_pos [G, 3], geom_quat [G, 4] (w first), geom_size [G, 3] (MuJoCo's meaning per
     type), geom_rbound [G], geom_aabb [G, 6]; obstacle_y [N_b, 2]: each obstacle's near and far
     y extent (the paper's r1 counts an obstacle as passed when the drone crosses its far
-    edge, eq. 26).
+    edge, eq. 26); obstacle_present [N_b] bool: whether it is in the corridor (always, but in
+    a pool's layouts, where the obstacles not drawn are parked behind the back wall: `pool`).
     """
 
     geom_pos: jax.Array
@@ -275,6 +276,7 @@ class Layout:
     geom_rbound: jax.Array
     geom_aabb: jax.Array
     obstacle_y: jax.Array
+    obstacle_present: jax.Array
 
 
 def _expand_scene(obstacles, corridor: Corridor, params: list[dict]) -> tuple[list[Prim], list[tuple[int, int]], jax.Array]:
@@ -296,6 +298,7 @@ def _expand_scene(obstacles, corridor: Corridor, params: list[dict]) -> tuple[li
 
 
 def _layout_from(prims: list[Prim], obstacle_y) -> Layout:
+    """The layout of `prims` (walls first), every obstacle present."""
     xp = _xp(prims)
     prims = [_on(xp, q) for q in prims]
     planes_aabb = xp.array([0.0, 0.0, -5e9, 1e10, 1e10, 5e9], xp.float32)
@@ -310,4 +313,5 @@ def _layout_from(prims: list[Prim], obstacle_y) -> Layout:
         geom_rbound=stack([_rbound(p, xp) for p in prims]),
         geom_aabb=stack([planes_aabb if p.type == G.PLANE else _aabb_local(p, xp) for p in prims]),
         obstacle_y=jnp.asarray(obstacle_y, jnp.float32),
+        obstacle_present=jnp.ones(np.shape(obstacle_y)[0], bool),
     )

@@ -18,13 +18,16 @@ import numpy as np
 from jaxuav.sim import geometry as G
 from jaxuav.sim.scene.layout import EXPAND, host, on_host, prim_aabb
 from jaxuav.sim.scene.path import NO_PATH, closed_section
+from jaxuav.sim.scene.pool import longest, max_y_extent
 from jaxuav.sim.scene.schema import (
     CORRIDOR_FIELDS,
     DEFAULT_DRONE_RADIUS,
     OBSTACLE_FIELDS,
+    POOL_ORDERS,
     Corridor,
     FieldSpec,
     Obstacle,
+    Pool,
     Scene,
     SceneError,
 )
@@ -147,7 +150,7 @@ def loads(text: str, path: str = "<string>", *, drone_radius: float | None = Non
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise SceneError(f"{path}: TOML syntax error: {e}") from None
-    known = {"name", "description", "corridor", "obstacle"}
+    known = {"name", "description", "corridor", "obstacle", "pool"}
     for k in data:
         if k not in known:
             raise SceneError(f"{path}: unknown top-level key '{k}' (allowed: {', '.join(sorted(known))})")
@@ -162,7 +165,8 @@ def loads(text: str, path: str = "<string>", *, drone_radius: float | None = Non
     raw_obs = data.get("obstacle", [])
     if not isinstance(raw_obs, list):
         raise SceneError(f"{path}: 'obstacle' must be an array of tables ([[obstacle]])")
-    obstacles = []
+    pooled = "pool" in data
+    obstacles, weights = [], []
     for i, t in enumerate(raw_obs):
         if not isinstance(t, dict):
             raise SceneError(f"{path}: obstacle[{i}]: expected a table, got {t!r}")
@@ -172,8 +176,23 @@ def loads(text: str, path: str = "<string>", *, drone_radius: float | None = Non
                 f"{path}: obstacle[{i}] ({kind}): field 'kind': unknown kind {kind!r} "
                 f"(known: {', '.join(OBSTACLE_FIELDS)})"
             )
-        lo, hi = _parse_table(path, (i, kind), t, OBSTACLE_FIELDS[kind], True, skip=("kind",))
+        specs = OBSTACLE_FIELDS[kind]
+        if pooled:
+            # The pool sets where each obstacle stands along y; a `y` of its own would move nothing.
+            if "y" in t:
+                raise SceneError(f"{_where(path, (i, kind), 'y')}: a pool's obstacle is placed along y by the "
+                                 f"pool's first_y and gap; leave y out")
+            specs = {k: (FieldSpec(default=0.0) if k == "y" else v) for k, v in specs.items()}
+            w = _number(path, (i, kind), "weight", t.get("weight", 1.0))
+            if w <= 0:
+                raise SceneError(f"{_where(path, (i, kind), 'weight')}: must be > 0, got {w:g}")
+            weights.append(w)
+        elif "weight" in t:
+            raise SceneError(f"{_where(path, (i, kind), 'weight')}: a weight is the obstacle's chance in a [pool] "
+                             f"draw, and this scene has no [pool] table")
+        lo, hi = _parse_table(path, (i, kind), t, specs, True, skip=("kind", "weight") if pooled else ("kind",))
         obstacles.append(Obstacle(i, kind, lo, hi))
+    pool = _parse_pool(path, data["pool"], tuple(weights)) if pooled else None
     if "name" in data:
         name = data["name"]
         if not isinstance(name, str) or not re.fullmatch(NAME, name):
@@ -187,10 +206,45 @@ def loads(text: str, path: str = "<string>", *, drone_radius: float | None = Non
             raise SceneError(f"{path}: no field 'name', and the file name {stem!r} gives none (it holds no letter "
                              f"or digit); add name = \"...\" of letters, digits, '_', '-' or '.'")
     scene = Scene(path=str(path), name=name, corridor=corridor, obstacles=tuple(obstacles),
-                  checked_radius=DEFAULT_DRONE_RADIUS if drone_radius is None else float(drone_radius))
+                  checked_radius=DEFAULT_DRONE_RADIUS if drone_radius is None else float(drone_radius), pool=pool)
     with on_host():
         _validate(scene, scene.checked_radius)
     return scene
+
+
+POOL_FIELDS = ("count", "first_y", "gap", "order")
+
+
+def _parse_pool(path, table, weights: tuple) -> Pool:
+    """The [pool] table: count (an integer or [lo, hi] of integers, inclusive), first_y and gap
+    (a number or { uniform = [lo, hi] }), order ('shuffle', the default, or 'file')."""
+    where = "[pool]"
+    if not isinstance(table, dict):
+        raise SceneError(f"{path}: 'pool' must be a table ([pool])")
+    extra = sorted(set(table) - set(POOL_FIELDS))
+    if extra:
+        raise SceneError(f"{_where(path, where, extra[0])}: unknown field (allowed: {', '.join(POOL_FIELDS)})")
+    for name in ("count", "first_y", "gap"):
+        if name not in table:
+            raise SceneError(f"{_where(path, where, name)}: missing required field")
+    count = table["count"]
+    ends = count if isinstance(count, list) and len(count) == 2 else [count, count]
+    if not all(isinstance(v, int) and not isinstance(v, bool) for v in ends):
+        raise SceneError(f"{_where(path, where, 'count')}: expected an integer or [lo, hi] of integers, got {count!r}")
+    lo, hi = ends
+    n = len(weights)
+    if not 0 <= lo <= hi or hi < 1 or hi > n:
+        raise SceneError(f"{_where(path, where, 'count')}: {count!r} is not a range 0 <= lo <= hi, 1 <= hi <= {n}, "
+                         f"the pool's {n} obstacles")
+    first_y = _range_or_number(path, where, "first_y", table["first_y"], True)
+    gap = _range_or_number(path, where, "gap", table["gap"], True)
+    if gap[0] < 0:
+        raise SceneError(f"{_where(path, where, 'gap')}: must be >= 0, got {table['gap']!r}")
+    order = table.get("order", "shuffle")
+    if order not in POOL_ORDERS:
+        raise SceneError(f"{_where(path, where, 'order')}: expected one of {', '.join(map(repr, POOL_ORDERS))}, "
+                         f"got {order!r}")
+    return Pool(count=(lo, hi), first_y=first_y, gap=gap, order=order, weights=weights)
 
 
 NAME = r"[A-Za-z0-9][A-Za-z0-9_.-]*"
@@ -451,9 +505,10 @@ def _validate(scene: Scene, r: float | None = None) -> None:
             laid[label].append(sub)
             lo = np.min([prim_aabb(q, np)[0] for q in sub], axis=0)
             hi = np.max([prim_aabb(q, np)[1] for q in sub], axis=0)
+            # A pool's obstacle stands where the pool puts it: its y is checked with the pool's.
             inside = (
                 hi[0] > -c.width / 2 and lo[0] < c.width / 2 and hi[2] > 0 and lo[2] < c.height
-                and lo[1] >= c.back_y and hi[1] <= c.length
+                and (scene.pool is not None or lo[1] >= c.back_y and hi[1] <= c.length)
             )
             if not inside:
                 field = "y" if "y" in vals else ("pos" if "pos" in vals else "from")
@@ -462,6 +517,9 @@ def _validate(scene: Scene, r: float | None = None) -> None:
                     f"y [{lo[1]:.3g}, {hi[1]:.3g}], z [{lo[2]:.3g}, {hi[2]:.3g}], outside the corridor "
                     f"(x within +-{c.width / 2:g}, y in [{c.back_y:g}, {c.length:g}], z in [0, {c.height:g}]){label}"
                 )
+    if scene.pool is not None:
+        _validate_pool(scene, r)
+        return
     # The start (and the corners of its jitter box) must be clear of every obstacle; for a
     # family, `compile` checks sampled layouts too.
     corners = _start_corners(c)
@@ -477,6 +535,26 @@ def _validate(scene: Scene, r: float | None = None) -> None:
     for (label, prims), end in zip(laid.items(), ("", " (every range at its low end)", " (every range at its high end)")):
         if (not end or scene.is_family) and (why := closed_section(c, scene.obstacles, prims, r)):
             raise SceneError(f"{path}: {NO_PATH} for the drone's radius {r:g} m: {why}{end}")
+
+
+def _validate_pool(scene: Scene, r: float) -> None:
+    """Refuse a pool whose first obstacle can reach the start box, or whose longest draw ends
+    past the goal. Every obstacle lies at or past the first one's near edge, so one clear of
+    the start by r clears them all; `compile` checks drawn layouts for a path."""
+    path, c, pool = scene.path, scene.corridor, scene.pool
+    start_end = c.start[1] + c.start_jitter[1]
+    if pool.first_y[0] < start_end + r:
+        raise SceneError(f"{_where(path, '[pool]', 'first_y')}: the first obstacle's near edge may lie at y "
+                         f"{pool.first_y[0]:g}, less than the drone's radius {r:g} m past the start box (which "
+                         f"ends at y {start_end:g}); every draw must start at y >= {start_end + r:g}")
+    extents = [max_y_extent(o, c) for o in scene.obstacles]
+    far = longest(pool, extents)
+    if far > c.goal_y:
+        n = pool.count[1]
+        raise SceneError(f"{_where(path, '[pool]', 'count')}: the longest draw ends at y {far:.3g}, past the goal at "
+                         f"y {c.goal_y:g} (first_y up to {pool.first_y[1]:g}, then the {n} longest obstacles, "
+                         f"{sum(sorted(extents, reverse=True)[:n]):.3g} m in all, and {max(n - 1, 0)} gaps of up to "
+                         f"{pool.gap[1]:g} m); lower count, first_y or gap, or lengthen the corridor")
 
 
 def _start_corners(c: Corridor) -> np.ndarray:

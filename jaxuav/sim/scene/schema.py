@@ -1,6 +1,6 @@
-"""What a scene file may say: the error every bad input raises, the fields of the corridor
-and of each obstacle kind (`FieldSpec`), and the `Corridor`, `Obstacle` and `Scene` that
-`parse` builds from a file."""
+"""What a scene file may say: the error every bad input raises, the fields of the corridor,
+of each obstacle kind (`FieldSpec`) and of a pool, and the `Corridor`, `Obstacle`, `Pool` and
+`Scene` that `parse` builds from a file."""
 
 from __future__ import annotations
 
@@ -78,6 +78,29 @@ class Corridor:
     back_y: float
 
 
+POOL_ORDERS = ("shuffle", "file")
+
+
+@dataclass(frozen=True)
+class Pool:
+    """A `[pool]` table: each layout draws `count` of the scene's obstacles and lines them up.
+
+    count     (lo, hi) integers, inclusive: how many obstacles a layout holds
+    first_y   (lo, hi): the y of the first obstacle's near edge
+    gap       (lo, hi): the free y distance from one obstacle's far edge to the next one's near
+              edge, drawn anew for each pair
+    order     'shuffle' (a uniform random order) or 'file' (the drawn obstacles in file order)
+    weights   per obstacle, its weight in the draw without replacement (all 1: each subset of
+              a count equally likely)
+    """
+
+    count: tuple
+    first_y: tuple
+    gap: tuple
+    order: str
+    weights: tuple
+
+
 @dataclass(frozen=True)
 class Obstacle:
     """One obstacle entry. `lo`/`hi` map each field to its range (equal for fixed values)."""
@@ -102,7 +125,8 @@ class Scene:
     corridor: Corridor
     obstacles: tuple
     checked_radius: float | None = None  # the drone radius `loads` checked the scene for
+    pool: Pool | None = None  # the [pool] table: the obstacles are then the pool drawn from
 
     @property
     def is_family(self) -> bool:
-        return any(o.is_random for o in self.obstacles)
+        return self.pool is not None or any(o.is_random for o in self.obstacles)

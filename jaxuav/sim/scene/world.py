@@ -18,6 +18,7 @@ from jaxuav.sim._mjx import mjx
 from jaxuav.sim.quadrotor import Airframe
 from jaxuav.sim.scene.layout import (EXPAND, NUM_WALLS, Layout, Prim, _expand_scene, _layout_from, on_host,
                                      to_default_device)
+from jaxuav.sim.scene import pool as P
 from jaxuav.sim.scene.parse import _start_corners, _validate, _where, load
 from jaxuav.sim.scene.path import NO_PATH, closed_section
 from jaxuav.sim.scene.schema import DEFAULT_DRONE_RADIUS, Corridor, Obstacle, Scene, SceneCostWarning, SceneError
@@ -67,24 +68,23 @@ def _warn_if_costly(world: "World") -> None:
             SceneCostWarning, stacklevel=3)
 
 
-def _check_family(world: "World") -> None:
-    """Refuse a family whose ranges can put an obstacle on the start, or leave no path from
-    start to goal: `_validate` sees the nominal layout and the ends of each range, not what
-    lies between (a sphere whose y ranges across the start; two beams, each drawn anywhere
-    in the section, close it where their gaps do not overlap). FAMILY_CHECK_LAYOUTS draws of
-    each ranged obstacle are checked against the start, and the first FAMILY_PATH_LAYOUTS
-    of them, as whole layouts, for a path."""
+def _drawn_obstacles(world: "World", near_start: bool = True) -> tuple[list[list[Prim]], np.ndarray]:
+    """FAMILY_CHECK_LAYOUTS draws of each obstacle's ranges: per obstacle, its primitives with
+    numpy arrays [FAMILY_CHECK_LAYOUTS, ...] (an obstacle without ranges repeats its nominal
+    ones), and the near and far y of each draw, [FAMILY_CHECK_LAYOUTS, N, 2]. With
+    `near_start`, refuse an obstacle that a draw puts on the start."""
     sc, c = world.scene, world.corridor
     corners = jnp.asarray(_start_corners(c), jnp.float32)
     rng = np.random.default_rng(0)
-    drawn = []  # per obstacle, its primitives with arrays [FAMILY_PATH_LAYOUTS, ...]
+    drawn, ys = [], []
     for o in sc.obstacles:
         nominal = EXPAND[o.kind](o.nominal(), c)
         types = [q.type for q in nominal]
         ranged = sorted(k for k in o.lo if not np.array_equal(o.lo[k], o.hi[k]))
         if not ranged:
-            drawn.append([Prim(q.type, *(np.broadcast_to(np.asarray(v), (FAMILY_PATH_LAYOUTS,) + np.shape(v))
+            drawn.append([Prim(q.type, *(np.broadcast_to(np.asarray(v), (FAMILY_CHECK_LAYOUTS,) + np.shape(v))
                                          for v in (q.pos, q.quat, q.size))) for q in nominal])
+            ys.append(P.y_bounds(drawn[-1]))
             continue
         draws = {k: (o.lo[k] + (o.hi[k] - o.lo[k]) * rng.random((FAMILY_CHECK_LAYOUTS,) + np.shape(o.lo[k]))
                      ).astype(np.float32) for k in o.lo}
@@ -97,25 +97,77 @@ def _check_family(world: "World") -> None:
         # vmap without jit: one dispatch per operation for all draws, where compiling them
         # would take seconds.
         clearance, arrays = jax.vmap(expand)(draws)
-        drawn.append([Prim(t, *(np.asarray(v)[:FAMILY_PATH_LAYOUTS] for v in a)) for t, a in zip(types, arrays)])
+        drawn.append([Prim(t, *(np.asarray(v) for v in a)) for t, a in zip(types, arrays)])
+        ys.append(P.y_bounds(drawn[-1]))
         near = np.asarray(clearance) < world.drone_radius
-        if near.any():
+        if near_start and near.any():
             raise SceneError(
                 f"{_where(sc.path, (o.index, o.kind), ranged[0])}: in {int(near.sum())} of "
                 f"{FAMILY_CHECK_LAYOUTS} draws of its ranges this obstacle lies on the start "
                 f"{list(c.start)} (jitter {list(c.start_jitter)}) or within the drone's radius "
                 f"{world.drone_radius:g} m of it; narrow its ranges ({', '.join(ranged)})"
             )
-    closed = []
-    for i in range(FAMILY_PATH_LAYOUTS):
-        prims = [[Prim(q.type, q.pos[i], q.quat[i], q.size[i]) for q in sub] for sub in drawn]
-        if why := closed_section(c, sc.obstacles, prims, world.drone_radius):
-            closed.append((i, why))
+    return drawn, np.stack(ys, axis=1) if ys else np.zeros((FAMILY_CHECK_LAYOUTS, 0, 2), np.float32)
+
+
+def _one(sub: list[Prim], i: int, dy: float = 0.0) -> list[Prim]:
+    """Draw `i` of an obstacle's drawn primitives (`_drawn_obstacles`), moved `dy` along y."""
+    return [Prim(q.type, q.pos[i] + np.array([0.0, dy, 0.0], np.float32), q.quat[i], q.size[i]) for q in sub]
+
+
+def _refuse_closed(world: "World", layouts) -> None:
+    """Refuse the family if any of `layouts`, each (obstacles, their primitives), has no path."""
+    closed = [(i, why) for i, (obstacles, prims) in enumerate(layouts)
+              if (why := closed_section(world.corridor, obstacles, prims, world.drone_radius))]
     if closed:
         raise SceneError(
-            f"{sc.path}: {NO_PATH} for the drone's radius {world.drone_radius:g} m in {len(closed)} of "
-            f"{FAMILY_PATH_LAYOUTS} drawn layouts; in layout {closed[0][0]}: {closed[0][1]}"
+            f"{world.scene.path}: {NO_PATH} for the drone's radius {world.drone_radius:g} m in {len(closed)} of "
+            f"{len(layouts)} drawn layouts; in layout {closed[0][0]}: {closed[0][1]}"
         )
+
+
+def _check_family(world: "World") -> None:
+    """Refuse a family whose ranges can put an obstacle on the start, or leave no path from
+    start to goal: `_validate` sees the nominal layout and the ends of each range, not what
+    lies between (a sphere whose y ranges across the start; two beams, each drawn anywhere
+    in the section, close it where their gaps do not overlap). FAMILY_CHECK_LAYOUTS draws of
+    each ranged obstacle are checked against the start, and the first FAMILY_PATH_LAYOUTS
+    of them, as whole layouts, for a path. A pool's draws are `_check_pool`'s."""
+    if world.is_pool:
+        _check_pool(world)
+        return
+    drawn, _ = _drawn_obstacles(world)
+    obstacles = world.scene.obstacles
+    _refuse_closed(world, [(obstacles, [_one(sub, i) for sub in drawn]) for i in range(FAMILY_PATH_LAYOUTS)])
+
+
+def _check_pool(world: "World") -> None:
+    """`_check_family` for a pool: FAMILY_CHECK_LAYOUTS draws of each obstacle's ranges, lined
+    up by FAMILY_CHECK_LAYOUTS draws of the pool (`pool.draw`, the one `World.sample_layout`
+    makes), each layout checked for an obstacle on the start or past the goal, and the first
+    FAMILY_PATH_LAYOUTS of them for a path."""
+    sc, c = world.scene, world.corridor
+    drawn, ys = _drawn_obstacles(world, near_start=False)  # each at the y of its file, not its place
+    keys = jax.random.split(jax.random.PRNGKey(0), FAMILY_CHECK_LAYOUTS)
+    # Compiled: jax.random's functions, batched without jit, compile one program apiece.
+    line_up = jax.jit(jax.vmap(lambda k, y: P.draw(sc.pool, k, y, c.back_y)))
+    present, shift = (np.asarray(a) for a in line_up(keys, ys))
+    corners = _start_corners(c)
+    layouts, on_start, past = [], [], []
+    for i in range(FAMILY_CHECK_LAYOUTS):
+        held = [k for k in range(len(drawn)) if present[i, k]]
+        prims = [_one(drawn[k], i, shift[i, k]) for k in held]
+        layouts.append(([sc.obstacles[k] for k in held], prims))
+        near = min((float(np.min(G.geom_sdf(q.type, q.pos, q.quat, q.size, corners, xp=np))) for sub in prims
+                    for q in sub), default=np.inf)
+        on_start.append(near < world.drone_radius)
+        past.append(any(ys[i, k, 1] + shift[i, k] > c.goal_y for k in held))
+    for what, sel in (("an obstacle lies on the start or within the drone's radius of it", on_start),
+                      ("an obstacle reaches past the goal", past)):
+        if any(sel):
+            raise SceneError(f"{sc.path}: [pool]: in {sum(sel)} of {FAMILY_CHECK_LAYOUTS} drawn layouts {what} "
+                             f"(first in layout {sel.index(True)})")
+    _refuse_closed(world, layouts[:FAMILY_PATH_LAYOUTS])
 
 
 # ----------------------------------------------------------------------------- World
@@ -154,7 +206,13 @@ class World:
 
     @property
     def num_obstacles(self) -> int:
+        """The obstacles of the file: for a pool, those a layout draws from."""
         return len(self.scene.obstacles)
+
+    @property
+    def is_pool(self) -> bool:
+        """Whether the layouts draw their obstacles from a pool (`Layout.obstacle_present`)."""
+        return self.scene.pool is not None
 
     @property
     def goal_y(self) -> float:
@@ -173,10 +231,17 @@ class World:
         """
         if not self.scene.is_family:
             return self.nominal
+        pool = self.scene.pool
+        if pool is not None:
+            key, k_pool = jax.random.split(key)
         keys = jax.random.split(key, max(1, len(self.scene.obstacles)))
         params = [_draw(o, k) for k, o in zip(keys, self.scene.obstacles)]
         prims, _, obstacle_y = _expand_scene(self.scene.obstacles, self.corridor, params)
-        return _layout_from(prims, obstacle_y)
+        layout = _layout_from(prims, obstacle_y)
+        if pool is None:
+            return layout
+        present, shift = P.draw(pool, k_pool, obstacle_y, self.corridor.back_y)
+        return P.place(layout, present, shift, self.obstacle_spans)
 
     def model_for(self, layout: Layout, model=None):
         """`model` (default `physics_model`) with the static geom slots set from `layout`."""
@@ -283,6 +348,8 @@ def compile(
         ])
         types = tuple(p.type for p in prims)
         nominal = _layout_from(prims, obstacle_y)
+        if scene.pool is not None:
+            nominal = P.place(nominal, *P.nominal(scene.pool, obstacle_y, scene.corridor.back_y), spans)
         xml = _mjcf_text(scene, types, nominal, drone_radius, airframe, sim_dt, integrator)
         try:
             mj_model = mujoco.MjModel.from_xml_string(xml)
