@@ -297,8 +297,12 @@ class CorridorEnv(Env):
         if self.config.spread_starts > 0.0:
             start = self._spread_start(k_spread, layout, start)
         drone = flight.init_drone_state(world, layout, start, params=self.flight)
-        # Obstacles already behind the start are passed (none for the paper's start).
-        passed = jnp.sum(layout.obstacle_y[:, 1] < start[1]).astype(jnp.int32)
+        # Obstacles already behind the start are passed (none for the paper's start); a
+        # pool's parked obstacles, behind the back wall, are not in the corridor.
+        if world.is_pool:
+            passed = jnp.sum(layout.obstacle_present & (layout.obstacle_y[:, 1] < start[1])).astype(jnp.int32)
+        else:
+            passed = jnp.sum(layout.obstacle_y[:, 1] < start[1]).astype(jnp.int32)
         zero = jnp.float32(0.0)
         info = {
             "layout": layout,
@@ -333,10 +337,14 @@ class CorridorEnv(Env):
     def _surface_distances(self, layout, p):
         return self.world.sdf(layout, p) - self.world.drone_radius
 
-    def _obstacle_clearance(self, distances):
+    def _obstacle_clearance(self, distances, layout):
         """Eq. 31's clearance: to the obstacles only (the walls, floor and ceiling are not
-        among its i = 1..N_b); 1e3 m in a corridor without obstacles."""
+        among its i = 1..N_b, nor a pool's parked obstacles); 1e3 m in a corridor without
+        obstacles."""
         obstacles = distances[..., sc.NUM_WALLS:]
+        if self.world.is_pool:
+            present = layout.obstacle_present[sc.geom_obstacle(self.world.obstacle_spans)]
+            obstacles = jnp.where(present, obstacles, 1e3)
         return jnp.min(obstacles, axis=-1) if obstacles.shape[-1] else jnp.full(distances.shape[:-1], 1e3)
 
     def step_physics(self, state: State, action) -> State:
@@ -386,7 +394,7 @@ class CorridorEnv(Env):
                              lambda: drone)
         flown = jnp.arange(event.shape[0]) <= k
         clear = jnp.min(jnp.where(flown, nearest, jnp.inf))
-        clear_obstacles = jnp.min(jnp.where(flown, self._obstacle_clearance(dist), jnp.inf))
+        clear_obstacles = jnp.min(jnp.where(flown, self._obstacle_clearance(dist, layout), jnp.inf))
 
         p_prev = flight.position(state.pipeline_state)
         p = flight.position(drone)
@@ -394,7 +402,7 @@ class CorridorEnv(Env):
 
         ep = info["episode"]
         terms, passed = reward_terms(rp, layout.obstacle_y, ep.passed, p_prev, p, v, collision, self.goal,
-                                     world.drone_radius)
+                                     world.drone_radius, layout.obstacle_present if world.is_pool else None)
         safety = jnp.where(clear_obstacles < rp.d_safe, rp.safety_penalty, 0.0)
         reward = jnp.sum(terms) + safety
 

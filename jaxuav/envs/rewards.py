@@ -54,10 +54,12 @@ class RewardParams:
         return out
 
 
-def reward_terms(rp: RewardParams, obstacle_y, passed_before, p_prev, p, v, collision, goal, radius):
+def reward_terms(rp: RewardParams, obstacle_y, passed_before, p_prev, p, v, collision, goal, radius, present=None):
     """[r1, r2, r3, r4, r5] for one decision, and the new pass count.
 
-    `obstacle_y` [N_b, 2] near/far y edges; `passed_before` obstacles already rewarded;
+    `obstacle_y` [N_b, 2] near/far y edges; `present` [N_b] bool, for a pool's layout: the
+    obstacles in the corridor, the only ones counted (N_b is then their number); None: all of
+    them (the one computation of a scene without a pool). `passed_before` obstacles already rewarded;
     `goal` the point d of eq. 26; `radius` the drone's. An obstacle counts as passed when its
     far edge lies behind p; each is rewarded once, the k-th with 2 (1 + k / N_b). On a
     collision step p is the point of contact, and only obstacles whose far edge lies more than
@@ -66,12 +68,18 @@ def reward_terms(rp: RewardParams, obstacle_y, passed_before, p_prev, p, v, coll
     while the one the drone hits as its centre crosses the far edge is not.
     """
     n_b = obstacle_y.shape[0]
-    behind = jnp.sum(obstacle_y[:, 1] < p[1]).astype(jnp.int32)
-    clear = jnp.sum(obstacle_y[:, 1] + radius < p[1]).astype(jnp.int32)
+    if present is None:
+        behind = jnp.sum(obstacle_y[:, 1] < p[1]).astype(jnp.int32)
+        clear = jnp.sum(obstacle_y[:, 1] + radius < p[1]).astype(jnp.int32)
+        scale = max(n_b, 1)
+    else:
+        behind = jnp.sum(present & (obstacle_y[:, 1] < p[1])).astype(jnp.int32)
+        clear = jnp.sum(present & (obstacle_y[:, 1] + radius < p[1])).astype(jnp.int32)
+        scale = jnp.maximum(jnp.sum(present), 1).astype(jnp.float32)
     passed = jnp.maximum(passed_before, jnp.where(collision, clear, behind))
     k = jnp.arange(1, n_b + 1)
     newly = (k > passed_before) & (k <= passed)
-    r1 = jnp.sum(jnp.where(newly, rp.pass_base * (1.0 + k / max(n_b, 1)), 0.0))
+    r1 = jnp.sum(jnp.where(newly, rp.pass_base * (1.0 + k / scale), 0.0))
     goal = jnp.asarray(goal, jnp.float32)
     goal_norm = jnp.linalg.norm(goal)
     step = jnp.linalg.norm(p - p_prev)
