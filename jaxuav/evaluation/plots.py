@@ -391,8 +391,11 @@ def compare_trajectories(evals: dict, scene: str, world=None, path=None):
     first = next(iter(evals.values()))["arrays"][scene]
     layouts = [None]
     if world.scene.is_family and "layout_geom_pos" in first:
-        layouts = [types.SimpleNamespace(geom_pos=p, geom_quat=q, geom_size=z) for p, q, z in
-                   zip(first["layout_geom_pos"], first["layout_geom_quat"], first["layout_geom_size"])]
+        held = first.get("layout_obstacle_present")
+        layouts = [types.SimpleNamespace(geom_pos=p, geom_quat=q, geom_size=z,
+                                         obstacle_present=None if held is None else held[e])
+                   for e, (p, q, z) in enumerate(zip(first["layout_geom_pos"], first["layout_geom_quat"],
+                                                     first["layout_geom_size"]))]
     fig, axes = plt.subplots(2, 1, figsize=(min(16, 2 + (hi[1] - lo[1]) * 0.35), 5.5), constrained_layout=True)
     for ax, view in zip(axes, ("top", "side")):
         for i, layout in enumerate(layouts):
@@ -429,7 +432,8 @@ def episode_layouts(world, ep: dict):
         return None
     oy = ep.get("layout_obstacle_y")
     return types.SimpleNamespace(geom_pos=ep["layout_geom_pos"], geom_quat=ep["layout_geom_quat"],
-                                 geom_size=ep["layout_geom_size"], obstacle_y=oy)
+                                 geom_size=ep["layout_geom_size"], obstacle_y=oy,
+                                 obstacle_present=ep.get("layout_obstacle_present"))
 
 
 def episode_outcomes(ep: dict) -> np.ndarray:

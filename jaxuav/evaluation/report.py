@@ -122,7 +122,9 @@ def summarize(rec, env: CorridorEnv) -> dict:
         "roll_std_deg": stat(np.nanstd(np.rad2deg(euler[..., 0]), axis=1)),
         "pitch_std_deg": stat(np.nanstd(np.rad2deg(euler[..., 1]), axis=1)),
         "obstacles_passed_mean": float(f["episode/obstacles_passed"].mean()),
-        "obstacles": len(env.world.scene.obstacles),
+        # A pool's corridors hold a drawn number of its obstacles: their mean over the episodes.
+        "obstacles": (float(layout_present(rec["layouts"]).sum(axis=-1).mean()) if env.world.is_pool
+                      else len(env.world.scene.obstacles)),
         "return_mean": float(f["episode/return"].mean()),
         "endings": endings(rec, env.world.scene),
     }
@@ -154,9 +156,11 @@ def endings(rec, scene) -> list[dict]:
     passed = np.asarray(f["episode/obstacles_passed"]).round().astype(int)
     end = rec["pos"][np.arange(passed.size), rec["end_step"]]
     far = np.asarray(rec["layouts"].obstacle_y)[..., 1].reshape(passed.size, -1)  # [episodes, N_b], file order
-    by_far = np.argsort(far, axis=1, kind="stable")
+    present = layout_present(rec["layouts"]).reshape(far.shape)
+    # A pool's obstacles not drawn (parked behind the back wall) come last, never next.
+    by_far = np.argsort(np.where(present, far, np.inf), axis=1, kind="stable")
     nxt = np.full(passed.size, -1)  # -1: every obstacle behind
-    ahead = passed < far.shape[1]
+    ahead = passed < present.sum(axis=1)
     nxt[ahead] = by_far[ahead, passed[ahead]]
     rows = []
     for o, k, i in sorted(set(zip(outcome.tolist(), passed.tolist(), nxt.tolist()))):
@@ -169,6 +173,14 @@ def endings(rec, scene) -> list[dict]:
                      "end_min": [round(float(v), 3) for v in e.min(axis=0)],
                      "end_max": [round(float(v), 3) for v in e.max(axis=0)]})
     return sorted(rows, key=lambda r: -r["episodes"])
+
+
+def layout_present(layouts) -> np.ndarray:
+    """[..., N_b] bool: which obstacles each of `layouts` holds (a pool's draw; every one for a
+    scene without a pool, and for layouts recorded before pools were)."""
+    oy = np.asarray(layouts.obstacle_y)
+    present = getattr(layouts, "obstacle_present", None)
+    return np.ones(oy.shape[:-1], bool) if present is None else np.asarray(present, bool)
 
 
 def ending_line(name: str, row: dict, episodes: int) -> str:
@@ -214,6 +226,7 @@ def episode_arrays(rec) -> dict:
         "layout_geom_quat": np.asarray(rec["layouts"].geom_quat, np.float32),
         "layout_geom_size": np.asarray(rec["layouts"].geom_size, np.float32),
         "layout_obstacle_y": np.asarray(rec["layouts"].obstacle_y, np.float32),
+        "layout_obstacle_present": layout_present(rec["layouts"]),
     }
 
 
@@ -252,7 +265,8 @@ def suite_table(scenes: dict) -> dict:
 def suite_markdown(table: dict, title: str) -> str:
     """`suite_table`'s table as a markdown section headed `title`."""
     def cells(r, count_format):
-        passed = f"{r['obstacles_passed_mean']:.2f} of {r['obstacles']:{count_format}}"
+        n = r["obstacles"]  # a pool's corridor: the mean number drawn, not an integer
+        passed = f"{r['obstacles_passed_mean']:.2f} of {n:{count_format if isinstance(n, int) else '.2f'}}"
         share = "-" if r["obstacles_passed_share"] is None else f"{r['obstacles_passed_share']:.0%}"
         ttg = "-" if r["time_to_goal_mean_s"] is None else f"{r['time_to_goal_mean_s']:.1f}"
         return [f"{r[k]:.2f}" for k in SUITE_RATES] + [passed, share, ttg]

@@ -18,6 +18,7 @@ import numpy as np
 from jaxuav.sim.scene.draw import corridor_figure
 from jaxuav.sim.scene.layout import NUM_WALLS
 from jaxuav.sim.scene.parse import scene_path
+from jaxuav.sim.scene.pool import max_y_extent
 from jaxuav.sim.scene.schema import OBSTACLE_FIELDS, SceneError
 from jaxuav.sim.scene.world import World, _fmt, load_world
 
@@ -31,13 +32,26 @@ def summary(world: World) -> str:
         f"  {world.num_obstacles} obstacles, {world.num_geoms} static geoms "
         f"(+1 drone sphere r = {world.drone_radius:g} m), MuJoCo ngeom = {world.mj_model.ngeom}",
     ]
+    pool = sc.pool
+    if pool is not None:
+        lines[3] += (f"; a pool: {_span(pool.count, 'd')} of them a layout, {pool.order} order, the first from y "
+                     f"{_span(pool.first_y, 'g')}, gaps {_span(pool.gap, 'g')} m")
     oy = np.asarray(world.nominal.obstacle_y)
     for o, (a, b), (y0, y1) in zip(sc.obstacles, world.obstacle_spans, oy):
-        fields = ", ".join(
-            f"{k}={_describe(o.lo[k], o.hi[k])}" for k in OBSTACLE_FIELDS[o.kind]
-        )
-        lines.append(f"  [{o.index}] {o.kind:<17} y {y0:6.2f}..{y1:6.2f}  {b - a} geoms  {fields}")
+        names = [k for k in OBSTACLE_FIELDS[o.kind] if not (pool is not None and k == "y")]
+        fields = ", ".join(f"{k}={_describe(o.lo[k], o.hi[k])}" for k in names)
+        if pool is None:
+            where = f"y {y0:6.2f}..{y1:6.2f}"
+        else:  # placed by the pool: its extent along y sets where the next one starts
+            weight = pool.weights[o.index]
+            where = f"y extent <= {max_y_extent(o, c):5.2f}" + (f", weight {weight:g}" if weight != 1 else "")
+        lines.append(f"  [{o.index}] {o.kind:<17} {where}  {b - a} geoms  {fields}")
     return "\n".join(lines)
+
+
+def _span(lo_hi, fmt: str) -> str:
+    lo, hi = lo_hi
+    return f"{lo:{fmt}}" if lo == hi else f"{lo:{fmt}} to {hi:{fmt}}"
 
 
 def _describe(lo, hi) -> str:

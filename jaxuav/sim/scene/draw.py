@@ -81,8 +81,9 @@ def draw_corridor(ax, world, layout=None, view: str = "top", color="tab:red", al
         ax.plot([lo[h], hi[h], hi[h], lo[h], lo[h]], [lo[v], lo[v], hi[v], hi[v], lo[v]], color="0.3", lw=1)
         ax.axvline(world.goal_y, color="tab:green", ls="--", lw=1)
     pos, quat, size = (np.asarray(a) for a in (layout.geom_pos, layout.geom_quat, layout.geom_size))
+    held = present_geoms(world, layout)
     for i, t in enumerate(world.geom_types):
-        if t == G.PLANE:
+        if t == G.PLANE or not held[i]:
             continue
         pts = prim_points(t, pos[i], quat[i], size[i])[:, [h, v]]
         # Clip to the corridor so primitives that run into the walls draw as they appear.
@@ -133,6 +134,21 @@ def obstacle_y(world, layout) -> np.ndarray:
     return np.asarray(out, float).reshape(-1, 2)
 
 
+def obstacle_present(world, layout) -> np.ndarray:
+    """[N_b] bool: the obstacles `layout` holds (a pool's draw; all of them otherwise, and in
+    a layout recorded without the field)."""
+    present = getattr(layout, "obstacle_present", None)
+    return np.ones(world.num_obstacles, bool) if present is None else np.asarray(present, bool)
+
+
+def present_geoms(world, layout) -> np.ndarray:
+    """[G] bool: the static geoms drawn, the walls and those of the obstacles `layout` holds."""
+    held = np.ones(world.num_geoms, bool)
+    for (a, b), here in zip(world.obstacle_spans, obstacle_present(world, layout)):
+        held[a:b] = here
+    return held
+
+
 def section_obstacles(world) -> list[int]:
     """Indices (file order) of the obstacles drawn in cross-section (`SECTION_KINDS`)."""
     return [i for i, o in enumerate(world.scene.obstacles) if o.kind in SECTION_KINDS]
@@ -166,6 +182,8 @@ def draw_section(ax, world, layouts=None, index: int = 0, color="0.55"):
 
     lo, hi = world.bounds
     each = each_layout(world, layouts)
+    # A pool's obstacle is cut in the layouts that hold it (in none: the nominal one's shape).
+    each = [lay for lay in each if obstacle_present(world, lay)[index]] or [world.nominal]
     ys = np.array([obstacle_y(world, lay)[index].mean() for lay in each])
     solid = None
     for lay, y in zip(each, ys):
@@ -194,10 +212,16 @@ def draw_section(ax, world, layouts=None, index: int = 0, color="0.55"):
 def label_obstacles(ax, world, layouts=None, kinds: bool = True):
     """Each obstacle's number (its 1-based place in the scene file, as evaluation reports name
     them: 'obstacle 3 (window)') above a top or side view at its middle y (the mean over
-    `layouts`), and with `kinds` its kind: '3 window'."""
+    `layouts`), and with `kinds` its kind: '3 window'. A pool's obstacle is placed at its mean
+    over the layouts that hold it, and left out where none does."""
     each = each_layout(world, layouts)
-    mid = np.mean([obstacle_y(world, lay).mean(axis=1) for lay in each], axis=0)
+    mids = np.array([obstacle_y(world, lay).mean(axis=1) for lay in each])
+    held = np.array([obstacle_present(world, lay) for lay in each])
+    count = held.sum(axis=0)
+    mid = np.where(held, mids, 0.0).sum(axis=0) / np.maximum(count, 1)
     for i, (o, y) in enumerate(zip(world.scene.obstacles, mid)):
+        if not count[i]:
+            continue
         text = f"{i + 1} {o.kind}" if kinds else f"{i + 1}"
         ax.annotate(text, xy=(y, 1.0), xycoords=("data", "axes fraction"), xytext=(0, 2), textcoords="offset points",
                     ha="center", va="bottom", fontsize=8, color="0.15")
