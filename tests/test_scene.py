@@ -545,3 +545,31 @@ def test_scene_work_runs_on_the_host_and_the_world_lives_on_the_default_device()
     on_host, on_default, kept = out.stdout.split()
     assert int(on_host) >= 30 and int(on_default) == 0, out.stdout  # env1's 38 eager operations, on the host
     assert kept == "cpu:1", out.stdout
+
+
+def test_scenes_without_a_pool_draw_and_score_as_before(worlds):
+    """env1's and random.toml's layouts for four keys, and r1..r5 with the pass count for 36
+    decisions over a random.toml layout (y from 0 to 40, 0 or 2 passed before, with and
+    without a collision), equal bit for bit those of the version before pools
+    (tests/data/non_pool_reference.npz, drawn as here: vmapped, not compiled); every obstacle
+    of such a layout is present."""
+    from jaxuav.envs.rewards import RewardParams, reward_terms
+
+    ref = np.load(pathlib.Path(__file__).resolve().parent / "data" / "non_pool_reference.npz")
+    keys = jax.random.split(jax.random.PRNGKey(0), 4)
+    for name in ("env1", "random"):
+        w = worlds[name]
+        lay = jax.vmap(w.sample_layout)(keys)
+        for f in ("geom_pos", "geom_quat", "geom_size", "geom_rbound", "geom_aabb", "obstacle_y"):
+            np.testing.assert_array_equal(np.asarray(getattr(lay, f)), ref[f"{name}.{f}"], err_msg=f"{name}.{f}")
+        assert not w.is_pool and np.asarray(lay.obstacle_present).all()
+    rows = []
+    for y in np.linspace(0.0, 40.0, 9):
+        for before in (0, 2):
+            for collision in (False, True):
+                t, p = reward_terms(RewardParams(), jnp.asarray(ref["random.obstacle_y"][0]), jnp.int32(before),
+                                    jnp.array([0.1, y - 0.7, 1.0]), jnp.array([0.1, y, 1.1]),
+                                    jnp.array([0.2, 1.5, -0.1]), jnp.bool_(collision),
+                                    np.array([0.0, 40.0, 1.0], np.float32), 0.25)
+                rows.append(np.concatenate([np.asarray(t), [float(p)]]))
+    np.testing.assert_array_equal(np.asarray(rows, np.float32), ref["reward_terms"])
