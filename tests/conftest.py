@@ -35,6 +35,7 @@ FILE_SECONDS = {
     "test_config.py": 130,
     "test_flight.py": 130,
     "test_scene.py": 100,
+    "test_pool.py": 40,
     "test_brax.py": 40,
     "test_suite.py": 25,
     "test_gtrxl.py": 30,

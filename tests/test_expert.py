@@ -41,3 +41,12 @@ def test_expert_flies_every_corridor(name):
     succ = _expert_success(f"scenes/{name}.toml", 32)
     print(f"expert success on {name}: {succ.mean():.3f}")
     assert succ.mean() >= 0.95
+
+
+@pytest.mark.slow
+def test_expert_flies_a_pool_family():
+    """The expert plans from the layout, so it flies a pool's draws (3 to 6 of 8 obstacles,
+    shuffled, the others parked behind the back wall) as any corridor: 8 of them."""
+    succ = _expert_success("scenes/families/pool_family.toml", 8)
+    print(f"expert success on pool_family: {succ.mean():.3f}")
+    assert succ.mean() >= 0.75
