@@ -44,7 +44,9 @@ bit for bit.
 
 Reward (paper eqs. 25-30; `jaxuav/envs/rewards.py`), each term in `metrics['reward/r1'..'reward/r5']`:
     r1 = 2 (1 + n_p / N_b) when obstacle n_p (1-based, counted in the order their far edges
-         are crossed) is passed, i.e. the drone crosses its far y edge for the first time
+         are crossed) is passed, i.e. the drone crosses its far y edge for the first time;
+         in a pool's layout N_b and the passes count the obstacles it holds
+         (`Layout.obstacle_present`), not those parked behind the back wall
     r2 = ||p_t - p_{t-1}|| / ||d||, d = (0, goal_y, start_z), the goal point as the paper
          writes it (`RewardParams.r2_progress` = 1: the decrease of ||p - d|| instead)
     r3 = 0.03 v_y if v_y > 0 else -0.1
