@@ -26,7 +26,7 @@ from jaxuav.sim.scene.world import World, _fmt, load_world
 def summary(world: World) -> str:
     sc, c = world.scene, world.corridor
     lines = [
-        f"scene {sc.name!r} ({sc.path}){' — a family with ranges' if sc.is_family else ''}",
+        f"scene {sc.name!r} ({sc.path}){_family(sc)}",
         f"  corridor: {c.length:g} m long, {c.width:g} m wide, {c.height:g} m high; back wall y = {c.back_y:g}",
         f"  start {list(c.start)} +- {list(c.start_jitter)}; goal y = {c.goal_y:g}",
         f"  {world.num_obstacles} obstacles, {world.num_geoms} static geoms "
@@ -47,6 +47,12 @@ def summary(world: World) -> str:
             where = f"y extent <= {max_y_extent(o, c):5.2f}" + (f", weight {weight:g}" if weight != 1 else "")
         lines.append(f"  [{o.index}] {o.kind:<17} {where}  {b - a} geoms  {fields}")
     return "\n".join(lines)
+
+
+def _family(sc) -> str:
+    if sc.pool is not None:
+        return " — a family drawn from a pool"
+    return " — a family with ranges" if sc.is_family else ""
 
 
 def _span(lo_hi, fmt: str) -> str:
