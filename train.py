@@ -152,7 +152,7 @@ def main(argv=None) -> int:
         print(f"\n{_interrupted_line(out)}", file=sys.stderr)
         return 130
     try:
-        plots.training_curves([rows], out / "curves.png", labels=[out.name], obstacles=len(scene[0].obstacles))
+        plots.training_curves([rows], out / "curves.png", labels=[out.name], obstacles=scene[0].max_obstacles)
     except OSError as e:
         print(f"warning: {_os_error_line(e)}; the run's checkpoints and metrics are kept", file=sys.stderr)
     last_eval = next((r for r in reversed(rows) if "eval/success_rate" in r), {})

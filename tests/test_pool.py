@@ -246,3 +246,14 @@ def test_a_weight_needs_a_pool():
     msg = _refusal(CORRIDOR + "[[obstacle]]\nkind = 'beam'\ny = 5.0\nz = 1.0\nthickness = 0.5\nweight = 2\n")
     assert msg == ("p.toml: obstacle[0] (beam): field 'weight': a weight is the obstacle's chance in a [pool] draw, "
                    "and this scene has no [pool] table")
+
+
+def test_a_pool_runs_obstacle_bound_is_its_largest_count(tmp_path):
+    """The training curves' obstacles-passed bound of a pool run: count's high end (4), not
+    the pool's 5 obstacles; a scene without a pool keeps all of its own."""
+    from jaxuav.evaluation import plots
+
+    text = CORRIDOR + POOL + OBSTACLES
+    (tmp_path / "scene.toml").write_text(text)
+    assert plots.run_obstacles(tmp_path) == 4 == scene.loads(text, "p.toml").max_obstacles
+    assert scene.load("scenes/env1.toml").max_obstacles == 4 and scene.load("scenes/random.toml").max_obstacles == 5

@@ -173,11 +173,16 @@ def _finish_panel(ax, panel: Panel, obstacles: int | None):
 
 
 def run_obstacles(run_dir) -> int | None:
-    """The obstacle count of the corridor a run trained on (its scene.toml), None without one."""
+    """The obstacle count of the corridor a run trained on (its scene.toml; a pool's: the most
+    a layout holds), None without one."""
     p = pathlib.Path(run_dir) / "scene.toml"
     if not p.is_file():
         return None
-    return len(tomllib.loads(p.read_text()).get("obstacle", []))
+    data = tomllib.loads(p.read_text())
+    count = data.get("pool", {}).get("count")
+    if count is not None:
+        return int(count[1] if isinstance(count, list) else count)
+    return len(data.get("obstacle", []))
 
 
 def time_series(series: dict, ylabels, title, path=None, episodes=None):

@@ -130,3 +130,8 @@ class Scene:
     @property
     def is_family(self) -> bool:
         return self.pool is not None or any(o.is_random for o in self.obstacles)
+
+    @property
+    def max_obstacles(self) -> int:
+        """The most obstacles a layout holds: every one of the file, or a pool's count at its high end."""
+        return len(self.obstacles) if self.pool is None else self.pool.count[1]
