@@ -115,6 +115,24 @@ def substeps(sim_dt: float, decision_dt: float) -> int:
 
 
 @struct.dataclass
+class Plant:
+    """The drone as flown where it differs from the model its PID is tuned for
+    (`FlightParams`), and the wind: what `sim.randomize` draws per episode. The controller
+    reads `FlightParams`, the physics this.
+
+    airframe, rotor   the drone as built (mass, drag; C_T, C_P, motor time constant)
+    inertia           [3] its diagonal inertia (Ixx, Iyy, Izz)
+    wind              [K, 3] (or [3], held) world-frame force of the wind at each substep of
+                      the decision, N; None: still air
+    """
+
+    airframe: Q.Airframe
+    rotor: Q.Rotor
+    inertia: jax.Array
+    wind: jax.Array
+
+
+@struct.dataclass
 class DroneState:
     """The flying drone: MJX data, motor states, last motor command, PID integrators.
 
@@ -194,13 +212,17 @@ def state_vector(state: DroneState):
 # ----------------------------------------------------------------------------- model
 
 
-def physics_model(world, layout, params: FlightParams):
-    """`world.model_for(layout)` with mass, inertia, gravity, timestep, integrator from params."""
+def physics_model(world, layout, params: FlightParams, plant: Plant | None = None):
+    """`world.model_for(layout)` with mass, inertia, gravity, timestep, integrator from params
+    (mass and inertia from `plant` when given)."""
     m = world.model_for(layout)
     af = params.airframe
     b = world.drone_body
-    inertia = jnp.stack([jnp.asarray(x, jnp.float32) for x in af.inertia()])
-    mass = jnp.asarray(af.mass, jnp.float32)
+    if plant is None:
+        inertia = jnp.stack([jnp.asarray(x, jnp.float32) for x in af.inertia()])
+        mass = jnp.asarray(af.mass, jnp.float32)
+    else:
+        inertia, mass = jnp.asarray(plant.inertia, jnp.float32), jnp.asarray(plant.airframe.mass, jnp.float32)
     opt = m.opt.replace(
         timestep=jnp.asarray(params.sim_dt, m.opt.timestep.dtype),
         gravity=jnp.stack([jnp.float32(0.0), jnp.float32(0.0), -jnp.asarray(af.gravity, jnp.float32)]),
@@ -237,35 +259,48 @@ def init_drone_state(world, layout, pos, quat=None, vel=None, rates=None, params
 # ----------------------------------------------------------------------------- stepping
 
 
-def _substep(m, body, params: FlightParams, d, motor, u):
-    """Motor lag, wrench at mid-step orientation, one mjx.step. Returns (data, motor)."""
-    af, rotor, dt = params.airframe, params.rotor, params.sim_dt
+def _substep(m, body, params: FlightParams, d, motor, u, plant: Plant | None = None, wind=None):
+    """Motor lag, wrench at mid-step orientation, one mjx.step. Returns (data, motor).
+
+    With a `plant`, its airframe and rotor fly instead of `params`' and the world-frame
+    `wind` force [3] joins the wrench; without, not a single operation differs."""
+    af, rotor, dt = (params.airframe, params.rotor, params.sim_dt) if plant is None else (
+        plant.airframe, plant.rotor, params.sim_dt)
     q = d.qpos[3:7]
     v = d.qvel[0:3]
     w = d.qvel[3:6]
     motor_next, motor_mean = Q.motor_step(motor, u, dt, rotor.time_constant)
     force, torque = Q.wrench(motor_mean, af, rotor)
-    inertia = jnp.stack([jnp.asarray(x, jnp.float32) for x in af.inertia()])
+    inertia = jnp.stack([jnp.asarray(x, jnp.float32) for x in af.inertia()]) if plant is None else plant.inertia
     alpha = (torque - jnp.cross(w, inertia * w)) / inertia
     # orientation, angular and linear velocity predicted at the middle of the step
     q_mid = Q.quat_integrate(q, w + alpha * (0.25 * dt), 0.5 * dt)
     w_mid = w + alpha * (0.5 * dt)
     grav = jnp.stack([jnp.float32(0.0), jnp.float32(0.0), -jnp.asarray(af.gravity, jnp.float32)])
-    v_mid = v + (0.5 * dt) * (G.quat_rotate(q_mid, force) / af.mass + grav)
+    if wind is None:
+        v_mid = v + (0.5 * dt) * (G.quat_rotate(q_mid, force) / af.mass + grav)
+    else:
+        v_mid = v + (0.5 * dt) * ((G.quat_rotate(q_mid, force) + wind) / af.mass + grav)
     f_drag, t_drag = Q.drag(G.quat_rotate_inv(q_mid, v_mid), w_mid, af)
+    if wind is not None:
+        # The wrench goes in in the body frame, rotated back by the same q_mid.
+        f_drag = f_drag + G.quat_rotate_inv(q_mid, wind)
     d = Q.apply_wrench(d, body, force + f_drag, torque + t_drag, q_mid)
     return mjx.step(m, d), motor_next
 
 
-def _run(world, layout, state: DroneState, params: FlightParams, controller: Callable, record: bool):
+def _run(world, layout, state: DroneState, params: FlightParams, controller: Callable, record: bool,
+         plant: Plant | None = None):
     k = substeps(params.sim_dt, params.decision_dt)
-    m = physics_model(world, layout, params)
+    m = physics_model(world, layout, params, plant)
     body = world.drone_body
+    winds = None if plant is None or plant.wind is None else jnp.broadcast_to(
+        jnp.asarray(plant.wind, jnp.float32), (k, 3))
 
-    def body_fn(carry, _):
+    def body_fn(carry, wind):
         d, motor, pid_state = carry
         u, pid_state, tilt_des = controller(d, pid_state)
-        d, motor = _substep(m, body, params, d, motor, u)
+        d, motor = _substep(m, body, params, d, motor, u, plant, wind)
         out = None
         if record:
             out = Substeps(pos=d.qpos[0:3], vel=d.qvel[0:3], quat=d.qpos[3:7], rates=d.qvel[3:6],
@@ -273,7 +308,7 @@ def _run(world, layout, state: DroneState, params: FlightParams, controller: Cal
         return (d, motor, pid_state), (u, out)
 
     (d, motor, pid_state), (us, trace) = jax.lax.scan(
-        body_fn, (state.data, state.motor, state.pid), None, length=k)
+        body_fn, (state.data, state.motor, state.pid), winds, length=k)
     d = mjx.kinematics(m, d)
     new = DroneState(data=d, motor=motor, u=us[-1], pid=pid_state)
     return (new, trace) if record else new
@@ -287,19 +322,21 @@ def _pid_controller(params: FlightParams, command):
     return controller
 
 
-def fly(world, layout, state: DroneState, command, params: FlightParams) -> DroneState:
+def fly(world, layout, state: DroneState, command, params: FlightParams, plant: Plant | None = None) -> DroneState:
     """Advance one drone by one decision step (K = decision_dt / sim_dt physics substeps)
     under the velocity command `command` (world frame, m/s; clipped per axis to v_max).
+    The PID flies by `params`; the physics by `plant` where given (a randomised drone in
+    wind, `sim.randomize`), else by `params` too.
 
     Pure: jit it, vmap it over drones (state, command) and layouts."""
     command = jnp.asarray(command, jnp.float32)
-    return _run(world, layout, state, params, _pid_controller(params, command), record=False)
+    return _run(world, layout, state, params, _pid_controller(params, command), record=False, plant=plant)
 
 
-def fly_substeps(world, layout, state: DroneState, command, params: FlightParams):
+def fly_substeps(world, layout, state: DroneState, command, params: FlightParams, plant: Plant | None = None):
     """`fly`, also returning the per-substep `Substeps` record (for tests and plots)."""
     command = jnp.asarray(command, jnp.float32)
-    return _run(world, layout, state, params, _pid_controller(params, command), record=True)
+    return _run(world, layout, state, params, _pid_controller(params, command), record=True, plant=plant)
 
 
 def at_substep(world, layout, state: DroneState, trace: Substeps, k, params: FlightParams) -> DroneState:
