@@ -1,0 +1,165 @@
+"""Sensor models: a real depth camera's noise and holes, state-estimate noise, latency.
+
+    noise = SensorNoise(depth_noise=0.05, dropout=0.01, obs_latency=1)   # the `env.sensors` section
+    depth = noisy_depth(key, depth, noise, camera.max_range)   # before `camera.to_grayscale`
+    p, v, q = noisy_state(key, p, v, q, noise)                 # the state estimate S1 is built from
+    buf = delay_line(x, k); out, buf = delay(buf, x)           # x from k decisions ago
+
+Depth (applied to the ray-cast range, before the grayscale conversion, so the uint8 image
+and an encoder's latent both see it), in this order:
+  * range noise, Gaussian with std sigma(d) = depth_noise (d / 5 m)^2: the quadratic growth
+    of a stereo camera's depth error (Delta z = z^2 Delta d / (f b) for a disparity error
+    Delta d; time-of-flight cameras grow similarly at range), `depth_noise` being sigma at
+    5 m. Pixels with no return (at max_range) stay at max_range;
+  * quantisation to multiples of `depth_quantum` m (a sensor's range resolution);
+  * missing pixels: each pixel with probability `dropout`, and those on a depth edge (a
+    4-neighbour `edge_jump` m nearer or farther, where stereo matching and ToF mixed pixels
+    fail) with probability `edge_dropout` (or `dropout`, if larger). A missing pixel reads
+    max_range, what the camera already returns where no surface is (grayscale 0);
+  * the result clipped to [0, max_range].
+State: p + N(0, pos_noise^2), v + N(0, vel_noise^2) per axis, q turned by a small rotation
+of N(0, att_noise^2) rad per body axis: the estimate the observation's S1 is built from (the
+physics and the camera's pose are the true ones).
+Latency: the policy sees the observation of `obs_latency` decisions ago, and its action
+reaches the PID `action_latency` decisions after it was chosen, each through a delay line
+of that many decisions held in the episode's state.
+
+Each random draw takes one drone's key (vmap over drones): different per drone, the same
+for the same key. Everything is zero by default (`active` False): the env then draws
+nothing and keeps no delay line, so its program is the one without sensor models.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+
+from jaxuav.fields import check, static
+from jaxuav.sim import quadrotor as Q
+
+SIGMA_AT_M = 5.0  # the range `depth_noise` is quoted at
+
+
+@dataclass(frozen=True)
+class SensorNoise:
+    """The `env.sensors` config section. Static: a zero switches a model off, and the
+    latencies size the delay lines."""
+
+    depth_noise: float = static(0.0, "depth noise std at 5 m, m; grows as range^2 (stereo/ToF-like)")
+    depth_quantum: float = static(0.0, "depth resolution: ranges rounded to multiples of it, m; 0: none")
+    dropout: float = static(0.0, "probability that a pixel has no return (reads max_range)")
+    edge_dropout: float = static(0.0, "probability that a pixel on a depth edge has no return")
+    edge_jump: float = static(0.5, "range step to a 4-neighbour that makes a pixel an edge pixel, m")
+    pos_noise: float = static(0.0, "state noise: std of the observed position, m per axis")
+    vel_noise: float = static(0.0, "state noise: std of the observed velocity, m/s per axis")
+    att_noise: float = static(0.0, "state noise: std of the observed attitude's error, rad per body axis")
+    obs_latency: int = static(0, "decisions between an observation and the policy seeing it")
+    action_latency: int = static(0, "decisions between an action and the PID flying it")
+
+    def __post_init__(self):
+        check(self)
+
+    def problems(self) -> list[str]:
+        out = []
+        for name in ("depth_noise", "depth_quantum", "pos_noise", "vel_noise", "att_noise"):
+            if not getattr(self, name) >= 0.0:
+                out.append(f"{name} = {getattr(self, name)}: expected >= 0")
+        for name in ("dropout", "edge_dropout"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                out.append(f"{name} = {getattr(self, name)}: expected a probability in [0, 1]")
+        if not self.edge_jump > 0.0:
+            out.append(f"edge_jump = {self.edge_jump}: expected > 0")
+        for name in ("obs_latency", "action_latency"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                out.append(f"{name} = {v!r}: expected an integer >= 0 (decisions)")
+        return out
+
+    @property
+    def depth_active(self) -> bool:
+        return self.depth_noise > 0.0 or self.depth_quantum > 0.0 or self.dropout > 0.0 or self.edge_dropout > 0.0
+
+    @property
+    def state_active(self) -> bool:
+        return self.pos_noise > 0.0 or self.vel_noise > 0.0 or self.att_noise > 0.0
+
+    @property
+    def random(self) -> bool:
+        """Any model that draws random numbers."""
+        return self.depth_active or self.state_active
+
+    @property
+    def active(self) -> bool:
+        return self.random or self.obs_latency > 0 or self.action_latency > 0
+
+
+def depth_std(depth, noise: SensorNoise):
+    """sigma(d) = depth_noise (d / 5 m)^2, the range noise's std at range d."""
+    return jnp.float32(noise.depth_noise / SIGMA_AT_M ** 2) * depth * depth
+
+
+def edges(depth, jump: float):
+    """bool [H, W]: pixels whose range differs from a 4-neighbour's by more than `jump`."""
+    d = jnp.asarray(depth, jnp.float32)
+    step_x = jnp.abs(d[:, 1:] - d[:, :-1]) > jump  # [H, W-1]
+    step_z = jnp.abs(d[1:, :] - d[:-1, :]) > jump  # [H-1, W]
+    no_col = jnp.zeros((d.shape[0], 1), bool)
+    no_row = jnp.zeros((1, d.shape[1]), bool)
+    horizontal = jnp.concatenate([step_x, no_col], 1) | jnp.concatenate([no_col, step_x], 1)
+    vertical = jnp.concatenate([step_z, no_row], 0) | jnp.concatenate([no_row, step_z], 0)
+    return horizontal | vertical
+
+
+def noisy_depth(key, depth, noise: SensorNoise, max_range: float):
+    """One frame's depth [H, W] (m, clamped to max_range) as the sensor reports it (module
+    docstring); the identity when `noise.depth_active` is False."""
+    if not noise.depth_active:
+        return depth
+    depth = jnp.asarray(depth, jnp.float32)
+    R = jnp.float32(max_range)
+    k_noise, k_drop = jax.random.split(key)
+    out = depth
+    if noise.depth_noise > 0.0:
+        n = jax.random.normal(k_noise, depth.shape, jnp.float32)
+        out = jnp.where(depth < R, depth + depth_std(depth, noise) * n, R)
+    if noise.depth_quantum > 0.0:
+        q = jnp.float32(noise.depth_quantum)
+        out = jnp.round(out / q) * q
+    if noise.dropout > 0.0 or noise.edge_dropout > 0.0:
+        u = jax.random.uniform(k_drop, depth.shape, jnp.float32)
+        p = jnp.float32(noise.dropout)
+        if noise.edge_dropout > 0.0:
+            p = jnp.where(edges(depth, noise.edge_jump), jnp.float32(max(noise.dropout, noise.edge_dropout)), p)
+        out = jnp.where(u < p, R, out)
+    return jnp.clip(out, 0.0, R)
+
+
+def noisy_state(key, p, v, q, noise: SensorNoise):
+    """(p, v, q) as the state estimate reports them (module docstring); unchanged when
+    `noise.state_active` is False."""
+    if not noise.state_active:
+        return p, v, q
+    kp, kv, kq = jax.random.split(key, 3)
+    if noise.pos_noise > 0.0:
+        p = p + noise.pos_noise * jax.random.normal(kp, (3,), jnp.float32)
+    if noise.vel_noise > 0.0:
+        v = v + noise.vel_noise * jax.random.normal(kv, (3,), jnp.float32)
+    if noise.att_noise > 0.0:
+        # q exp(dtheta / 2): a rotation by the body-frame angle vector dtheta, still unit.
+        q = Q.quat_integrate(q, noise.att_noise * jax.random.normal(kq, (3,), jnp.float32), 1.0)
+    return p, v, q
+
+
+def delay_line(x, k: int):
+    """A delay line of k decisions full of `x` (a pytree): each leaf stacked k times."""
+    return jax.tree.map(lambda a: jnp.broadcast_to(a, (k,) + jnp.shape(a)), x)
+
+
+def delay(line, x):
+    """(what entered `line` len(line) decisions ago, the line with `x` in): x itself
+    comes out len(line) calls later."""
+    out = jax.tree.map(lambda b: b[0], line)
+    line = jax.tree.map(lambda b, a: jnp.concatenate([b[1:], a[None].astype(b.dtype)], 0), line, x)
+    return out, line
