@@ -95,7 +95,9 @@ from jaxuav.sim import camera as cam
 from jaxuav.fields import check, dynamic, section, static
 from jaxuav.sim import flight
 from jaxuav.sim.flight import flight_params
+from jaxuav.sim import randomize as rnd
 from jaxuav.sim import scene as sc
+from jaxuav.sim import sensors as sens
 from jaxuav.sim.geometry import quat_to_euler
 from jaxuav.envs.rewards import REWARD_TERMS, RewardParams, reward_terms
 
@@ -124,6 +126,10 @@ class EnvConfig:
     spread_starts: float = static(0.0, "fraction of training episodes started at rest at a random clear point "
                                         "between start and goal (an exploration aid; 0: the paper)")
     rewards: RewardParams = section(RewardParams, "reward coefficients of paper eqs. 25-30")
+    dynamics: rnd.DynamicsNoise = section(rnd.DynamicsNoise, "dynamics randomisation and wind, drawn per episode "
+                                                             "(zero: the nominal drone in still air)")
+    sensors: sens.SensorNoise = section(sens.SensorNoise, "sensor models: depth noise and holes, state noise, "
+                                                          "latency (zero: ideal sensors)")
 
     def __post_init__(self):
         check(self)
@@ -314,8 +320,33 @@ class CorridorEnv(Env):
             "clearance": self.clearance(layout, start),
             "episode": EpisodeStats.zeros().replace(passed=passed),
         }
+        if self.config.dynamics.active or self.config.sensors.active:
+            # fold_in, not another split of `rng`: the default draws above stay what they were.
+            info.update(self._reset_models(jax.random.fold_in(rng, 1)))
         return State(pipeline_state=drone, obs={}, reward=zero, done=zero,
                      metrics=self._metrics(jnp.zeros(5), info["episode"], zero, zero), info=info)
+
+    def _reset_models(self, key) -> dict:
+        """The episode state of the dynamics and sensor models (`info` keys, present only
+        where a model is on): 'dynamics' (the episode's `randomize.DynamicsDraw`), 'gust'
+        (the OU gust velocity), 'noise_key' (the drone's key for per-step draws),
+        'action_delay' and 'obs_delay' (delay lines; the observation's is filled with the
+        episode's first observation by `observe`)."""
+        dyn, sn = self.config.dynamics, self.config.sensors
+        k_draw, k_gust, k_noise = jax.random.split(key, 3)
+        out = {}
+        if dyn.active:
+            out["dynamics"] = rnd.draw(k_draw, dyn)
+            out["gust"] = rnd.initial_gust(k_gust, dyn)
+        if dyn.gust > 0.0 or sn.random:
+            out["noise_key"] = k_noise
+        if sn.action_latency:
+            out["action_delay"] = jnp.zeros((sn.action_latency, 3), jnp.float32)
+        if sn.obs_latency:
+            dtypes = {"state": jnp.float32, "image": jnp.uint8}
+            out["obs_delay"] = {k: jnp.zeros((sn.obs_latency,) + tuple(v), dtypes[k])
+                                for k, v in self.observation_size.items()}
+        return out
 
     def _spread_start(self, key, layout, start, candidates: int = 16, margin: float = 0.3):
         """With probability `spread_starts`, a uniform point of the corridor box between the
@@ -373,8 +404,15 @@ class CorridorEnv(Env):
         cfg, world, rp = self.config, self.world, self.config.rewards
         info = state.info
         layout = info["layout"]
-        command = self.command(action)
-        drone, trace = flight.fly_substeps(world, layout, state.pipeline_state, command, self.flight)
+        chosen = command = self.command(action)
+        models = {}
+        if cfg.sensors.action_latency:
+            command, models["action_delay"] = sens.delay(info["action_delay"], chosen)
+        plant = None
+        if cfg.dynamics.active:
+            plant, dyn_info = self._plant(info)
+            models.update(dyn_info)
+        drone, trace = flight.fly_substeps(world, layout, state.pipeline_state, command, self.flight, plant)
 
         # Every substep is checked, and the first one that ends the episode ends it there: a
         # drone that touches an obstacle stops at the contact instead of flying on through it
@@ -423,6 +461,7 @@ class CorridorEnv(Env):
         )
         info = {
             **info,
+            **models,
             "first": jnp.float32(0.0),
             "truncation": truncated.astype(jnp.float32),
             "command": command,
@@ -446,9 +485,26 @@ class CorridorEnv(Env):
         # and integrators are the decision's end).
         flown_finite = (jnp.all(jnp.isfinite(trace.pos), -1) & jnp.all(jnp.isfinite(trace.vel), -1)
                         & jnp.all(jnp.isfinite(trace.quat), -1) & jnp.all(jnp.isfinite(trace.rates), -1))
-        non_finite = (~_all_finite(command) | jnp.any(flown & ~flown_finite)
+        # A delayed action is checked when chosen: it ends the episode then, not decisions later.
+        non_finite = (~_all_finite(chosen, command) | jnp.any(flown & ~flown_finite)
                       | ~_all_finite(drone.data.qpos, drone.data.qvel, drone.motor, drone.u, drone.pid))
         return stepped, non_finite
+
+    def _plant(self, info):
+        """(the drone as flown this decision, a `flight.Plant`; the info keys it advances:
+        the gust and the noise key)."""
+        dyn, fp = self.config.dynamics, self.flight
+        out = {}
+        gust, key = info["gust"], info.get("noise_key")
+        if dyn.gust > 0.0:
+            key, k_gust = jax.random.split(key)
+            out["noise_key"] = key
+        else:
+            k_gust = None
+        wind = None
+        if dyn.windy:
+            wind, out["gust"] = rnd.wind_forces(dyn, info["dynamics"], gust, k_gust, fp.sim_dt, fp.substeps)
+        return rnd.as_flown(fp, info["dynamics"], wind), out
 
     def _end_non_finite(self, s: State) -> State:
         """`s` ended as a non-finite failure: terminated (not truncated), success and
@@ -504,18 +560,35 @@ class CorridorEnv(Env):
 
     def state_obs(self, drone):
         """S1 = [p, v, q] (paper eq. 22), scaled by `state_scaling`."""
-        s1 = jnp.concatenate([flight.position(drone), flight.velocity(drone), flight.quaternion(drone)])
+        return self._scaled_s1(flight.position(drone), flight.velocity(drone), flight.quaternion(drone))
+
+    def _scaled_s1(self, p, v, q):
+        s1 = jnp.concatenate([p, v, q])
         offset, scale = (jnp.asarray(a, jnp.float32) for a in self.state_scaling())
         return ((s1 - offset) / scale).astype(jnp.float32)
 
     def observe(self, state: State) -> State:
-        """Fill `obs` from the drone state: S1, and in multimodal mode the camera image."""
+        """Fill `obs` from the drone state: S1, and in multimodal mode the camera image,
+        through the sensor models of `EnvConfig.sensors` (state noise on S1, depth noise
+        before the grayscale conversion, the observation's latency)."""
         drone = state.pipeline_state
-        obs = {"state": self.state_obs(drone)}
+        sn = self.config.sensors
+        info = state.info
+        if sn.random:
+            k_state, k_depth, k_next = jax.random.split(info["noise_key"], 3)
+            info = {**info, "noise_key": k_next}
+            state = state.replace(info=info)
+            p, v, q = sens.noisy_state(k_state, flight.position(drone), flight.velocity(drone),
+                                       flight.quaternion(drone), sn)
+            obs = {"state": self._scaled_s1(p, v, q)}
+        else:
+            obs = {"state": self.state_obs(drone)}
         if self.config.obs == "multimodal":
             spec = self.config.camera
             depth = cam.render_depth(self.world, state.info["layout"], flight.position(drone),
                                      flight.quaternion(drone), spec)
+            if sn.depth_active:
+                depth = sens.noisy_depth(k_depth, depth, sn, spec.max_range)
             image = cam.to_grayscale(depth, spec.max_range)
             if self.encoder is None:
                 obs["image"] = image
@@ -526,6 +599,11 @@ class CorridorEnv(Env):
         # zeroed so that no NaN reaches the networks. A finite one passes unchanged.
         finite = _all_finite(obs["state"])
         obs["state"] = jnp.where(finite, obs["state"], 0.0)
+        if sn.obs_latency:
+            # An episode's first observation fills the line: before it there was nothing to see.
+            line = _where(state.info["first"] > 0, sens.delay_line(obs, sn.obs_latency), state.info["obs_delay"])
+            obs, line = sens.delay(line, obs)
+            state = state.replace(info={**state.info, "obs_delay": line})
         state = state.replace(obs=obs)
         ep = state.info["episode"]
         failed = self._end_non_finite(state.replace(info={**state.info, "episode": ep.replace(ret=ep.ret - state.reward)}))
