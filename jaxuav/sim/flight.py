@@ -352,14 +352,16 @@ def at_substep(world, layout, state: DroneState, trace: Substeps, k, params: Fli
     return state.replace(data=d, motor=trace.motor[k], u=trace.u[k])
 
 
-def fly_motors(world, layout, state: DroneState, u, params: FlightParams, record: bool = False):
+def fly_motors(world, layout, state: DroneState, u, params: FlightParams, record: bool = False,
+               plant: Plant | None = None):
     """One decision step with the PID bypassed: constant motor commands u in [0, 1]^4.
 
-    The integrators are left untouched. With `record`, also returns `Substeps`."""
+    The integrators are left untouched. With `record`, also returns `Substeps`; with a
+    `plant`, that drone flies (see `fly`)."""
     u = jnp.clip(jnp.asarray(u, jnp.float32), 0.0, 1.0)
     nan = jnp.float32(jnp.nan)
 
     def controller(d, pid_state):
         return u, pid_state, nan
 
-    return _run(world, layout, state, params, controller, record=record)
+    return _run(world, layout, state, params, controller, record=record, plant=plant)
