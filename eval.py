@@ -25,6 +25,13 @@ and time to goal, and their mean row.
 
 flies from starts drawn along the corridor instead of the paper's start: where a stalled
 policy fails from each part of the corridor, which the paper's start alone does not show.
+
+    python eval.py runs/env1-gtrxl-sensor-s0 --perturb mass=-0.3,-0.2,0,0.2,0.3
+
+flies the episodes once per level of one perturbation of the dynamics or the sensors
+(`jaxuav/evaluation/sweep.py`: mass, wind, depth_noise, obs_latency, ...) and writes, instead
+of the figures above, sweep_<name>.md and .json (success, collisions, timeouts and obstacles
+passed per level) and sweep_<name>.png into --out (default suffix -perturb-<name>).
 """
 
 from __future__ import annotations
@@ -42,7 +49,7 @@ from PIL import Image
 from jaxuav.agents.policy import deterministic_policy
 from jaxuav.envs import corridor as E
 from jaxuav.envs.expert import expert_policy
-from jaxuav.evaluation import plots, report, restore
+from jaxuav.evaluation import plots, report, restore, sweep
 from jaxuav.evaluation.report import EvalError
 from jaxuav.sim import camera
 from jaxuav.sim import scene as sc
@@ -81,6 +88,9 @@ def parse(argv=None):
                     help="fraction of episodes started at rest at a random clear point between the scene's "
                          "start and its goal (the training aid spread_starts); 1 shows where the policy fails "
                          "from anywhere along the corridor (default 0: the paper's start)")
+    ap.add_argument("--perturb", default=None, metavar="NAME=V1,V2,...",
+                    help="a robustness sweep: fly every level of one perturbation (" + ", ".join(sweep.PERTURBATIONS)
+                         + ") and write its success-against-level table and plot")
     ap.add_argument("--no-gif", action="store_true")
     return ap.parse_args(argv)
 
@@ -116,6 +126,7 @@ def _default_out(args, scenes_named: str, restored: pathlib.Path | None = None) 
     parts += [f"seed{args.seed}"] if args.seed != DEFAULTS["seed"] else []
     parts += [f"{args.max_steps}steps"] if args.max_steps is not None else []
     parts += [f"spread{args.spread_starts:g}"] if args.spread_starts != DEFAULTS["spread_starts"] else []
+    parts += [f"perturb-{args.perturb.partition('=')[0].strip()}"] if args.perturb else []
     suffix = "".join(f"-{p}" for p in parts)
     if args.policy == "expert":
         return pathlib.Path("eval") / f"expert{suffix}"
@@ -168,6 +179,7 @@ def run(args) -> int:
         info["suite"] = {"name": suite.name, "path": str(suite.absolute())}
     # Every scene read and checked before the output directory exists: a bad one leaves none.
     scenes = [src if isinstance(src, tuple) else sc.load_with_text(src) for src in scenes]
+    perturb = sweep.parse(args.perturb, env_cfg) if args.perturb else None
     out = pathlib.Path(args.out) if args.out else _default_out(args, named, restored)
     if out.exists() and not out.is_dir():
         raise EvalError(f"--out {out}: is a file, not a directory")
@@ -178,6 +190,9 @@ def run(args) -> int:
         probe.unlink()
     except OSError as e:
         raise EvalError(f"cannot write to output dir {out}: {e.strerror}") from None
+
+    if perturb is not None:
+        return _sweep(args, perturb, agent, scenes, env_cfg, info, out)
 
     summary = {"meta": info, "scenes": {}}
     arrays, images = {}, {}
@@ -226,6 +241,24 @@ def _scenes_asked(args, own: list) -> tuple[list, str]:
         scenes = [str(sc.scene_path(s)) for s in args.scene]
         return scenes, "-".join(pathlib.Path(s).stem for s in scenes)
     return own, ""
+
+
+def _sweep(args, perturb, agent, scenes, env_cfg, info, out) -> int:
+    """--perturb: the sweep's table, JSON and plot in `out` instead of the evaluation's files."""
+    def make_policy(env):
+        if agent is None:
+            return expert_policy(env)
+        _check_compatible(agent, env, env.world.scene.path)
+        return deterministic_policy(agent.nets, agent.actor, env.action_limit)
+
+    encoder = agent.env.encoder if agent is not None else None
+    envs = [E.CorridorEnv(src, env_cfg, encoder=encoder) for src, _ in scenes]
+    result = sweep.sweep(envs, perturb, make_policy, jax.random.PRNGKey(args.seed), args.episodes)
+    paths = sweep.write(out, result, info)
+    print(f"\n{info.get('policy', '')}: {perturb.name} sweep, {args.episodes} episodes per level\n")
+    print(sweep.markdown(result))
+    print(f"wrote {', '.join(str(p) for p in paths)}")
+    return 0
 
 
 def _check_compatible(agent, env, path):

@@ -448,6 +448,40 @@ def test_eval_errors(tmp_path, outputs, capsys):
     assert "corrupt" in err and "Traceback" not in err
 
 
+@pytest.mark.slow
+def test_eval_perturb_sweeps_one_perturbation(outputs, tmp_path, capsys):
+    """--perturb flies every level over eval.py's own episodes: level 0, which changes nothing,
+    is the plain evaluation's row (the agent folder: the same seed and 3 episodes), and the
+    table, its JSON and its plot have one row per level. A bad name or level is one line
+    naming the flag, and leaves no folder."""
+    ev = _cli("eval")
+    out = tmp_path / "sweep"
+    assert ev.main([str(outputs / "run"), "--episodes", "3", "--perturb", "mass=0,0.5", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    rows = json.loads((out / "sweep_mass.json").read_text())["scenes"]["short"]
+    assert [r["level"] for r in rows] == [0.0, 0.5] and all(r["episodes"] == 3 for r in rows)
+    plain = json.loads((outputs / "agent" / "summary.json").read_text())["scenes"]["short"]
+    for k in ("success_rate", "collision_rate", "timeout_rate", "obstacles_passed_mean"):
+        assert rows[0][k] == plain[k], k
+    for r in rows:  # every episode ends one way
+        ways = ("success_rate", "collision_rate", "timeout_rate", "non_finite_rate", "other_termination_rate")
+        assert abs(sum(r[k] for k in ways) - 1.0) < 1e-9
+    table = (out / "sweep_mass.md").read_text().splitlines()
+    assert table[0] == "| scene | mass (relative) | success | collision | timeout | passed |"
+    assert [line.split(" | ")[:2] for line in table[2:]] == [["| short", "0"], ["| short", "0.5"]]
+    assert table[3] == (f"| short | 0.5 | {rows[1]['success_rate']:.2f} | {rows[1]['collision_rate']:.2f} | "
+                        f"{rows[1]['timeout_rate']:.2f} | {rows[1]['obstacles_passed_mean']:.2f} |")
+    assert table[3] in printed and (out / "sweep_mass.png").stat().st_size > 1000
+    for flag, says in (("weight=0.1", "--perturb 'weight=0.1': unknown perturbation 'weight'; accepted: mass, "),
+                       ("mass=0,x", "--perturb 'mass=0,x': level 'x' is not a number"),
+                       ("mass=-1", "--perturb mass=-1: mass = [-1.0, -1.0]: expected lo > -1"),
+                       ("obs_latency=1.5", "level '1.5': obs_latency counts whole decisions")):
+        assert ev.main([str(outputs / "run"), "--perturb", flag, "--out", str(tmp_path / "bad")]) == 2
+        err = capsys.readouterr().err
+        assert says in err and err.count("\n") == 1, err
+    assert not (tmp_path / "bad").exists()
+
+
 V1_RUN = ROOT / "tests" / "data" / "run_v1"  # a GTrXL-SAC run of jaxuav 0.1.0: no policy item
 
 
