@@ -33,7 +33,7 @@ Both are per-axis, body-frame, and dynamic leaves a user may change.
 
 Not modelled: the rotors' gyroscopic moment G_a of eq. 8 (the rotor speeds are not states
 here: thrust and torque follow the command through the lag directly), blade flapping,
-ground effect, wind.
+ground effect. Wind, and drones that differ from these parameters, are `randomize`'s.
 """
 
 from __future__ import annotations
