@@ -34,6 +34,14 @@ step and never leaves it. With `EnvConfig.normalize_state` (default on) p and v 
 about [-1, 1] by the corridor size and v_max: the paper feeds raw values, but a 48-unit tanh
 layer saturates at p_y = 40 m; set it off to be literal.
 
+Dynamics and sensor models (`EnvConfig.dynamics`, `sim/randomize.py`; `EnvConfig.sensors`,
+`sim/sensors.py`), zero by default: each drone's reset draws its own mass, inertia, rotor
+coefficients, motor lag, drag and wind from its reset key (the PID keeps the nominal model),
+kept in `info` for the episode, and the observation goes through depth noise and holes
+(before the grayscale), state noise and delay lines of `obs_latency` and `action_latency`
+decisions (`info['command']` is the command flown). A zero section adds no `info` key and
+no operation, so the default program is the one without them.
+
 Action (paper eq. 24): the velocity command [vx, vy, vz] in m/s; values beyond
 [-v_max, v_max] are clipped per axis by the PID (`control`). The agents' tanh-squashed
 Gaussian already emits m/s (networks scale by `action_limit`, here v_max). With
