@@ -35,6 +35,7 @@ from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxuav.fields import check, static
 from jaxuav.sim import quadrotor as Q
@@ -100,16 +101,26 @@ def depth_std(depth, noise: SensorNoise):
     return jnp.float32(noise.depth_noise / SIGMA_AT_M ** 2) * depth * depth
 
 
+# The four neighbour differences (right, left, below, above minus the pixel) as a 3 x 3
+# convolution, OIHW. A convolution rather than shifted slices: XLA fuses the ray-cast kernel
+# into every slice that reads it and casts each ray again per read (on the 2-core CPU, render
+# + slices took 6-8x the render alone), while a convolution's input is the render's output,
+# written once.
+_NEIGHBOURS = np.zeros((4, 1, 3, 3), np.float32)
+for _o, (_i, _j) in enumerate(((1, 2), (1, 0), (2, 1), (0, 1))):
+    _NEIGHBOURS[_o, 0, _i, _j], _NEIGHBOURS[_o, 0, 1, 1] = 1.0, -1.0
+
+
 def edges(depth, jump: float):
     """bool [H, W]: pixels whose range differs from a 4-neighbour's by more than `jump`."""
     d = jnp.asarray(depth, jnp.float32)
-    step_x = jnp.abs(d[:, 1:] - d[:, :-1]) > jump  # [H, W-1]
-    step_z = jnp.abs(d[1:, :] - d[:-1, :]) > jump  # [H-1, W]
-    no_col = jnp.zeros((d.shape[0], 1), bool)
-    no_row = jnp.zeros((1, d.shape[1]), bool)
-    horizontal = jnp.concatenate([step_x, no_col], 1) | jnp.concatenate([no_col, step_x], 1)
-    vertical = jnp.concatenate([step_z, no_row], 0) | jnp.concatenate([no_row, step_z], 0)
-    return horizontal | vertical
+    h, w = d.shape
+    # Each difference is exact: one product by 1, one by -1, the others by 0.
+    steps = jax.lax.conv_general_dilated(d[None, None], jnp.asarray(_NEIGHBOURS), (1, 1), "SAME",
+                                         precision=jax.lax.Precision.HIGHEST)[0]
+    inside = np.ones((4, h, w), bool)  # a neighbour outside the frame is no edge
+    inside[0, :, -1] = inside[1, :, 0] = inside[2, -1, :] = inside[3, 0, :] = False
+    return jnp.any(inside & (jnp.abs(steps) > jump), axis=0)
 
 
 def noisy_depth(key, depth, noise: SensorNoise, max_range: float):
