@@ -3,6 +3,7 @@
     python bench/bench_env.py                  # GPU: env1, 256 / 4096 / 16384 / 65536 drones
     python bench/bench_env.py --quick          # CPU smoke run
     python bench/bench_env.py --memory --mm-counts 131072 262144 --steps 4   # XLA's memory plan only
+    python bench/bench_env.py --robust [--quick]   # dynamics randomisation + sensor models on vs off
 
 One env step = K = 20 physics substeps (PID + motors + mjx.step), the substep-wise collision
 and limit checks, rewards, and in multimodal mode a 144 x 256 depth render + grayscale.
@@ -12,6 +13,9 @@ Baselines, same scene, same drones, same card:
     the design's baseline, docs/DESIGN.md);
   * vmapped `mjx.ray` at 144 x 256 (the rendering baseline), at the drone counts it fits.
 Batches that do not fit are reported as such; the largest batch tried that fits is listed.
+With --robust, instead: the env's decision steps/s (sensor and multimodal) and the camera's
+rays/s (render + grayscale) with every dynamics randomisation and sensor model on (`ROBUST`)
+against all off, in the same run, and their ratios.
 Writes $OUT/bench_env.json when $OUT is set.
 """
 
@@ -37,6 +41,16 @@ from jaxuav.sim._mjx import mjx  # noqa: E402  (without MJX's warp notice)
 from jaxuav.sim import camera as C  # noqa: E402
 from jaxuav.envs import corridor as E  # noqa: E402
 from jaxuav.sim import flight  # noqa: E402
+from jaxuav.sim import randomize as R  # noqa: E402
+from jaxuav.sim import sensors as S  # noqa: E402
+
+# Every model on, at plausible training ranges: what `--robust` times against all off.
+ROBUST = dict(
+    dynamics=R.DynamicsNoise(mass=(-0.2, 0.2), inertia=(-0.2, 0.2), thrust=(-0.1, 0.1), torque=(-0.1, 0.1),
+                             motor_tau=(-0.3, 0.3), drag=(-0.3, 0.3), wind=(0.0, 3.0), gust=0.5),
+    sensors=S.SensorNoise(depth_noise=0.05, depth_quantum=0.01, dropout=0.01, edge_dropout=0.2, pos_noise=0.02,
+                          vel_noise=0.05, att_noise=0.01, obs_latency=1, action_latency=1),
+)
 
 
 def timeit(f, x, reps):
@@ -156,6 +170,46 @@ def mjx_ray_rate(world, cam, n, reps):
     return n / timeit(lambda x: f(*x), (pos, quat), reps)
 
 
+def camera_ray_rate(world, cam, n, reps, noise=None):
+    """Rays/s of jit(vmap(render_depth -> [noisy_depth] -> to_grayscale)) for n drones."""
+    layout = world.nominal
+    pos = jnp.tile(jnp.asarray(world.corridor.start, jnp.float32), (n, 1))
+    quat = jnp.tile(jnp.array([1.0, 0, 0, 0], jnp.float32), (n, 1))
+    keys = jax.random.split(jax.random.PRNGKey(0), n)
+
+    def frame(p, q, k):
+        depth = C.render_depth(world, layout, p, q, cam)
+        if noise is not None:
+            depth = S.noisy_depth(k, depth, noise, cam.max_range)
+        return C.to_grayscale(depth, cam.max_range)
+
+    f = jax.jit(jax.vmap(frame))
+    return n * cam.height * cam.width / timeit(lambda x: f(*x), (pos, quat, keys), reps)
+
+
+def robust_rows(sensor, multi, counts, mm_counts, steps, reps, cam):
+    """--robust: each rate with the models off and on, and on / off."""
+    rows = []
+
+    def pair(label, n, off, on, unit):
+        r_off, r_on = off(), on()
+        rows.append({"what": label, "drones": n, f"off_{unit}": r_off, f"on_{unit}": r_on, "ratio": r_on / r_off})
+        print(f"{label:<34} {n:>6} drones  off {r_off:10.3e}  on {r_on:10.3e} {unit}  on/off {r_on / r_off:.3f}",
+              flush=True)
+
+    sensor_on = sensor.replace_config(**ROBUST)
+    multi_on = multi.replace_config(**ROBUST)
+    for n in counts:
+        pair("env sensor", n, lambda: env_rate(sensor, n, steps, reps), lambda: env_rate(sensor_on, n, steps, reps),
+             "steps/s")
+    for n in mm_counts:
+        pair(f"env multimodal {cam.height}x{cam.width}", n, lambda: env_rate(multi, n, steps, reps),
+             lambda: env_rate(multi_on, n, steps, reps), "steps/s")
+        pair(f"camera {cam.height}x{cam.width} + grayscale", n, lambda: camera_ray_rate(sensor.world, cam, n, reps),
+             lambda: camera_ray_rate(sensor.world, cam, n, reps, ROBUST["sensors"]), "rays/s")
+    return rows
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
@@ -165,6 +219,8 @@ def main(argv=None):
     ap.add_argument("--ray-counts", type=int, nargs="*", help="vmapped mjx.ray drone counts (default 256, 1024)")
     ap.add_argument("--steps", type=int, help="decisions per timed call (default 10)")
     ap.add_argument("--reps", type=int, help="timed calls (default 3)")
+    ap.add_argument("--robust", action="store_true",
+                    help="time the env and the camera with dynamics randomisation and sensor models on against off")
     ap.add_argument("--memory", action="store_true",
                     help="multimodal counts: compile only and report XLA's memory plan (no run, no timing)")
     args = ap.parse_args(argv)
@@ -199,6 +255,9 @@ def main(argv=None):
             return None
 
     print(f"device {name}; scene {args.scene}; K = {k} substeps of {fp.sim_dt} s; integrator {fp.integrator}")
+    if args.robust:
+        rows = robust_rows(sensor, multi, counts, mm_counts, steps, reps, cam)
+        counts, mm_counts, ray_counts = [], [], []
     if args.memory:
         for n in mm_counts:
             try:
