@@ -128,7 +128,9 @@ def noisy_depth(key, depth, noise: SensorNoise, max_range: float):
     docstring); the identity when `noise.depth_active` is False."""
     if not noise.depth_active:
         return depth
-    depth = jnp.asarray(depth, jnp.float32)
+    # The render, materialised once: unfused, XLA would recompute the ray cast inside each
+    # consumer below (the noise, the holes, every neighbour the edge test reads).
+    depth = jax.lax.optimization_barrier(jnp.asarray(depth, jnp.float32))
     R = jnp.float32(max_range)
     k_noise, k_drop = jax.random.split(key)
     out = depth
