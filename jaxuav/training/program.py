@@ -1,6 +1,6 @@
 """The jitted training program of GTrXL-SAC / MLP-SAC (paper Algorithm 1, Table 4).
 
-    trainer = make_train(config)            # builds env, networks, SAC; nothing compiled yet
+    trainer = make_train(config, devices=0)  # builds env, networks, SAC, the mesh; nothing compiled yet
     state = trainer.init(key)               # TrainState: SAC + env + actor memory + replay
     state, metrics = trainer.run_chunk(state)
     eval_metrics = trainer.evaluate(state.sac.actor, key)
@@ -10,23 +10,36 @@ The host loop around it (metrics, evaluation schedule, checkpoints, signals) is
 
 Jit nesting (the one place it is written down):
 
-    run_chunk = jit(scan over `iters_per_chunk` iterations, donate the TrainState) of
-        iteration = { act:    vmap over drones of actor_step (one GTrXL step with carried
+    run_chunk = jit(scan over `iters_per_chunk` iterations, donate the TrainState;
+                    in and out shardings `state_shardings`) of
+        iteration = { shard_map over the mesh's devices, each on its share of the drones, of
+                    { act:    vmap over drones of actor_step (one GTrXL step with carried
                               memory) -> tanh-Gaussian sample, or uniform random actions
                               while env_steps < random_steps;
                       env:    vmap over drones of AutoReset(env).step (K physics substeps
                               under lax.scan inside `flight.fly`);
-                      store:  replay.add of the record for all drones;
+                      store:  replay.add of the record for its drones };
                       learn:  lax.cond(ready: past random_steps and the replay
                               holding as many, scan over G gradient updates of
                               { replay.sample_mixed (burn_in + eta + n_step records per
-                                window; with `demos`, demo_batch of them from the expert's)
-                                -> vmap over windows of the SAC losses
+                                window; with `demos`, demo_batch of them from the expert's;
+                                on several devices the windows gathered from the devices
+                                holding their drones by a shard_map, `sharding.gather_windows`)
+                                -> with_sharding_constraint: the windows split over the
+                                   devices (`sharding.split_batch`)
+                                -> vmap over windows of the SAC losses (XLA partitions them
+                                   and all-reduces the gradients of the replicated parameters)
                                 -> optax steps -> soft target update }) }
-    init      = jit(reset of every drone, network init, an empty replay; with `demos`,
-                envs.rollout.rollout of the expert over `demos` episodes into `R.Demos`)
+    init      = jit(reset of every drone (shard_map over the devices), network init, an empty
+                replay; with `demos`, envs.rollout.rollout of the expert over `demos` episodes
+                into `R.Demos`; out shardings `state_shardings`)
     evaluate  = jit(envs.rollout.rollout: vmap over episodes of reset, while_loop of the
-                deterministic policy until every episode has ended or env.max_steps)
+                deterministic policy until every episode has ended or env.max_steps;
+                replicated: every device flies every episode)
+    Sharding (`training.sharding`): a 1-D mesh over `devices` devices, of one process or of
+    several (`jax.distributed`). Env states, the actor's memory and the replay are split along
+    the drones; parameters, optimiser states, key and counters are replicated. On one device
+    the shard_maps and the constraint are left out, so the program is the unsharded one.
     Python: a loop over chunks only, for logging, evaluation, NaN checks and checkpoints
     (`training.runner.fit`; a checkpoint is written on a background thread); nothing inside
     a chunk returns to Python.
@@ -60,6 +73,7 @@ from jaxuav.envs.expert import expert_policy
 from jaxuav.envs.rollout import rollout
 from jaxuav.sim import scene
 from jaxuav.training import replay as R
+from jaxuav.training import sharding as SH
 from jaxuav.training.config import Derived, TrainConfig, derive
 
 # The image `evaluate` adds to its metrics when the policy observes depth images (uint8 [H, W]).
@@ -112,6 +126,19 @@ class Trainer:
     run_chunk: Callable
     evaluate: Callable
     act: Callable  # (actor params, obs, first, memory, key, deterministic) per drone
+    mesh: jax.sharding.Mesh  # the devices the drones are split over (`training.sharding`)
+    shardings: TrainState  # of each part of the TrainState (`state_shardings`)
+
+
+def state_shardings(mesh, with_demos: bool) -> TrainState:
+    """Where each part of a TrainState lies on `mesh`, as a pytree prefix of the state (jit's
+    in/out shardings, `jax.device_put`): env states and the actor's memory split along their
+    leading drone axis, the replay along its second (`[capacity, num_drones, ...]`), the rest
+    replicated."""
+    rep, drones = SH.replicated(mesh), SH.along(mesh)
+    return TrainState(sac=rep, env=drones, memory=drones,
+                      replay=R.Replay(data=SH.along(mesh, 1), ptr=rep, size=rep),
+                      demos=rep if with_demos else None, key=rep, iteration=rep, env_steps=rep)
 
 
 def load_scene(cfg: TrainConfig, scene_text: str | None = None):
@@ -180,10 +207,16 @@ def make_env(cfg: TrainConfig, source=None):
     return CorridorEnv(parsed, dataclasses.replace(cfg.env, spread_starts=0.0), encoder=load_encoder(cfg))
 
 
-def make_train(config: TrainConfig, env: Env | None = None) -> Trainer:
+def make_train(config: TrainConfig, env: Env | None = None, devices: int = 0) -> Trainer:
     """Build the pure functions of training; `env` defaults to the config's corridor (any
-    brax Env with a dict or array observation will do)."""
+    brax Env with a dict or array observation will do). The drones are split over the first
+    `devices` devices (0: all, `sharding.make_mesh`); a drone count that does not divide over
+    them is refused (ConfigError)."""
     cfg = config
+    mesh = SH.make_mesh(devices)
+    refused = SH.refusal(cfg.num_drones, mesh.size)
+    if refused:
+        raise F.ConfigError([refused])
     base = make_env(cfg) if env is None else env
     # The bound the actor's tanh scales to: the env's `action_limit` (v_max m/s for a
     # CorridorEnv, 1 with its unit actions), 1 for a brax env that has none.
@@ -204,7 +237,11 @@ def make_train(config: TrainConfig, env: Env | None = None) -> Trainer:
     n = cfg.num_drones
     length = sizes.sequence_length
     vstep = jax.vmap(train_env.step)
-    vreset = jax.vmap(train_env.reset)
+    D, SHARED = jax.sharding.PartitionSpec(SH.DRONES), jax.sharding.PartitionSpec()
+    vreset = SH.spread(mesh, jax.vmap(train_env.reset), D, D)
+    fetch = SH.gather_windows(mesh)
+    split_batch = SH.split_batch(mesh, cfg.sac.batch_size)
+    shardings = state_shardings(mesh, bool(cfg.demos))
 
     def batch_memory(m, count):
         return jax.tree.map(lambda x: jnp.broadcast_to(x, (count,) + x.shape), m)
@@ -257,7 +294,7 @@ def make_train(config: TrainConfig, env: Env | None = None) -> Trainer:
     def learn(sac_state, buf, demos, key):
         def one(c, k):
             ks, ku = jax.random.split(k)
-            batch = R.sample_mixed(buf, demos, ks, cfg.sac.batch_size, sizes.demo_batch, length)
+            batch = split_batch(R.sample_mixed(buf, demos, ks, cfg.sac.batch_size, sizes.demo_batch, length, fetch))
             c, m = update(c, batch, ku)
             return c, m
 
@@ -265,17 +302,23 @@ def make_train(config: TrainConfig, env: Env | None = None) -> Trainer:
         # The mean of the G updates' metrics, not the last update's alone.
         return sac_state, jax.tree.map(lambda x: jnp.mean(x, axis=0), ms)
 
-    def iteration(ts: TrainState, _):
-        key, k_act, k_rand, k_learn = jax.random.split(ts.key, 4)
-        s = ts.env
+    def step_drones(actor, s: State, memory, keys, a_rand, exploring, buf: R.Replay):
+        """Act, step and store for a share of the drones (all of them on one device)."""
         first = s.info["first"] > 0
-        a_pi, memory = jax.vmap(lambda o, f, m, k: act(ts.sac.actor, o, f, m, k, False))(
-            s.obs, first, ts.memory, jax.random.split(k_act, n))
-        a_rand = jax.random.uniform(k_rand, a_pi.shape, minval=-v_max, maxval=v_max)
-        exploring = ts.env_steps < cfg.random_steps
+        a_pi, memory = jax.vmap(lambda o, f, m, k: act(actor, o, f, m, k, False))(s.obs, first, memory, keys)
         action = jnp.where(exploring, a_rand, a_pi)
         nxt = vstep(s, action)
-        buf = R.add(ts.replay, record_of(s, action, nxt))
+        return nxt, memory, R.add(buf, record_of(s, action, nxt))
+
+    replay_spec = R.Replay(data=jax.sharding.PartitionSpec(None, SH.DRONES), ptr=SHARED, size=SHARED)
+    step_drones = SH.spread(mesh, step_drones, (SHARED, D, D, D, D, SHARED, replay_spec), (D, D, replay_spec))
+
+    def iteration(ts: TrainState, _):
+        key, k_act, k_rand, k_learn = jax.random.split(ts.key, 4)
+        exploring = ts.env_steps < cfg.random_steps
+        a_rand = jax.random.uniform(k_rand, (n, base.action_size), minval=-v_max, maxval=v_max)
+        nxt, memory, buf = step_drones(ts.sac.actor, ts.env, ts.memory, jax.random.split(k_act, n), a_rand,
+                                       exploring, ts.replay)
         # Table 4's training start: updates begin once the replay holds random_steps
         # transitions. A fresh run has them when exploring ends; a resume whose checkpoint
         # left the replay out refills it with the policy's own flights before learning again.
@@ -322,10 +365,13 @@ def make_train(config: TrainConfig, env: Env | None = None) -> Trainer:
 
     return Trainer(
         config=cfg, sizes=sizes, env=train_env, eval_env=eval_env, nets=nets, v_max=v_max,
-        init=jax.jit(init),
-        run_chunk=jax.jit(run_chunk, donate_argnums=0),
+        init=jax.jit(init, out_shardings=shardings),
+        run_chunk=jax.jit(run_chunk, donate_argnums=0, in_shardings=(shardings,),
+                          out_shardings=(shardings, SH.replicated(mesh))),
         evaluate=jax.jit(make_evaluate(cfg, nets, v_max, eval_env)),
         act=act,
+        mesh=mesh,
+        shardings=shardings,
     )
 
 

@@ -62,19 +62,25 @@ def can_sample(buf: Replay, length: int):
     return buf.size >= length
 
 
-def sample(buf: Replay, key, batch: int, length: int):
+def sample(buf: Replay, key, batch: int, length: int, fetch=None):
     """`batch` windows of `length` consecutive records: leaves `[batch, length, ...]`.
 
     Start offsets are uniform over the windows that lie wholly inside the written rows
-    (oldest row = ptr - size), drones uniform. Call only when `can_sample`.
-    """
+    (oldest row = ptr - size), drones uniform. Call only when `can_sample`. `fetch(data, rows,
+    drones)` gathers them (default `take`; a replay split over devices passes
+    `sharding.gather_windows`'s, which returns the same windows)."""
     k_start, k_drone = jax.random.split(key)
     span = jnp.maximum(buf.size - length + 1, 1)
     offset = jax.random.randint(k_start, (batch,), 0, span)
     start = (buf.ptr - buf.size + offset) % buf.capacity
     rows = (start[:, None] + jnp.arange(length)[None, :]) % buf.capacity  # [B, L]
     drones = jax.random.randint(k_drone, (batch,), 0, buf.num_drones)
-    return jax.tree.map(lambda a: a[rows, drones[:, None]], buf.data)
+    return (fetch or take)(buf.data, rows, drones)
+
+
+def take(data: dict, rows, drones):
+    """The records at `rows` [B, L] of columns `drones` [B]: leaves `[B, L, ...]`."""
+    return jax.tree.map(lambda a: a[rows, drones[:, None]], data)
 
 
 @struct.dataclass
@@ -132,13 +138,13 @@ def sample_demos(demos: Demos, key, batch: int, length: int):
     return jax.tree.map(lambda a: a[rows, episode[:, None]], demos.data)
 
 
-def sample_mixed(buf: Replay, demos: Demos | None, key, batch: int, demo_batch: int, length: int):
+def sample_mixed(buf: Replay, demos: Demos | None, key, batch: int, demo_batch: int, length: int, fetch=None):
     """RLPD's symmetric sampling (Ball et al. 2023): `batch` windows, the last `demo_batch` of
     them from `demos` and the rest from the online replay; the online replay alone when
-    `demos` is None."""
+    `demos` is None. `fetch` gathers the online windows (`sample`)."""
     if demos is None:
-        return sample(buf, key, batch, length)
+        return sample(buf, key, batch, length, fetch)
     k_online, k_demo = jax.random.split(key)
-    online = sample(buf, k_online, batch - demo_batch, length)
+    online = sample(buf, k_online, batch - demo_batch, length, fetch)
     shown = sample_demos(demos, k_demo, demo_batch, length)
     return jax.tree.map(lambda a, b: jnp.concatenate([a, b], 0), online, shown)
