@@ -6,6 +6,8 @@
     python train.py --obs multimodal --set env.camera.height=128 --set env.camera.width=224 --set sac.learning_rate=1e-4
     python train.py --out runs/a --resume            # continue from the last checkpoint
     python train.py --minutes 10                     # stop (with a checkpoint) after 10 minutes
+    python train.py --devices 2                      # the drones split over 2 of the devices (default: all)
+    python train.py --coordinator host0:1234 --num-processes 2 --process-id 0   # one process per host
 
 Writes into --out: config.json, metrics.jsonl, checkpoints/{last,best}/, curves.png (and
 TensorBoard logs under tb/ when tensorboardX is installed: tensorboard --logdir runs; with
@@ -30,6 +32,7 @@ from jaxuav.training import checkpoint as ckpt
 from jaxuav.training import compile_cache
 from jaxuav.training import config as C
 from jaxuav.training import logs
+from jaxuav.training import sharding as SH
 from jaxuav.training.checkpoint import CheckpointError, has_checkpoint
 from jaxuav.training.program import load_scene
 from jaxuav.training.runner import TrainingDiverged, WriteFailed, fit, resume_config
@@ -66,6 +69,12 @@ def parse(argv=None):
                     help="also log the config, every metric and the evaluation images to this Weights & Biases "
                          "project (needs the wandb package: pip install 'jaxuav[wandb]'); a resume logs into "
                          "the same W&B run")
+    ap.add_argument("--devices", type=int, default=None,
+                    help=f"{SH.Parallel.__dataclass_fields__['devices'].metadata['doc']} (default 0)")
+    for name in ("coordinator", "num_processes", "process_id"):
+        doc = SH.Parallel.__dataclass_fields__[name].metadata["doc"]
+        ap.add_argument("--" + name.replace("_", "-"), type=str if name == "coordinator" else int, default=None,
+                        help=doc)
     return ap.parse_args(argv)
 
 
@@ -73,6 +82,14 @@ def main(argv=None) -> int:
     args = parse(argv)
     compile_cache.enable()
     out = None
+    try:
+        parallel = SH.Parallel.from_environ(devices=args.devices, coordinator=args.coordinator,
+                                            num_processes=args.num_processes, process_id=args.process_id)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    SH.initialize(parallel)  # before anything touches a device
+    say = print if SH.is_writer() else _silent  # one process speaks for a run over several
     try:
         if args.minutes is not None and not args.minutes > 0:
             raise ValueError(f"--minutes {args.minutes}: expected > 0")
@@ -115,31 +132,31 @@ def main(argv=None) -> int:
                 return 0
             ignored = args.set or args.preset or set(flags)
             if ignored:
-                print("note: with --resume the run keeps its checkpoint's config; --preset, --set and the "
+                say("note: with --resume the run keeps its checkpoint's config; --preset, --set and the "
                       "config flags other than --steps are ignored", file=sys.stderr)
             if int(meta["chunk"]) + 1 >= C.derive(cfg).chunks:
-                print(f"{out}: the run is complete ({meta['env_steps']} env steps); "
+                say(f"{out}: the run is complete ({meta['env_steps']} env steps); "
                       f"train it on with --resume --steps N (N > {meta['env_steps']})")
                 return 0
         if not args.resume:
             C.check_chunks(cfg)  # before the banner: the user's input, not a failure of the run
         if cfg.random_steps >= cfg.total_steps:
-            print(f"note: random_steps = {cfg.random_steps} >= {cfg.total_steps} env steps: the whole run takes "
-                  f"random actions and never updates the networks", file=sys.stderr)
+            say(f"note: random_steps = {cfg.random_steps} >= {cfg.total_steps} env steps: the whole run takes "
+                f"random actions and never updates the networks", file=sys.stderr)
         # The scene is read and checked before the banner: its errors are the user's input's,
         # not something that went wrong while compiling.
         scene = load_scene(cfg, meta.get("scene_toml") if args.resume else None)
         what = "resuming a run" if args.resume else f"{name} preset"
-        print(f"jaxuav: {what} on {jax.default_backend()} ({jax.devices()[0].device_kind}); "
-              f"{cfg.net.arch}-SAC, {cfg.env.obs}, {cfg.num_drones} drones, {cfg.total_steps} env steps -> {out}\n"
-              f"compiling; progress shows from the first chunk of {C.derive(cfg).env_steps_per_chunk} env steps",
-              flush=True)
+        say(f"jaxuav: {what} on {jax.default_backend()} ({jax.devices()[0].device_kind}{_spread(cfg, parallel)}); "
+            f"{cfg.net.arch}-SAC, {cfg.env.obs}, {cfg.num_drones} drones, {cfg.total_steps} env steps -> {out}\n"
+            f"compiling; progress shows from the first chunk of {C.derive(cfg).env_steps_per_chunk} env steps",
+            flush=True)
         limit = None if args.minutes is None else 60.0 * args.minutes
-        progress = _Progress(cfg, args.no_progress)
+        progress = _Progress(cfg, args.no_progress if SH.is_writer() else None)
         try:
             _, rows = fit(cfg, out, resume=args.resume, progress=progress, time_limit_s=limit,
                           total_steps=args.steps if args.resume else None, scene=scene,
-                          say=lambda line: print(line, flush=True), wandb=args.wandb)
+                          say=lambda line: say(line, flush=True), wandb=args.wandb, devices=parallel.devices)
         finally:
             progress.close()
     except (SceneError, ConfigError, ValueError, CheckpointError, TrainingDiverged, WriteFailed) as e:
@@ -151,6 +168,8 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print(f"\n{_interrupted_line(out)}", file=sys.stderr)
         return 130
+    if not SH.is_writer():
+        return 130 if rows and rows[-1].get("stopped") == "interrupt" else 0
     try:
         plots.training_curves([rows], out / "curves.png", labels=[out.name], obstacles=scene[0].max_obstacles)
     except OSError as e:
@@ -215,14 +234,29 @@ def _scene_name(path: pathlib.Path) -> str:
         return str(p)
 
 
+def _silent(*args, **kwargs) -> None:
+    """What a process other than process 0 prints of a run over several: nothing."""
+
+
+def _spread(cfg, parallel: SH.Parallel) -> str:
+    """The banner's note on devices and processes, when there is more than one."""
+    devices = parallel.devices or jax.device_count()
+    if devices == 1:
+        return ""
+    hosts = f" in {jax.process_count()} processes" if jax.process_count() > 1 else ""
+    return f" x {devices}{hosts}, {cfg.num_drones // devices} drones each"
+
+
 class _Progress:
     """One line per chunk (`plain`), or a tqdm bar opened at the first chunk, so that an error
-    while compiling is not printed under an empty bar."""
+    while compiling is not printed under an empty bar; nothing with `plain` None."""
 
-    def __init__(self, cfg, plain: bool):
+    def __init__(self, cfg, plain: bool | None):
         self.cfg, self.plain, self.bar = cfg, plain, None
 
     def __call__(self, row, n):
+        if self.plain is None:
+            return
         if self.plain:
             print(_describe(row), flush=True)
             return

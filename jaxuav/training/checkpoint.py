@@ -119,8 +119,10 @@ def policy_observation(record: dict) -> dict:
 
 def abstract_target(cfg, ts) -> dict:
     """The shapes and dtypes that `restore` fills for this run: `state_tree` of a TrainState,
-    concrete or from `jax.eval_shape`, with the replay where `includes_replay` says."""
-    shapes = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), ts)
+    concrete or from `jax.eval_shape`, with the replay where `includes_replay` says. A
+    concrete state's shardings come along, so the state is restored straight onto its devices
+    whatever device count wrote it (orbax reads each device's part of every array)."""
+    shapes = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(x, "sharding", None)), ts)
     return state_tree(shapes, includes_replay(cfg, shapes))
 
 
@@ -172,6 +174,11 @@ class Checkpointer:
         root = pathlib.Path(run_dir).absolute() / "checkpoints"
         self._root = root
         opts = dict(enable_async_checkpointing=True, create=True)
+        if jax.process_count() > 1:
+            # One process writes the run's checkpoints, from host copies of the whole state
+            # (`sharding.host_copy`): orbax then waits for no other process.
+            me = jax.process_index()
+            opts["multiprocessing_options"] = ocp.options.MultiprocessingOptions(primary_host=me, active_processes={me})
         self.last = ocp.CheckpointManager(root / "last", options=ocp.CheckpointManagerOptions(max_to_keep=keep, **opts),
                                           item_names=ITEMS)
         self.best = ocp.CheckpointManager(root / "best", options=ocp.CheckpointManagerOptions(max_to_keep=1, **opts),
@@ -539,8 +546,9 @@ def _saved_keys(step_dir: pathlib.Path) -> set[str] | None:
 
 def _partial_args(target: dict):
     """Restore arguments that read `target`'s keys of a checkpoint holding more."""
-    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-    target = {k: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device) for k, x in target.items()}
+    device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+    target = {k: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(x, "sharding", None) or device)
+              for k, x in target.items()}
     return ocp.args.PyTreeRestore(target, restore_args=ocp.checkpoint_utils.construct_restore_args(target),
                                   partial_restore=True)
 

@@ -26,6 +26,7 @@ from brax.envs.base import Env
 from jaxuav.training import checkpoint as ckpt
 from jaxuav.training import config as C
 from jaxuav.training import logs
+from jaxuav.training import sharding as SH
 from jaxuav.training.config import TrainConfig
 from jaxuav.training.program import EVAL_FRAME, load_eval_scenes, load_scene, make_env, make_train, scene_evaluations
 
@@ -115,7 +116,7 @@ def demos_line(demos, demo_batch: int, batch: int) -> str:
 
 def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None = None, env: Env | None = None,
         time_limit_s: float | None = None, total_steps: int | None = None, scene=None,
-        say: Callable[[str], None] | None = None, wandb: str | None = None):
+        say: Callable[[str], None] | None = None, wandb: str | None = None, devices: int = 0):
     """Train `cfg` into run directory `out` (config.json, metrics.jsonl, checkpoints, curves.png).
 
     With `resume`, the config and state come from the run's last checkpoint and training
@@ -147,6 +148,12 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
     wandb package, or whose W&B run cannot start, is refused (`logs.WandbMissing`) before
     the first chunk, undoing the start like any other failure there (train.py checks for
     the package before it compiles anything).
+
+    The drones are split over `devices` devices (0: every device; `training.sharding`). In a
+    run over several processes (`sharding.initialize`) every process calls `fit` with the
+    same arguments and runs the same chunks; process 0 alone writes the run directory (its
+    lock, config, metrics, logs and checkpoints), the others read it to resume, and the
+    decisions to stop are process 0's. Their rows lack `best`, which only the writer knows.
     """
     out = pathlib.Path(out)
     start_chunk = 0
@@ -162,21 +169,26 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
         # file changes nothing for its resume or its evaluation.
         parsed, scene_text = scene if scene is not None else load_scene(cfg, scene_text)
         env = make_env(cfg, parsed)
-    trainer = make_train(cfg, env)  # a bad scene or config fails here, before the run directory is touched
+    # A bad scene or config (a drone count that does not divide over the devices) fails here,
+    # before the run directory is touched.
+    trainer = make_train(cfg, env, devices=devices)
     eval_scenes = load_eval_scenes(cfg, meta.get("eval_scenes_toml") if resume else None)
     evaluate_scenes = scene_evaluations(trainer, eval_scenes) if eval_scenes else None
-    created = _missing(out / "checkpoints")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise ValueError(f"{out}: cannot create the run directory ({e.strerror or e})") from None
-    # One writer per run: a second process resuming or restarting this directory would
-    # interleave its rows and overwrite the first one's checkpoints.
-    try:
-        lock = _lock_run_dir(out)
-    except BaseException:
-        _remove(created)
-        raise
+    writer = SH.is_writer()
+    created = _missing(out / "checkpoints") if writer else None
+    lock = None
+    if writer:
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise ValueError(f"{out}: cannot create the run directory ({e.strerror or e})") from None
+        # One writer per run: a second process resuming or restarting this directory would
+        # interleave its rows and overwrite the first one's checkpoints.
+        try:
+            lock = _lock_run_dir(out)
+        except BaseException:
+            _remove(created)
+            raise
     try:
         started = False
         key = jax.random.PRNGKey(cfg.seed)
@@ -187,7 +199,6 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
                 f"{enc.camera.height} x {enc.camera.width} frame ({enc.config.target} target) beside the state")
         if ts.demos is not None and say is not None:
             say(demos_line(ts.demos, trainer.sizes.demo_batch, cfg.sac.batch_size))
-        (device,) = jax.tree.leaves(ts)[0].devices()  # where init put it: JAX's default device
         with_replay = ckpt.includes_replay(cfg, ts)
         metrics_path = out / "metrics.jsonl"
         rows = []
@@ -203,12 +214,13 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
                                            f"(the run then goes on from env step {older[-1]})") from None
             ts = ts.replace(**tree)
             rows = [r for r in logs.read_metrics(metrics_path) if r["chunk"] < start_chunk]
-        # Every leaf committed to one device, fresh or restored. Orbax commits what it restores
-        # but leaves the MJX state's empty arrays uncommitted, and that mix made the second chunk
-        # compile run_chunk again; and committed inputs lower to another program than the
-        # uncommitted ones of a fresh init, so a resume compiled run_chunk anew where the
-        # persistent cache holds the fresh run's (14 of a resume's 24 s on the 2-core CPU).
-        ts = jax.device_put(ts, device)
+        # Every leaf committed to its place on the mesh (`trainer.shardings`), fresh or
+        # restored. Orbax restores onto the target's shardings but leaves the MJX state's empty
+        # arrays uncommitted, and that mix made the second chunk compile run_chunk again; and
+        # committed inputs lower to another program than uncommitted ones, so a resume
+        # compiled run_chunk anew where the persistent cache holds the fresh run's (14 of a
+        # resume's 24 s on the 2-core CPU).
+        ts = jax.device_put(ts, trainer.shardings)
         # What the policy item's actor reads (one drone's observation) and emits, for a reader
         # that builds no env (`evaluation.restore.load_policy`, `python -m jaxuav.export`).
         scaling = getattr(trainer.eval_env, "state_scaling", None)
@@ -217,28 +229,30 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
                                   scaling() if scaling is not None else None,
                                   getattr(trainer.eval_env, "decision_dt", None),
                                   ckpt.UNIT_ACTIONS if cfg.env.unit_actions else "m/s")
-        saver = ckpt.Checkpointer(out, cfg.keep_checkpoints, cfg.best_on)
+        saver = ckpt.Checkpointer(out, cfg.keep_checkpoints, cfg.best_on) if writer else None
         # Only now, with the checkpoint restored and the run's files readable, is anything of the
         # run directory written: a refused resume leaves it as it was. Each file is written
         # whole or not at all, and a run that cannot write them (a full disk) leaves no
         # directory it created.
         steps0 = int(ts.env_steps)
-        try:
-            logs.write_atomic(out / "config.json", C.to_json(cfg))
-            if scene_text is not None:
-                logs.write_atomic(out / "scene.toml", scene_text)
-            logs.write_rows(metrics_path, rows)
-            hparams = logs.flat_hparams(C.to_dict(cfg))
-            writer = logs.tensorboard(out, purge_after=steps0 if resume else None, hparams=hparams)
-        except OSError as e:
-            saver.close()
-            raise write_failed(e.filename or out, e) from None
-        try:
-            run_logs = logs.RunLogs(writer, logs.wandb_run(out, wandb, hparams, resume) if wandb else None)
-        except (logs.WandbMissing, OSError) as e:
-            saver.close()
-            logs.close_tensorboard(writer)
-            raise (write_failed(e.filename or out, e) if isinstance(e, OSError) else e) from None
+        run_logs = logs.RunLogs()
+        if writer:
+            try:
+                logs.write_atomic(out / "config.json", C.to_json(cfg))
+                if scene_text is not None:
+                    logs.write_atomic(out / "scene.toml", scene_text)
+                logs.write_rows(metrics_path, rows)
+                hparams = logs.flat_hparams(C.to_dict(cfg))
+                tb = logs.tensorboard(out, purge_after=steps0 if resume else None, hparams=hparams)
+            except OSError as e:
+                saver.close()
+                raise write_failed(e.filename or out, e) from None
+            try:
+                run_logs = logs.RunLogs(tb, logs.wandb_run(out, wandb, hparams, resume) if wandb else None)
+            except (logs.WandbMissing, OSError) as e:
+                saver.close()
+                logs.close_tensorboard(tb)
+                raise (write_failed(e.filename or out, e) if isinstance(e, OSError) else e) from None
         started = True
         n_chunks = trainer.sizes.chunks
         wall0 = rows[-1]["wall_s"] if rows else 0.0
@@ -256,6 +270,7 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
                     now = time.perf_counter()
                     stopped = ("time_limit" if time_limit_s is not None and now - t0 >= time_limit_s
                                else "interrupt" if interrupt.requested else None)
+                    stopped = _STOPS[SH.agree(_STOPS.index(stopped))]  # process 0's, for every process
                     row = {"chunk": c, "env_steps": env_steps, **m, "time/chunk_s": now - t_chunk}
                     meta = frame = None
                     if (c + 1) % cfg.eval_every == 0 or c == n_chunks - 1 or stopped:
@@ -271,12 +286,13 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
                         row.update(e)
                         row["time/eval_s"] = time.perf_counter() - now
                         meta = {"config": C.to_dict(cfg), "chunk": c, "env_steps": env_steps, "eval": e,
-                                "replay": with_replay, "policy": policy}
+                                "replay": with_replay, "policy": policy, "devices": trainer.mesh.size}
                         if scene_text is not None:
                             meta["scene_toml"] = scene_text
                         if eval_scenes:
                             meta["eval_scenes_toml"] = {name: text for name, (_, text) in eval_scenes.items()}
-                        row["best"] = saver.beats_best(ckpt.eval_score(e, cfg.best_on))
+                        if saver is not None:
+                            row["best"] = saver.beats_best(ckpt.eval_score(e, cfg.best_on))
                     if stopped and c < n_chunks - 1:
                         row["stopped"] = stopped
                     # The wall-clock after the evaluation, and the rate over everything since the
@@ -289,13 +305,17 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
                     # The row before its checkpoint: a run killed in between resumes from the
                     # previous checkpoint and drops this row, where the other order would leave a
                     # checkpoint whose row was never written.
-                    try:
-                        logs.append_row(metrics_path, row)
-                    except OSError as e:
-                        raise write_failed(metrics_path, e, ckpt.kept_line(out)) from None
+                    if writer:
+                        try:
+                            logs.append_row(metrics_path, row)
+                        except OSError as e:
+                            raise write_failed(metrics_path, e, ckpt.kept_line(out)) from None
                     if meta is not None:
-                        saver.save(env_steps, ckpt.state_tree(ts, with_replay), meta, ckpt.eval_score(e, cfg.best_on),
-                                   ckpt.policy_tree(ts))
+                        tree, policy_tree = ckpt.state_tree(ts, with_replay), ckpt.policy_tree(ts)
+                        if jax.process_count() > 1:  # every process takes part in gathering the state
+                            tree, policy_tree = SH.host_copy((tree, policy_tree))
+                        if saver is not None:
+                            saver.save(env_steps, tree, meta, ckpt.eval_score(e, cfg.best_on), policy_tree)
                     run_logs.scalars(row, env_steps)
                     if frame is not None:
                         run_logs.image(EVAL_FRAME, frame, env_steps)
@@ -304,7 +324,8 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
                     if stopped:
                         break
         finally:
-            saver.close()
+            if saver is not None:
+                saver.close()
             run_logs.close()
         return ts, rows
     except BaseException:
@@ -312,7 +333,11 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
             _remove(created)
         raise
     finally:
-        os.close(lock)
+        if lock is not None:
+            os.close(lock)
+
+
+_STOPS = (None, "time_limit", "interrupt")  # why a run stops early, as `agree` passes it on
 
 
 def _missing(path: pathlib.Path) -> pathlib.Path | None:

@@ -1,0 +1,85 @@
+"""Training runs for tests/test_sharding.py, each started in a process of its own: JAX fixes
+the device count when it starts (XLA_FLAGS=--xla_force_host_platform_device_count=N), and a
+process joins a run over several before it touches a device.
+
+    python tests/sharded_runs.py counts OUT                  # 4 devices, 1 device, checkpoints across
+    python tests/sharded_runs.py process OUT PORT ID COUNT   # process ID of COUNT on localhost:PORT
+
+The run is test_train.py's probe run (MLP-SAC on OneStep, 8 drones, 4 chunks of 10 steps,
+checkpoints with the replay at chunks 1 and 3). Each mode writes OUT/<name>.json: the rows of
+its runs, keyed by run.
+"""
+
+import json
+import pathlib
+import shutil
+import sys
+
+import jax
+
+sys.path.insert(0, str(pathlib.Path(__file__).parent))
+
+from probe_envs import OneStep, probe_config  # noqa: E402
+
+from jaxuav.training import runner  # noqa: E402
+from jaxuav.training import sharding as SH  # noqa: E402
+
+# Chunks of 10 steps: across processes on the CPU every collective goes over gloo's sockets
+# (about 0.25 s an iteration on the 2-core CPU).
+CFG = dict(num_drones=8, total_steps=8 * 10 * 4, random_steps=8 * 4, replay_size=8 * 64,
+           iters_per_chunk=10, eval_every=2, eval_episodes=8, checkpoint_replay=True,
+           env=dict(max_steps=2), net=dict(arch="mlp", mlp_hidden=32),
+           sac=dict(batch_size=32, window=2, grad_updates_per_step=1, n_step=1))
+
+
+class Stop(Exception):
+    pass
+
+
+def stop_after_checkpoint(row, n):
+    if row["chunk"] == 1:  # the first evaluation and checkpoint (eval_every = 2)
+        raise Stop
+
+
+def cut(out: pathlib.Path, devices: int = 0) -> list[dict]:
+    """The run stopped after its first checkpoint; its rows."""
+    rows = []
+    try:
+        runner.fit(probe_config(CFG), out, env=OneStep(), devices=devices,
+                   progress=lambda row, n: (rows.append(row), stop_after_checkpoint(row, n)))
+    except Stop:
+        pass
+    return rows
+
+
+def counts(out: pathlib.Path) -> dict:
+    cfg = probe_config(CFG)
+    got = {}
+    for d in (4, 1):
+        got[f"full{d}"] = runner.fit(cfg, out / f"full{d}", env=OneStep(), devices=d)[1]
+    for a, b in ((4, 1), (1, 4)):
+        run = out / f"cut{a}to{b}"
+        got[f"cut{a}"] = cut(run, a)
+        got[f"cut{a}to{b}"] = runner.fit(cfg, run, resume=True, env=OneStep(), devices=b)[1]
+    two = out / "two"
+    if two.exists():  # the run over two processes, cut at its first checkpoint: resumed on one device
+        run = out / "two_to1"
+        shutil.copytree(two, run)
+        got["two_to1"] = runner.fit(cfg, run, resume=True, env=OneStep(), devices=1)[1]
+    return got
+
+
+def process(out: pathlib.Path, port: int, index: int, count: int) -> dict:
+    SH.initialize(SH.Parallel(coordinator=f"localhost:{port}", num_processes=count, process_id=index))
+    return {"rows": cut(out / "two"), "writer": SH.is_writer(), "devices": jax.device_count(),
+            "local_devices": jax.local_device_count()}
+
+
+if __name__ == "__main__":
+    mode, out = sys.argv[1], pathlib.Path(sys.argv[2])
+    if mode == "counts":
+        result, name = counts(out), "counts"
+    else:
+        port, index, count = map(int, sys.argv[3:6])
+        result, name = process(out, port, index, count), f"process{index}"
+    (out / f"{name}.json").write_text(json.dumps(result))
