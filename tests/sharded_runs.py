@@ -2,7 +2,7 @@
 the device count when it starts (XLA_FLAGS=--xla_force_host_platform_device_count=N), and a
 process joins a run over several before it touches a device.
 
-    python tests/sharded_runs.py counts OUT                  # 4 devices, 1 device, checkpoints across
+    python tests/sharded_runs.py counts OUT                  # 4 devices and 1, checkpoints across
     python tests/sharded_runs.py process OUT PORT ID COUNT   # process ID of COUNT on localhost:PORT
 
 The run is test_train.py's probe run (MLP-SAC on OneStep, 8 drones, 4 chunks of 10 steps,
@@ -54,9 +54,10 @@ def cut(out: pathlib.Path, devices: int = 0) -> list[dict]:
 
 def counts(out: pathlib.Path) -> dict:
     cfg = probe_config(CFG)
-    got = {}
-    for d in (4, 1):
-        got[f"full{d}"] = runner.fit(cfg, out / f"full{d}", env=OneStep(), devices=d)[1]
+    # The whole run on 4 devices; on 1 device its first half (cut1) and, resumed from a
+    # checkpoint written on 4, its second half (cut4to1): a whole run on 1 device would add
+    # nothing but the time of its chunks.
+    got = {"full4": runner.fit(cfg, out / "full4", env=OneStep(), devices=4)[1]}
     for a, b in ((4, 1), (1, 4)):
         run = out / f"cut{a}to{b}"
         got[f"cut{a}"] = cut(run, a)

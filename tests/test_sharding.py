@@ -45,10 +45,13 @@ def test_parallel_fields_come_from_flags_then_the_environment():
         SH.Parallel(num_processes=2)
 
 
-def _env(devices: int) -> dict:
+def _env(devices: int, cache: pathlib.Path) -> dict:
     flags = os.environ.get("XLA_FLAGS", "")  # the suite's optimisation level (conftest.py)
+    # A compilation cache of the runs' own: each fit builds its trainer anew, and the runs on
+    # one device count share their programs (a resume compiles the fresh run's).
     return {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(ROOT),
-            "XLA_FLAGS": f"{flags} --xla_force_host_platform_device_count={devices}".strip()}
+            "XLA_FLAGS": f"{flags} --xla_force_host_platform_device_count={devices}".strip(),
+            "JAX_COMPILATION_CACHE_DIR": str(cache), "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
 
 
 def _free_port() -> int:
@@ -76,17 +79,18 @@ def _close(a, b):
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    """The rows of every run: two processes of 2 devices each cut at their first checkpoint,
-    then in one process of 4 devices, runs on 4 and on 1 and resumes across the counts."""
+    """The rows of every run: two processes of 2 devices each, cut at their first checkpoint;
+    then, in one process of 4 devices, a run on 4, runs cut on 4 and on 1 and resumed on the
+    other count, and the two processes' run resumed on 1."""
     out = tmp_path_factory.mktemp("sharded")
     port = _free_port()
     procs = [subprocess.Popen([sys.executable, str(RUNS), "process", str(out), str(port), str(i), "2"],
-                              env=_env(2), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                              env=_env(2, out / "xla"), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
              for i in range(2)]
     for p in procs:
         log = p.communicate(timeout=300)[0]
         assert p.returncode == 0, log[-3000:]
-    done = subprocess.run([sys.executable, str(RUNS), "counts", str(out)], env=_env(4), capture_output=True,
+    done = subprocess.run([sys.executable, str(RUNS), "counts", str(out)], env=_env(4, out / "xla"), capture_output=True,
                           text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
     got = json.loads((out / "counts.json").read_text())
@@ -98,9 +102,12 @@ def runs(tmp_path_factory):
 
 @pytest.mark.slow
 def test_four_devices_and_one_give_the_same_training_metrics(runs):
-    assert [r["chunk"] for r in runs["full4"]] == [0, 1, 2, 3]
-    assert runs["full4"][-1]["chunk/learning_fraction"] == 1.0 and "train/critic_loss" in runs["full4"][-1]
-    _close(runs["full4"], runs["full1"])
+    full = runs["full4"]
+    assert [r["chunk"] for r in full] == [0, 1, 2, 3]
+    # Updates from the 5th step of 10 (random_steps = 32 = 4 steps of 8 drones) on.
+    assert full[0]["chunk/learning_fraction"] == pytest.approx(0.6) and full[-1]["chunk/learning_fraction"] == 1.0
+    _close(runs["cut1"], full[:2])  # chunks 0 and 1 on one device
+    _close(runs["cut4to1"][2:], full[2:])  # chunks 2 and 3 on one device
 
 
 @pytest.mark.slow
@@ -108,9 +115,10 @@ def test_a_checkpoint_written_on_four_devices_resumes_on_one_and_the_reverse(run
     for a, b in ((4, 1), (1, 4)):
         resumed = runs[f"cut{a}to{b}"]
         assert [r["chunk"] for r in resumed] == [0, 1, 2, 3]
-        _close(resumed, runs[f"full{a}"])
-    meta = json.loads((runs["out"] / "cut4to1" / "checkpoints" / "last" / "320" / "meta" / "metadata").read_text())
-    assert meta["devices"] == 1  # the resumed run's last checkpoint, written on one device
+        _close(resumed, runs["full4"])
+        last = runs["out"] / f"cut{a}to{b}" / "checkpoints" / "last"
+        devices = [json.loads((last / step / "meta" / "metadata").read_text())["devices"] for step in ("160", "320")]
+        assert devices == [a, b]  # the cut run's checkpoint and the resumed run's
 
 
 @pytest.mark.slow
@@ -128,4 +136,4 @@ def test_two_processes_train_as_one_and_only_process_0_writes(runs):
     meta = json.loads((two / "checkpoints" / "last" / "160" / "meta" / "metadata").read_text())
     assert meta["devices"] == 4
     # ... and its checkpoint resumes in one process on one device.
-    _close(runs["two_to1"], runs["full1"])
+    _close(runs["two_to1"], runs["full4"])
