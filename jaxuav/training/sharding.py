@@ -158,7 +158,11 @@ def spread(mesh: Mesh, f: Callable, in_specs, out_specs) -> Callable:
     """`f` run per device on its share (`jax.shard_map`); `f` itself on one device."""
     if mesh.size == 1:
         return f
-    return jax.shard_map(f, mesh=mesh, in_specs=in_specs, out_specs=out_specs)
+    # Unchecked: MJX's integrators scan from carries built of constants (unvarying over the
+    # mesh) into per-drone values (varying), which shard_map's type check refuses. `f` holds
+    # no collective, and what it returns replicated (the replay's pointer and fill level) is
+    # computed from replicated inputs alone.
+    return jax.shard_map(f, mesh=mesh, in_specs=in_specs, out_specs=out_specs, check_vma=False)
 
 
 def gather_windows(mesh: Mesh) -> Callable | None:
