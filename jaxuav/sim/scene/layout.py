@@ -237,7 +237,7 @@ def on_host():
     Arrays made inside are the CPU's; `to_default_device` moves what a World keeps. Without
     a CPU backend (JAX_PLATFORMS naming only an accelerator) the work stays where it is."""
     try:
-        cpu = jax.devices("cpu")[0]
+        cpu = jax.local_devices(backend="cpu")[0]  # this process's: another's is not addressable
     except RuntimeError:
         yield
         return
