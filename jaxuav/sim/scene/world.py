@@ -365,12 +365,15 @@ def compile(
             geom_aabb=jnp.asarray(mj_model.geom_aabb[:n], jnp.float32),
         )
     nominal = to_default_device(nominal)
-    mjx_model = mjx.put_model(mj_model)
+    # MJX's own default is jax.devices()[0], which in a run over several processes is process
+    # 0's device: no other process could address the model.
+    device = jax.local_devices()[0]
+    mjx_model = mjx.put_model(mj_model, device=device)
     free = mujoco.MjModel.from_xml_string(xml)
     free.geom_sameframe[:n] = 0
     free.geom_contype[:] = 0
     free.geom_conaffinity[:] = 0
-    physics_model = mjx.put_model(free)
+    physics_model = mjx.put_model(free, device=device)
     world = World(
         scene=scene,
         mj_model=mj_model,
