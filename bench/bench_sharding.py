@@ -145,9 +145,11 @@ def scaling(args) -> list[dict]:
 def baseline(args) -> list[dict]:
     """This checkout against commit `args.baseline_ref` on one device, alternating."""
     tmp = pathlib.Path(tempfile.mkdtemp(prefix="jaxuav-baseline-"))
-    tree = tmp / "tree"
-    subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(tree), args.baseline_ref], check=True,
-                   capture_output=True)
+    given = pathlib.Path(args.baseline_ref).is_dir()  # that code's tree itself, where no git repository is
+    tree = pathlib.Path(args.baseline_ref).absolute() if given else tmp / "tree"
+    if not given:
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(tree), args.baseline_ref],
+                       check=True, capture_output=True)
     rows = []
     try:
         for agent in args.agents:
@@ -171,7 +173,8 @@ def baseline(args) -> list[dict]:
             print(f"{agent:6} one device: this code runs at {then / this:.3f}x the speed of {args.baseline_ref} "
                   f"(median chunk {this:.4f} s against {then:.4f} s over {args.rounds} rounds)", flush=True)
     finally:
-        subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], capture_output=True)
+        if not given:
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], capture_output=True)
     return rows
 
 
@@ -183,7 +186,8 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="tiny sizes (CPU smoke run)")
     ap.add_argument("--set", action="append", default=[], metavar="PATH=VALUE", help="any config field, as train.py's")
     ap.add_argument("--baseline-ref", default=None, metavar="REF",
-                    help="one device: this code against commit REF's (a temporary git worktree)")
+                    help="one device: this code against commit REF's (a temporary git worktree), or "
+                         "against the jaxuav tree in directory REF")
     ap.add_argument("--rounds", type=int, default=3, help="with --baseline-ref: alternating runs of each")
     ap.add_argument("--json", default=None, help="write the rows here (under $OUT when set and relative)")
     ap.add_argument("--measure", default=None, help=argparse.SUPPRESS)  # one run on one device, for --baseline-ref
