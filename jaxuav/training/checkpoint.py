@@ -525,12 +525,14 @@ def _read_state(d: pathlib.Path, step: int, target: dict, state_args) -> dict:
 
 
 # Leaves of the saved state that runs of earlier versions did not have, each with the value
-# such a run had in effect (a counter of an ending it could not yet tell apart): a checkpoint
-# without them restores with these, so an older run evaluates and resumes. Any other leaf a
-# checkpoint lacks is a mismatch.
+# such a run had in effect (a counter of an ending it could not yet tell apart; every
+# obstacle in the corridor, before pools could park some): a checkpoint without them
+# restores with these, so an older run evaluates and resumes. Any other leaf a checkpoint
+# lacks is a mismatch.
 ADDED_LEAVES = {
     "['env'].info['episode'].non_finite": 0.0,
     "['env'].metrics['episode/non_finite']": 0.0,
+    "['env'].info['layout'].obstacle_present": True,
 }
 
 
