@@ -220,7 +220,7 @@ def test_jerk_leaves_out_the_partial_last_step_of_a_terminated_episode():
                      "episode/min_clearance": one(1.0), "episode/obstacles_passed": one(0), "episode/return": one(1)},
            "layouts": types.SimpleNamespace(obstacle_y=np.zeros((1, 0, 2), np.float32))}
     env1 = dataclasses.replace(sc.load("scenes/env1.toml"), obstacles=())
-    env = types.SimpleNamespace(decision_dt=0.2, world=types.SimpleNamespace(scene=env1))
+    env = types.SimpleNamespace(decision_dt=0.2, world=types.SimpleNamespace(scene=env1, is_pool=False))
     assert evaluate.summarize(rec, env)["mean_jerk_mps3"] == pytest.approx(0.0, abs=1e-4)
     truncated = {**rec, "truncation": np.array([[0, 0, 1, 0]], np.float32),  # a whole last decision
                  "final": {**rec["final"], "episode/success": one(0), "episode/timeout": one(1)}}

@@ -989,8 +989,8 @@ def test_tensorboard_and_wandb_get_the_config_every_curve_and_the_eval_frames(tm
     frame = np.arange(12, dtype=np.uint8).reshape(3, 4) * 20
     make_train = runner.make_train
 
-    def with_frame(cfg, env=None):  # a probe env has no camera: its evaluation is given a frame
-        tr = make_train(cfg, env)
+    def with_frame(cfg, env=None, **kw):  # a probe env has no camera: its evaluation is given a frame
+        tr = make_train(cfg, env, **kw)
         evaluate = tr.evaluate
         return dataclasses.replace(tr, evaluate=lambda actor, key: {**evaluate(actor, key), T.EVAL_FRAME: frame})
 
