@@ -34,6 +34,7 @@ FILE_SECONDS = {
     "test_smoke.py": 150,
     "test_config.py": 130,
     "test_flight.py": 130,
+    "test_sharding.py": 100,
     "test_robust.py": 90,
     "test_scene.py": 100,
     "test_pool.py": 40,
