@@ -102,7 +102,7 @@ from flax import struct
 from jaxuav.sim import camera as cam
 from jaxuav.fields import check, dynamic, section, static
 from jaxuav.sim import flight
-from jaxuav.sim.flight import flight_params
+from jaxuav.sim.flight import INTEGRATORS, flight_params
 from jaxuav.sim import randomize as rnd
 from jaxuav.sim import scene as sc
 from jaxuav.sim import sensors as sens
@@ -119,10 +119,14 @@ class EnvConfig:
 
     The physics (airframe, rotor, PID gains, time steps) is not configured here: it comes
     from the scene's world (`flight.flight_params`), or from `CorridorEnv(..., flight=...)`.
+    The integrator is, being a choice of speed against accuracy rather than of the drone.
     """
 
     obs: str = static("sensor", "'sensor' (state only, paper 5.1.1) or 'multimodal' (state + depth image, 5.1.2)")
     camera: cam.Camera = section(cam.Camera, "the forward depth camera (multimodal only)")
+    integrator: str = static("RK4", "MuJoCo integrator of the flight: 'RK4' (accurate: docs/DESIGN.md) or 'Euler' "
+                                    "(less accurate, one dynamics evaluation a substep instead of four: a program "
+                                    "that compiles faster)")
     max_steps: int = static(200, "decisions per episode before truncation (paper Table 3)")
     z_band: tuple[float, float] | None = static(None, "(z_min, z_max) altitude band; null: the corridor's floor to ceiling")
     attitude_limit: float = dynamic(float(np.deg2rad(60.0)), "tilt (rad) past which an episode terminates (loss of control)")
@@ -146,6 +150,8 @@ class EnvConfig:
         out = []
         if self.obs not in OBS_MODES:
             out.append(f"obs = {self.obs!r}: expected 'sensor' or 'multimodal'")
+        if self.integrator not in INTEGRATORS:
+            out.append(f"integrator = {self.integrator!r}: expected one of {', '.join(map(repr, INTEGRATORS))}")
         if self.max_steps < 1:
             out.append(f"max_steps = {self.max_steps}: expected >= 1")
         if not 0.0 <= self.spread_starts <= 1.0:
@@ -226,7 +232,8 @@ class CorridorEnv(Env):
             world = sc.load_world(sc.scene_path(scene_or_world))
         self.world = world
         self.config = config = EnvConfig() if config is None else config
-        self.flight = fp = flight_params(world) if flight is None else flight
+        # An explicit `flight` is taken whole, its integrator included.
+        self.flight = fp = flight_params(world, integrator=config.integrator) if flight is None else flight
         if encoder is not None and config.obs != "multimodal":
             raise ValueError(f"an image encoder needs env.obs = 'multimodal', not {config.obs!r}: only a "
                              "camera has frames to encode")
@@ -239,7 +246,8 @@ class CorridorEnv(Env):
     def replace_config(self, **changes) -> "CorridorEnv":
         """The same compiled world under an `EnvConfig` with `changes` (e.g. the training
         aid `spread_starts`), without compiling the scene again."""
-        return CorridorEnv(self.world, dataclasses.replace(self.config, **changes), self.flight, self.encoder)
+        fp = self.flight if "integrator" not in changes else self.flight.replace(integrator=changes["integrator"])
+        return CorridorEnv(self.world, dataclasses.replace(self.config, **changes), fp, self.encoder)
 
     # ------------------------------------------------------------------ brax Env API
 
