@@ -111,7 +111,7 @@ def test_the_replay_stores_the_experts_action_at_the_true_state_and_a_checkpoint
     scene = tmp_path / "short.toml"
     scene.write_text(SHORT_SCENE)
     cfg = C.preset("cpu", scene=str(scene), num_drones=2, total_steps=4, random_steps=0, replay_size=2 * 20,
-                   iters_per_chunk=1, demos=0, env=dict(max_steps=40, sensors=dict(pos_noise=0.5)),
+                   iters_per_chunk=1, demos=0, env=dict(max_steps=40, integrator="Euler", sensors=dict(pos_noise=0.5)),
                    net=dict(mlp_hidden=8), sac=dict(batch_size=4, grad_updates_per_step=0, n_step=1),
                    dagger=dict(weight=1.0, beta=1.0, plans_per_step=1))
     tr = T.make_train(cfg)

@@ -391,7 +391,7 @@ def test_an_agent_trained_on_latents_replays_them_not_frames(run, family):
     out, _, _ = run
     cfg = C.preset("cpu", scene=str(family), num_drones=2, total_steps=2 * 20, random_steps=8, replay_size=2 * 30,
                    iters_per_chunk=20, demos=0, encoder=str(out), net=dict(mlp_hidden=16),
-                   env=dict(obs="multimodal", camera=F.to_dict(TINY_CAMERA), max_steps=40),
+                   env=dict(obs="multimodal", camera=F.to_dict(TINY_CAMERA), max_steps=40, integrator="Euler"),
                    sac=dict(batch_size=8, n_step=3))
     trainer = T.make_train(cfg)
     assert trainer.eval_env.observation_size == {"state": (10 + TINY.latent,)}

@@ -96,9 +96,15 @@ def test_reward_two_obstacles_in_one_step_sum():
     assert passed == 2 and t[0] == pytest.approx(2 * (1 + 1 / 4) + 2 * (1 + 2 / 4))
 
 
+# The episode rules under test (termination, truncation, resets, guards) are the integrator's
+# business nowhere, and Euler's env step compiles faster than RK4's. The flight's accuracy
+# is tests/test_flight.py's.
+FAST = dict(integrator="Euler")
+
+
 @pytest.fixture(scope="module")
 def env1():
-    return E.CorridorEnv("scenes/env1.toml")
+    return E.CorridorEnv("scenes/env1.toml", E.EnvConfig(**FAST))
 
 
 def test_spaces_and_shapes(env1):
@@ -117,6 +123,17 @@ def test_spaces_and_shapes(env1):
 def test_bad_config():
     with pytest.raises(ValueError, match="obs"):
         E.EnvConfig(obs="rgb")
+    with pytest.raises(ValueError, match="integrator = 'Verlet'"):
+        E.EnvConfig(integrator="Verlet")
+
+
+def test_the_integrator_is_the_configs_unless_a_flight_is_given(env1):
+    assert E.CorridorEnv(env1.world).flight.integrator == "RK4"  # the default
+    assert env1.flight.integrator == "Euler"
+    assert env1.replace_config(integrator="RK4").flight.integrator == "RK4"
+    assert env1.replace_config(max_steps=3).flight is env1.flight
+    given = flight.flight_params(env1.world, integrator="RK4")
+    assert E.CorridorEnv(env1.world, E.EnvConfig(integrator="Euler"), given).flight is given
 
 
 @pytest.mark.slow
@@ -183,7 +200,7 @@ def test_collision_terminates_without_truncation(env1):
 
 @pytest.mark.slow
 def test_autoreset_fresh_start_and_layout():
-    env = E.AutoReset(E.CorridorEnv("scenes/random.toml", E.EnvConfig(max_steps=2)))
+    env = E.AutoReset(E.CorridorEnv("scenes/random.toml", E.EnvConfig(max_steps=2, **FAST)))
     s0 = env.reset(jax.random.PRNGKey(0))
     step = jax.jit(env.step)
     s1 = step(s0, jnp.zeros(3))
@@ -215,14 +232,14 @@ def test_autoreset_runs_a_wrapped_corridor_envs_own_step():
         def step(self, state, action):
             return self.env.step(state, action).replace(reward=jnp.float32(5.0))
 
-    env = E.AutoReset(Constant(E.CorridorEnv("scenes/env1.toml", E.EnvConfig(max_steps=4))))
+    env = E.AutoReset(Constant(E.CorridorEnv("scenes/env1.toml", E.EnvConfig(max_steps=4, **FAST))))
     reward = jax.jit(lambda k: env.step(env.reset(k), jnp.zeros(3)).reward)(jax.random.PRNGKey(0))
     assert float(reward) == 5.0
 
 
 @pytest.mark.slow
 def test_step_does_not_retrace_across_events():
-    env = E.AutoReset(E.CorridorEnv("scenes/env1.toml", E.EnvConfig(max_steps=4)))
+    env = E.AutoReset(E.CorridorEnv("scenes/env1.toml", E.EnvConfig(max_steps=4, **FAST)))
     traces = []
 
     def counted(s, a):

@@ -41,6 +41,8 @@ def outputs(tmp_path_factory):
     # (tests/test_train.py checks those; here they would only add the expert's compile). eval.py
     # on a GTrXL-SAC run (its memory carried through the rollout) is checked on tests/data/run_v1
     # in tests/test_config.py.
+    # Euler: nothing here checks the flight's accuracy, and every program with an env step in it
+    # compiles faster than with RK4.
     # A suite of two corridors, SHORT and TWO: the run evaluates on it beside its own scene
     # (SHORT again), and the expert flies it.
     suite = tmp / "suite"
@@ -49,7 +51,8 @@ def outputs(tmp_path_factory):
     (suite / "two.toml").write_text(TWO)
     (suite / "notes.md").write_text("not a scene: the suite is its .toml files")
     cfg = C.preset("cpu", scene=str(scene), num_drones=4, total_steps=4 * 20 * 2, random_steps=40, demos=0,
-                   replay_size=4 * 64, iters_per_chunk=20, eval_every=1, eval_episodes=4, env=dict(max_steps=40),
+                   replay_size=4 * 64, iters_per_chunk=20, eval_every=1, eval_episodes=4,
+                   env=dict(max_steps=40, integrator="Euler"),
                    net=dict(mlp_hidden=16), sac=dict(batch_size=8), eval_scenes=(str(suite),))
     runner.fit(cfg, tmp / "run")
     ev = _cli("eval")

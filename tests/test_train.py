@@ -39,12 +39,15 @@ def _strip(rows):
             for r in rows]
 
 
+# Chunks of 20 steps (4 chunks, an evaluation and a checkpoint every 2): a resume's exactness
+# shows in any length, and the runs are bound by their steps' time.
+SHORT_CHUNKS = dict(total_steps=8 * 20 * 4, iters_per_chunk=20)
 RESUME_CASES = {
-    "mlp": (dict(), OneStep),
-    # 3-step episodes against 40-step chunks: the checkpoint falls inside episodes, so the
+    "mlp": (SHORT_CHUNKS, OneStep),
+    # 3-step episodes against 20-step chunks: the checkpoint falls inside episodes, so the
     # actor's carried memory and the env's state mid-episode must come back exactly.
-    "gtrxl": (dict(net=dict(arch="gtrxl", gtrxl=dict(d_model=16, num_layers=1, num_heads=2)), env=dict(max_steps=8)),
-              lambda: Recall(2)),
+    "gtrxl": (dict(SHORT_CHUNKS, net=dict(arch="gtrxl", gtrxl=dict(d_model=16, num_layers=1, num_heads=2)),
+                   env=dict(max_steps=8)), lambda: Recall(2)),
 }
 
 
@@ -887,7 +890,7 @@ def test_demonstrations_are_expert_flights_beside_an_unchanged_run(tmp_path):
     scene = tmp_path / "short.toml"
     scene.write_text(SHORT_SCENE)
     small = dict(scene=str(scene), num_drones=2, total_steps=2 * 30, random_steps=8, replay_size=2 * 30,
-                 iters_per_chunk=30, env=dict(max_steps=40), net=dict(mlp_hidden=16),
+                 iters_per_chunk=30, env=dict(max_steps=40, integrator="Euler"), net=dict(mlp_hidden=16),
                  sac=dict(batch_size=8, grad_updates_per_step=1, n_step=3))
     with_demos = T.make_train(C.preset("cpu", demos=3, **small))
     without = T.make_train(C.preset("cpu", demos=0, **small))
