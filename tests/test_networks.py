@@ -10,9 +10,12 @@ import pytest
 from jaxuav.agents import networks as N
 from jaxuav.agents.gtrxl import GTrXLConfig
 
-# These tests are bound by XLA:CPU compile time; optimisation level 0 compiles about a third
-# faster and changes results only at float-rounding level.
+# Most of these tests are bound by XLA:CPU compile time; optimisation level 0 compiles about a
+# third faster and changes results only at float-rounding level. The CNN's backward passes are
+# bound by their run instead, which level 0 doubles: those programs take XLA's default level 2
+# (the gradient tests on images: 43 s -> 29 s and 35 s -> 24 s on the 2-core CPU).
 _jit = functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0})
+_jit_run = functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 2})
 
 # The CNN's smallest accepted image (128 x 128 -> 4 features) keeps CPU tests fast.
 SMALL_HW = (N.CNN_MIN_SIDE, N.CNN_MIN_SIDE)
@@ -390,7 +393,7 @@ def _sac_shaped_grads(nets, actor_params, critic_params, obs_mode):
         assert q.shape == (B, 2, T_GRAD)
         return jnp.mean((q - targets) ** 2)
 
-    @_jit
+    @(_jit_run if obs_mode == "multimodal" else _jit)
     def grads(actor_params, critic_params, obs, act, first, keys, targets):
         return (
             jax.grad(actor_loss)(actor_params, critic_params, obs, act, first, keys),
@@ -461,8 +464,8 @@ def test_shared_critic_cnn_equals_twins_with_equal_cnns(agent):
             jnp.sin(nets.critic_two_stream(params, obs, act, policy_act, first)))
 
     assert jax.eval_shape(shared_nets.critic_window, shared, obs, act, first).shape == (N.NUM_CRITICS, T_GRAD)
-    q_shared, g_shared = _jit(jax.value_and_grad(lambda p: q_sum(shared_nets, p)))(shared)
-    q_own, g_own = _jit(jax.value_and_grad(lambda p: q_sum(own_nets, p)))(own)
+    q_shared, g_shared = _jit_run(jax.value_and_grad(lambda p: q_sum(shared_nets, p)))(shared)
+    q_own, g_own = _jit_run(jax.value_and_grad(lambda p: q_sum(own_nets, p)))(own)
     np.testing.assert_allclose(q_shared, q_own, rtol=1e-5)
     # The shared CNN learns from both twins: its gradient is the sum of the two own CNNs'.
     own_cnn = _cnn_parent(agent, g_own)["cnn"]
