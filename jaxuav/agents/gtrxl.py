@@ -7,6 +7,10 @@ One set of parameters, three ways to run it:
   attended from t onward.
 - ``GTrXL.step(x [d], first [], memory) -> ([d], memory)`` -- the *step path*, for acting one
   decision at a time with a carried ``Memory`` (``init_memory`` makes an empty one).
+- ``GTrXL.window_from(x [T, d], first [T], memory) -> [T, d]`` -- the window path after a
+  carried ``Memory``: what T calls of the step path from ``memory`` give, in one pass with
+  gradients through every step of the window (GTrXL-PPO replays a rollout this way from the
+  memory its actor held at the rollout's start; the memory itself stays stop-gradient).
 - ``GTrXL.two_stream(x [T, d], xq [T, d], first [T]) -> ([T, d], [T, d])`` -- context stream
   (identical to the window path over ``x``) and query stream: query output t is what the window
   path would give at t if token t were replaced by ``xq[t]`` while tokens < t stay from ``x``
@@ -138,6 +142,24 @@ def window_mask(first: jax.Array, mem_len: int) -> tuple[jax.Array, np.ndarray]:
     segment = jnp.cumsum(jnp.asarray(first, bool).astype(jnp.int32))
     same_episode = segment[:, None] == segment[None, :]
     return jnp.asarray(in_window) & same_episode, np.clip(dist, 0, mem_len)
+
+
+def memory_window_mask(first: jax.Array, valid: jax.Array, mem_len: int) -> tuple[jax.Array, np.ndarray]:
+    """Attention pattern of ``window_from`` over the keys [memory (mem_len), window (T)].
+
+    Memory slot j (oldest first) lies mem_len - j steps before the window's first step, so
+    query t sees it at distance t + mem_len - j: iff that is <= mem_len, the slot is
+    ``valid`` and no episode starts in [0, t] (the step path forgets its memory at a
+    ``first``). Window keys follow ``window_mask``. Shapes [T, mem_len + T].
+    """
+    num_steps = first.shape[0]
+    win_allowed, win_dist = window_mask(first, mem_len)
+    steps, slots = np.arange(num_steps)[:, None], np.arange(mem_len)[None, :]
+    mem_dist = steps + mem_len - slots
+    no_start = jnp.cumsum(jnp.asarray(first, bool).astype(jnp.int32)) == 0
+    mem_allowed = jnp.asarray(mem_dist <= mem_len) & jnp.asarray(valid, bool)[None, :] & no_start[:, None]
+    allowed = jnp.concatenate([mem_allowed, win_allowed], axis=1)
+    return allowed, np.concatenate([np.clip(mem_dist, 0, mem_len), win_dist], axis=1)
 
 
 def two_stream_mask(first: jax.Array, mem_len: int) -> tuple[jax.Array, np.ndarray]:
@@ -355,6 +377,21 @@ class GTrXL(nn.Module):
         )
         return e[0], new_memory
 
+    def window_from(self, x, first, memory: Memory):
+        """Window path after ``memory``: x [T, d], first [T] -> [T, d], equal to T steps of
+        ``step`` from ``memory`` (each layer attends its stop-gradient memory tokens and the
+        window's own inputs, ``memory_window_mask``)."""
+        allowed, dist = memory_window_mask(first, memory.valid, self.mem_len)
+
+        def body(e, layer_in):
+            params, tokens = layer_in
+            past = jax.lax.stop_gradient(tokens).astype(jnp.float32)
+            out = self._run(params, e, jnp.concatenate([past, e], axis=0), allowed, dist)
+            return out, None
+
+        e, _ = self._over_layers(body, x.astype(jnp.float32), (self.layers, memory.tokens))
+        return e
+
     def two_stream(self, x, xq, first):
         """Two-stream path: context x [T, d], query tokens xq [T, d], first [T] ->
         (context output [T, d] == window path over x, query output [T, d]).
@@ -380,6 +417,7 @@ __all__ = [
     "Memory",
     "RelMultiHeadAttention",
     "init_memory",
+    "memory_window_mask",
     "sinusoid_embedding",
     "two_stream_mask",
     "window_mask",
