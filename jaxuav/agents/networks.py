@@ -9,6 +9,8 @@ Build everything through one factory::
     actor_init(key, obs_window) -> actor_params
     actor_window(actor_params, obs_window, first) -> (mean [T, A], log_std [T, A])
     actor_step(actor_params, obs, first, memory) -> ((mean [A], log_std [A]), memory)
+    actor_window_from(actor_params, obs_window, first, memory) -> (mean [T, A], log_std [T, A])
+        (T actor_steps from memory in one pass: PPO replays a rollout with it)
     actor_init_memory() -> memory
     critic_init(key, obs_window, act_window) -> critic_params        (both twins, leading axis 2;
         with share_critic_cnn, {'cnn': the shared CNN's, 'twin': the twins' with axis 2})
@@ -20,6 +22,9 @@ Build everything through one factory::
         (share_critic_cnn only, else None; every actor and critic function takes either form)
     sync_actor_cnn(actor_params, critic_params) -> actor_params with the critics' CNN
         (actor_reads_critic_cnn only, else None)
+
+PPO's state-value network V(s) (`make_value_network`) has the actor's encoder design and
+signatures, with parameters and a memory of its own.
 
 Shapes. An observation is a dict ``{'state': f32[10]}`` (sensor: ``image_hw`` None) or
 ``{'state': f32[10], 'image': uint8[H, W]}`` (multimodal, H x W = ``image_hw``; grayscale,
@@ -434,6 +439,36 @@ class GTrXLActor(nn.Module):
         y, memory = self.core.step(self.encoder(obs), first, memory)
         return _gaussian_head(self.config, self.head(y)), memory
 
+    def window_from(self, obs, first, memory):
+        return _gaussian_head(self.config, self.head(self.core.window_from(self.encoder(obs), first, memory)))
+
+
+class GTrXLValue(nn.Module):
+    """GTrXL-PPO's state-value network V(s): the actor's encoder design (Table 1 / 5.1.1) ->
+    GTrXL layers -> FC 48 -> 1, with parameters and a memory of its own (paper 5.1: the PPO
+    critic takes the state alone)."""
+
+    config: NetworkSpec
+
+    def setup(self):
+        cfg = self.config
+        self.encoder = ActorEncoder(cfg)
+        self.core = cfg.gtrxl()
+        self.head = nn.Dense(1, dtype=HEAD_DTYPE)
+
+    def _v(self, y):
+        return self.head(y)[..., 0].astype(jnp.float32)
+
+    def __call__(self, obs, first):
+        return self._v(self.core(self.encoder(obs), first))
+
+    def step(self, obs, first, memory):
+        y, memory = self.core.step(self.encoder(obs), first, memory)
+        return self._v(y), memory
+
+    def window_from(self, obs, first, memory):
+        return self._v(self.core.window_from(self.encoder(obs), first, memory))
+
 
 class GTrXLCritic(nn.Module):
     """One GTrXL-SAC critic (Table 2 / 5.1.1 -> 4 GTrXL layers -> FC 48 -> 1)."""
@@ -492,6 +527,31 @@ class MLPActor(nn.Module):
 
     def step(self, obs, first, memory):
         return self(obs, first), memory
+
+    def window_from(self, obs, first, memory):
+        return self(obs, first)
+
+
+class MLPValue(nn.Module):
+    """The MLP baseline's V(s) (the paper's PPO): [CNN ++] state -> 3 x FC hidden ReLU -> FC 1,
+    the MLP critic's four FC layers without the action."""
+
+    config: NetworkSpec
+
+    @nn.compact
+    def __call__(self, obs, first):
+        del first
+        cfg = self.config
+        x = _mlp_features(cfg, obs)
+        for index in range(3):
+            x = nn.relu(nn.Dense(cfg.net.mlp_hidden, dtype=cfg.compute_dtype, name=f"fc_{index}")(x))
+        return nn.Dense(1, dtype=HEAD_DTYPE, name="head")(x)[..., 0].astype(jnp.float32)
+
+    def step(self, obs, first, memory):
+        return self(obs, first), memory
+
+    def window_from(self, obs, first, memory):
+        return self(obs, first)
 
 
 class MLPCritic(nn.Module):
@@ -568,6 +628,9 @@ class Networks:
     # Every output at a record reads that record alone (the MLP): a loss may run the networks
     # on the records it needs instead of the whole window.
     memoryless: bool = False
+    # (actor_params, obs_window, first, memory) -> (mean, log_std) [T, A]: the window path
+    # after a carried memory, equal to T actor_steps from it (the MLP ignores the memory).
+    actor_window_from: Callable[..., Any] | None = None
 
 
 NUM_CRITICS = 2
@@ -600,6 +663,9 @@ def make_networks(config: NetworkSpec) -> Networks:
 
     def actor_step(params, obs, first, memory):
         return actor.apply(params, obs, jnp.asarray(first, bool), memory, method="step")
+
+    def actor_window_from(params, obs_window, first, memory):
+        return actor.apply(params, obs_window, jnp.asarray(first, bool), memory, method="window_from")
 
     def twin_init(key, obs_window, act_window):
         first = _init_first(obs_window)
@@ -666,6 +732,50 @@ def make_networks(config: NetworkSpec) -> Networks:
         critic_features=critic_features,
         sync_actor_cnn=sync_actor_cnn if config.net.actor_reads_critic_cnn else None,
         memoryless=config.net.arch == "mlp",
+        actor_window_from=actor_window_from,
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class ValueNetwork:
+    """PPO's state-value network V(s) as pure functions, with the actor's signatures:
+
+        init(key, obs_window) -> params
+        window(params, obs_window, first) -> v [T]
+        step(params, obs, first, memory) -> (v [], memory)
+        window_from(params, obs_window, first, memory) -> v [T]   (T steps from memory)
+        init_memory() -> memory                                  (the GTrXL's, or ())
+    """
+
+    init: Callable[..., Any]
+    window: Callable[..., Any]
+    step: Callable[..., Any]
+    window_from: Callable[..., Any]
+    init_memory: Callable[[], Any]
+
+
+def make_value_network(config: NetworkSpec) -> ValueNetwork:
+    """V(s) for ``config``: `GTrXLValue` or `MLPValue`, beside `make_networks`' actor."""
+    if config.net.arch == "gtrxl":
+        module = GTrXLValue(config)
+
+        def init_memory():
+            return gtrxl.init_memory(config.net.gtrxl, config.mem_len)
+
+    else:
+        module = MLPValue(config)
+
+        def init_memory():
+            return ()
+
+    return ValueNetwork(
+        init=lambda key, obs_window: module.init(key, obs_window, _init_first(obs_window)),
+        window=lambda params, obs_window, first: module.apply(params, obs_window, jnp.asarray(first, bool)),
+        step=lambda params, obs, first, memory: module.apply(params, obs, jnp.asarray(first, bool), memory,
+                                                            method="step"),
+        window_from=lambda params, obs_window, first, memory: module.apply(
+            params, obs_window, jnp.asarray(first, bool), memory, method="window_from"),
+        init_memory=init_memory,
     )
 
 
@@ -701,9 +811,11 @@ __all__ = [
     "NetworkConfig",
     "NetworkSpec",
     "Networks",
+    "ValueNetwork",
     "cnn_feature_count",
     "cnn_output_shape",
     "deterministic_action",
     "make_networks",
+    "make_value_network",
     "sample_action",
 ]
