@@ -7,6 +7,7 @@
       net:  NetworkConfig          agents/networks.py: which agent, how its CNN runs
         gtrxl: GTrXLConfig         agents/gtrxl.py: the GTrXL's sizes
       sac:  SACConfig              agents/sac.py: eqs. 12-16, Table 4
+      ppo:  PPOConfig              agents/ppo.py: Table 3 (algo = 'ppo')
       dagger: DaggerConfig         training/dagger.py: the expert labels the states flown (DAgger)
 
 Each section is a frozen dataclass declared beside the code that reads it; every field is
@@ -27,6 +28,9 @@ Presets:
             step, not 4; three seeds of three reached 90% within 5 minutes
     gpu_images  the gpu recipe, multimodal 144 x 256: 256 drones, batch 32, replay 300,000,
             one-step targets, one CNN for both twin critics
+    cpu_ppo MLP-PPO (`--set algo=ppo` on the CPU; `--agent gtrxl` for GTrXL-PPO), Table 3's
+            coefficients, 64 drones
+    gpu_ppo PPO at the gpu preset's drone count (`--set algo=ppo` on a GPU backend)
     paper   Table 4 as written (lr 6e-4, replay 100,000, batch 256, 1,000 random steps)
     paper_images  multimodal 144 x 256; lr 1e-4 with exponential decay (paper 5.2)
 
@@ -43,18 +47,22 @@ from typing import Any
 
 from jaxuav import fields as F
 from jaxuav.agents.networks import CNN_MIN_SIDE, NetworkConfig, NetworkSpec
+from jaxuav.agents.ppo import PPOConfig
 from jaxuav.agents.sac import SACConfig
 from jaxuav.envs.corridor import EnvConfig
 from jaxuav.fields import ConfigError, section, static
 from jaxuav.training.dagger import DaggerConfig
 
 SCHEMA = 2
+ALGOS = ("sac", "ppo")
 
 
 @dataclass(frozen=True)
 class TrainConfig:
     """A training run (paper Algorithm 1, Table 4): the run's own fields and its sections."""
 
+    # With net.arch the paper's four agents: SAC, GTrXL-SAC, PPO and GTrXL-PPO.
+    algo: str = static("sac", "'sac' (paper 3.3, Table 4) or 'ppo' (the paper's on-policy baseline, Table 3)")
     scene: str = static("scenes/env1.toml", "scene TOML file (a path, or a name in scenes/)")
     seed: int = static(0, "seed of everything: same seed, same results")
     num_drones: int = static(16, "drones stepped in parallel, each in its own world")
@@ -84,7 +92,8 @@ class TrainConfig:
                                        "end-to-end CNN")
     env: EnvConfig = section(EnvConfig, "the environment")
     net: NetworkConfig = section(NetworkConfig, "the actor and critic networks")
-    sac: SACConfig = section(SACConfig, "soft actor-critic")
+    sac: SACConfig = section(SACConfig, "soft actor-critic (algo = 'sac')")
+    ppo: PPOConfig = section(PPOConfig, "proximal policy optimisation (algo = 'ppo')")
     dagger: DaggerConfig = section(DaggerConfig, "DAgger: the scripted expert labels the states flown")
 
     def __post_init__(self):
@@ -104,6 +113,8 @@ class TrainConfig:
         # the evaluation's key is seed + 1,000,003 (training.runner): 2**31 leaves room for both.
         if not 0 <= self.seed < 2**31:
             out.append(f"seed = {self.seed}: expected an integer in [0, 2**31)")
+        if self.algo not in ALGOS:
+            out.append(f"algo = {self.algo!r}: expected 'sac' or 'ppo'")
         if out:
             return out
         multimodal = self.env.obs == "multimodal"
@@ -120,16 +131,18 @@ class TrainConfig:
         if self.net.share_critic_cnn and not multimodal and self.encoder is None:
             out.append(f"net.share_critic_cnn = true with env.obs = {self.env.obs!r}: only the multimodal "
                        "critics have a CNN to share (set net.share_critic_cnn = false)")
+        if self.best_on not in ("scene", "eval_scenes"):
+            out.append(f"best_on = {self.best_on!r}: expected 'scene' or 'eval_scenes'")
+        elif self.best_on == "eval_scenes" and not self.eval_scenes:
+            out.append("best_on = 'eval_scenes' with no eval_scenes: name the scenes to choose the best checkpoint on")
+        if self.algo == "ppo":
+            return out + self._ppo_problems()  # SAC's fields below are not read
         if self.sac.burn_in > 0 and self.net.arch != "gtrxl":
             out.append(f"sac.burn_in = {self.sac.burn_in}: only the GTrXL agent has a history to burn in "
                        f"(net.arch = {self.net.arch!r}); use 0")
         if self.dagger.imitation_only and self.net.actor_reads_critic_cnn:
             out.append("dagger.rl = false with net.actor_reads_critic_cnn = true: pure imitation trains no critic, "
                        "so the CNN the actor reads would stay at its initialisation (set one of them otherwise)")
-        if self.best_on not in ("scene", "eval_scenes"):
-            out.append(f"best_on = {self.best_on!r}: expected 'scene' or 'eval_scenes'")
-        elif self.best_on == "eval_scenes" and not self.eval_scenes:
-            out.append("best_on = 'eval_scenes' with no eval_scenes: name the scenes to choose the best checkpoint on")
         if self.demos and not 0.0 < self.demo_ratio < 1.0:
             out.append(f"demo_ratio = {self.demo_ratio}: expected in (0, 1), a share of each batch beside "
                        "online data")
@@ -152,6 +165,34 @@ class TrainConfig:
                        f"transitions (replay_size = {self.replay_size})")
         return out
 
+    def _ppo_problems(self) -> list[str]:
+        """What PPO (agents/ppo.py, training/ppo_program.py) cannot run: SAC's replay-side
+        aids, its critics' options, and sizes that do not split into whole rollouts and
+        minibatches."""
+        out = []
+        refused = (
+            ("demos", self.demos, self.demos > 0, "demonstrations fill SAC's replay; PPO learns from its own "
+                                                  "rollouts (set demos = 0)"),
+            ("dagger.weight", self.dagger.weight, self.dagger.on, "DAgger's labels train SAC's actor (set "
+                                                                  "dagger.weight = 0)"),
+            ("net.share_critic_cnn", "true", self.net.share_critic_cnn, "PPO has no twin critics to share a CNN"),
+            ("net.actor_reads_critic_cnn", "true", self.net.actor_reads_critic_cnn, "PPO has no twin critics' CNN"),
+            ("net.critic_layer_norm", "true", self.net.critic_layer_norm, "it is the Q critics' option; PPO's "
+                                                                          "value network has none"),
+        )
+        out += [f"{name} = {value} with algo = 'ppo': {why}" for name, value, bad, why in refused if bad]
+        t, rollout = self.ppo.rollout_steps, self.ppo.rollout_steps * self.num_drones
+        if self.iters_per_chunk % t:
+            out.append(f"iters_per_chunk = {self.iters_per_chunk}: expected a multiple of ppo.rollout_steps = {t} "
+                       "(a chunk is whole PPO iterations)")
+        if rollout % self.ppo.batch_size:
+            out.append(f"ppo.batch_size = {self.ppo.batch_size}: expected a divisor of the rollout's "
+                       f"ppo.rollout_steps x num_drones = {rollout} transitions")
+        elif self.net.arch == "gtrxl" and self.ppo.batch_size % t:
+            out.append(f"ppo.batch_size = {self.ppo.batch_size}: expected a multiple of ppo.rollout_steps = {t} "
+                       "(GTrXL-PPO replays whole rollouts of drones from their memories)")
+        return out
+
 
 @dataclass(frozen=True)
 class Derived:
@@ -165,14 +206,16 @@ class Derived:
     chunks: int  # jitted chunks of the whole run
     demo_batch: int  # windows of each batch drawn from the demonstrations (0 without)
     network: NetworkSpec  # the networks' shapes
+    ppo_minibatches: int = 0  # PPO: minibatches of each epoch over a rollout (0 with SAC)
 
 
 def derive(cfg: TrainConfig, observation_size=None, action_size: int = 3) -> Derived:
     """The derived sizes of a run, in one place. `observation_size` is the env's (an int or a
     dict with 'state' and, for a camera, 'image'); by default the corridor env's for `cfg.env`.
 
-    The GTrXL's memory length is the SAC window eta (paper 5.1: both 16), its feed-forward
-    width 4 d_model (the usual Transformer ratio; the paper does not give it)."""
+    The GTrXL's memory length is the SAC window eta (paper 5.1: both 16), or with PPO
+    `ppo.memory`; its feed-forward width 4 d_model (the usual Transformer ratio; the paper
+    does not give it)."""
     window = cfg.sac.window if cfg.net.arch == "gtrxl" else 1
     sequence_length = cfg.sac.burn_in + window + cfg.sac.n_step
     chunk = cfg.iters_per_chunk * cfg.num_drones
@@ -184,7 +227,8 @@ def derive(cfg: TrainConfig, observation_size=None, action_size: int = 3) -> Der
     else:
         image = observation_size.get("image") if isinstance(observation_size, dict) else None
         image_hw = tuple(image) if image is not None else None
-    network = NetworkSpec(net=cfg.net, image_hw=image_hw, mem_len=cfg.sac.window,
+    mem_len = cfg.ppo.memory if cfg.algo == "ppo" else cfg.sac.window
+    network = NetworkSpec(net=cfg.net, image_hw=image_hw, mem_len=mem_len,
                           ff_dim=4 * cfg.net.gtrxl.d_model, action_dim=action_size)
     return Derived(
         window=window,
@@ -195,6 +239,7 @@ def derive(cfg: TrainConfig, observation_size=None, action_size: int = 3) -> Der
         chunks=iterations // cfg.iters_per_chunk,
         demo_batch=round(cfg.demo_ratio * cfg.sac.batch_size) if cfg.demos else 0,
         network=network,
+        ppo_minibatches=cfg.ppo.rollout_steps * cfg.num_drones // cfg.ppo.batch_size if cfg.algo == "ppo" else 0,
     )
 
 
@@ -220,6 +265,11 @@ _CPU_GTRXL = dict(
     iters_per_chunk=50, eval_every=5, eval_episodes=16,
     sac=dict(batch_size=64, window=8, grad_updates_per_step=1, learning_rate=6e-4, reward_scale=10.0,
              n_step=10),
+)
+
+_CPU_PPO = dict(
+    algo="ppo", num_drones=64, total_steps=81_920, iters_per_chunk=64, eval_every=5, eval_episodes=16,
+    net=dict(arch="mlp"), ppo=dict(rollout_steps=64, batch_size=256, epochs=4),
 )
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -260,6 +310,14 @@ PRESETS: dict[str, dict[str, Any]] = {
         env=dict(obs="multimodal", spread_starts=0.5), net=dict(share_critic_cnn=True),
         sac=dict(batch_size=32, window=16, grad_updates_per_step=4, reward_scale=10.0, n_step=1),
     ),
+    # MLP-PPO on the CPU (`--set algo=ppo`; `--agent gtrxl` for GTrXL-PPO): Table 3's
+    # coefficients, 64 drones flying rollouts of 64 decisions, one PPO iteration a chunk.
+    "cpu_ppo": _CPU_PPO,
+    # PPO at the gpu preset's 1,024 drones, minibatches of 16 rollouts of 64 (Table 3's 256
+    # transitions would be 256 gradient steps an epoch): sized by arithmetic, not yet measured.
+    "gpu_ppo": F.merge(_CPU_PPO, dict(
+        num_drones=1024, total_steps=4_000_000, iters_per_chunk=64, eval_every=2, eval_episodes=64,
+        ppo=dict(batch_size=4096))),
     "paper": dict(
         num_drones=1, total_steps=200_000, random_steps=1_000, replay_size=100_000,
         iters_per_chunk=200, eval_every=10, eval_episodes=8,
@@ -283,15 +341,32 @@ def preset(name: str = "cpu", **overrides) -> TrainConfig:
     return F.build(TrainConfig, merged)
 
 
-def default_preset(backend: str, obs: str | None = None, arch: str | None = None) -> str:
+def default_preset(backend: str, obs: str | None = None, arch: str | None = None, algo: str | None = None) -> str:
     """The preset a run takes when none is named: on the CPU, cpu (sensor, MLP-SAC) or
     cpu_gtrxl (GTrXL-SAC, or a camera); on a GPU backend gpu_images (multimodal), gpu_mlp
-    (sensor, MLP-SAC) or gpu (sensor, GTrXL-SAC)."""
+    (sensor, MLP-SAC) or gpu (sensor, GTrXL-SAC). With algo 'ppo', cpu_ppo or gpu_ppo."""
+    if algo == "ppo":
+        return "gpu_ppo" if backend == "gpu" else "cpu_ppo"
     if backend != "gpu":
         return "cpu_gtrxl" if arch == "gtrxl" or obs == "multimodal" else "cpu"
     if obs == "multimodal":
         return "gpu_images"
     return "gpu_mlp" if arch == "mlp" else "gpu"
+
+
+def assigned(assignments: list[str], path: str):
+    """The value the last `path=value` of `assignments` (`--set`) gives `path`, parsed as
+    `override` parses it; None where none names it. For choosing a preset before the
+    overrides are applied to it."""
+    value = None
+    for a in assignments:
+        key, _, raw = a.partition("=")
+        if key == path:
+            try:
+                value = json.loads(raw)
+            except json.JSONDecodeError:
+                value = raw
+    return value
 
 
 def to_dict(cfg: TrainConfig) -> dict:
