@@ -30,7 +30,7 @@ from jaxuav.envs.corridor import CorridorEnv
 from jaxuav.training import checkpoint as ckpt
 from jaxuav.training.config import TrainConfig, derive
 
-ACTOR = "['sac'].actor"  # the actor's key path in a checkpoint's saved state
+ACTOR = "['sac'].actor"  # the actor's key path in a SAC checkpoint's saved state (`ckpt.actor_path`)
 _KEY = jax.ShapeDtypeStruct((2,), jnp.uint32)  # a PRNG key's shape: abstract inits need no real one
 
 
@@ -108,7 +108,7 @@ def load(checkpoint, which: str = "best") -> Policy:
     nets, abstract = _networks(cfg, obs, env.action_size)
     # From the training state, checked whole against its checksums, for checkpoints of every
     # version alike (`load_policy` reads the policy item alone).
-    actor, meta = ckpt.restore_part(step_dir, ACTOR, abstract)
+    actor, meta = ckpt.restore_part(step_dir, ckpt.actor_path(cfg), abstract)
     return Policy(config=cfg, nets=nets, actor=actor, env=env, scene=scene, meta=meta, step_dir=step_dir)
 
 

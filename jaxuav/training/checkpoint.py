@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import contextlib
+import dataclasses
 import hashlib
 import json
 import logging
@@ -57,7 +58,7 @@ AUTO_REPLAY_BYTES = 64 * 2**20
 
 def replay_bytes(ts) -> int:
     """Bytes of a TrainState's replay (concrete or from `jax.eval_shape`)."""
-    return sum(math.prod(x.shape) * jnp.dtype(x.dtype).itemsize for x in jax.tree.leaves(ts.replay))
+    return sum(math.prod(x.shape) * jnp.dtype(x.dtype).itemsize for x in jax.tree.leaves(getattr(ts, "replay", None)))
 
 
 def includes_replay(cfg, ts) -> bool:
@@ -72,8 +73,11 @@ def includes_replay(cfg, ts) -> bool:
 
 
 def state_tree(ts, include_replay: bool) -> dict:
-    """The saved pytree of a TrainState."""
-    tree = {"sac": ts.sac, "env": ts.env, "memory": ts.memory, "key": ts.key,
+    """The saved pytree of a TrainState: the learner's state under its `AGENT` key ('sac',
+    or 'ppo' for `ppo_program.PPOTrainState`, which has no replay and is saved whole)."""
+    if not hasattr(ts, "replay"):
+        return {f.name: getattr(ts, f.name) for f in dataclasses.fields(ts)}
+    tree = {ts.AGENT: getattr(ts, ts.AGENT), "env": ts.env, "memory": ts.memory, "key": ts.key,
             "iteration": ts.iteration, "env_steps": ts.env_steps}
     if ts.teacher is not None:
         # DAgger's plans (training/dagger.py), of the layouts the saved env states fly: only a
@@ -90,7 +94,13 @@ POLICY_FORMAT = 1  # of `policy_meta`'s record
 
 def policy_tree(ts) -> dict:
     """The `policy` item of a TrainState: `{'actor': the actor's parameters}`, nested."""
-    return {"actor": ts.sac.actor}
+    return {"actor": ts.actor}
+
+
+def actor_path(cfg) -> str:
+    """The actor's key path in a checkpoint's saved state (`state_tree`): `['sac'].actor`, or
+    `['ppo'].actor` for a PPO run."""
+    return f"['{cfg.algo}'].actor"
 
 
 UNIT_ACTIONS = "[-1, 1], times v_max m/s"  # the units of `EnvConfig.unit_actions`' actions

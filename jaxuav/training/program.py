@@ -3,10 +3,11 @@
     trainer = make_train(config, devices=0)  # builds env, networks, SAC, the mesh; nothing compiled yet
     state = trainer.init(key)               # TrainState: SAC + env + actor memory + replay
     state, metrics = trainer.run_chunk(state)
-    eval_metrics = trainer.evaluate(state.sac.actor, key)
+    eval_metrics = trainer.evaluate(state.actor, key)
 
 The host loop around it (metrics, evaluation schedule, checkpoints, signals) is
-`training.runner.fit`.
+`training.runner.fit`. PPO (`algo = 'ppo'`) has a program of its own with the same `Trainer`,
+`training.ppo_program`.
 
 Jit nesting (the one place it is written down):
 
@@ -61,7 +62,7 @@ import concurrent.futures
 import dataclasses
 import os
 import pathlib
-from typing import Any, Callable
+from typing import Any, Callable, ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -110,6 +111,8 @@ class DictObs(Wrapper):
 
 @struct.dataclass
 class TrainState:
+    # The key of the learner's state in a checkpoint (`checkpoint.state_tree`): ['sac'].actor.
+    AGENT: ClassVar[str] = "sac"
     sac: S.SACState
     env: State  # batched over drones
     memory: Any  # actor memory, batched over drones
@@ -119,6 +122,11 @@ class TrainState:
     iteration: jax.Array
     env_steps: jax.Array
     teacher: DG.Plans | None = None  # DAgger's expert plans, one per drone (training/dagger.py)
+
+    @property
+    def actor(self):
+        """The actor's parameters: what evaluation flies and checkpoints keep as the policy."""
+        return self.sac.actor
 
 
 @dataclasses.dataclass(frozen=True)
@@ -219,8 +227,13 @@ def make_train(config: TrainConfig, env: Env | None = None, devices: int = 0) ->
     """Build the pure functions of training; `env` defaults to the config's corridor (any
     brax Env with a dict or array observation will do). The drones are split over the first
     `devices` devices (0: all, `sharding.make_mesh`); a drone count that does not divide over
-    them is refused (ConfigError)."""
+    them is refused (ConfigError). A config with `algo = 'ppo'` gets
+    `training.ppo_program`'s trainer, of the same interface."""
     cfg = config
+    if cfg.algo == "ppo":
+        # Imported here: ppo_program builds on this module's env, evaluation and Trainer.
+        from jaxuav.training import ppo_program
+        return ppo_program.make_train(cfg, env, devices)
     mesh = SH.make_mesh(devices)
     refused = SH.refusal(cfg.num_drones, mesh.size)
     if refused:

@@ -197,7 +197,7 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
         if enc is not None and say is not None:
             say(f"encoder: {enc.source}, frozen; the agent reads its {enc.latent}-value latent of each "
                 f"{enc.camera.height} x {enc.camera.width} frame ({enc.config.target} target) beside the state")
-        if ts.demos is not None and say is not None:
+        if getattr(ts, "demos", None) is not None and say is not None:
             say(demos_line(ts.demos, trainer.sizes.demo_batch, cfg.sac.batch_size))
         with_replay = ckpt.includes_replay(cfg, ts)
         metrics_path = out / "metrics.jsonl"
@@ -274,14 +274,14 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
                     row = {"chunk": c, "env_steps": env_steps, **m, "time/chunk_s": now - t_chunk}
                     meta = frame = None
                     if (c + 1) % cfg.eval_every == 0 or c == n_chunks - 1 or stopped:
-                        e = dict(jax.device_get(trainer.evaluate(ts.sac.actor, _eval_key(cfg, c))))
+                        e = dict(jax.device_get(trainer.evaluate(ts.actor, _eval_key(cfg, c))))
                         frame = e.pop(EVAL_FRAME, None)
                         e = {k: float(v) for k, v in e.items()}
                         if e.get("eval/success_rate") == 0.0:
                             e.pop("eval/time_to_goal", None)
                         if evaluate_scenes is not None:
                             t_scenes = time.perf_counter()
-                            e.update(evaluate_scenes(ts.sac.actor, _eval_key(cfg, c)))
+                            e.update(evaluate_scenes(ts.actor, _eval_key(cfg, c)))
                             row["time/eval_scenes_s"] = time.perf_counter() - t_scenes
                         row.update(e)
                         row["time/eval_s"] = time.perf_counter() - now
