@@ -1,8 +1,9 @@
-"""Train a GTrXL-SAC (or MLP-SAC) quadrotor policy on a corridor scene.
+"""Train a GTrXL-SAC (or MLP-SAC, or PPO) quadrotor policy on a corridor scene.
 
     python train.py                                  # CPU default: env1, sensor-only, minutes
     python train.py --preset gpu                     # GPU-sized (the default on a GPU backend)
     python train.py --agent mlp                      # MLP-SAC (on a GPU the gpu_mlp preset)
+    python train.py --set algo=ppo                   # PPO (the cpu_ppo preset); --agent gtrxl: GTrXL-PPO
     python train.py --obs multimodal --set env.camera.height=128 --set env.camera.width=224 --set sac.learning_rate=1e-4
     python train.py --out runs/a --resume            # continue from the last checkpoint
     python train.py --minutes 10                     # stop (with a checkpoint) after 10 minutes
@@ -47,8 +48,9 @@ def parse(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, epilog=FIELDS_HELP,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--preset", default=None,
-                    help="cpu | gpu | gpu_mlp | gpu_images | paper | paper_images (default: cpu, or on a GPU "
-                         "backend gpu, gpu_mlp with --agent mlp, gpu_images with --obs multimodal)")
+                    help="cpu | cpu_gtrxl | cpu_ppo | gpu | gpu_mlp | gpu_images | gpu_ppo | paper | paper_images "
+                         "(default: cpu, or on a GPU backend gpu, gpu_mlp with --agent mlp, gpu_images with --obs "
+                         "multimodal; with --set algo=ppo, cpu_ppo or gpu_ppo)")
     ap.add_argument("--scene", help="scene TOML file or name in scenes/ (default scenes/env1.toml)")
     ap.add_argument("--agent", choices=["gtrxl", "mlp"])
     ap.add_argument("--obs", choices=["sensor", "multimodal"])
@@ -107,16 +109,20 @@ def main(argv=None) -> int:
             # --steps goes to the resumed run's own config (resume_config), not to a preset's.
             flags.pop("total_steps", None)
         backend = jax.default_backend()
-        name = args.preset or C.default_preset(backend, args.obs, args.agent)
+        # `--set algo=ppo` picks its preset before any is built: SAC's cpu preset, with its
+        # demonstrations, is no PPO config.
+        algo = C.assigned(args.set, "algo")
+        name = args.preset or C.default_preset(backend, args.obs, args.agent, algo)
         cfg = C.override(C.preset(name, **flags), args.set)
-        if args.preset is None and C.default_preset(backend, cfg.env.obs, cfg.net.arch) != name:
+        if args.preset is None and C.default_preset(backend, cfg.env.obs, cfg.net.arch, cfg.algo) != name:
             # `--set env.obs=...` or `--set net.arch=...` picks the preset as the flags do.
-            name = C.default_preset(backend, cfg.env.obs, cfg.net.arch)
+            name = C.default_preset(backend, cfg.env.obs, cfg.net.arch, cfg.algo)
             cfg = C.override(C.preset(name, **flags), args.set)
         if args.print_config and not args.resume:
             print(C.to_json(cfg))
             return 0
-        out = pathlib.Path(args.out or f"runs/{pathlib.Path(cfg.scene).stem}-{cfg.net.arch}-{cfg.env.obs}-s{cfg.seed}")
+        agent = cfg.net.arch if cfg.algo == "sac" else f"{cfg.net.arch}-{cfg.algo}"
+        out = pathlib.Path(args.out or f"runs/{pathlib.Path(cfg.scene).stem}-{agent}-{cfg.env.obs}-s{cfg.seed}")
         if out.exists() and not out.is_dir():
             raise ValueError(f"--out {out}: is a file, not a run directory")
         blocker = next((p for p in out.parents if p.exists() and not p.is_dir()), None)
@@ -140,7 +146,7 @@ def main(argv=None) -> int:
                 return 0
         if not args.resume:
             C.check_chunks(cfg)  # before the banner: the user's input, not a failure of the run
-        if cfg.random_steps >= cfg.total_steps:
+        if cfg.algo == "sac" and cfg.random_steps >= cfg.total_steps:
             say(f"note: random_steps = {cfg.random_steps} >= {cfg.total_steps} env steps: the whole run takes "
                 f"random actions and never updates the networks", file=sys.stderr)
         # The scene is read and checked before the banner: its errors are the user's input's,
@@ -148,7 +154,7 @@ def main(argv=None) -> int:
         scene = load_scene(cfg, meta.get("scene_toml") if args.resume else None)
         what = "resuming a run" if args.resume else f"{name} preset"
         say(f"jaxuav: {what} on {jax.default_backend()} ({jax.devices()[0].device_kind}{_spread(cfg, parallel)}); "
-            f"{cfg.net.arch}-SAC, {cfg.env.obs}, {cfg.num_drones} drones, {cfg.total_steps} env steps -> {out}\n"
+            f"{cfg.net.arch}-{cfg.algo.upper()}, {cfg.env.obs}, {cfg.num_drones} drones, {cfg.total_steps} env steps -> {out}\n"
             f"compiling; progress shows from the first chunk of {C.derive(cfg).env_steps_per_chunk} env steps",
             flush=True)
         limit = None if args.minutes is None else 60.0 * args.minutes
@@ -280,6 +286,8 @@ def _describe(row, short=False) -> str:
         learning = f"critic {row['train/critic_loss']:.3f}, alpha {row['train/alpha']:.3f}"
         if "train/bc_loss" in row:  # DAgger's behaviour cloning
             learning += f", bc {row['train/bc_loss']:.3f}"
+    elif "train/value_loss" in row:  # PPO (agents/ppo.py)
+        learning = f"value {row['train/value_loss']:.3f}, kl {row['train/approx_kl']:.3f}"
     else:
         learning = "random actions, no updates yet"
     s = (f"{row['env_steps_per_s']:.0f} sps, {row['chunk/episodes']:.0f} ep, "

@@ -268,7 +268,7 @@ _CPU_GTRXL = dict(
 )
 
 _CPU_PPO = dict(
-    algo="ppo", num_drones=64, total_steps=81_920, iters_per_chunk=64, eval_every=5, eval_episodes=16,
+    algo="ppo", num_drones=64, total_steps=163_840, iters_per_chunk=64, eval_every=5, eval_episodes=16,
     net=dict(arch="mlp"), ppo=dict(rollout_steps=64, batch_size=256, epochs=4),
 )
 
