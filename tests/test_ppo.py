@@ -182,7 +182,7 @@ def _probe_config(arch, **kw):
     base = dict(num_drones=16, total_steps=16 * 32 * 6, iters_per_chunk=32, eval_every=3, eval_episodes=16,
                 env=dict(max_steps=2),
                 net=dict(arch=arch, mlp_hidden=32, gtrxl=dict(d_model=16, num_layers=1, num_heads=2)),
-                ppo=dict(rollout_steps=16, batch_size=64, epochs=4, learning_rate=3e-3, memory=2))
+                ppo=dict(rollout_steps=16, minibatch_size=64, epochs=4, lr=3e-3, memory=2))
     return C.preset("cpu_ppo", **F.merge(base, kw))
 
 
@@ -191,16 +191,16 @@ def test_ppo_config_refusals_name_the_field():
         C.preset("cpu", algo="ppo")
     with pytest.raises(ConfigError, match=r"algo = 'a2c': expected 'sac' or 'ppo'"):
         C.preset("cpu_ppo", algo="a2c")
-    with pytest.raises(ConfigError, match=r"ppo.batch_size = 100: expected a divisor"):
-        C.preset("cpu_ppo", ppo=dict(batch_size=100))
+    with pytest.raises(ConfigError, match=r"ppo.minibatch_size = 100: expected a divisor"):
+        C.preset("cpu_ppo", ppo=dict(minibatch_size=100))
     with pytest.raises(ConfigError, match=r"iters_per_chunk = 50: expected a multiple of ppo.rollout_steps = 64"):
         C.preset("cpu_ppo", iters_per_chunk=50)
-    with pytest.raises(ConfigError, match=r"ppo.batch_size = 32: expected a multiple of ppo.rollout_steps"):
-        C.preset("cpu_ppo", net=dict(arch="gtrxl"), ppo=dict(batch_size=32))
+    with pytest.raises(ConfigError, match=r"ppo.minibatch_size = 32: expected a multiple of ppo.rollout_steps"):
+        C.preset("cpu_ppo", net=dict(arch="gtrxl"), ppo=dict(minibatch_size=32))
     with pytest.raises(ConfigError, match=r"ppo.gae_lambda = 1.5: expected in \[0, 1\]"):
         C.override(C.preset("cpu_ppo"), ["ppo.gae_lambda=1.5"])
     cfg = C.preset("cpu_ppo")
-    assert (cfg.ppo.learning_rate, cfg.ppo.clip_eps, cfg.ppo.gamma, cfg.ppo.gae_lambda, cfg.ppo.batch_size,
+    assert (cfg.ppo.lr, cfg.ppo.clip_eps, cfg.ppo.discount, cfg.ppo.gae_lambda, cfg.ppo.minibatch_size,
             cfg.ppo.value_coef, cfg.ppo.entropy_coef) == (4e-4, 0.2, 0.995, 0.97, 256, 0.5, 0.01)  # Table 3
     assert C.derive(cfg).ppo_minibatches == 64 * 64 // 256
     assert C.derive(C.preset("cpu_ppo", net=dict(arch="gtrxl"))).network.mem_len == cfg.ppo.memory
@@ -237,7 +237,7 @@ def test_learns_one_step_problem_and_compiles_once(arch, lr):
     policy goes to the optimal action 0.5 c, and V(s) to the return, about 1, within 6
     rollouts of 16 drones, from one compile of run_chunk. (At 3e-3 the MLP's policy, its std near the floor, collapsed
     once in this CPU's runs; at 1e-3 GTrXL-PPO was still 0.13 short of -0.5 at 6 rollouts.)"""
-    cfg = _probe_config(arch, ppo=dict(learning_rate=lr))
+    cfg = _probe_config(arch, ppo=dict(lr=lr))
     tr = T.make_train(cfg, OneStep())
     ts = tr.init(jax.random.PRNGKey(0))
     for _ in range(6):

@@ -57,19 +57,21 @@ from jaxuav.fields import check, dynamic, static
 class PPOConfig:
     """PPO's config section (`ppo`): Table 3, and what the paper leaves open."""
 
-    learning_rate: float = dynamic(4e-4, "Adam step size of the actor and the value network (Table 3)")
+    # Leaf names differ from SAC's (learning_rate, gamma, batch_size, max_grad_norm): every
+    # field of the tree has a name of its own.
+    lr: float = dynamic(4e-4, "Adam step size of the actor and the value network (Table 3)")
     clip_eps: float = dynamic(0.2, "epsilon of the clipped surrogate (Table 3)")
-    gamma: float = dynamic(0.995, "discount (Table 3)")
+    discount: float = dynamic(0.995, "discount gamma (Table 3)")
     gae_lambda: float = dynamic(0.97, "lambda of generalised advantage estimation (Table 3)")
-    batch_size: int = static(256, "transitions per minibatch (Table 3); GTrXL: whole rollouts of drones, "
-                                  "a multiple of rollout_steps")
+    minibatch_size: int = static(256, "transitions per minibatch (Table 3: batch_size); GTrXL: whole "
+                                      "rollouts of drones, a multiple of rollout_steps")
     value_coef: float = dynamic(0.5, "weight of the value loss (Table 3: Loss_coeff_value)")
     entropy_coef: float = dynamic(0.01, "weight of the entropy bonus (Table 3: Loss_coeff_entropy)")
     # The paper samples 10 episodes an iteration, one drone at a time; here every drone flies
     # rollout_steps decisions between updates, crossing episode ends.
     rollout_steps: int = static(64, "T: decisions each drone flies between updates")
-    epochs: int = static(4, "passes over each rollout, each in minibatches of batch_size transitions")
-    max_grad_norm: float = static(0.5, "global-norm gradient clipping; 0 turns it off")
+    epochs: int = static(4, "passes over each rollout, each in minibatches of minibatch_size transitions")
+    grad_clip: float = static(0.5, "global-norm gradient clipping; 0 turns it off")
     normalize_advantages: bool = static(True, "normalise the advantages per minibatch (mean 0, std 1)")
     clip_value: bool = static(False, "clip the value's change to clip_eps around its rollout value (PPO2's)")
     memory: int = static(16, "GTrXL-PPO: steps back each GTrXL layer attends, its memory length (paper 5.1: 16)")
@@ -79,16 +81,16 @@ class PPOConfig:
 
     def problems(self) -> list[str]:
         checks = (
-            ("learning_rate", self.learning_rate > 0.0, "> 0"),
+            ("lr", self.lr > 0.0, "> 0"),
             ("clip_eps", self.clip_eps > 0.0, "> 0"),
-            ("gamma", 0.0 <= self.gamma < 1.0, "in [0, 1)"),
+            ("discount", 0.0 <= self.discount < 1.0, "in [0, 1)"),
             ("gae_lambda", 0.0 <= self.gae_lambda <= 1.0, "in [0, 1]"),
-            ("batch_size", self.batch_size >= 1, ">= 1"),
+            ("minibatch_size", self.minibatch_size >= 1, ">= 1"),
             ("value_coef", self.value_coef >= 0.0, ">= 0"),
             ("entropy_coef", self.entropy_coef >= 0.0, ">= 0"),
             ("rollout_steps", self.rollout_steps >= 1, ">= 1"),
             ("epochs", self.epochs >= 1, ">= 1"),
-            ("max_grad_norm", self.max_grad_norm >= 0.0, ">= 0 (0: no clipping)"),
+            ("grad_clip", self.grad_clip >= 0.0, ">= 0 (0: no clipping)"),
             ("memory", self.memory >= 1, ">= 1"),
         )
         return [f"{name} = {getattr(self, name)!r}: expected {want}" for name, ok, want in checks if not ok]
@@ -103,9 +105,9 @@ class PPOState:
 
 
 def optimizer(cfg: PPOConfig):
-    adam = optax.adam(cfg.learning_rate)
-    if cfg.max_grad_norm:
-        return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), adam)
+    adam = optax.adam(cfg.lr)
+    if cfg.grad_clip:
+        return optax.chain(optax.clip_by_global_norm(cfg.grad_clip), adam)
     return adam
 
 

@@ -185,11 +185,11 @@ class TrainConfig:
         if self.iters_per_chunk % t:
             out.append(f"iters_per_chunk = {self.iters_per_chunk}: expected a multiple of ppo.rollout_steps = {t} "
                        "(a chunk is whole PPO iterations)")
-        if rollout % self.ppo.batch_size:
-            out.append(f"ppo.batch_size = {self.ppo.batch_size}: expected a divisor of the rollout's "
+        if rollout % self.ppo.minibatch_size:
+            out.append(f"ppo.minibatch_size = {self.ppo.minibatch_size}: expected a divisor of the rollout's "
                        f"ppo.rollout_steps x num_drones = {rollout} transitions")
-        elif self.net.arch == "gtrxl" and self.ppo.batch_size % t:
-            out.append(f"ppo.batch_size = {self.ppo.batch_size}: expected a multiple of ppo.rollout_steps = {t} "
+        elif self.net.arch == "gtrxl" and self.ppo.minibatch_size % t:
+            out.append(f"ppo.minibatch_size = {self.ppo.minibatch_size}: expected a multiple of ppo.rollout_steps = {t} "
                        "(GTrXL-PPO replays whole rollouts of drones from their memories)")
         return out
 
@@ -239,7 +239,7 @@ def derive(cfg: TrainConfig, observation_size=None, action_size: int = 3) -> Der
         chunks=iterations // cfg.iters_per_chunk,
         demo_batch=round(cfg.demo_ratio * cfg.sac.batch_size) if cfg.demos else 0,
         network=network,
-        ppo_minibatches=cfg.ppo.rollout_steps * cfg.num_drones // cfg.ppo.batch_size if cfg.algo == "ppo" else 0,
+        ppo_minibatches=cfg.ppo.rollout_steps * cfg.num_drones // cfg.ppo.minibatch_size if cfg.algo == "ppo" else 0,
     )
 
 
@@ -269,7 +269,7 @@ _CPU_GTRXL = dict(
 
 _CPU_PPO = dict(
     algo="ppo", num_drones=64, total_steps=163_840, iters_per_chunk=64, eval_every=5, eval_episodes=16,
-    net=dict(arch="mlp"), ppo=dict(rollout_steps=64, batch_size=256, epochs=4),
+    net=dict(arch="mlp"), ppo=dict(rollout_steps=64, minibatch_size=256, epochs=4),
 )
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -317,7 +317,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # transitions would be 256 gradient steps an epoch): sized by arithmetic, not yet measured.
     "gpu_ppo": F.merge(_CPU_PPO, dict(
         num_drones=1024, total_steps=4_000_000, iters_per_chunk=64, eval_every=2, eval_episodes=64,
-        ppo=dict(batch_size=4096))),
+        ppo=dict(minibatch_size=4096))),
     "paper": dict(
         num_drones=1, total_steps=200_000, random_steps=1_000, replay_size=100_000,
         iters_per_chunk=200, eval_every=10, eval_episodes=8,

@@ -35,7 +35,7 @@ log-probabilities at the update's first step are the acting policy's (the ratio 
 and an episode that began in an earlier rollout keeps its context. The memories are what the
 acting parameters computed then; only the T steps inside the rollout are recomputed by the
 parameters being trained (Transformer-XL's stop-gradient memory). A minibatch is
-`ppo.batch_size / T` whole rollouts. The MLP has no memory: its rollout is cut into single
+`ppo.minibatch_size / T` whole rollouts. The MLP has no memory: its rollout is cut into single
 transitions, shuffled as in the usual PPO.
 
 Sharding: env states and memories split along the drones as in program.py, parameters and
@@ -179,7 +179,7 @@ def make_train(config: TrainConfig, env: Env | None = None, devices: int = 0) ->
         v_last, _ = jax.vmap(vnet.step, in_axes=(None, 0, 0, 0))(p.value, s.obs, s.info["first"] > 0, value_memory)
         values = jnp.concatenate([recs["value"], v_last[None]], axis=0)
         advantage, returns = PPO.gae(recs["reward"], values, recs["terminated"], recs["truncated"], recs["last"],
-                                     cfg.ppo.gamma, cfg.ppo.gae_lambda)
+                                     cfg.ppo.discount, cfg.ppo.gae_lambda)
         batch = sequences(recs, advantage, returns, ts.memory, ts.value_memory)
         ppo_state, losses = update(p, batch, k_update)
         out = {
