@@ -161,7 +161,7 @@ def run(args) -> int:
             print(f"note: --which {args.which}: restoring {restored}", file=sys.stderr)
         info = {"checkpoint": str(pathlib.Path(args.checkpoint).absolute()), "which": which,
                 "restored": str(restored), "env_steps": agent.meta.get("env_steps"),
-                "config": agent.meta.get("config"), "policy": f"{agent.config.net.arch}_sac"}
+                "config": agent.meta.get("config"), "policy": f"{agent.config.net.arch}_{agent.config.algo}"}
     else:
         agent = None
         scenes = ["scenes/env1.toml"]
