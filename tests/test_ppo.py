@@ -54,6 +54,16 @@ def test_ppo_loss_by_hand():
     rho = np.array([1.5, 0.5, 1.0])
     expected = -np.mean(np.minimum(rho * a, np.clip(rho, 0.8, 1.2) * a))
     assert float(m["train/policy_loss"]) == pytest.approx(expected, rel=1e-5)
+    # A non-finite void record reaches neither the loss nor its gradient.
+    nan = jnp.array([0.0, 0.0, 0.0, jnp.nan])
+    for c in (cfg, PPO.PPOConfig(clip_eps=0.2, clip_value=True)):
+        def loss_of(lp, v):
+            return PPO.ppo_loss(c, lp, logp_old + nan, adv + nan, v, value_old + nan, ret + nan, ent + nan, valid)[0]
+        nan_loss, grads = jax.value_and_grad(loss_of, argnums=(0, 1))(logp + nan, value + nan)
+        assert np.isfinite(float(nan_loss)) and all(np.all(np.isfinite(g)) for g in grads)
+    nan_loss, _ = PPO.ppo_loss(cfg, logp + nan, logp_old + nan, adv + nan, value + nan, value_old + nan, ret + nan,
+                               ent + nan, valid)
+    assert float(nan_loss) == pytest.approx(float(loss), rel=1e-6)
 
 
 def _gae_loop(r, v, term, trunc, last, gamma, lam):

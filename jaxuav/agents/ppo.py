@@ -161,10 +161,14 @@ def entropy(eps, mean, log_std, v_max):
 
 def ppo_loss(cfg: PPOConfig, logp, logp_old, adv, value, value_old, returns, ent, valid):
     """L = L_clip + c_V L_V - c_H H over the valid transitions (any shape, all alike);
-    returns (loss, metrics)."""
+    returns (loss, metrics). The inputs are zeroed at void records before any arithmetic,
+    so a non-finite value there reaches neither the loss nor its gradient (a `where` after
+    the arithmetic would still pass NaN into the gradient)."""
+    logp, logp_old, adv, value, value_old, returns, ent = (
+        jnp.where(valid, x, 0.0) for x in (logp, logp_old, adv, value, value_old, returns, ent))
     if cfg.normalize_advantages:
         adv = normalize(adv, valid)
-    log_ratio = jnp.where(valid, logp - logp_old, 0.0)
+    log_ratio = logp - logp_old
     ratio = jnp.exp(log_ratio)
     clipped = jnp.clip(ratio, 1.0 - cfg.clip_eps, 1.0 + cfg.clip_eps)
     policy_loss = -_masked_mean(jnp.minimum(ratio * adv, clipped * adv), valid)
