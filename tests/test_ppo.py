@@ -209,6 +209,10 @@ def test_ppo_config_refusals_name_the_field():
         C.preset("cpu_ppo", net=dict(arch="gtrxl"), ppo=dict(minibatch_size=32))
     with pytest.raises(ConfigError, match=r"ppo.gae_lambda = 1.5: expected in \[0, 1\]"):
         C.override(C.preset("cpu_ppo"), ["ppo.gae_lambda=1.5"])
+    with pytest.raises(ConfigError, match=r"raise total_steps to at least 4,096 or lower num_drones to at most 62"):
+        C.check_chunks(C.preset("cpu_ppo", total_steps=4000))
+    with pytest.raises(ConfigError, match=r"use at most 64 \(a multiple of ppo.rollout_steps = 64\)"):
+        C.check_chunks(C.preset("cpu_ppo", total_steps=8000, iters_per_chunk=128))
     cfg = C.preset("cpu_ppo")
     assert (cfg.ppo.lr, cfg.ppo.clip_eps, cfg.ppo.discount, cfg.ppo.gae_lambda, cfg.ppo.minibatch_size,
             cfg.ppo.value_coef, cfg.ppo.entropy_coef) == (4e-4, 0.2, 0.995, 0.97, 256, 0.5, 0.01)  # Table 3

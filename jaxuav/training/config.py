@@ -473,6 +473,16 @@ def check_chunks(cfg: TrainConfig) -> None:
     chunk = derive(cfg).env_steps_per_chunk
     if chunk <= cfg.total_steps:
         return
+    if cfg.algo == "ppo":
+        t_len, n = cfg.ppo.rollout_steps, cfg.num_drones
+        most = cfg.total_steps // n // t_len * t_len
+        if most < t_len:
+            raise ConfigError([f"total_steps = {cfg.total_steps:,}: fewer than one rollout of ppo.rollout_steps = "
+                               f"{t_len} decisions by num_drones = {n} drones; raise total_steps to at least "
+                               f"{t_len * n:,} or lower num_drones to at most {max(cfg.total_steps // t_len, 1)}"])
+        raise ConfigError([f"iters_per_chunk = {cfg.iters_per_chunk}: one chunk is {chunk:,} env steps "
+                           f"({n} drones a step), more than total_steps = {cfg.total_steps:,}; use at most "
+                           f"{most} (a multiple of ppo.rollout_steps = {t_len})"])
     if cfg.total_steps < cfg.num_drones:
         raise ConfigError([f"total_steps = {cfg.total_steps:,}: fewer than one vectorised step of num_drones = "
                            f"{cfg.num_drones} drones; raise total_steps to at least {cfg.num_drones} or lower "
