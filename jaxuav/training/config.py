@@ -313,8 +313,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     # MLP-PPO on the CPU (`--set algo=ppo`; `--agent gtrxl` for GTrXL-PPO): Table 3's
     # coefficients, 64 drones flying rollouts of 64 decisions, one PPO iteration a chunk.
     "cpu_ppo": _CPU_PPO,
-    # PPO at the gpu preset's 1,024 drones, minibatches of 16 rollouts of 64 (Table 3's 256
-    # transitions would be 256 gradient steps an epoch): sized by arithmetic, not yet measured.
+    # PPO at the gpu preset's 1,024 drones, 16 minibatches of 64 rollouts each (4,096 transitions;
+    # Table 3's 256 would be 256 gradient steps an epoch): sized by arithmetic, not yet measured.
     "gpu_ppo": F.merge(_CPU_PPO, dict(
         num_drones=1024, total_steps=4_000_000, iters_per_chunk=64, eval_every=2, eval_episodes=64,
         ppo=dict(minibatch_size=4096))),
