@@ -56,7 +56,7 @@ from jaxuav import fields as F
 from jaxuav.agents import policy as P
 from jaxuav.agents import ppo as PPO
 from jaxuav.agents.networks import make_networks, make_value_network, squashed_gaussian
-from jaxuav.envs.corridor import AutoReset
+from jaxuav.envs.corridor import AutoReset, CorridorEnv
 from jaxuav.training import sharding as SH
 from jaxuav.training.config import TrainConfig, derive
 from jaxuav.training.program import EPISODE_KEYS, DictObs, Trainer, make_env, make_evaluate
@@ -100,7 +100,7 @@ def make_train(config: TrainConfig, env: Env | None = None, devices: int = 0) ->
     v_max = float(getattr(base, "action_limit", 1.0))
     eval_env = base if isinstance(base.observation_size, dict) else DictObs(base)
     spread = cfg.env.spread_starts
-    if spread > 0.0 and not hasattr(base, "replace_config"):
+    if spread > 0.0 and not isinstance(base, CorridorEnv):
         raise ValueError(f"env.spread_starts = {spread}: only a CorridorEnv can start along its corridor")
     train_env = AutoReset(base.replace_config(spread_starts=spread) if spread > 0.0 else eval_env)
     sizes = derive(cfg, base.observation_size, base.action_size)
