@@ -66,7 +66,10 @@ def includes_replay(cfg, ts) -> bool:
     (None) when the replay is at most AUTO_REPLAY_BYTES. A small replay (the cpu preset's,
     2.5 MiB) makes a resume exact; a larger one (the gpu preset's 2M sensor steps, 126 MiB;
     images: 1.4 GiB in the cpu preset, 10.3 GiB in gpu_images) would be written again at
-    every evaluation, so there a resumed run starts with an empty replay."""
+    every evaluation, so there a resumed run starts with an empty replay. A state with no
+    replay (PPO's) holds none."""
+    if not hasattr(ts, "replay"):
+        return False
     if cfg.checkpoint_replay is not None:
         return bool(cfg.checkpoint_replay)
     return replay_bytes(ts) <= AUTO_REPLAY_BYTES
