@@ -66,7 +66,7 @@ class GTrXLConfig:
     """The GTrXL's sizes (paper 5.1: d = 48, 4 heads, 4 layers); the `net.gtrxl` section.
 
     How it is run comes from the rest of the config (`training.config.derive`): the memory
-    length eta (`sac.window`), the feed-forward width (4 d, the usual Transformer ratio: the
+    length eta (`sac.window` for SAC, `ppo.memory` for PPO), the feed-forward width (4 d, the usual Transformer ratio: the
     paper does not give it) and the matmul dtype (`net.dtype`) are the modules' `mem_len`,
     `ff_dim` and `dtype` attributes. Parameters, the residual stream between layers (gate
     outputs, memory), LayerNorm statistics and the attention softmax stay float32 whatever

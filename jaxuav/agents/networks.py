@@ -148,7 +148,7 @@ class NetworkConfig:
     """The networks' config section (`net`): which agent, its sizes and how its CNN runs.
 
     What the rest of the config fixes (the image size from `env.camera`, the memory length
-    from `sac.window`, the action size from the env) is added by `training.config.derive`,
+    (`sac.window` for SAC, `ppo.memory` for PPO), the action size from the env) is added by `training.config.derive`,
     which builds the `NetworkSpec` the modules read.
     """
 
