@@ -30,7 +30,6 @@ from jaxuav.envs.corridor import CorridorEnv
 from jaxuav.training import checkpoint as ckpt
 from jaxuav.training.config import TrainConfig, derive
 
-ACTOR = "['sac'].actor"  # the actor's key path in a SAC checkpoint's saved state (`ckpt.actor_path`)
 _KEY = jax.ShapeDtypeStruct((2,), jnp.uint32)  # a PRNG key's shape: abstract inits need no real one
 
 
@@ -66,7 +65,7 @@ class LoadedPolicy:
     uint8[H, W]`); action is the velocity command [vx, vy, vz] in m/s within [-v_max, v_max]
     (paper eq. 24), the tanh-Gaussian's squashed mean; for a run with `env.unit_actions`,
     in [-1, 1] and `v_max` 1 (`spec['action']['units']` says which). The memory is the GTrXL's (its layers'
-    inputs over the last `sac.window` steps and which of them belong to this episode), or
+    inputs over the last `mem_len` steps, `sac.window` for SAC and `ppo.memory` for PPO, and which of them belong to this episode), or
     `()` for the memoryless MLP.
     """
 
