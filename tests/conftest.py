@@ -39,7 +39,7 @@ FILE_SECONDS = {
     "test_sharding.py": 110,
     "test_robust.py": 90,
     "test_scene.py": 100,
-    "test_ppo.py": 75,
+    "test_ppo.py": 105,
     "test_dagger.py": 50,
     "test_pool.py": 40,
     "test_brax.py": 40,

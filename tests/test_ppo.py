@@ -20,7 +20,7 @@ from jaxuav.training import config as C
 from jaxuav.training import program as T
 from jaxuav.training.runner import fit
 
-from probe_envs import OneStep
+from probe_envs import OneStep, Recall
 
 
 def test_ppo_loss_by_hand():
@@ -233,6 +233,7 @@ def test_a_ppo_run_checkpoints_its_policy(tmp_path):
     assert [r["env_steps"] for r in rows] == [512, 1024, 1536] and "eval/return" in rows[-1]
     assert all(np.isfinite(r["train/loss"]) and r["chunk/learning_fraction"] == 1.0 for r in rows)
     meta = ckpt.read_meta(tmp_path / "r", "last")
+    assert meta["replay"] is False and not ckpt.includes_replay(cfg, ts)
     assert json.loads(C.to_json(C.from_dict(meta["config"])))["algo"] == "ppo"
     policy = restore.load_policy(tmp_path / "r", "last")
     obs = {"state": jnp.array([1.0, 1.0])}
@@ -242,6 +243,71 @@ def test_a_ppo_run_checkpoints_its_policy(tmp_path):
     abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), ts.actor)
     actor, _ = ckpt.restore_part(tmp_path / "r", ckpt.actor_path(cfg), abstract, "last")
     jax.tree.map(lambda a, b: np.testing.assert_array_equal(a, b), actor, jax.device_get(ts.actor))
+
+
+def test_gtrxl_ppo_replays_episodes_across_rollouts_at_the_acting_policy():
+    """Recall(3)'s episodes are 5 records, longer than a rollout of 4, so they cross rollout
+    boundaries: at a learning rate of ~0 the update's policy is the acting one only if it
+    replays each rollout from the memories the drones acted with."""
+    cfg = _probe_config("gtrxl", num_drones=4, total_steps=4 * 8 * 2, iters_per_chunk=8,
+                        ppo=dict(rollout_steps=4, minibatch_size=8, epochs=1, lr=1e-12, memory=2))
+    tr = T.make_train(cfg, Recall(3))
+    ts = tr.init(jax.random.PRNGKey(0))
+    for _ in range(2):
+        ts, m = tr.run_chunk(ts)
+        assert float(m["train/approx_kl"]) < 1e-6 and float(m["train/clip_fraction"]) == 0.0
+
+
+class _Truncating(Recall):
+    """Reward 1 every step; the step from t = 1 truncates (done, not terminated). obs = (t, 1),
+    so the final observation (2, 1) is not the next episode's first (0, 1)."""
+
+    def _obs(self, c, t):
+        return {"state": jnp.stack([t.astype(jnp.float32), jnp.float32(1.0)])}
+
+    def step(self, state, action):
+        t = state.info["t"] + 1
+        done = (t == 2).astype(jnp.float32)
+        return state.replace(obs=self._obs(0.0, t), reward=jnp.float32(1.0), done=done,
+                             metrics={"episode/return": jnp.float32(1.0)},
+                             info={**state.info, "t": t, "truncation": done})
+
+
+def test_a_truncated_step_bootstraps_from_its_final_observation(monkeypatch):
+    """The program's return at the truncating step is r + gamma V(final observation), the
+    value network's at the record after it, not the next episode's first."""
+    seen = []
+    make_ppo = PPO.make_ppo
+
+    def spying(*a, **kw):
+        init, update = make_ppo(*a, **kw)
+
+        def spied(state, batch, key):
+            jax.debug.callback(lambda b: seen.append(jax.device_get(b)), batch)
+            return update(state, batch, key)
+
+        return init, spied
+
+    monkeypatch.setattr(PPO, "make_ppo", spying)
+    cfg = _probe_config("mlp", num_drones=2, total_steps=2 * 4, iters_per_chunk=4,
+                        ppo=dict(rollout_steps=4, minibatch_size=8, epochs=1, lr=1e-12))
+    tr = T.make_train(cfg, _Truncating())
+    ts = tr.init(jax.random.PRNGKey(0))
+    value = jax.device_get(ts.ppo.value)
+    tr.run_chunk(ts)
+    (batch,) = seen
+    vnet = make_value_network(tr.sizes.network)
+    for d in range(2):
+        def rec(t, d=d):  # the MLP's batch: one transition a sequence, drone-major
+            return d * 4 + t
+
+        assert bool(batch["last"][rec(2), 0]) and not bool(batch["last"][rec(1), 0])
+        final = jax.tree.map(lambda x: x[rec(2), 0], batch["obs"])
+        np.testing.assert_allclose(final["state"], [2.0, 1.0])
+        v_final, _ = vnet.step(value, final, False, ())
+        want = 1.0 + cfg.ppo.discount * float(v_final)
+        assert float(batch["return"][rec(1), 0]) == pytest.approx(want, rel=1e-5, abs=1e-5)
+        assert float(batch["advantage"][rec(2), 0]) == 0.0
 
 
 @pytest.mark.slow
