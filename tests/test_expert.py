@@ -1,7 +1,10 @@
 """The scripted expert (expert.py) flies every shipped corridor through the env.
 
-Apart from test_env.py so that pytest-xdist (`--dist loadfile`) can run these four compiles,
-about a minute each on the CPU, beside the env's own tests.
+Apart from test_env.py so that pytest-xdist (`--dist loadfile`) can run these flights, each
+bound by its compile and its 200 decisions of MuJoCo steps on the CPU, beside the env's own
+tests. What they check is the plan and its tracking, not the integrator (tests/test_flight.py
+checks RK4's accuracy): env1 flies with the default RK4, the other corridors with Euler, one
+evaluation of the dynamics a substep instead of four.
 """
 
 import jax
@@ -14,8 +17,8 @@ from jaxuav.envs import expert as X
 from jaxuav.sim import flight
 
 
-def _expert_success(path, n, seed=0):
-    env = E.CorridorEnv(path)
+def _expert_success(path, n, seed=0, integrator="Euler"):
+    env = E.CorridorEnv(path, E.EnvConfig(integrator=integrator))
     w = env.world
     # The first n of the 64 starts (and layouts) the threshold below was set on.
     s = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(seed), 64)[:n])
@@ -38,7 +41,7 @@ def _expert_success(path, n, seed=0):
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["env1", "env2", "env3", "random"])
 def test_expert_flies_every_corridor(name):
-    succ = _expert_success(f"scenes/{name}.toml", 32)
+    succ = _expert_success(f"scenes/{name}.toml", 32, integrator="RK4" if name == "env1" else "Euler")
     print(f"expert success on {name}: {succ.mean():.3f}")
     assert succ.mean() >= 0.95
 
