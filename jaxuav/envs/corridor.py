@@ -119,7 +119,8 @@ class EnvConfig:
 
     The physics (airframe, rotor, PID gains, time steps) is not configured here: it comes
     from the scene's world (`flight.flight_params`), or from `CorridorEnv(..., flight=...)`.
-    The integrator is, being a choice of speed against accuracy rather than of the drone.
+    The integrator is configured here: it is a choice of speed against accuracy, not a
+    property of the drone.
     """
 
     obs: str = static("sensor", "'sensor' (state only, paper 5.1.1) or 'multimodal' (state + depth image, 5.1.2)")
