@@ -59,7 +59,7 @@ from jaxuav.agents.networks import make_networks, make_value_network, squashed_g
 from jaxuav.envs.corridor import AutoReset, CorridorEnv
 from jaxuav.training import sharding as SH
 from jaxuav.training.config import TrainConfig, derive
-from jaxuav.training.program import EPISODE_KEYS, DictObs, Trainer, make_env, make_evaluate
+from jaxuav.training.program import EPISODE_KEYS, DictObs, Trainer, jitted_trainer, make_env
 
 
 @struct.dataclass
@@ -208,13 +208,4 @@ def make_train(config: TrainConfig, env: Env | None = None, devices: int = 0) ->
                 m[k] = jnp.mean(v)
         return ts, m
 
-    return Trainer(
-        config=cfg, sizes=sizes, env=train_env, eval_env=eval_env, nets=nets, v_max=v_max,
-        init=jax.jit(init, out_shardings=shardings),
-        run_chunk=jax.jit(run_chunk, donate_argnums=0, in_shardings=(shardings,),
-                          out_shardings=(shardings, SH.replicated(mesh))),
-        evaluate=jax.jit(make_evaluate(cfg, nets, v_max, eval_env)),
-        act=act,
-        mesh=mesh,
-        shardings=shardings,
-    )
+    return jitted_trainer(cfg, sizes, train_env, eval_env, nets, v_max, init, run_chunk, act, mesh, shardings)

@@ -409,8 +409,16 @@ def make_train(config: TrainConfig, env: Env | None = None, devices: int = 0) ->
                 m[k] = jnp.sum(v * outs["learning"]) / learned
         return ts, m
 
+    return jitted_trainer(cfg, sizes, train_env, eval_env, nets, v_max, init, run_chunk, act, mesh, shardings)
+
+
+def jitted_trainer(cfg: TrainConfig, sizes: Derived, env: Env, eval_env: Env, nets, v_max: float, init: Callable,
+                   run_chunk: Callable, act: Callable, mesh, shardings) -> Trainer:
+    """The Trainer of a learner's pure `init` and `run_chunk` (SAC's here, PPO's in
+    ppo_program.py), jitted once each: the state placed by `shardings` and donated to the
+    chunk, the chunk's metrics replicated, and the evaluation's rollouts."""
     return Trainer(
-        config=cfg, sizes=sizes, env=train_env, eval_env=eval_env, nets=nets, v_max=v_max,
+        config=cfg, sizes=sizes, env=env, eval_env=eval_env, nets=nets, v_max=v_max,
         init=jax.jit(init, out_shardings=shardings),
         run_chunk=jax.jit(run_chunk, donate_argnums=0, in_shardings=(shardings,),
                           out_shardings=(shardings, SH.replicated(mesh))),
