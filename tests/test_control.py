@@ -154,3 +154,39 @@ def test_gains_are_dynamic_leaves():
     assert len(traces) == 1
     assert not np.allclose(np.asarray(u1), np.asarray(u2))
     assert len(jax.tree.leaves(GA)) >= 10 and len(jax.tree.leaves(LI)) >= 5
+
+
+def test_observer_update_by_hand():
+    """One step of the disturbance observer from hover: the drone fell 0.01 m/s in the 0.01 s
+    step where the model predicted no acceleration, so the miss is -1 m/s^2 on z; the
+    estimate moves 0.01 / (0.3 + 0.01) of the way there, and the collective (level, so
+    thrust = f_z) gains m times it. The prediction for the next step is the commanded
+    force's: (thrust z - the nominal drag at v) / m - g z."""
+    vel = jnp.array([0.0, 0.0, -0.01])
+    cmd = jnp.zeros(3)
+    plain = run_pid(cmd, vel=vel)
+    obs = C.PIDState.zeros(observer=True)
+    u, st, info = run_pid(cmd, vel=vel, state=obs)
+    d = -1.0 * 0.01 / (GA.dist_tau + 0.01)
+    np.testing.assert_allclose(np.asarray(st.observer.dist), [0.0, 0.0, d], rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(float(info.thrust) - float(plain[2].thrust), -AF.mass * d, rtol=1e-4)
+    np.testing.assert_allclose(np.asarray(st.observer.vel_prev), np.asarray(vel))
+    drag_z = AF.linear_drag[2] * -0.01  # the model's drag force is -drag * v_body
+    want = (float(info.thrust) - drag_z) / AF.mass - AF.gravity
+    np.testing.assert_allclose(np.asarray(st.observer.accel_model), [0.0, 0.0, want], rtol=1e-5, atol=1e-6)
+    assert plain[1].observer is None  # no observer unless the state has one
+
+
+def test_observer_that_misses_nothing_is_the_cascade():
+    """Where the last step went as the model predicted and the estimate is zero, the cascade
+    with an observer commands exactly what it does without one; the estimate is clamped."""
+    vel, quat = jnp.array([0.3, -0.2, 0.1]), jnp.array([0.99, 0.1, -0.05, 0.02])
+    quat = quat / jnp.linalg.norm(quat)
+    cmd = jnp.array([1.0, 0.5, -0.5])
+    obs = C.PIDState.zeros(observer=True, vel=vel)
+    u0 = run_pid(cmd, vel=vel, quat=quat)[0]
+    u1 = run_pid(cmd, vel=vel, quat=quat, state=obs)[0]
+    np.testing.assert_array_equal(np.asarray(u0), np.asarray(u1))
+    fall = obs.replace(observer=obs.observer.replace(vel_prev=vel + 100.0))  # a wild miss of -1e4 m/s^2
+    _, st, _ = run_pid(cmd, vel=vel, quat=quat, state=fall, gains=GA.replace(dist_tau=0.0))
+    np.testing.assert_allclose(np.asarray(st.observer.dist), -GA.dist_limit)

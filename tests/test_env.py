@@ -128,6 +128,8 @@ def test_bad_config():
         E.EnvConfig(obs="rgb")
     with pytest.raises(ValueError, match="integrator = 'Verlet'"):
         E.EnvConfig(integrator="Verlet")
+    with pytest.raises(ValueError, match="observer = -0.1: expected a time constant >= 0"):
+        E.EnvConfig(observer=-0.1)
 
 
 def test_the_integrator_is_the_configs_unless_a_flight_is_given(env1):
@@ -137,6 +139,12 @@ def test_the_integrator_is_the_configs_unless_a_flight_is_given(env1):
     assert env1.replace_config(max_steps=3).flight is env1.flight
     given = flight.flight_params(env1.world, integrator="RK4")
     assert E.CorridorEnv(env1.world, E.EnvConfig(integrator="Euler"), given).flight is given
+    # The disturbance observer likewise: none by default, so the drone state has none either.
+    assert not env1.flight.observer and jax.eval_shape(env1.reset, jax.random.PRNGKey(0)).pipeline_state.pid.observer is None
+    watched = env1.replace_config(observer=0.5)
+    assert watched.flight.observer and watched.flight.gains.dist_tau == 0.5
+    assert jax.eval_shape(watched.reset, jax.random.PRNGKey(0)).pipeline_state.pid.observer.dist.shape == (3,)
+    assert not watched.replace_config(observer=0.0).flight.observer
 
 
 @pytest.mark.slow

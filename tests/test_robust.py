@@ -330,3 +330,45 @@ def test_depth_quantum_edges_and_holes_by_hand():
         y, line = sens.delay(line, jnp.float32(x))
         out.append(float(y))
     assert out == [0.0, 0.0, 1.0, 2.0]
+
+
+def test_the_observer_trims_mass_and_wind_the_pid_does_not_know():
+    """Holding a zero command for 6 s: a drone 1.2x as heavy as its PID believes sinks at
+    0.2 g / vel_p = 0.785 m/s (its steady error is outside the integrator's band, which
+    trims nothing), 0.8x climbs at as much, and 3 m/s of wind (0.9 N at 0.3 N s/m) drifts
+    it at 0.9 / vel_p = 0.36 m/s. With the disturbance observer (0.3 s) each is under
+    2 cm/s after 3 s, and a 1 m/s step on the nominal drone reaches 90% as fast as without
+    it, overshooting by 2.5% at most."""
+    world = sc.load_world(sc.scene_path("env1"))
+    base = flight.flight_params(world, integrator="Euler")
+    layout = world.nominal
+    one = jnp.float32(1.0)
+    masses = jnp.array([1.2, 0.8, 1.0, 1.0], jnp.float32)
+    winds = jnp.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.9, 0.0, 0.0], [0.0, 0.0, 0.0]], jnp.float32)
+    cmds = jnp.array([[0.0, 0.0, 0.0]] * 3 + [[0.0, 1.0, 0.0]], jnp.float32)
+
+    def rollout(tau):
+        fp = flight.with_observer(base, tau)
+
+        @jax.jit
+        def run(mass, wind, cmd):
+            d = rnd.DynamicsDraw(mass=mass, inertia=jnp.ones(3), thrust=one, torque=one, motor_tau=one, drag=one,
+                                 wind=jnp.zeros(3))
+            plant = rnd.as_flown(fp, d, jnp.broadcast_to(wind, (fp.substeps, 3)))
+            s0 = flight.init_drone_state(world, layout, jnp.array([0.0, 1.0, 1.5]), params=fp)
+
+            def decision(s, _):
+                s, tr = flight.fly_substeps(world, layout, s, cmd, fp, plant)
+                return s, tr.vel
+            return jax.lax.scan(decision, s0, None, length=30)[1].reshape(-1, 3)  # 6 s at 0.01 s
+        return np.asarray(jax.vmap(run)(masses, winds, cmds))
+
+    off, on = rollout(0.0), rollout(0.3)
+    late = slice(300, None)  # from 3 s on
+    np.testing.assert_allclose(off[0, late, 2], -0.2 * 9.81 / 2.5, rtol=0.01)
+    np.testing.assert_allclose(off[1, late, 2], 0.2 * 9.81 / 2.5, rtol=0.01)
+    np.testing.assert_allclose(off[2, late, 0], 0.9 / 2.5, rtol=0.01)
+    assert np.abs(on[0, late, 2]).max() < 0.02 and np.abs(on[1, late, 2]).max() < 0.02
+    assert np.abs(on[2, late, 0]).max() < 0.02
+    t90 = [int(np.argmax(v[3, :, 1] >= 0.9)) for v in (off, on)]
+    assert abs(t90[1] - t90[0]) <= 1 and on[3, :, 1].max() < 1.025

@@ -109,7 +109,7 @@ from flax import struct
 from jaxuav.sim import camera as cam
 from jaxuav.fields import check, dynamic, section, static
 from jaxuav.sim import flight
-from jaxuav.sim.flight import INTEGRATORS, flight_params
+from jaxuav.sim.flight import INTEGRATORS, flight_params, with_observer
 from jaxuav.sim import randomize as rnd
 from jaxuav.sim import scene as sc
 from jaxuav.sim import sensors as sens
@@ -133,8 +133,9 @@ class EnvConfig:
 
     The physics (airframe, rotor, PID gains, time steps) is not configured here: it comes
     from the scene's world (`flight.flight_params`), or from `CorridorEnv(..., flight=...)`.
-    The integrator is configured here: it is a choice of speed against accuracy, not a
-    property of the drone.
+    The integrator and the PID's disturbance observer are configured here: choices of how
+    the drone is flown (speed against accuracy; robustness to the mass and wind its PID does
+    not know), not properties of the drone.
     """
 
     obs: str = static("sensor", "'sensor' (state only, paper 5.1.1) or 'multimodal' (state + depth image, 5.1.2)")
@@ -142,6 +143,8 @@ class EnvConfig:
     integrator: str = static("RK4", "MuJoCo integrator of the flight: 'RK4' (accurate: docs/DESIGN.md) or 'Euler' "
                                     "(less accurate, one dynamics evaluation a substep instead of four: a program "
                                     "that compiles faster)")
+    observer: float = static(0.0, "time constant (s) of the PID's disturbance observer, which trims the errors of an "
+                                  "unknown mass and wind (sim/control.py); 0: none, the cascade as in the paper")
     max_steps: int = static(200, "decisions per episode before truncation (paper Table 3)")
     z_band: tuple[float, float] | None = static(None, "(z_min, z_max) altitude band; null: the corridor's floor to ceiling")
     attitude_limit: float = dynamic(float(np.deg2rad(60.0)), "tilt (rad) past which an episode terminates (loss of control)")
@@ -167,6 +170,8 @@ class EnvConfig:
             out.append(f"obs = {self.obs!r}: expected 'sensor' or 'multimodal'")
         if self.integrator not in INTEGRATORS:
             out.append(f"integrator = {self.integrator!r}: expected one of {', '.join(map(repr, INTEGRATORS))}")
+        if self.observer < 0.0:
+            out.append(f"observer = {self.observer}: expected a time constant >= 0 s (0: none)")
         if self.max_steps < 1:
             out.append(f"max_steps = {self.max_steps}: expected >= 1")
         if not 0.0 <= self.spread_starts <= 1.0:
@@ -247,8 +252,9 @@ class CorridorEnv(Env):
             world = sc.load_world(sc.scene_path(scene_or_world))
         self.world = world
         self.config = config = EnvConfig() if config is None else config
-        # An explicit `flight` is taken whole, its integrator included.
-        self.flight = fp = flight_params(world, integrator=config.integrator) if flight is None else flight
+        # An explicit `flight` is taken whole, its integrator and observer included.
+        self.flight = fp = with_observer(flight_params(world, integrator=config.integrator),
+                                                config.observer) if flight is None else flight
         if encoder is not None and config.obs != "multimodal":
             raise ValueError(f"an image encoder needs env.obs = 'multimodal', not {config.obs!r}: only a "
                              "camera has frames to encode")
@@ -263,6 +269,7 @@ class CorridorEnv(Env):
         """The same compiled world under an `EnvConfig` with `changes` (e.g. the training
         aid `spread_starts`), without compiling the scene again."""
         fp = self.flight if "integrator" not in changes else self.flight.replace(integrator=changes["integrator"])
+        fp = fp if "observer" not in changes else with_observer(fp, changes["observer"])
         return CorridorEnv(self.world, dataclasses.replace(self.config, **changes), fp, self.encoder, self.privileged)
 
     # ------------------------------------------------------------------ brax Env API

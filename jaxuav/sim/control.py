@@ -47,6 +47,20 @@ integrator defaults to off (rate_i = 0; the model has no unmodelled torques to t
 integrating transient rate errors only adds attitude overshoot); it is clamped like the
 velocity integrator when enabled.
 
+Disturbance observer (off by default): the cascade's feed-forward assumes the nominal mass
+and still air, and the velocity integrator's band leaves any steady error above 0.1 m/s
+untrimmed, so a drone 20% heavier than its PID believes sinks at 0.2 g / vel_p = 0.78 m/s
+while commanded to hold altitude, and a constant wind pushes it off its command the same
+way. With an `Observer` in the PID state, each step compares the acceleration measured
+(the change of velocity over the step) with what the model predicted for the force
+commanded on the step before (collective along the body z, minus the nominal drag, over
+the nominal mass, plus gravity), low-passes the difference with time constant `dist_tau`
+into an acceleration disturbance d (clamped to `dist_limit`), and takes m d off the desired
+force: a first-order disturbance observer (the role of PX4's hover-thrust estimator, here
+for all three axes). The prediction uses the thrust commanded after clipping, so a
+saturated collective does not wind the estimate up; on the nominal drone in still air only
+the 5 ms motor lag and the orientation's change within a step differ from the model.
+
 All gains and limits are dynamic pytree leaves; `pid` is elementwise (no matmul).
 """
 
@@ -71,6 +85,8 @@ class Gains:
     att_p           body-rate setpoint per attitude error angle (1/s)
     rate_p, rate_i  angular acceleration per rate error (1/s) and its integral (1/s^2)
     rate_i_limit    bound on the rate integrator's output (rad/s^2)
+    dist_tau        the disturbance observer's time constant (s), where the state has one
+    dist_limit      bound on the observer's estimate per world axis (m/s^2)
     """
 
     vel_p: tuple = (2.5, 2.5, 2.5)
@@ -81,6 +97,8 @@ class Gains:
     rate_p: tuple = (24.0, 24.0, 15.0)
     rate_i: tuple = (0.0, 0.0, 0.0)
     rate_i_limit: float = 5.0
+    dist_tau: float = 0.3
+    dist_limit: float = 5.0
 
 
 @struct.dataclass
@@ -101,16 +119,36 @@ class Limits:
 
 
 @struct.dataclass
+class Observer:
+    """The disturbance observer's state (world frame): the velocity at the last step (m/s),
+    the acceleration the model predicted for the step since (m/s^2), and the estimate d of
+    the acceleration the model misses (m/s^2)."""
+
+    vel_prev: jnp.ndarray
+    accel_model: jnp.ndarray
+    dist: jnp.ndarray
+
+
+@struct.dataclass
 class PIDState:
-    """Integrator states, in output units: vel_int (m/s^2, world), rate_int (rad/s^2, body)."""
+    """Integrator states, in output units: vel_int (m/s^2, world), rate_int (rad/s^2, body);
+    `observer`: the disturbance observer's `Observer`, or None (no observer: the cascade
+    runs without it, not a single operation differs)."""
 
     vel_int: jnp.ndarray
     rate_int: jnp.ndarray
+    observer: Observer | None = None
 
     @staticmethod
-    def zeros(batch_shape=()):
+    def zeros(batch_shape=(), observer: bool = False, vel=None):
+        """Integrators at zero; with `observer`, one at rest in hover (no prediction, no
+        estimate) whose last velocity is `vel` (default zero)."""
         z = jnp.zeros((*batch_shape, 3), jnp.float32)
-        return PIDState(vel_int=z, rate_int=z)
+        obs = None
+        if observer:
+            v = z if vel is None else jnp.broadcast_to(jnp.asarray(vel, jnp.float32), z.shape)
+            obs = Observer(vel_prev=v, accel_model=z, dist=z)
+        return PIDState(vel_int=z, rate_int=z, observer=obs)
 
 
 @struct.dataclass
@@ -196,6 +234,12 @@ def pid(gains: Gains, limits: Limits, airframe: Q.Airframe, rotor: Q.Rotor, stat
     drag_ff = -G.quat_rotate(quat, -_vec(airframe.linear_drag) * v_body)  # cancels the drag
     f = m * (_vec(gains.vel_p) * e_v + state.vel_int) + drag_ff
     f = f + jnp.asarray([0.0, 0.0, 1.0], jnp.float32) * (m * g)
+    obs = state.observer
+    if obs is not None:
+        miss = (vel - obs.vel_prev) / dt - obs.accel_model
+        keep = gains.dist_tau / (gains.dist_tau + dt)  # the first-order filter's pole
+        dist = jnp.clip(keep * obs.dist + (1.0 - keep) * miss, -gains.dist_limit, gains.dist_limit)
+        f = f - m * dist
 
     # --- tilt limit: clip f_z to the collective's range, then the horizontal part in norm
     fz = jnp.clip(f[..., 2], t_lo, t_hi)
@@ -235,5 +279,12 @@ def pid(gains: Gains, limits: Limits, airframe: Q.Airframe, rotor: Q.Rotor, stat
 
     u = mix_prioritized(thrust, torque, airframe, rotor)
 
+    if obs is not None:
+        # what the model expects the commanded force to do over the next step
+        b3 = G.quat_rotate(quat, jnp.broadcast_to(jnp.asarray([0.0, 0.0, 1.0], jnp.float32), vel.shape))
+        accel_model = (thrust[..., None] * b3 - drag_ff) / m - jnp.asarray([0.0, 0.0, 1.0], jnp.float32) * g
+        obs = Observer(vel_prev=vel, accel_model=accel_model, dist=dist)
+
     tilt_des = jnp.arccos(jnp.clip(b3_des[..., 2], -1.0, 1.0))
-    return u, PIDState(vel_int=vel_int, rate_int=rate_int), ControlInfo(tilt_des=tilt_des, thrust=thrust, command=vc)
+    new = PIDState(vel_int=vel_int, rate_int=rate_int, observer=obs)
+    return u, new, ControlInfo(tilt_des=tilt_des, thrust=thrust, command=vc)

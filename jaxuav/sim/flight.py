@@ -65,6 +65,8 @@ class FlightParams:
     gains, limits          `control.Gains`, `control.Limits` (v_max, tilt_max, ...)
     sim_dt, decision_dt    static: physics step and decision period (s); K = their ratio
     integrator             static: MuJoCo integrator, "RK4" (default) or "Euler"
+    observer               static: whether the PID runs its disturbance observer
+                           (`control.Observer`, time constant `gains.dist_tau`)
     """
 
     airframe: Q.Airframe = struct.field(default_factory=Q.Airframe)
@@ -74,6 +76,7 @@ class FlightParams:
     sim_dt: float = struct.field(pytree_node=False, default=0.01)
     decision_dt: float = struct.field(pytree_node=False, default=0.2)
     integrator: str = struct.field(pytree_node=False, default="RK4")
+    observer: bool = struct.field(pytree_node=False, default=False)
 
     @property
     def v_max(self):
@@ -102,6 +105,16 @@ def flight_params(world=None, **overrides) -> FlightParams:
     if p.integrator not in INTEGRATORS:
         raise ValueError(f"integrator {p.integrator!r}: expected one of {', '.join(INTEGRATORS)}")
     return p
+
+
+def with_observer(params: FlightParams, tau: float) -> FlightParams:
+    """`params` with the PID's disturbance observer at time constant `tau` (s), or without
+    one for tau = 0 (the cascade as it is without: `params` unchanged)."""
+    if tau < 0:
+        raise ValueError(f"observer time constant {tau}: expected >= 0 (0: none)")
+    if tau == 0:
+        return params.replace(observer=False)
+    return params.replace(observer=True, gains=params.gains.replace(dist_tau=float(tau)))
 
 
 def substeps(sim_dt: float, decision_dt: float) -> int:
@@ -253,7 +266,7 @@ def init_drone_state(world, layout, pos, quat=None, vel=None, rates=None, params
     qvel = d.qvel.at[0:3].set(vel).at[3:6].set(rates)
     d = mjx.kinematics(m, d.replace(qpos=qpos, qvel=qvel))
     hover = jnp.full((4,), Q.hover_command(params.airframe, params.rotor), jnp.float32)
-    return DroneState(data=d, motor=hover, u=hover, pid=C.PIDState.zeros())
+    return DroneState(data=d, motor=hover, u=hover, pid=C.PIDState.zeros(observer=params.observer, vel=vel))
 
 
 # ----------------------------------------------------------------------------- stepping
