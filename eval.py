@@ -8,7 +8,8 @@
 Restores the checkpoint (best, or --which last) with its saved config and scene, runs N
 deterministic episodes per scene in parallel (start jitter, fresh layouts for families) and
 writes into --out (default <run>/eval/best-<env steps>, with -all-scenes or -<scene names>,
--<N>ep, -seed<S>, -<M>steps, -spread<F>, -<integrator> and -nominal when those are chosen): summary.json,
+-<N>ep, -seed<S>, -<M>steps, -spread<F>, -<integrator>, -observer<TAU> and -nominal when those are
+chosen): summary.json,
 trajectories.npz, and per scene <scene>_views.png (top and side views with every trajectory
 coloured by how it ended, a marker where it ended, the obstacles numbered as the endings
 name them, and an x-z cross-section of each window, arch, U-channel and inclined cylinder
@@ -83,7 +84,8 @@ def parse(argv=None):
     ap.add_argument("--episodes", type=int, default=DEFAULTS["episodes"])
     ap.add_argument("--seed", type=int, default=DEFAULTS["seed"])
     ap.add_argument("--out", default=None, help="output dir (default <run>/eval/<best|last>-<env steps>, or "
-                                                "eval/expert, with -<scenes>, -<N>ep, -seed<S>, -<M>steps, -spread<F>, -<integrator>, -nominal when chosen)")
+                                                "eval/expert, with -<scenes>, -<N>ep, -seed<S>, -<M>steps, -spread<F>, "
+                                                "-<integrator>, -observer<TAU>, -nominal when chosen)")
     ap.add_argument("--max-steps", type=int, default=None, help="decisions per episode (default: the checkpoint's, or 200)")
     ap.add_argument("--spread-starts", type=float, default=DEFAULTS["spread_starts"], metavar="F",
                     help="fraction of episodes started at rest at a random clear point between the scene's "
@@ -95,6 +97,10 @@ def parse(argv=None):
     ap.add_argument("--integrator", choices=sorted(INTEGRATORS), default=None,
                     help="fly with this integrator of the physics (default: the run's, RK4 for the expert): "
                          "how much a policy's flight depends on the simulator's accuracy")
+    ap.add_argument("--observer", type=float, default=None, metavar="TAU",
+                    help="fly with the PID's disturbance observer at time constant TAU s, or without one at 0 "
+                         "(default: the run's, none for the expert): how much of a failure under mass or wind "
+                         "the flight controller, not the policy, accounts for")
     ap.add_argument("--nominal", action="store_true",
                     help="fly the nominal quadrotor and sensors: the checkpoint's dynamics randomisation and sensor "
                          "models off, so that policies trained with and without them fly the same episodes")
@@ -123,7 +129,7 @@ def restored_checkpoint(checkpoint, which: str) -> tuple[str, pathlib.Path]:
 def _default_out(args, scenes_named: str, restored: pathlib.Path | None = None) -> pathlib.Path:
     """<run>/eval/<best|last>-<env steps><suffix> beside the checkpoints (never inside a step
     directory, which rotation deletes), or eval/expert<suffix>; the suffix is
-    [-<scenes>][-<N>ep][-seed<S>][-<M>steps][-spread<F>][-<integrator>][-nominal], so that there is one folder per choice
+    [-<scenes>][-<N>ep][-seed<S>][-<M>steps][-spread<F>][-<integrator>][-observer<TAU>][-nominal], so that there is one folder per choice
     of checkpoint, scenes, episodes, seed, episode length and starts, and no evaluation
     overwrites another. `restored` is the step directory `restored_checkpoint` picked (looked
     up here when not given)."""
@@ -134,6 +140,7 @@ def _default_out(args, scenes_named: str, restored: pathlib.Path | None = None) 
     parts += [f"{args.max_steps}steps"] if args.max_steps is not None else []
     parts += [f"spread{args.spread_starts:g}"] if args.spread_starts != DEFAULTS["spread_starts"] else []
     parts += [args.integrator] if args.integrator is not None else []
+    parts += [f"observer{args.observer:g}"] if args.observer is not None else []
     parts += ["nominal"] if args.nominal else []
     parts += [f"perturb-{args.perturb.partition('=')[0].strip()}"] if args.perturb else []
     suffix = "".join(f"-{p}" for p in parts)
@@ -188,6 +195,11 @@ def run(args) -> int:
     if args.integrator is not None:
         env_cfg = dataclasses.replace(env_cfg, integrator=args.integrator)
     info["integrator"] = env_cfg.integrator
+    if args.observer is not None:
+        if not (np.isfinite(args.observer) and args.observer >= 0.0):
+            raise ValueError(f"--observer {args.observer:g}: expected a time constant >= 0 s (0: none)")
+        env_cfg = dataclasses.replace(env_cfg, observer=args.observer)
+    info["observer"] = env_cfg.observer
     scenes, named = _scenes_asked(args, scenes)
     if args.suite:
         suite = sc.suite_path(args.suite)

@@ -717,6 +717,7 @@ def test_nominal_turns_off_randomisation_and_sensor_models_only():
     assert level.dynamics == dataclasses.replace(E.EnvConfig().dynamics, mass=(0.2, 0.2))
     assert _out_name(["run", "--nominal"]).endswith("-nominal")
     assert _out_name(["run", "--integrator", "Euler", "--nominal"]).endswith("-Euler-nominal")
+    assert _out_name(["run", "--observer", "0.3", "--nominal"]).endswith("-observer0.3-nominal")
 
 
 def _out_name(argv):
