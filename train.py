@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from jaxuav.evaluation import plots
 from jaxuav.fields import ConfigError
-from jaxuav.sim.scene import SCENES_DIR, SceneError, scene_path
+from jaxuav.sim.scene import SceneError, config_name, scene_path
 from jaxuav.training import checkpoint as ckpt
 from jaxuav.training import compile_cache
 from jaxuav.training import config as C
@@ -100,7 +100,7 @@ def main(argv=None) -> int:
         flags = {k: v for k, v in dict(scene=args.scene, num_drones=args.num_drones, total_steps=args.steps,
                                         seed=args.seed).items() if v is not None}
         if "scene" in flags:
-            flags["scene"] = _scene_name(scene_path(flags["scene"]))
+            flags["scene"] = config_name(scene_path(flags["scene"]))
         if args.agent is not None:
             flags["net"] = {"arch": args.agent}
         if args.obs is not None:
@@ -108,16 +108,7 @@ def main(argv=None) -> int:
         if args.resume:
             # --steps goes to the resumed run's own config (resume_config), not to a preset's.
             flags.pop("total_steps", None)
-        backend = jax.default_backend()
-        # `--set algo=ppo` picks its preset before any is built: SAC's cpu preset, with its
-        # demonstrations, is no PPO config.
-        algo = C.assigned(args.set, "algo")
-        name = args.preset or C.default_preset(backend, args.obs, args.agent, algo)
-        cfg = C.override(C.preset(name, **flags), args.set)
-        if args.preset is None and C.default_preset(backend, cfg.env.obs, cfg.net.arch, cfg.algo) != name:
-            # `--set env.obs=...` or `--set net.arch=...` picks the preset as the flags do.
-            name = C.default_preset(backend, cfg.env.obs, cfg.net.arch, cfg.algo)
-            cfg = C.override(C.preset(name, **flags), args.set)
+        name, cfg = C.resolve(jax.default_backend(), args.preset, flags, args.set)
         if args.print_config and not args.resume:
             print(C.to_json(cfg))
             return 0
@@ -252,16 +243,6 @@ def _convergence_line(out: pathlib.Path, num_drones: int, rows: list[dict]) -> s
     evaluated = (f"eval success >= 0.9 first at env step {e['env_steps']:,}, {e['wall_s']:.0f} s" if e is not None
                  else "eval success never reached 0.9")
     return f"convergence: {trained}; {evaluated}"
-
-
-def _scene_name(path: pathlib.Path) -> str:
-    """How config.json names a scene: from the repository's root for a bundled one (found from
-    any directory, `scene.scene_path`), else as an absolute path."""
-    p = path.resolve()
-    try:
-        return str(p.relative_to(SCENES_DIR.parent))
-    except ValueError:
-        return str(p)
 
 
 def _silent(*args, **kwargs) -> None:

@@ -37,6 +37,28 @@ def test_grid_cells_and_their_train_commands():
     assert own.config(own.cells()[2], "cpu").ppo.epochs == 2 and own.train_args(own.cells()[0], pathlib.Path("o"))[9] == "cpu_gtrxl"
 
 
+def test_each_runs_config_is_the_one_train_py_builds(capsys):
+    """`Spec.config` (what the runner checks before any run starts) against the config that
+    `train.py --print-config` builds from the same cell's arguments: equal field for field,
+    preset choice, scene name and overrides included."""
+    import importlib.util
+    import jax
+
+    from jaxuav.training import config as C
+
+    spec_ = importlib.util.spec_from_file_location("train_cli", pathlib.Path(__file__).parents[1] / "train.py")
+    train = importlib.util.module_from_spec(spec_)
+    spec_.loader.exec_module(train)
+    grids = [S.parse(GRID, "grid.toml"),
+             S.parse({**GRID, "algorithms": ["sac", "gtrxl_ppo"], "obs": ["multimodal"], "steps": 8192,
+                      "algorithm": {"gtrxl_ppo": {"preset": "cpu_ppo", "set": ["ppo.epochs=2"]}}}, "own.toml")]
+    for spec in grids:
+        for cell in spec.cells()[::2]:
+            assert train.main([*spec.train_args(cell, pathlib.Path("unused")), "--print-config"]) == 0
+            built = C.from_dict(json.loads(capsys.readouterr().out))
+            assert built == spec.config(cell, jax.default_backend()), cell.name
+
+
 @pytest.mark.parametrize("change, says", [
     ({"algorithms": ["sac", "dqn"]}, "grid.toml: algorithms = 'dqn': expected one of gtrxl_sac, sac, gtrxl_ppo, ppo"),
     ({"scenes": ["no_such_corridor"]}, "grid.toml: scenes = 'no_such_corridor': no such scene file"),

@@ -29,7 +29,7 @@ import pathlib
 import tomllib
 
 from jaxuav.fields import ConfigError
-from jaxuav.sim.scene import SceneError, scene_path
+from jaxuav.sim.scene import SceneError, config_name, scene_path
 from jaxuav.training import config as C
 
 # name: (algo, net.arch), as the paper names them (section 5: SAC and PPO are the MLP agents)
@@ -113,11 +113,11 @@ class Spec:
         """The config `train.py` builds for `cell` on `backend` (its preset choice included)."""
         algo, arch = ALGORITHMS[cell.algorithm]
         own_preset, own_set = self._own(cell.algorithm)
-        name = own_preset or self.preset or C.default_preset(backend, cell.obs, arch, algo)
-        flags = dict(scene=str(scene_path(cell.scene)), seed=cell.seed, net={"arch": arch}, env={"obs": cell.obs})
+        flags = dict(scene=config_name(scene_path(cell.scene)), seed=cell.seed, net={"arch": arch},
+                     env={"obs": cell.obs})
         if self.steps is not None:
             flags["total_steps"] = self.steps
-        return C.override(C.preset(name, **flags), [f"algo={algo}", *self.set, *own_set])
+        return C.resolve(backend, own_preset or self.preset, flags, [f"algo={algo}", *self.set, *own_set])[1]
 
 
 def _fail(source: str, field: str, value, why: str):

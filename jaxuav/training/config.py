@@ -358,6 +358,22 @@ def default_preset(backend: str, obs: str | None = None, arch: str | None = None
     return "gpu_mlp" if arch == "mlp" else "gpu"
 
 
+def resolve(backend: str, name: str | None, flags: dict, sets: list[str]) -> tuple[str, TrainConfig]:
+    """The preset and config of a run as `train.py` builds them: preset `name`, or where None
+    the backend's `default_preset` for the observation, network and algorithm asked for,
+    then the config flags (`preset`'s overrides, e.g. {'seed': 1, 'env': {'obs': ...}}), then
+    `sets` (`--set path=value`, `override`). A `set` of env.obs, net.arch or algo picks the
+    default preset as the flags do: the cpu preset's MLP-SAC with demonstrations is no
+    PPO or camera config."""
+    ask = lambda section, field: (flags.get(section) or {}).get(field)  # noqa: E731
+    chosen = name or default_preset(backend, ask("env", "obs"), ask("net", "arch"), assigned(sets, "algo"))
+    cfg = override(preset(chosen, **flags), sets)
+    if name is None and default_preset(backend, cfg.env.obs, cfg.net.arch, cfg.algo) != chosen:
+        chosen = default_preset(backend, cfg.env.obs, cfg.net.arch, cfg.algo)
+        cfg = override(preset(chosen, **flags), sets)
+    return chosen, cfg
+
+
 def assigned(assignments: list[str], path: str):
     """The value the last `path=value` of `assignments` (`--set`) gives `path`, parsed as
     `override` parses it; None where none names it. For choosing a preset before the

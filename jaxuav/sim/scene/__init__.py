@@ -58,8 +58,8 @@ from jaxuav.sim.scene.layout import (
     Prim,
     prim_aabb,
 )
-from jaxuav.sim.scene.parse import (EVALUATION_ONLY, SCENES_DIR, check_trainable, evaluation_only, load, load_with_text,
-                                    loads, read_text, scene_path, suite_path, suite_scenes, suites)
+from jaxuav.sim.scene.parse import (EVALUATION_ONLY, SCENES_DIR, check_trainable, config_name, evaluation_only, load,
+                                    load_with_text, loads, read_text, scene_path, suite_path, suite_scenes, suites)
 from jaxuav.sim.scene.path import closed_section
 from jaxuav.sim.scene.pool import PARK_GAP, geom_obstacle
 from jaxuav.sim.scene.world import (
@@ -72,7 +72,7 @@ __all__ = [
     "ARCH_SLICES", "CORRIDOR_FIELDS", "COSTLY_GEOMS", "DEFAULT_DRONE_RADIUS", "EPS_SIZE", "EVALUATION_ONLY", "EXPAND",
     "FAMILY_CHECK_LAYOUTS", "FAMILY_PATH_LAYOUTS", "NUM_WALLS", "OBSTACLE_FIELDS", "PARK_GAP", "POOL_ORDERS",
     "SCENES_DIR", "SHIPPED_GEOMS", "WALL_OVERLAP", "Corridor", "FieldSpec", "Layout", "Obstacle", "Pool", "Prim",
-    "Scene", "SceneCostWarning", "SceneError", "World", "check_trainable", "closed_section", "compile", "draw_seconds",
-    "evaluation_only", "geom_obstacle", "load", "load_with_text", "load_world", "loads", "main", "prim_aabb",
+    "Scene", "SceneCostWarning", "SceneError", "World", "check_trainable", "closed_section", "compile", "config_name",
+    "draw_seconds", "evaluation_only", "geom_obstacle", "load", "load_with_text", "load_world", "loads", "main", "prim_aabb",
     "read_text", "scene_path", "step_compile_seconds", "suite_path", "suite_scenes", "suites", "summary",
 ]

@@ -288,6 +288,16 @@ def load_with_text(path, *, drone_radius: float | None = None) -> tuple[Scene, s
 SCENES_DIR = pathlib.Path(__file__).resolve().parents[3] / "scenes"
 
 
+def config_name(path) -> str:
+    """How a run's config.json names the scene at `path`: from the repository's root for a
+    bundled one (found from any directory, `scene_path`), else as an absolute path."""
+    p = pathlib.Path(path).resolve()
+    try:
+        return str(p.relative_to(SCENES_DIR.parent))
+    except ValueError:
+        return str(p)
+
+
 def scene_path(name_or_path) -> pathlib.Path:
     """A scene file by path (`.toml` may be left off), or by bare name ('env1') from the
     repository's scenes/.
