@@ -52,6 +52,7 @@ from jaxuav.envs import corridor as E
 from jaxuav.envs.expert import expert_policy
 from jaxuav.evaluation import plots, report, restore, sweep
 from jaxuav.evaluation.report import EvalError
+from jaxuav.fields import ConfigError
 from jaxuav.sim import camera
 from jaxuav.sim.flight import INTEGRATORS
 from jaxuav.sim import scene as sc
@@ -196,9 +197,10 @@ def run(args) -> int:
         env_cfg = dataclasses.replace(env_cfg, integrator=args.integrator)
     info["integrator"] = env_cfg.integrator
     if args.observer is not None:
-        if not (np.isfinite(args.observer) and args.observer >= 0.0):
-            raise ValueError(f"--observer {args.observer:g}: expected a time constant >= 0 s (0: none)")
-        env_cfg = dataclasses.replace(env_cfg, observer=args.observer)
+        try:
+            env_cfg = dataclasses.replace(env_cfg, observer=args.observer)
+        except ConfigError as e:
+            raise ValueError(f"--observer {args.observer:g}: {'; '.join(e.problems)}") from None
     info["observer"] = env_cfg.observer
     scenes, named = _scenes_asked(args, scenes)
     if args.suite:

@@ -136,3 +136,19 @@ def test_a_run_directory_written_before_the_tree_evaluates_and_resumes(tmp_path,
     assert written["schema"] == C.SCHEMA and written["net"]["gtrxl"]["d_model"] == 8
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert [(r["chunk"], r["env_steps"]) for r in rows] == [(0, 20), (1, 40), (2, 60)]
+
+
+@pytest.mark.parametrize("backend, name, flags, sets, want", [
+    ("cpu", None, {}, [], "cpu"),
+    ("cpu", None, {"net": {"arch": "gtrxl"}}, [], "cpu_gtrxl"),
+    ("cpu", None, {}, ["env.obs=multimodal"], "cpu_gtrxl"),  # a set picks the preset as a flag does
+    ("cpu", None, {}, ["algo=ppo"], "cpu_ppo"),
+    ("gpu", None, {}, ["algo=ppo"], "gpu_ppo"),
+    ("gpu", None, {"env": {"obs": "multimodal"}}, [], "gpu_images"),
+    ("gpu", None, {}, ["net.arch=mlp"], "gpu_mlp"),
+    ("gpu", "cpu", {}, ["net.arch=gtrxl"], "cpu"),  # a named preset stays, whatever the sets
+])
+def test_resolve_picks_the_preset_train_py_uses(backend, name, flags, sets, want):
+    chosen, cfg = C.resolve(backend, name, flags, sets)
+    assert chosen == want
+    assert cfg == C.override(C.preset(want, **flags), sets)

@@ -178,15 +178,19 @@ def test_observer_update_by_hand():
 
 
 def test_observer_that_misses_nothing_is_the_cascade():
-    """Where the last step went as the model predicted and the estimate is zero, the cascade
-    with an observer commands exactly what it does without one; the estimate is clamped."""
+    """Where the last step went as the model predicted (the velocity changed by exactly the
+    predicted acceleration) and the estimate is zero, the cascade with an observer commands
+    what it does without one; a wild miss is clamped to dist_limit."""
     vel, quat = jnp.array([0.3, -0.2, 0.1]), jnp.array([0.99, 0.1, -0.05, 0.02])
     quat = quat / jnp.linalg.norm(quat)
     cmd = jnp.array([1.0, 0.5, -0.5])
-    obs = C.PIDState.zeros(observer=True, vel=vel)
+    predicted = jnp.array([0.5, -0.3, 0.2])
+    obs = C.PIDState.zeros(observer=True, vel=vel - predicted * 0.01)
+    obs = obs.replace(observer=obs.observer.replace(accel_model=predicted))
     u0 = run_pid(cmd, vel=vel, quat=quat)[0]
-    u1 = run_pid(cmd, vel=vel, quat=quat, state=obs)[0]
-    np.testing.assert_array_equal(np.asarray(u0), np.asarray(u1))
-    fall = obs.replace(observer=obs.observer.replace(vel_prev=vel + 100.0))  # a wild miss of -1e4 m/s^2
+    u1, st, _ = run_pid(cmd, vel=vel, quat=quat, state=obs)
+    np.testing.assert_allclose(np.asarray(st.observer.dist), 0.0, atol=1e-5)  # float32 rounding of the miss
+    np.testing.assert_allclose(np.asarray(u1), np.asarray(u0), atol=1e-6)
+    fall = obs.replace(observer=obs.observer.replace(vel_prev=vel + 100.0))  # a miss of about -1e4 m/s^2
     _, st, _ = run_pid(cmd, vel=vel, quat=quat, state=fall, gains=GA.replace(dist_tau=0.0))
     np.testing.assert_allclose(np.asarray(st.observer.dist), -GA.dist_limit)

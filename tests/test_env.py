@@ -128,8 +128,9 @@ def test_bad_config():
         E.EnvConfig(obs="rgb")
     with pytest.raises(ValueError, match="integrator = 'Verlet'"):
         E.EnvConfig(integrator="Verlet")
-    with pytest.raises(ValueError, match="observer = -0.1: expected a time constant >= 0"):
-        E.EnvConfig(observer=-0.1)
+    for bad in (-0.1, float("nan")):
+        with pytest.raises(ValueError, match=f"observer = {bad}: expected a time constant >= 0"):
+            E.EnvConfig(observer=bad)
 
 
 def test_the_integrator_is_the_configs_unless_a_flight_is_given(env1):
@@ -145,6 +146,13 @@ def test_the_integrator_is_the_configs_unless_a_flight_is_given(env1):
     assert watched.flight.observer and watched.flight.gains.dist_tau == 0.5
     assert jax.eval_shape(watched.reset, jax.random.PRNGKey(0)).pipeline_state.pid.observer.dist.shape == (3,)
     assert not watched.replace_config(observer=0.0).flight.observer
+    built = E.CorridorEnv(env1.world, E.EnvConfig(observer=0.3, **FAST))  # how training and eval build it
+    assert built.flight.observer and built.flight.gains.dist_tau == 0.3 and built.flight.integrator == "Euler"
+    with pytest.raises(ValueError, match="env.observer = 0.3 but the FlightParams given fly without"):
+        E.CorridorEnv(env1.world, E.EnvConfig(observer=0.3), given)
+    with pytest.raises(ValueError, match="FlightParams.observer is True"):  # a state made under other params
+        flight.fly(env1.world, env1.world.nominal, flight.init_drone_state(env1.world, env1.world.nominal,
+                   jnp.array([0.0, 1.0, 1.5]), params=env1.flight), jnp.zeros(3), watched.flight)
 
 
 @pytest.mark.slow

@@ -720,6 +720,11 @@ def test_nominal_turns_off_randomisation_and_sensor_models_only():
     assert _out_name(["run", "--observer", "0.3", "--nominal"]).endswith("-observer0.3-nominal")
 
 
+def test_a_bad_observer_is_refused_by_its_flag(capsys):
+    assert _cli("eval").main(["--policy", "expert", "--observer", "-1"]) == 2
+    assert "--observer -1: observer = -1.0: expected a time constant >= 0 s" in capsys.readouterr().err
+
+
 def _out_name(argv):
     ev = _cli("eval")
     return ev._default_out(ev.parse(argv), "", pathlib.Path("run/checkpoints/best/100")).name

@@ -333,19 +333,20 @@ def test_depth_quantum_edges_and_holes_by_hand():
 
 
 def test_the_observer_trims_mass_and_wind_the_pid_does_not_know():
-    """Holding a zero command for 6 s: a drone 1.2x as heavy as its PID believes sinks at
-    0.2 g / vel_p = 0.785 m/s (its steady error is outside the integrator's band, which
-    trims nothing), 0.8x climbs at as much, and 3 m/s of wind (0.9 N at 0.3 N s/m) drifts
-    it at 0.9 / vel_p = 0.36 m/s. With the disturbance observer (0.3 s) each is under
-    2 cm/s after 3 s, and a 1 m/s step on the nominal drone reaches 90% as fast as without
-    it, overshooting by 2.5% at most."""
+    """Holding a zero command for 6 s (Euler): a drone 1.2x as heavy as its PID believes
+    sinks at 0.2 g / vel_p = 0.785 m/s (its steady error is outside the integrator's band,
+    which trims nothing), 0.8x climbs at as much, and 3 m/s of wind (0.9 N at 0.3 N s/m)
+    drifts it at 0.9 / vel_p = 0.36 m/s. With the disturbance observer (0.3 s) each is
+    under 2 cm/s after 3 s, and 1 m/s steps on the nominal drone, horizontal and vertical,
+    reach 90% within a substep of the time they take without it (0.71 s and 0.91 s under
+    RK4), overshooting by under 2.5%."""
     world = sc.load_world(sc.scene_path("env1"))
     base = flight.flight_params(world, integrator="Euler")
     layout = world.nominal
     one = jnp.float32(1.0)
-    masses = jnp.array([1.2, 0.8, 1.0, 1.0], jnp.float32)
-    winds = jnp.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.9, 0.0, 0.0], [0.0, 0.0, 0.0]], jnp.float32)
-    cmds = jnp.array([[0.0, 0.0, 0.0]] * 3 + [[0.0, 1.0, 0.0]], jnp.float32)
+    masses = jnp.array([1.2, 0.8, 1.0, 1.0, 1.0], jnp.float32)
+    winds = jnp.zeros((5, 3), jnp.float32).at[2, 0].set(0.9)
+    cmds = jnp.zeros((5, 3), jnp.float32).at[3, 1].set(1.0).at[4, 2].set(1.0)
 
     def rollout(tau):
         fp = flight.with_observer(base, tau)
@@ -370,5 +371,9 @@ def test_the_observer_trims_mass_and_wind_the_pid_does_not_know():
     np.testing.assert_allclose(off[2, late, 0], 0.9 / 2.5, rtol=0.01)
     assert np.abs(on[0, late, 2]).max() < 0.02 and np.abs(on[1, late, 2]).max() < 0.02
     assert np.abs(on[2, late, 0]).max() < 0.02
-    t90 = [int(np.argmax(v[3, :, 1] >= 0.9)) for v in (off, on)]
-    assert abs(t90[1] - t90[0]) <= 1 and on[3, :, 1].max() < 1.025
+    for row, axis, t90_s in ((3, 1, 0.71), (4, 2, 0.91)):
+        reached = [v[row, :, axis] >= 0.9 for v in (off, on)]
+        assert all(r.any() for r in reached), (row, "never reached 90%")
+        t90 = [int(np.argmax(r)) + 1 for r in reached]  # substeps of 0.01 s
+        assert abs(t90[1] - t90[0]) <= 1 and abs(t90[0] - 100 * t90_s) <= 3, (row, t90)
+        assert on[row, :, axis].max() < 1.025, (row, on[row, :, axis].max())

@@ -170,7 +170,7 @@ class EnvConfig:
             out.append(f"obs = {self.obs!r}: expected 'sensor' or 'multimodal'")
         if self.integrator not in INTEGRATORS:
             out.append(f"integrator = {self.integrator!r}: expected one of {', '.join(map(repr, INTEGRATORS))}")
-        if self.observer < 0.0:
+        if not (np.isfinite(self.observer) and self.observer >= 0.0):
             out.append(f"observer = {self.observer}: expected a time constant >= 0 s (0: none)")
         if self.max_steps < 1:
             out.append(f"max_steps = {self.max_steps}: expected >= 1")
@@ -252,9 +252,14 @@ class CorridorEnv(Env):
             world = sc.load_world(sc.scene_path(scene_or_world))
         self.world = world
         self.config = config = EnvConfig() if config is None else config
-        # An explicit `flight` is taken whole, its integrator and observer included.
+        # An explicit `flight` is taken whole, its integrator included; its observer must be
+        # the config's, which evaluation reports as what was flown.
         self.flight = fp = with_observer(flight_params(world, integrator=config.integrator),
-                                                config.observer) if flight is None else flight
+                                         config.observer) if flight is None else flight
+        if fp.observer != (config.observer > 0):
+            raise ValueError(f"env.observer = {config.observer} but the FlightParams given fly "
+                             f"{'with' if fp.observer else 'without'} the disturbance observer: pass "
+                             "flight.with_observer(flight, env.observer)")
         if encoder is not None and config.obs != "multimodal":
             raise ValueError(f"an image encoder needs env.obs = 'multimodal', not {config.obs!r}: only a "
                              "camera has frames to encode")

@@ -57,9 +57,10 @@ commanded on the step before (collective along the body z, minus the nominal dra
 the nominal mass, plus gravity), low-passes the difference with time constant `dist_tau`
 into an acceleration disturbance d (clamped to `dist_limit`), and takes m d off the desired
 force: a first-order disturbance observer (the role of PX4's hover-thrust estimator, here
-for all three axes). The prediction uses the thrust commanded after clipping, so a
-saturated collective does not wind the estimate up; on the nominal drone in still air only
-the 5 ms motor lag and the orientation's change within a step differ from the model.
+for all three axes). The prediction uses the collective the motors are sent (after the
+mixer's priorities and the clip to [0, 1]), so a saturated collective or mixer does not
+wind the estimate up; on the nominal drone in still air only the 5 ms motor lag and the
+orientation's change within a step differ from the model.
 
 All gains and limits are dynamic pytree leaves; `pid` is elementwise (no matmul).
 """
@@ -280,9 +281,12 @@ def pid(gains: Gains, limits: Limits, airframe: Q.Airframe, rotor: Q.Rotor, stat
     u = mix_prioritized(thrust, torque, airframe, rotor)
 
     if obs is not None:
-        # what the model expects the commanded force to do over the next step
+        # What the model expects the commanded force to do over the next step: the collective
+        # the motors are sent after the mixer's priorities and clipping, not the one asked
+        # for, so that a saturated mixer is not read as a disturbance.
+        collective = jnp.sum(u, axis=-1) * fmax
         b3 = G.quat_rotate(quat, jnp.broadcast_to(jnp.asarray([0.0, 0.0, 1.0], jnp.float32), vel.shape))
-        accel_model = (thrust[..., None] * b3 - drag_ff) / m - jnp.asarray([0.0, 0.0, 1.0], jnp.float32) * g
+        accel_model = (collective[..., None] * b3 - drag_ff) / m - jnp.asarray([0.0, 0.0, 1.0], jnp.float32) * g
         obs = Observer(vel_prev=vel, accel_model=accel_model, dist=dist)
 
     tilt_des = jnp.arccos(jnp.clip(b3_des[..., 2], -1.0, 1.0))

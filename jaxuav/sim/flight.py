@@ -42,6 +42,7 @@ Accessors read qpos/qvel and assume the drone's free joint is the model's first 
 
 from __future__ import annotations
 
+import math
 from typing import Any, Callable
 
 import jax
@@ -110,8 +111,8 @@ def flight_params(world=None, **overrides) -> FlightParams:
 def with_observer(params: FlightParams, tau: float) -> FlightParams:
     """`params` with the PID's disturbance observer at time constant `tau` (s), or without
     one for tau = 0 (the cascade as it is without: `params` unchanged)."""
-    if tau < 0:
-        raise ValueError(f"observer time constant {tau}: expected >= 0 (0: none)")
+    if not (math.isfinite(tau) and tau >= 0):
+        raise ValueError(f"observer time constant {tau}: expected a finite time >= 0 s (0: none)")
     if tau == 0:
         return params.replace(observer=False)
     return params.replace(observer=True, gains=params.gains.replace(dist_tau=float(tau)))
@@ -304,6 +305,12 @@ def _substep(m, body, params: FlightParams, d, motor, u, plant: Plant | None = N
 
 def _run(world, layout, state: DroneState, params: FlightParams, controller: Callable, record: bool,
          plant: Plant | None = None):
+    if (state.pid.observer is not None) != params.observer:
+        # The state decides whether the PID runs the observer: one made under other params
+        # would fly without it, or with it, silently.
+        raise ValueError(f"the drone state {'has' if state.pid.observer is not None else 'has no'} disturbance "
+                         f"observer but its FlightParams.observer is {params.observer}: make the state with "
+                         "init_drone_state under the params that fly it")
     k = substeps(params.sim_dt, params.decision_dt)
     m = physics_model(world, layout, params, plant)
     body = world.drone_body

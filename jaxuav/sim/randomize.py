@@ -10,9 +10,11 @@ by training over a distribution of dynamics): every episode flies a drone whose 
 inertia, rotor coefficients, motor lag and drag differ from the nominal ones by factors
 drawn uniformly from the configured ranges, in a wind of its own. The PID keeps the
 nominal model (`flight.FlightParams`): its hover feed-forward, mixer and gains are tuned
-for the nominal drone, as a real autopilot is tuned for the drone as designed, so a
-heavier drone sags until the integrators catch up. Only the physics sees the draws
-(`flight.Plant`, built by `as_flown`).
+for the nominal drone, as a real autopilot is tuned for the drone as designed. A heavier
+drone therefore sinks under a zero command, and its velocity integrator, which runs only
+inside a band of small errors, does not trim it: the PID's disturbance observer
+(`env.observer`, `control.py`) does. Only the physics sees the draws (`flight.Plant`,
+built by `as_flown`).
 
 Every range is relative, (lo, hi) around 0: a factor 1 + U(lo, hi), so (-0.2, 0.2) is
 +-20% and (0.3, 0.3) a fixed +30% (what `eval.py --perturb` flies). Wind is a horizontal
