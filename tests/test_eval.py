@@ -651,6 +651,7 @@ def test_export_runs_as_jax_does(outputs, tmp_path, agent, capsys):
     assert cli.main([str(run / "checkpoints" / "best"), "--format", "stablehlo", "--out", str(hlo_file)]) == 0
     side = json.loads(onnx_file.with_name(onnx_file.name + ".json").read_text())
     assert [r["name"] for r in side["inputs"]] == names and side["action"]["units"] == "m/s"
+    assert side["observer"] == 0.0  # trained under the cascade without its disturbance observer
     assert side["initial_memory"] == ({} if agent == "mlp" else {"memory.tokens": 0.0, "memory.valid": False})
     assert json.loads(hlo_file.with_name("policy.stablehlo.json").read_text())["inputs"] == side["inputs"]
 

@@ -117,6 +117,9 @@ def sidecar(policy: LoadedPolicy, fmt: str, file: pathlib.Path, platforms: tuple
         "state_scaling": spec["state_scaling"],
         "action": spec["action"],
         "decision_dt": spec["decision_dt"],
+        # The velocity commands were learned under the project's PID cascade, with or without
+        # its disturbance observer (`env.observer`, s; 0: none): the controller to fly them with.
+        "observer": cfg.env.observer,
         "usage": "one call a decision of one drone; start each episode from initial_memory and feed each "
                  "output next_memory.X to the next call's input memory.X",
     }
