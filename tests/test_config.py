@@ -42,7 +42,7 @@ def test_every_field_is_declared_once_with_a_kind_and_a_doc():
 
 def test_derived_sizes_by_hand():
     default = C.derive(C.preset("cpu"))  # MLP-SAC: one position a window; half of 64 windows shown
-    assert (default.window, default.sequence_length, default.demo_batch) == (1, 1 + 10, 32)
+    assert (default.window, default.sequence_length, default.demo_batch) == (1, 1 + 20, 32)  # n_step 20
     assert C.derive(C.preset("cpu", demo_ratio=0.25)).demo_batch == 16
     with pytest.raises(F.ConfigError, match=r"demo_ratio = 1.0: expected in \(0, 1\)"):
         C.preset("cpu", demo_ratio=1.0)

@@ -721,8 +721,12 @@ def test_default_preset_and_replay_checkpointing_by_size():
     assert C.default_preset("cpu") == "cpu" == C.default_preset("cpu", "sensor", "mlp")
     assert C.default_preset("cpu", "sensor", "gtrxl") == "cpu_gtrxl" == C.default_preset("cpu", "multimodal", "mlp")
     # cpu is cpu_gtrxl with MLP-SAC, layer-normalised critics, 4 updates a step at a decaying
-    # learning rate, 16 expert episodes and 96,000 env steps, nothing else.
+    # learning rate, gamma 0.995, n-step 20, starts spread along the corridor, 16 expert
+    # episodes and 96,000 env steps, nothing else.
     cpu, gtrxl = C.to_dict(C.preset("cpu")), C.to_dict(C.preset("cpu_gtrxl"))
+    assert (cpu["sac"].pop("gamma"), gtrxl["sac"].pop("gamma"), cpu["sac"].pop("n_step"), gtrxl["sac"].pop("n_step")) == (
+        0.995, 0.99, 20, 10)
+    assert (cpu["env"].pop("spread_starts"), gtrxl["env"].pop("spread_starts")) == (0.8, 0.0)
     assert (cpu.pop("demos"), gtrxl.pop("demos"), cpu.pop("total_steps"), gtrxl.pop("total_steps")) == (16, 0, 96_000, 32_000)
     assert cpu["net"].pop("arch") == "mlp" and gtrxl["net"].pop("arch") == "gtrxl"
     assert cpu["net"].pop("critic_layer_norm") and not gtrxl["net"].pop("critic_layer_norm")
