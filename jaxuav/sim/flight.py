@@ -110,7 +110,7 @@ def flight_params(world=None, **overrides) -> FlightParams:
 
 def with_observer(params: FlightParams, tau: float) -> FlightParams:
     """`params` with the PID's disturbance observer at time constant `tau` (s), or without
-    one for tau = 0 (the cascade as it is without: `params` unchanged)."""
+    one for tau = 0 (the cascade as it was before the observer, operation for operation)."""
     if not (math.isfinite(tau) and tau >= 0):
         raise ValueError(f"observer time constant {tau}: expected a finite time >= 0 s (0: none)")
     if tau == 0:
