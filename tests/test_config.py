@@ -2,7 +2,6 @@
 migration of run directories written before the tree."""
 
 import dataclasses
-import importlib.util
 import json
 import pathlib
 import shutil
@@ -12,15 +11,9 @@ import pytest
 from jaxuav import fields as F
 from jaxuav.training import config as C
 
-ROOT = pathlib.Path(__file__).parent.parent
+from repo_scripts import script
+
 V1_RUN = pathlib.Path(__file__).parent / "data" / "run_v1"  # written by jaxuav 0.1.0's train.py
-
-
-def _cli(name):
-    spec = importlib.util.spec_from_file_location(f"{name}_cli", ROOT / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def test_every_field_is_declared_once_with_a_kind_and_a_doc():
@@ -67,7 +60,7 @@ def test_json_round_trip_and_print_config(capsys):
     d = json.loads(C.to_json(cfg))
     assert d["schema"] == C.SCHEMA and d["env"]["z_band"] == [0.2, 2.5]
     assert C.from_dict(d) == cfg and C.from_dict(d).env.z_band == (0.2, 2.5)
-    assert _cli("train").main(["--preset", "gpu_mlp", "--set", "sac.gamma=0.98", "--print-config"]) == 0
+    assert script("train").main(["--preset", "gpu_mlp", "--set", "sac.gamma=0.98", "--print-config"]) == 0
     printed = json.loads(capsys.readouterr().out)
     assert C.from_dict(printed) == C.override(C.preset("gpu_mlp"), ["sac.gamma=0.98"])
 
@@ -125,12 +118,12 @@ def test_a_run_directory_written_before_the_tree_evaluates_and_resumes(tmp_path,
     expected = json.loads((pathlib.Path(__file__).parent / "data" / "run_v1_eval.json").read_text())["env1"]
     run = tmp_path / "run"
     shutil.copytree(V1_RUN, run)
-    assert _cli("eval").main([str(run), "--episodes", "4", "--no-gif", "--out", str(tmp_path / "eval")]) == 0
+    assert script("eval").main([str(run), "--episodes", "4", "--no-gif", "--out", str(tmp_path / "eval")]) == 0
     got = json.loads((tmp_path / "eval" / "summary.json").read_text())["scenes"]["env1"]
     assert got["endings"][0]["end_mean"] == expected.pop("end_mean")
     for k, v in expected.items():
         assert got[k] == pytest.approx(v, rel=1e-5, abs=1e-6), k
-    assert _cli("train").main(["--out", str(run), "--resume", "--steps", "60", "--no-progress"]) == 0
+    assert script("train").main(["--out", str(run), "--resume", "--steps", "60", "--no-progress"]) == 0
     assert "done: 60 env steps" in capsys.readouterr().out
     written = json.loads((run / "config.json").read_text())
     assert written["schema"] == C.SCHEMA and written["net"]["gtrxl"]["d_model"] == 8

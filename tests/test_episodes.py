@@ -14,6 +14,7 @@ from jaxuav.training import logs, runner
 from jaxuav.training import program as T
 
 from probe_envs import Ending, probe_config
+from repo_scripts import script
 
 
 def _step(log, ended, env_step, ret):
@@ -171,12 +172,7 @@ def test_the_return_plateau_rule_on_curves_of_known_answer():
 
 
 def test_train_py_closes_with_both_convergences(tmp_path):
-    import importlib.util
-    import pathlib
-
-    spec = importlib.util.spec_from_file_location("train_cli", pathlib.Path(__file__).parent.parent / "train.py")
-    cli = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(cli)
+    cli = script("train")
     assert cli._convergence_line(tmp_path, 16, []) == ("convergence: training return not settled on a plateau over 0 "
                                                        "episodes (window 100); eval success never reached 0.9")
     step = np.r_[np.zeros(300), np.full(700, 50.0)]

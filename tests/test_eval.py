@@ -1,6 +1,5 @@
 """eval.py end to end (expert and a tiny trained checkpoint), its errors, and the notebooks."""
 
-import importlib.util
 import dataclasses
 import json
 import pathlib
@@ -14,6 +13,7 @@ from jaxuav.training import program as T
 from jaxuav.training import runner
 
 from probe_envs import SHORT_SCENE as SHORT
+from repo_scripts import script
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 # A second corridor for the expert's suite: SHORT with a sphere after the cylinder.
@@ -23,13 +23,6 @@ kind = "sphere"
 pos = [-0.5, 5.5, 1.5]
 radius = 0.4
 """
-
-
-def _cli(name):
-    spec = importlib.util.spec_from_file_location(f"{name}_cli", ROOT / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 @pytest.fixture(scope="module")
@@ -57,7 +50,7 @@ def outputs(tmp_path_factory):
                    env=dict(max_steps=40, integrator="Euler"),
                    net=dict(mlp_hidden=16, critic_obs="privileged"), sac=dict(batch_size=8), eval_scenes=(str(suite),))
     runner.fit(cfg, tmp / "run")
-    ev = _cli("eval")
+    ev = script("eval")
     assert ev.main([str(tmp / "run"), "--episodes", "3", "--out", str(tmp / "agent")]) == 0
     # The expert flies with Euler too (--integrator; its default is RK4, the env's).
     assert ev.main(["--policy", "expert", "--suite", str(suite), "--episodes", "3", "--max-steps", "60",
@@ -71,7 +64,7 @@ def test_eval_records_the_checkpoint_it_restored(outputs):
     the summary records that one; a run directory takes --which's."""
     from jaxuav.training import checkpoint as ckpt
 
-    restored = _cli("eval").restored_checkpoint
+    restored = script("eval").restored_checkpoint
     run = outputs / "run"
     best = ckpt.resolve(run, "best")
     last = ckpt.resolve(run, "last")
@@ -131,7 +124,7 @@ def test_eval_resolves_the_checkpoint_once(outputs, monkeypatch):
     monkeypatch.setattr(ckpt, "resolve", lambda path, which="best": seen.append(pathlib.Path(path)) or resolve(path, which))
     run = outputs / "run"
     d, step = resolve(run, "last")
-    assert _cli("eval").main([str(run), "--which", "last", "--episodes", "1", "--no-gif", "--max-steps", "5"]) == 0
+    assert script("eval").main([str(run), "--which", "last", "--episodes", "1", "--no-gif", "--max-steps", "5"]) == 0
     assert seen[0] == run and set(seen[1:]) == {d / str(step)} and len(seen) > 1
     assert (run / "eval" / f"last-{step}-1ep-5steps" / "summary.json").exists()
 
@@ -147,7 +140,7 @@ def test_train_cli_names_the_best_checkpoint_when_it_is_not_the_last(outputs):
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     best_row = next(r for r in rows if r["env_steps"] == meta["env_steps"])
     assert best_row["eval/success_rate"] == meta["eval"]["eval/success_rate"]
-    best_line = _cli("train")._best_line
+    best_line = script("train")._best_line
     assert best_line(run, best_row) == ""
     line = best_line(run, {**best_row, "env_steps": meta["env_steps"] + 160})
     assert line.startswith(f"best: eval success {best_row['eval/success_rate']:.2f}, first obstacle passed in "
@@ -239,7 +232,7 @@ def test_the_gif_caption_says_what_the_policy_observes():
 
     from jaxuav.sim.camera import Camera
 
-    observes = _cli("eval").observes
+    observes = script("eval").observes
     cam = Camera(height=72, width=128)
 
     def env(obs, encoder=None):
@@ -362,7 +355,7 @@ def test_eval_flies_the_runs_own_scene_into_a_folder_per_choice(outputs, tmp_pat
     shutil.copytree(outputs / "run", run)
     assert (run / "scene.toml").read_text() == SHORT == ckpt.read_meta(run, "best")["scene_toml"]
     step = ckpt.read_meta(run, "best")["env_steps"]
-    ev = _cli("eval")
+    ev = script("eval")
     scene = outputs / "short.toml"
     moved = outputs / "short.moved"
     scene.rename(moved)  # the file the config names is gone: the checkpoint's copy is flown
@@ -418,7 +411,7 @@ def test_notebooks_execute(outputs, monkeypatch):
 
 @pytest.mark.slow
 def test_eval_errors(tmp_path, outputs, capsys):
-    ev = _cli("eval")
+    ev = script("eval")
     assert ev.main([str(tmp_path / "missing")]) == 2
     assert "no such checkpoint" in capsys.readouterr().err
     assert ev.main([]) == 2
@@ -461,7 +454,7 @@ def test_eval_perturb_sweeps_one_perturbation(outputs, tmp_path, capsys):
     is the plain evaluation's row (the agent folder: the same seed and 3 episodes), and the
     table, its JSON and its plot have one row per level. A bad name or level is one line
     naming the flag, and leaves no folder."""
-    ev = _cli("eval")
+    ev = script("eval")
     out = tmp_path / "sweep"
     assert ev.main([str(outputs / "run"), "--episodes", "3", "--perturb", "mass=0,0.5", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
@@ -722,10 +715,10 @@ def test_nominal_turns_off_randomisation_and_sensor_models_only():
 
 
 def test_a_bad_observer_is_refused_by_its_flag(capsys):
-    assert _cli("eval").main(["--policy", "expert", "--observer", "-1"]) == 2
+    assert script("eval").main(["--policy", "expert", "--observer", "-1"]) == 2
     assert "--observer -1: observer = -1.0: expected a time constant >= 0 s" in capsys.readouterr().err
 
 
 def _out_name(argv):
-    ev = _cli("eval")
+    ev = script("eval")
     return ev._default_out(ev.parse(argv), "", pathlib.Path("run/checkpoints/best/100")).name

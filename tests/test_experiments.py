@@ -13,6 +13,8 @@ from jaxuav.experiments import cli, table
 from jaxuav.experiments import run as R
 from jaxuav.experiments import spec as S
 
+from repo_scripts import script
+
 GRID = {"name": "grid", "algorithms": ["gtrxl_sac", "ppo"], "scenes": ["env1"], "obs": ["sensor"], "seeds": [0, 1],
         "minutes": 2, "set": ["eval_every=5"]}
 
@@ -41,14 +43,11 @@ def test_each_runs_config_is_the_one_train_py_builds(capsys):
     """`Spec.config` (what the runner checks before any run starts) against the config that
     `train.py --print-config` builds from the same cell's arguments: equal field for field,
     preset choice, scene name and overrides included."""
-    import importlib.util
     import jax
 
     from jaxuav.training import config as C
 
-    spec_ = importlib.util.spec_from_file_location("train_cli", pathlib.Path(__file__).parents[1] / "train.py")
-    train = importlib.util.module_from_spec(spec_)
-    spec_.loader.exec_module(train)
+    train = script("train")
     grids = [S.parse(GRID, "grid.toml"),
              S.parse({**GRID, "algorithms": ["sac", "gtrxl_ppo"], "obs": ["multimodal"], "steps": 8192,
                       "algorithm": {"gtrxl_ppo": {"preset": "cpu_ppo", "set": ["ppo.epochs=2"]}}}, "own.toml")]

@@ -4,7 +4,6 @@ rows and mean; `eval.py --suite`'s refusals. The table eval.py writes from flown
 is checked in tests/test_eval.py, on its expert run."""
 
 import dataclasses
-import importlib.util
 import json
 import pathlib
 import re
@@ -16,18 +15,13 @@ from jaxuav.evaluation import report
 from jaxuav.sim import scene as sc
 from jaxuav.training import config as C
 
+from repo_scripts import script
+
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 HELDOUT = sorted((ROOT / "scenes" / "heldout").glob("*.toml"))
 FAMILIES = sorted((ROOT / "scenes" / "families").glob("*.toml"))
 TRAINING = sorted((ROOT / "scenes").glob("*.toml")) + FAMILIES
 PAPER = [sc.load(ROOT / "scenes" / f"env{i}.toml").corridor for i in (1, 2, 3)]
-
-
-def _eval_cli():
-    spec = importlib.util.spec_from_file_location("eval_cli", ROOT / "eval.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def test_heldout_and_families_compile_and_each_set_holds_every_kind(capsys):
@@ -115,7 +109,7 @@ def test_suite_table_rows_and_mean():
 def test_eval_refuses_a_suite_that_does_not_exist(tmp_path, capsys):
     """In one line naming the suites there are, before any output folder exists; and --suite
     goes with no --scene. The suite's folder name names the default output folder."""
-    ev = _eval_cli()
+    ev = script("eval")
     assert ev.main(["--policy", "expert", "--suite", "no_such_suite", "--out", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "no such suite" in err and "families" in err and "heldout" in err
@@ -143,9 +137,7 @@ def test_training_refuses_a_corridor_for_evaluation_only(tmp_path, capsys):
         T.load_scene(C.preset("cpu", scene=str(slalom)))
     for path in TRAINING:
         sc.check_trainable(path)
-    spec = importlib.util.spec_from_file_location("train_cli", ROOT / "train.py")
-    train = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(train)
+    train = script("train")
     assert train.main(["--scene", str(slalom), "--out", str(tmp_path / "run")]) == 2
     err = capsys.readouterr().err
     assert err.strip().count("\n") == 0 and "scenes/heldout/, a suite for evaluation only" in err

@@ -19,6 +19,7 @@ from jaxuav.training import logs, runner
 from jaxuav.training import program as T
 
 from probe_envs import SHORT_SCENE, Lasting, OneStep, Recall, probe_config
+from repo_scripts import script
 
 
 def probe_cfg(**kw):
@@ -566,19 +567,10 @@ def test_config_overrides_and_errors():
         C.override(cfg, ['sac={"gama": 0.9}'])
 
 
-def _cli():
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("train_cli", pathlib.Path(__file__).parent.parent / "train.py")
-    cli = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(cli)
-    return cli
-
-
 def test_progress_line_reports_losses_only_once_updates_run():
     row = {"env_steps": 160, "env_steps_per_s": 12.4, "chunk/episodes": 3.0, "episode/success": 0.25,
            "episode/return": -2.5, "chunk/learning_fraction": 0.0, "train/critic_loss": 0.0, "train/alpha": 0.0}
-    describe = _cli()._describe
+    describe = script("train")._describe
     assert describe(row) == "step 160: 12 sps, 3 ep, success 0.25, return -2.50, random actions, no updates yet"
     row.update({"chunk/learning_fraction": 0.5, "train/critic_loss": 1.25, "train/alpha": 0.2,
                 "eval/success_rate": 0.5, "eval/obstacles_passed": 1.5, "eval/first_obstacle_rate": 0.75})
@@ -589,7 +581,7 @@ def test_progress_line_reports_losses_only_once_updates_run():
 
 
 def test_cli_refuses_bad_scene(tmp_path, capsys):
-    cli = _cli()
+    cli = script("train")
     bad = tmp_path / "bad.toml"
     bad.write_text("[corridor]\nlength = 10.0\n")
     assert cli.main(["--scene", str(bad), "--out", str(tmp_path / "o")]) == 2
@@ -610,7 +602,7 @@ def test_cli_refuses_bad_scene(tmp_path, capsys):
 
 
 def test_cli_resume_of_a_complete_run_and_a_hard_interrupt(tmp_path, capsys, monkeypatch):
-    cli = _cli()
+    cli = script("train")
     cfg = probe_cfg(total_steps=8 * 40 * 2)
     runner.fit(cfg, tmp_path / "r", env=OneStep())
     assert cli.main(["--out", str(tmp_path / "r"), "--resume"]) == 0
@@ -640,7 +632,7 @@ def test_cli_resume_of_a_complete_run_and_a_hard_interrupt(tmp_path, capsys, mon
 def test_cli_reports_a_full_disk_in_one_line(tmp_path, capsys, monkeypatch):
     import errno
 
-    cli = _cli()
+    cli = script("train")
     target = tmp_path / "new" / "checkpoints" / "last"
 
     def full_disk(*a, **k):
@@ -680,7 +672,7 @@ def test_a_checkpoint_whose_config_differs_from_config_json_is_refused_as_mismat
     saver.save(8000, {"w": np.ones(3)}, {"config": edited, "chunk": 24, "env_steps": 8000})
     saver.close()
     before = (run / "config.json").read_text()
-    assert _cli().main(["--out", str(run), "--resume", "--steps", "9600"]) == 2
+    assert script("train").main(["--out", str(run), "--resume", "--steps", "9600"]) == 2
     out, err = capsys.readouterr()
     assert "complete" not in out
     assert (f"error: {run / 'checkpoints/last/8000/meta/metadata'}: field 'config.num_drones' = 16 does not "
@@ -692,7 +684,7 @@ def test_a_checkpoint_whose_config_differs_from_config_json_is_refused_as_mismat
 
 
 def test_cli_default_preset_follows_the_backend_agent_and_obs(tmp_path, monkeypatch):
-    cli = _cli()
+    cli = script("train")
     seen = []
 
     def record(cfg, *a, **k):
@@ -1066,7 +1058,7 @@ def test_cli_refuses_wandb_without_the_package_in_one_line(tmp_path, capsys, mon
     import sys
 
     monkeypatch.setitem(sys.modules, "wandb", None)  # import wandb raises ImportError
-    cli = _cli()
+    cli = script("train")
     assert cli.main(["--wandb", "proj", "--out", str(tmp_path / "r")]) == 2
     err = capsys.readouterr().err
     assert "error: --wandb proj: the wandb package is not installed; install it with pip install 'jaxuav[wandb]'" in err
