@@ -234,7 +234,8 @@ def pid(gains: Gains, limits: Limits, airframe: Q.Airframe, rotor: Q.Rotor, stat
     v_body = G.quat_rotate_inv(quat, vel)
     drag_ff = -G.quat_rotate(quat, -_vec(airframe.linear_drag) * v_body)  # cancels the drag
     f = m * (_vec(gains.vel_p) * e_v + state.vel_int) + drag_ff
-    f = f + jnp.asarray([0.0, 0.0, 1.0], jnp.float32) * (m * g)
+    ez = jnp.asarray([0.0, 0.0, 1.0], jnp.float32)
+    f = f + ez * (m * g)
     obs = state.observer
     if obs is not None:
         miss = (vel - obs.vel_prev) / dt - obs.accel_model
@@ -285,8 +286,8 @@ def pid(gains: Gains, limits: Limits, airframe: Q.Airframe, rotor: Q.Rotor, stat
         # the motors are sent after the mixer's priorities and clipping, not the one asked
         # for, so that a saturated mixer is not read as a disturbance.
         collective = jnp.sum(u, axis=-1) * fmax
-        b3 = G.quat_rotate(quat, jnp.broadcast_to(jnp.asarray([0.0, 0.0, 1.0], jnp.float32), vel.shape))
-        accel_model = (collective[..., None] * b3 - drag_ff) / m - jnp.asarray([0.0, 0.0, 1.0], jnp.float32) * g
+        b3 = G.quat_rotate(quat, jnp.broadcast_to(ez, vel.shape))
+        accel_model = (collective[..., None] * b3 - drag_ff) / m - ez * g
         obs = Observer(vel_prev=vel, accel_model=accel_model, dist=dist)
 
     tilt_des = jnp.arccos(jnp.clip(b3_des[..., 2], -1.0, 1.0))
