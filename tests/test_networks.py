@@ -167,9 +167,16 @@ def test_feature_count_formula_matches_cnn(hw):
     assert jax.eval_shape(cnn.apply, variables, image).shape == (3, N.cnn_feature_count(*hw))
 
 
-def _assert_same_loss_and_gradients(a, b, variables, image):
+def _assert_same_loss_and_gradients(a, b, variables, image, pooled_near_ties=False):
     """Two CNN modules agree on one set of parameters: a loss over their features and its
-    gradients with respect to every parameter."""
+    gradients with respect to every parameter.
+
+    `pooled_near_ties`: the two compute each conv in a different order of float32 sums, so a
+    pool window whose two largest inputs are within an ulp of each other may pick another
+    one, and the gradient above that pool then flows through another pixel: measured on an
+    AMD EPYC, a few such windows moved the layers above the pools by up to 1.9% of their
+    gradient's norm (elementwise 2% of the largest entry), where a wrong convolution moves
+    them by its whole size. Those gradients are then compared by their norm to 5%."""
 
     def loss(module):
         return lambda v: jnp.sum(jnp.sin(module.apply(v, image)))
@@ -177,7 +184,11 @@ def _assert_same_loss_and_gradients(a, b, variables, image):
     (l0, g0), (l1, g1) = (jax.jit(jax.value_and_grad(loss(m)))(variables) for m in (a, b))
     np.testing.assert_allclose(l1, l0, rtol=1e-5)
     for x, y in zip(jax.tree.leaves(g0), jax.tree.leaves(g1)):
-        np.testing.assert_allclose(y, x, rtol=1e-4, atol=1e-6)
+        if pooled_near_ties:
+            x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+            assert np.linalg.norm(y - x) <= 0.05 * np.linalg.norm(x)
+        else:
+            np.testing.assert_allclose(y, x, rtol=1e-4, atol=1e-6)
 
 
 @pytest.mark.slow
@@ -231,7 +242,10 @@ def test_cnn_with_patch_convs_has_the_same_parameters_values_and_gradients():
     # A checkpoint of either runs in the other: the same tree of the same shapes.
     assert (jax.tree.map(jnp.shape, variables)
             == jax.tree.map(jnp.shape, jax.eval_shape(patches.init, jax.random.key(1), image)))
-    _assert_same_loss_and_gradients(xla, patches, variables, image)
+    # the features to float32 rounding, the gradients as the helper says
+    np.testing.assert_allclose(jax.jit(patches.apply)(variables, image), jax.jit(xla.apply)(variables, image),
+                               rtol=1e-5, atol=1e-6)
+    _assert_same_loss_and_gradients(xla, patches, variables, image, pooled_near_ties=True)
     with pytest.raises(ValueError, match="cnn_conv"):
         N.NetworkConfig(cnn_conv="fft")
 

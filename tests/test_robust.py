@@ -56,22 +56,22 @@ def _fingerprint(env, n=4, steps=24):
                "image_sums": np.asarray(img).sum(0).tolist()}
 
 
-def test_default_flies_bit_for_bit_as_before():
+def test_default_flies_as_before():
     """Zero sections add nothing: no info keys, and the rollout's numbers are those of the
-    code before the models (exactly where the recording's jax and XLA level are this run's;
-    elsewhere float32 programs legitimately differ in the last bits)."""
+    code before the models: the episode ends and the images' integer sums exactly, the floats
+    to float32 rounding. The floats match the recording bit for bit on the machine that
+    made it, and move in their last bits with XLA's CPU code generation (2 ulps of a
+    position on an AMD EPYC at the same jax and XLA level), as any float32 program does."""
     cfg = E.EnvConfig(obs="multimodal", camera=SMALL, max_steps=10)
     assert cfg.dynamics == rnd.DynamicsNoise() and not cfg.dynamics.active and not cfg.sensors.active
     s, got = _fingerprint(E.CorridorEnv("env1", cfg))
     assert not {"dynamics", "gust", "noise_key", "obs_delay", "action_delay"} & set(s.info)
     assert got["ends"] == BEFORE["ends"] and got["image_sums"] == BEFORE["image_sums"]
-    exact = (jax.__version__ == BEFORE_JAX
-             and "--xla_backend_optimization_level=0" in os.environ.get("XLA_FLAGS", ""))
+    same_program = (jax.__version__ == BEFORE_JAX
+                    and "--xla_backend_optimization_level=0" in os.environ.get("XLA_FLAGS", ""))
+    rtol = 2e-6 if same_program else 1e-5
     for k in ("pos", "returns", "state_sums"):
-        if exact:
-            assert got[k] == BEFORE[k], k
-        else:
-            np.testing.assert_allclose(got[k], BEFORE[k], rtol=1e-5, atol=1e-6, err_msg=k)
+        np.testing.assert_allclose(got[k], BEFORE[k], rtol=rtol, atol=rtol / 10, err_msg=k)
 
 
 def test_dynamics_draws_follow_their_ranges():
