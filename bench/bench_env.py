@@ -15,7 +15,8 @@ Baselines, same scene, same drones, same card:
 Batches that do not fit are reported as such; the largest batch tried that fits is listed.
 With --robust, instead: the env's decision steps/s (sensor and multimodal) and the camera's
 rays/s (render + grayscale) with every dynamics randomisation and sensor model on (`ROBUST`)
-against all off, in the same run, and their ratios.
+against all off, in the same run, and their ratios; then the camera with each depth model
+alone, and with the range noise's normal by erf_inv (the code before its table).
 Writes $OUT/bench_env.json when $OUT is set.
 """
 
@@ -170,8 +171,9 @@ def mjx_ray_rate(world, cam, n, reps):
     return n / timeit(lambda x: f(*x), (pos, quat), reps)
 
 
-def camera_ray_rate(world, cam, n, reps, noise=None):
-    """Rays/s of jit(vmap(render_depth -> [noisy_depth] -> to_grayscale)) for n drones."""
+def camera_ray_rate(world, cam, n, reps, noise=None, **patch):
+    """Rays/s of jit(vmap(render_depth -> [noisy_depth] -> to_grayscale)) for n drones;
+    each `patch` NAME=FN in place of `sensors.NAME` while it traces."""
     layout = world.nominal
     pos = jnp.tile(jnp.asarray(world.corridor.start, jnp.float32), (n, 1))
     quat = jnp.tile(jnp.array([1.0, 0, 0, 0], jnp.float32), (n, 1))
@@ -184,7 +186,14 @@ def camera_ray_rate(world, cam, n, reps, noise=None):
         return C.to_grayscale(depth, cam.max_range)
 
     f = jax.jit(jax.vmap(frame))
-    return n * cam.height * cam.width / timeit(lambda x: f(*x), (pos, quat, keys), reps)
+    saved = {name: getattr(S, name) for name in patch}
+    try:  # timeit's first call traces f, with the patches in place
+        for name, fn in patch.items():
+            setattr(S, name, fn)
+        return n * cam.height * cam.width / timeit(lambda x: f(*x), (pos, quat, keys), reps)
+    finally:
+        for name, fn in saved.items():
+            setattr(S, name, fn)
 
 
 def robust_rows(sensor, multi, counts, mm_counts, steps, reps, cam):
@@ -207,6 +216,18 @@ def robust_rows(sensor, multi, counts, mm_counts, steps, reps, cam):
              lambda: env_rate(multi_on, n, steps, reps), "steps/s")
         pair(f"camera {cam.height}x{cam.width} + grayscale", n, lambda: camera_ray_rate(sensor.world, cam, n, reps),
              lambda: camera_ray_rate(sensor.world, cam, n, reps, ROBUST["sensors"]), "rays/s")
+        # Each depth model alone, to say which one the camera's cost is, and the range
+        # noise's normal by erf_inv (the code before its table) in place of the table.
+        depth = ROBUST["sensors"]
+        for part in ("depth_noise", "depth_quantum", "dropout", "edge_dropout"):
+            alone = S.SensorNoise(**{part: getattr(depth, part)})
+            pair(f"camera, {part} alone", n, lambda: camera_ray_rate(sensor.world, cam, n, reps),
+                 lambda: camera_ray_rate(sensor.world, cam, n, reps, alone), "rays/s")
+        noise_alone = S.SensorNoise(depth_noise=depth.depth_noise)
+        pair("camera, depth_noise alone, normal by erf_inv", n, lambda: camera_ray_rate(sensor.world, cam, n, reps),
+             lambda: camera_ray_rate(sensor.world, cam, n, reps, noise_alone, normal16=S.normal16_erf), "rays/s")
+        pair("camera, every model, normal by erf_inv", n, lambda: camera_ray_rate(sensor.world, cam, n, reps),
+             lambda: camera_ray_rate(sensor.world, cam, n, reps, depth, normal16=S.normal16_erf), "rays/s")
     return rows
 
 

@@ -332,6 +332,18 @@ def test_depth_quantum_edges_and_holes_by_hand():
     assert out == [0.0, 0.0, 1.0, 2.0]
 
 
+def test_the_normal_by_table_is_the_inverse_cdf():
+    # every one of the 2^16 levels: the float32 erf_inv path within its rounding of the
+    # float64 quantile, the table that quantile rounded once; the extremes are the
+    # inverse CDF at 2^-17 and 1 - 2^-17, +-4.3249 (|n| <= 4.32 in the module docstring)
+    k = jnp.arange(65536, dtype=jnp.uint32)
+    by_erf = np.asarray(jax.jit(sens.normal16_erf)(k | jnp.uint32(0xABCD0000)), np.float64)
+    by_table = np.asarray(jax.jit(sens.normal16)(k | jnp.uint32(0xABCD0000)), np.float64)
+    np.testing.assert_allclose(by_table, by_erf, rtol=2e-5, atol=2e-6)
+    assert by_table[0] == -by_table[-1] and abs(by_table[-1] - 4.324919) < 1e-5
+    assert np.all(np.diff(by_table) > 0) and abs(by_table.mean()) < 1e-6 and abs(by_table.std() - 1.0) < 2e-5
+
+
 def test_the_observer_trims_mass_and_wind_the_pid_does_not_know():
     """Holding a zero command for 6 s (Euler): a drone 1.2x as heavy as its PID believes
     sinks at 0.2 g / vel_p = 0.785 m/s (its steady error is outside the integrator's band,

@@ -36,13 +36,15 @@ integer hash (a bijection of uint32 with near-ideal avalanche). A frame's pixels
 distinct inputs, and two frames (two drones, two steps) share inner inputs (i ^ s0 = j ^ s0')
 only where s0 ^ s0' is below the pixel count's power of two (2^16 at 144 x 256: a chance of
 2^-16 a pair), and then differ by the outer key s1. The low 16 bits give the range noise's
-N(0, 1) by its inverse CDF at (k + 1/2) / 2^16 (65,536 equiprobable levels, |n| <= 4.32, std
-0.99999), the high 16 bits the holes: a pixel is missing with probability round(p 2^16) / 2^16,
-within 2^-17 of p.
+N(0, 1) by its inverse CDF at (k + 1/2) / 2^16 (65,536 equiprobable levels read from a
+table, |n| <= 4.325, std 0.99999), the high 16 bits the holes: a pixel is missing with
+probability round(p 2^16) / 2^16, within 2^-17 of p.
 """
 
 from __future__ import annotations
 
+import functools
+import statistics
 from dataclasses import dataclass
 
 import jax
@@ -125,7 +127,8 @@ def edges(depth, jump: float):
     # is: the step compared is the pixel's with that neighbour, and -inf / +inf padding makes
     # a neighbour outside the frame no edge. Windows, not shifted slices: on the CPU, where
     # XLA drops `optimization_barrier` before fusing, it fuses the ray cast into every slice
-    # and casts each ray again per read, while a window reads the cast's stored result.
+    # and casts each ray again per read, while a window reads the cast's stored result. On a
+    # GPU the two lowerings measured the same within run-to-run noise (docs/results.md).
     hi = jnp.maximum(window(jax.lax.max, -np.inf, (1, 3)), window(jax.lax.max, -np.inf, (3, 1)))
     lo = jnp.minimum(window(jax.lax.min, np.inf, (1, 3)), window(jax.lax.min, np.inf, (3, 1)))
     return (hi - d > jump) | (d - lo > jump)
@@ -150,8 +153,23 @@ def pixel_bits(key, shape):
     return _lowbias32(_lowbias32(i ^ s[0]) ^ s[1])
 
 
-def _normal16(bits):
-    """N(0, 1) by the inverse CDF of the uniform (k + 1/2) / 2^16, k = the low 16 bits."""
+def normal16(bits):
+    """N(0, 1) at the inverse CDF of the uniform (k + 1/2) / 2^16, k = the low 16 bits, read
+    from a table of the 2^16 quantiles (256 KB): one load a pixel where erf_inv
+    (`normal16_erf`) is a log and two polynomials: as the only depth model, 5% of the
+    camera's rays/s against erf_inv's 15% (docs/results.md)."""
+    return jnp.asarray(_normal16_levels())[bits & jnp.uint32(0xFFFF)]
+
+
+@functools.cache
+def _normal16_levels() -> np.ndarray:
+    """float32 [2^16]: the N(0, 1) quantiles at (k + 1/2) / 2^16, computed in float64."""
+    inv = statistics.NormalDist().inv_cdf
+    return np.array([inv((k + 0.5) / 65536.0) for k in range(65536)], np.float32)
+
+
+def normal16_erf(bits):
+    """`normal16` computed by float32 erf_inv (within 2e-5 of the table's levels)."""
     k = (bits & jnp.uint32(0xFFFF)).astype(jnp.float32)
     # 2u - 1 = (2k + 1 - 2^16) / 2^16, exact in float32
     return jnp.float32(np.sqrt(2.0)) * jax.lax.erf_inv((2.0 * k - 65535.0) * jnp.float32(2.0 ** -16))
@@ -177,7 +195,7 @@ def noisy_depth(key, depth, noise: SensorNoise, max_range: float):
     bits = pixel_bits(key, depth.shape)  # one word a pixel: low half the noise, high half the holes
     out = depth
     if noise.depth_noise > 0.0:
-        out = jnp.where(depth < R, depth + depth_std(depth, noise) * _normal16(bits), R)
+        out = jnp.where(depth < R, depth + depth_std(depth, noise) * normal16(bits), R)
     if noise.depth_quantum > 0.0:
         q = jnp.float32(noise.depth_quantum)
         out = jnp.round(out / q) * q
