@@ -284,10 +284,11 @@ PRESETS: dict[str, dict[str, Any]] = {
     # episodes started at rest along the corridor. On the 2-core CPU its final evaluation
     # reached the goal in 16 of 16 episodes in seeds 0, 6, 7 and 8, each of which helped choose
     # some of its settings (seed 0 the demonstrations; 6-8, flown without them, the horizon and
-    # the spread starts). Without the demonstrations, at gamma 0.99, n-step 10 and the paper's
-    # start every seed tried stopped at the window (2 of 4 obstacles); with these settings the
-    # final evaluation passed 3 of 4 in seeds 12 and 13 and reached the goal in seed 14 (seeds
-    # 6-11 chose them). With plain critics one of three seeds ended at 81%; at a constant rate
+    # the spread starts), and in seeds 15, 16 and 17, which chose none. Without the
+    # demonstrations, at gamma 0.99, n-step 10 and the paper's start every seed tried stopped
+    # at the window (2 of 4 obstacles); with these settings the final evaluation passed 3 of 4
+    # in seeds 12 and 13 and reached the goal in seed 14 (seeds 6-11 chose them). With plain
+    # critics one of three seeds ended at 81%; at a constant rate
     # the deterministic policy kept falling back from 100% to 0% for an evaluation (seed 4: at 4
     # of its last 12, the last two among them).
     # MLP, not GTrXL-SAC: a GTrXL-SAC update costs 164 ms on the 2-core CPU against 10 ms, so
