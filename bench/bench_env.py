@@ -3,7 +3,7 @@
     python bench/bench_env.py                  # GPU: env1, 256 / 4096 / 16384 / 65536 drones
     python bench/bench_env.py --quick          # CPU smoke run
     python bench/bench_env.py --memory --mm-counts 131072 262144 --steps 4   # XLA's memory plan only
-    python bench/bench_env.py --robust [--quick]   # dynamics randomisation + sensor models on vs off
+    python bench/bench_env.py --robust [--quick] [--camera-only]   # dynamics randomisation + sensor models on vs off
 
 One env step = K = 20 physics substeps (PID + motors + mjx.step), the substep-wise collision
 and limit checks, rewards, and in multimodal mode a 144 x 256 depth render + grayscale.
@@ -196,8 +196,9 @@ def camera_ray_rate(world, cam, n, reps, noise=None, **patch):
             setattr(S, name, fn)
 
 
-def robust_rows(sensor, multi, counts, mm_counts, steps, reps, cam):
-    """--robust: each rate with the models off and on, and on / off."""
+def robust_rows(sensor, multi, counts, mm_counts, steps, reps, cam, camera_only=False):
+    """--robust: each rate with the models off and on, and on / off (`camera_only`: the
+    camera's rows alone, at the multimodal counts)."""
     rows = []
 
     def pair(label, n, off, on, unit):
@@ -208,12 +209,13 @@ def robust_rows(sensor, multi, counts, mm_counts, steps, reps, cam):
 
     sensor_on = sensor.replace_config(**ROBUST)
     multi_on = multi.replace_config(**ROBUST)
-    for n in counts:
+    for n in [] if camera_only else counts:
         pair("env sensor", n, lambda: env_rate(sensor, n, steps, reps), lambda: env_rate(sensor_on, n, steps, reps),
              "steps/s")
     for n in mm_counts:
-        pair(f"env multimodal {cam.height}x{cam.width}", n, lambda: env_rate(multi, n, steps, reps),
-             lambda: env_rate(multi_on, n, steps, reps), "steps/s")
+        if not camera_only:
+            pair(f"env multimodal {cam.height}x{cam.width}", n, lambda: env_rate(multi, n, steps, reps),
+                 lambda: env_rate(multi_on, n, steps, reps), "steps/s")
         pair(f"camera {cam.height}x{cam.width} + grayscale", n, lambda: camera_ray_rate(sensor.world, cam, n, reps),
              lambda: camera_ray_rate(sensor.world, cam, n, reps, ROBUST["sensors"]), "rays/s")
         # Each depth model alone, to say which one the camera's cost is, and the range
@@ -242,6 +244,7 @@ def main(argv=None):
     ap.add_argument("--reps", type=int, help="timed calls (default 3)")
     ap.add_argument("--robust", action="store_true",
                     help="time the env and the camera with dynamics randomisation and sensor models on against off")
+    ap.add_argument("--camera-only", action="store_true", help="with --robust: the camera's rows alone")
     ap.add_argument("--memory", action="store_true",
                     help="multimodal counts: compile only and report XLA's memory plan (no run, no timing)")
     args = ap.parse_args(argv)
@@ -277,7 +280,7 @@ def main(argv=None):
 
     print(f"device {name}; scene {args.scene}; K = {k} substeps of {fp.sim_dt} s; integrator {fp.integrator}")
     if args.robust:
-        rows = robust_rows(sensor, multi, counts, mm_counts, steps, reps, cam)
+        rows = robust_rows(sensor, multi, counts, mm_counts, steps, reps, cam, args.camera_only)
         counts, mm_counts, ray_counts = [], [], []
     if args.memory:
         for n in mm_counts:
