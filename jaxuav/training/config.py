@@ -22,8 +22,10 @@ Presets:
     cpu_gtrxl  sensor-only GTrXL-SAC on env1 in minutes on a 2-core CPU (no demonstrations;
             `--agent gtrxl` and `--obs multimodal` take it on the CPU)
     gpu     the recipe that reached 90% eval success on env1 within 5 minutes on one GPU in
-            three seeds of three (GTrXL-SAC): 1,024 drones, batch 512 x 4 updates a step, the
-            paper's window, n-step targets of 10, reward scale 10, spread starts 0.5
+            three seeds of three (GTrXL-SAC, on an H100; two of three within 1.23M env steps
+            in a job that shared an H200): 1,024 drones, batch 512 x 4 updates a step, the
+            paper's window, n-step targets of 10, reward scale 10, spread starts 0.5; with
+            `demos=64` and `net.critic_layer_norm=true` three of three within 0.41M
     gpu_mlp the gpu recipe for MLP-SAC (which `--agent mlp` takes on a GPU): 16 updates a
             step, not 4; three seeds of three reached 90% within 5 minutes
     gpu_images  the gpu recipe, multimodal 144 x 256: 256 drones, batch 32, replay 300,000,
