@@ -335,7 +335,7 @@ def test_depth_quantum_edges_and_holes_by_hand():
 def test_the_normal_by_table_is_the_inverse_cdf():
     # every one of the 2^16 levels: the float32 erf_inv path within its rounding of the
     # float64 quantile, the table that quantile rounded once; the extremes are the
-    # inverse CDF at 2^-17 and 1 - 2^-17, +-4.3249 (|n| <= 4.32 in the module docstring)
+    # inverse CDF at 2^-17 and 1 - 2^-17, +-4.3249 (|n| <= 4.325 in the module docstring)
     k = jnp.arange(65536, dtype=jnp.uint32)
     by_erf = np.asarray(jax.jit(sens.normal16_erf)(k | jnp.uint32(0xABCD0000)), np.float64)
     by_table = np.asarray(jax.jit(sens.normal16)(k | jnp.uint32(0xABCD0000)), np.float64)
