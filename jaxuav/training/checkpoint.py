@@ -36,6 +36,7 @@ import os
 import pathlib
 import re
 import shutil
+import threading
 from typing import Any
 
 import jax
@@ -171,6 +172,10 @@ def eval_score(e: dict, on: str = "scene") -> tuple[float, float]:
 
 
 ITEMS = ("state", "meta", POLICY)  # a step directory's items
+# One checkpoint write at a time in the process, whichever run it is of: orbax's save of the
+# same step by two managers at once (seeds trained together, `runner.fit_seeds`) collided in
+# its temporary directories ("Directory not empty" on the rename).
+_WRITING = threading.Lock()
 
 
 class Checkpointer:
@@ -182,7 +187,7 @@ class Checkpointer:
     in directory and metadata work, and a tie with the best writes two). One write is in
     flight at a time: the next `save` waits for it. A write's error reaches the caller at the
     next `save`, `wait` or `close`, so a failed write stops the run with the checkpoints
-    written before it kept."""
+    written before it kept. Writes of several Checkpointers in one process take turns."""
 
     def __init__(self, run_dir, keep: int = 3, best_on: str = "scene"):
         check_finished(run_dir)
@@ -243,7 +248,7 @@ class Checkpointer:
         return is_best
 
     def _write(self, step: int, tree: dict, meta: dict, is_best: bool, policy: dict | None):
-        with _failed_saves_muted() as muted:
+        with _WRITING, _failed_saves_muted() as muted:
             try:
                 self._write_both(step, tree, meta, is_best, policy)
                 return
