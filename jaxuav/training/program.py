@@ -52,6 +52,9 @@ Jit nesting (the one place it is written down):
     Python: a loop over chunks only, for logging, evaluation, NaN checks and checkpoints
     (`training.runner.fit`; a checkpoint is written on a background thread); nothing inside
     a chunk returns to Python.
+    Seeds (`runner.fit_seeds`, one device): run_chunks = jit(vmap over a leading seed axis
+    of the TrainState of the same scan; lax.cond becomes a select of both branches); init
+    and evaluate stay per seed, called once a seed.
 
 The trainer accepts any brax `Env` whose observation is an array (taken as 'state') or a
 dict of arrays; `AutoReset` adds the deferred reset that keeps each episode's last
@@ -151,6 +154,9 @@ class Trainer:
     act: Callable  # (actor params, obs, first, memory, key, deterministic) per drone
     mesh: jax.sharding.Mesh  # the devices the drones are split over (`training.sharding`)
     shardings: TrainState  # of each part of the TrainState (`state_shardings`)
+    # run_chunk vmapped over a leading seed axis of the state: several seeds' chunks in one
+    # program (`runner.fit_seeds`), on one device; jitted, compiled at its first call.
+    run_chunks: Callable | None = None
 
 
 def state_shardings(mesh, with_demos: bool, with_teacher: bool = False) -> TrainState:
@@ -445,7 +451,9 @@ def jitted_trainer(cfg: TrainConfig, sizes: Derived, env: Env, eval_env: Env, ne
                    run_chunk: Callable, act: Callable, mesh, shardings) -> Trainer:
     """The Trainer of a learner's pure `init` and `run_chunk` (SAC's here, PPO's in
     ppo_program.py), jitted once each: the state placed by `shardings` and donated to the
-    chunk, the chunk's metrics replicated, and the evaluation's rollouts."""
+    chunk, the chunk's metrics replicated, and the evaluation's rollouts; and on one device
+    `run_chunks`, run_chunk vmapped over seeds (its `lax.cond`s then compute both branches
+    and select, so each seed's values are its own run's)."""
     return Trainer(
         config=cfg, sizes=sizes, env=env, eval_env=eval_env, nets=nets, v_max=v_max,
         init=jax.jit(init, out_shardings=shardings),
@@ -455,6 +463,7 @@ def jitted_trainer(cfg: TrainConfig, sizes: Derived, env: Env, eval_env: Env, ne
         act=act,
         mesh=mesh,
         shardings=shardings,
+        run_chunks=jax.jit(jax.vmap(run_chunk), donate_argnums=0) if mesh.size == 1 else None,
     )
 
 

@@ -20,6 +20,7 @@ import time
 from typing import Callable
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from brax.envs.base import Env
 
@@ -159,15 +160,35 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
     lock, config, metrics, logs and checkpoints), the others read it to resume, and the
     decisions to stop are process 0's. Their rows lack `best`, which only the writer knows.
     """
-    out = pathlib.Path(out)
-    start_chunk = 0
-    scene_text = None
-    if resume:
-        cfg, meta = resume_config(out, total_steps)
-        start_chunk = int(meta["chunk"]) + 1
-        scene_text = meta.get("scene_toml")
-    else:
-        C.check_chunks(cfg)
+    return fit_seeds([cfg], [out], resume, None if progress is None else [progress], env, time_limit_s,
+                     total_steps, scene, say, wandb, devices)[0]
+
+
+def fit_seeds(cfgs: list[TrainConfig], outs: list, resume: bool = False, progress: list | None = None,
+              env: Env | None = None, time_limit_s: float | None = None, total_steps: int | None = None,
+              scene=None, say: Callable[[str], None] | None = None, wandb: str | None = None,
+              devices: int = 0) -> list[tuple]:
+    """`fit` of runs that differ in their seed alone, every chunk of all of them one program
+    (`Trainer.run_chunks`: the TrainStates stacked along a seed axis, on one device), so that
+    a row of seeds costs about one run where the device has room. Each run keeps its own
+    directory, rows, evaluations and checkpoints (each seed's evaluation its own call of the
+    one compiled evaluation) and computes what its own `fit` would. The runs start, or resume,
+    at the same chunk, and stop together (the time limit and an interrupt are shared).
+    Returns `fit`'s (state, rows) for each, in order; `progress[i]` follows run i."""
+    outs = [pathlib.Path(o) for o in outs]
+    if len(cfgs) != len(outs) or not outs:
+        raise ValueError(f"fit_seeds: {len(cfgs)} configs for {len(outs)} run directories")
+    plans = []  # (config, first chunk, scene text, checkpoint metadata) of each run
+    for cfg, out in zip(cfgs, outs):
+        if resume:
+            cfg, meta = resume_config(out, total_steps)
+            plans.append((cfg, int(meta["chunk"]) + 1, meta.get("scene_toml"), meta))
+        else:
+            C.check_chunks(cfg)
+            plans.append((cfg, 0, None, {}))
+    if len(plans) > 1:
+        _check_seeds(plans, outs)
+    cfg, _, scene_text, meta = plans[0]
     if env is None:
         # The run keeps its scene's text (scene.toml, checkpoint metadata): an edited or moved
         # file changes nothing for its resume or its evaluation.
@@ -176,8 +197,90 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
     # A bad scene or config (a drone count that does not divide over the devices) fails here,
     # before the run directory is touched.
     trainer = make_train(cfg, env, devices=devices)
+    if len(plans) > 1 and trainer.run_chunks is None:
+        raise ValueError(f"seeds in one program run on one device; these runs split their drones over "
+                         f"{trainer.mesh.size} (train the seeds one at a time, or pass --devices 1)")
     eval_scenes = load_eval_scenes(cfg, meta.get("eval_scenes_toml") if resume else None)
     evaluate_scenes = scene_evaluations(trainer, eval_scenes) if eval_scenes else None
+    progress = list(progress) if progress is not None else [None] * len(outs)
+    runs = [_run(c, out, resume, start, scene_text, trainer, eval_scenes, evaluate_scenes, prog, say, wandb)
+            for (c, start, _, _), out, prog in zip(plans, outs, progress)]
+    return _drive(runs, trainer, time_limit_s)
+
+
+def _check_seeds(plans: list, outs: list[pathlib.Path]) -> None:
+    """Runs that share one program: configs equal but for the seed, distinct seeds and
+    directories, and (resumed) the same chunk and scene."""
+    def but_seed(cfg):
+        d = C.to_dict(cfg)
+        d.pop("seed")
+        return d
+
+    first = plans[0]
+    seeds = [p[0].seed for p in plans]
+    if len(set(seeds)) < len(seeds):
+        raise ValueError(f"seeds {seeds}: each run of one program needs a seed of its own")
+    if len(set(outs)) < len(outs):
+        raise ValueError(f"run directories {[str(o) for o in outs]}: each seed needs its own")
+    for (cfg, start, text, _), out in zip(plans[1:], outs[1:]):
+        if but_seed(cfg) != but_seed(first[0]):
+            diff = sorted(k for k, v in _flat(but_seed(cfg)).items() if _flat(but_seed(first[0])).get(k) != v)
+            raise ValueError(f"{out}: its config differs from {outs[0]}'s in {', '.join(diff)}, not in the seed "
+                             f"alone; runs of one program differ in their seed only")
+        if start != first[1]:
+            raise ValueError(f"{out} resumes at chunk {start}, {outs[0]} at chunk {first[1]}: seeds of one program "
+                             f"go on from the same chunk (resume them one at a time: --out DIR --resume)")
+        if text != first[2]:
+            raise ValueError(f"{out}: its scene differs from {outs[0]}'s")
+
+
+def _drive(runs: list, trainer, time_limit_s: float | None) -> list[tuple]:
+    """Each `_run` generator sets its run up and hands back its state before every chunk; the
+    chunk runs for all of them at once (one state: `run_chunk`; several: stacked along a seed
+    axis through `run_chunks`), and each gets its own slice back with the stop decision."""
+    done = {}
+    try:
+        states = []
+        for i, run in enumerate(runs):
+            try:
+                states.append(next(run))
+            except StopIteration as e:  # a resumed run with no chunk left
+                done[i] = e.value
+        if done:
+            if len(done) < len(runs):
+                raise ValueError("seeds of one program have different chunks left")
+            return [done[i] for i in range(len(runs))]
+        t0 = time.perf_counter()
+        with _interruptible() as interrupt:
+            while True:
+                if len(runs) == 1:
+                    outs = [trainer.run_chunk(states[0])]
+                else:
+                    ts, m = trainer.run_chunks(jax.tree.map(lambda *x: jnp.stack(x), *states))
+                    outs = [jax.tree.map(lambda x, i=i: x[i], (ts, m)) for i in range(len(runs))]
+                jax.block_until_ready([m for _, m in outs])  # the chunk's end, not its dispatch, meets the limit
+                now = time.perf_counter()
+                stopped = ("time_limit" if time_limit_s is not None and now - t0 >= time_limit_s
+                           else "interrupt" if interrupt.requested else None)
+                stopped = _STOPS[SH.agree(_STOPS.index(stopped))]  # process 0's, for every process
+                states = []
+                for i, (run, (ts, m)) in enumerate(zip(runs, outs)):
+                    try:
+                        states.append(run.send((ts, m, stopped)))
+                    except StopIteration as e:
+                        done[i] = e.value
+                if done:
+                    return [done[i] for i in range(len(runs))]
+    finally:
+        for run in runs:
+            run.close()
+
+
+def _run(cfg: TrainConfig, out: pathlib.Path, resume: bool, start_chunk: int, scene_text, trainer, eval_scenes,
+         evaluate_scenes, progress, say, wandb):
+    """One run's side of `fit` as a generator: it sets the run directory up, yields its state
+    before each chunk and is sent (state, metrics, stopped) after it; it returns
+    (state, rows). `_drive` runs the chunks."""
     writer = SH.is_writer()
     created = _missing(out / "checkpoints") if writer else None
     lock = None
@@ -272,89 +375,85 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
                   f"{next_episode}", file=sys.stderr)
         t0 = t_prev = time.perf_counter()
         try:
-            with _interruptible() as interrupt:
-                for c in range(start_chunk, n_chunks):
-                    t_chunk = time.perf_counter()
-                    ts, m = trainer.run_chunk(ts)
-                    m = jax.device_get(m)
-                    episode_log = m.pop(EPISODE_LOG)
-                    ended, dropped = EL.host_rows(episode_log) if writer else ([], 0)  # only the writer keeps them
-                    m = {k: float(v) for k, v in m.items()}
-                    check_finite(m, f"chunk {c} (env step {int(ts.env_steps)})")
-                    if m["chunk/learning_fraction"] == 0.0:  # random actions: no update, so no losses to report
-                        m = {k: v for k, v in m.items() if not k.startswith("train/")}
-                    env_steps = int(ts.env_steps)
-                    now = time.perf_counter()
-                    stopped = ("time_limit" if time_limit_s is not None and now - t0 >= time_limit_s
-                               else "interrupt" if interrupt.requested else None)
-                    stopped = _STOPS[SH.agree(_STOPS.index(stopped))]  # process 0's, for every process
-                    row = {"chunk": c, "env_steps": env_steps, **m, "time/chunk_s": now - t_chunk}
-                    if dropped:  # never with the log's derived capacity; said, not hidden
-                        row["chunk/episodes_dropped"] = float(dropped)
-                        print(f"warning: chunk {c}: {dropped} of its {dropped + len(ended)} episodes did not fit "
-                              f"its episode log of {trainer.sizes.episode_capacity} rows; {episodes_path} lacks "
-                              "them", file=sys.stderr)
-                    meta = frame = None
-                    if (c + 1) % cfg.eval_every == 0 or c == n_chunks - 1 or stopped:
-                        e = dict(jax.device_get(trainer.evaluate(ts.actor, _eval_key(cfg, c))))
-                        frame = e.pop(EVAL_FRAME, None)
-                        e = {k: float(v) for k, v in e.items()}
-                        if e.get("eval/success_rate") == 0.0:
-                            e.pop("eval/time_to_goal", None)
-                        if evaluate_scenes is not None:
-                            t_scenes = time.perf_counter()
-                            e.update(evaluate_scenes(ts.actor, _eval_key(cfg, c)))
-                            row["time/eval_scenes_s"] = time.perf_counter() - t_scenes
-                        row.update(e)
-                        row["time/eval_s"] = time.perf_counter() - now
-                        meta = {"config": C.to_dict(cfg), "chunk": c, "env_steps": env_steps, "eval": e,
-                                "replay": with_replay, "policy": policy, "devices": trainer.mesh.size}
-                        if scene_text is not None:
-                            meta["scene_toml"] = scene_text
-                        if eval_scenes:
-                            meta["eval_scenes_toml"] = {name: text for name, (_, text) in eval_scenes.items()}
-                        if saver is not None:
-                            row["best"] = saver.beats_best(ckpt.eval_score(e, cfg.best_on))
-                    if stopped and c < n_chunks - 1:
-                        row["stopped"] = stopped
-                    # The wall-clock after the evaluation, and the rate over everything since the
-                    # previous row (its checkpoint and logging too): what a user waits for.
-                    now = time.perf_counter()
-                    row["wall_s"] = round(wall0 + now - t0, 3)
-                    row["env_steps_per_s"] = trainer.sizes.env_steps_per_chunk / max(now - t_prev, 1e-9)
-                    t_prev = now
-                    rows.append(row)
-                    # The row before its checkpoint: a run killed in between resumes from the
-                    # previous checkpoint and drops this row, where the other order would leave a
-                    # checkpoint whose row was never written.
-                    if writer:
-                        # Its episodes first: a run killed between the two resumes from the
-                        # previous checkpoint and drops both files' rows of this chunk. Episodes
-                        # the log could not keep were its first: the kept ones are numbered after them.
-                        first = next_episode + dropped
-                        ep_rows = [{"episode": first + i, "chunk": c, **r} for i, r in enumerate(ended)]
-                        next_episode += dropped + len(ended)
-                        try:
-                            logs.append_rows(episodes_path, ep_rows)
-                        except OSError as e:
-                            raise write_failed(episodes_path, e, ckpt.kept_line(out)) from None
-                        try:
-                            logs.append_row(metrics_path, row)
-                        except OSError as e:
-                            raise write_failed(metrics_path, e, ckpt.kept_line(out)) from None
-                    if meta is not None:
-                        tree, policy_tree = ckpt.state_tree(ts, with_replay), ckpt.policy_tree(ts)
-                        if jax.process_count() > 1:  # every process takes part in gathering the state
-                            tree, policy_tree = SH.host_copy((tree, policy_tree))
-                        if saver is not None:
-                            saver.save(env_steps, tree, meta, ckpt.eval_score(e, cfg.best_on), policy_tree)
-                    run_logs.scalars(row, env_steps)
-                    if frame is not None:
-                        run_logs.image(EVAL_FRAME, frame, env_steps)
-                    if progress is not None:
-                        progress(row, n_chunks)
-                    if stopped:
-                        break
+            for c in range(start_chunk, n_chunks):
+                t_chunk = time.perf_counter()
+                ts, m, stopped = yield ts
+                m = jax.device_get(m)
+                episode_log = m.pop(EPISODE_LOG)
+                ended, dropped = EL.host_rows(episode_log) if writer else ([], 0)  # only the writer keeps them
+                m = {k: float(v) for k, v in m.items()}
+                check_finite(m, f"chunk {c} (env step {int(ts.env_steps)})")
+                if m["chunk/learning_fraction"] == 0.0:  # random actions: no update, so no losses to report
+                    m = {k: v for k, v in m.items() if not k.startswith("train/")}
+                env_steps = int(ts.env_steps)
+                now = time.perf_counter()
+                row = {"chunk": c, "env_steps": env_steps, **m, "time/chunk_s": now - t_chunk}
+                if dropped:  # never with the log's derived capacity; said, not hidden
+                    row["chunk/episodes_dropped"] = float(dropped)
+                    print(f"warning: chunk {c}: {dropped} of its {dropped + len(ended)} episodes did not fit "
+                          f"its episode log of {trainer.sizes.episode_capacity} rows; {episodes_path} lacks "
+                          "them", file=sys.stderr)
+                meta = frame = None
+                if (c + 1) % cfg.eval_every == 0 or c == n_chunks - 1 or stopped:
+                    e = dict(jax.device_get(trainer.evaluate(ts.actor, _eval_key(cfg, c))))
+                    frame = e.pop(EVAL_FRAME, None)
+                    e = {k: float(v) for k, v in e.items()}
+                    if e.get("eval/success_rate") == 0.0:
+                        e.pop("eval/time_to_goal", None)
+                    if evaluate_scenes is not None:
+                        t_scenes = time.perf_counter()
+                        e.update(evaluate_scenes(ts.actor, _eval_key(cfg, c)))
+                        row["time/eval_scenes_s"] = time.perf_counter() - t_scenes
+                    row.update(e)
+                    row["time/eval_s"] = time.perf_counter() - now
+                    meta = {"config": C.to_dict(cfg), "chunk": c, "env_steps": env_steps, "eval": e,
+                            "replay": with_replay, "policy": policy, "devices": trainer.mesh.size}
+                    if scene_text is not None:
+                        meta["scene_toml"] = scene_text
+                    if eval_scenes:
+                        meta["eval_scenes_toml"] = {name: text for name, (_, text) in eval_scenes.items()}
+                    if saver is not None:
+                        row["best"] = saver.beats_best(ckpt.eval_score(e, cfg.best_on))
+                if stopped and c < n_chunks - 1:
+                    row["stopped"] = stopped
+                # The wall-clock after the evaluation, and the rate over everything since the
+                # previous row (its checkpoint and logging too): what a user waits for.
+                now = time.perf_counter()
+                row["wall_s"] = round(wall0 + now - t0, 3)
+                row["env_steps_per_s"] = trainer.sizes.env_steps_per_chunk / max(now - t_prev, 1e-9)
+                t_prev = now
+                rows.append(row)
+                # The row before its checkpoint: a run killed in between resumes from the
+                # previous checkpoint and drops this row, where the other order would leave a
+                # checkpoint whose row was never written.
+                if writer:
+                    # Its episodes first: a run killed between the two resumes from the
+                    # previous checkpoint and drops both files' rows of this chunk. Episodes
+                    # the log could not keep were its first: the kept ones are numbered after them.
+                    first = next_episode + dropped
+                    ep_rows = [{"episode": first + i, "chunk": c, **r} for i, r in enumerate(ended)]
+                    next_episode += dropped + len(ended)
+                    try:
+                        logs.append_rows(episodes_path, ep_rows)
+                    except OSError as e:
+                        raise write_failed(episodes_path, e, ckpt.kept_line(out)) from None
+                    try:
+                        logs.append_row(metrics_path, row)
+                    except OSError as e:
+                        raise write_failed(metrics_path, e, ckpt.kept_line(out)) from None
+                if meta is not None:
+                    tree, policy_tree = ckpt.state_tree(ts, with_replay), ckpt.policy_tree(ts)
+                    if jax.process_count() > 1:  # every process takes part in gathering the state
+                        tree, policy_tree = SH.host_copy((tree, policy_tree))
+                    if saver is not None:
+                        saver.save(env_steps, tree, meta, ckpt.eval_score(e, cfg.best_on), policy_tree)
+                run_logs.scalars(row, env_steps)
+                if frame is not None:
+                    run_logs.image(EVAL_FRAME, frame, env_steps)
+                if progress is not None:
+                    progress(row, n_chunks)
+                if stopped:
+                    break
         finally:
             if saver is not None:
                 saver.close()
