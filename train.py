@@ -7,6 +7,7 @@
     python train.py --obs multimodal --set env.camera.height=128 --set env.camera.width=224 --set sac.learning_rate=1e-4
     python train.py --out runs/a --resume            # continue from the last checkpoint
     python train.py --minutes 10                     # stop (with a checkpoint) after 10 minutes
+    python train.py --seeds 0 1 2 --out runs/env1    # three seeds in one program: runs/env1/s0, s1, s2
     python train.py --devices 2                      # the drones split over 2 of the devices (default: all)
     python train.py --coordinator host0:1234 --num-processes 2 --process-id 0   # one process per host
 
@@ -36,7 +37,7 @@ from jaxuav.training import logs
 from jaxuav.training import sharding as SH
 from jaxuav.training.checkpoint import CheckpointError, has_checkpoint
 from jaxuav.training.program import load_scene
-from jaxuav.training.runner import TrainingDiverged, WriteFailed, fit, resume_config
+from jaxuav.training.runner import TrainingDiverged, WriteFailed, fit, fit_seeds, resume_config
 
 FIELDS_HELP = f"""config fields (PATH  type  S: static, shapes the program / D: dynamic, a number it reads  = default  meaning):
 {C.help_text()}
@@ -57,6 +58,9 @@ def parse(argv=None):
     ap.add_argument("--num-drones", type=int)
     ap.add_argument("--steps", type=int, help="total environment steps (all drones)")
     ap.add_argument("--seed", type=int)
+    ap.add_argument("--seeds", type=int, nargs="+", metavar="SEED",
+                    help="train these seeds in one program (one device), each its own run: OUT/s<seed> with "
+                         "--out OUT, else each run's default directory")
     ap.add_argument("--out", default=None, help="run directory (default runs/<scene>-<agent>-<obs>-s<seed>)")
     ap.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     ap.add_argument("--set", action="append", default=[], metavar="PATH=VALUE",
@@ -108,33 +112,34 @@ def main(argv=None) -> int:
         if args.resume:
             # --steps goes to the resumed run's own config (resume_config), not to a preset's.
             flags.pop("total_steps", None)
-        name, cfg = C.resolve(jax.default_backend(), args.preset, flags, args.set)
-        if args.print_config and not args.resume:
-            print(C.to_json(cfg))
-            return 0
-        agent = cfg.net.arch if cfg.algo == "sac" else f"{cfg.net.arch}-{cfg.algo}"
-        out = pathlib.Path(args.out or f"runs/{pathlib.Path(cfg.scene).stem}-{agent}-{cfg.env.obs}-s{cfg.seed}")
-        if out.exists() and not out.is_dir():
-            raise ValueError(f"--out {out}: is a file, not a run directory")
-        blocker = next((p for p in out.parents if p.exists() and not p.is_dir()), None)
-        if blocker is not None:
-            raise ValueError(f"--out {out}: {blocker} is a file, not a directory")
-        if not args.resume and has_checkpoint(out):
-            print(f"error: {out} already holds a run; pass --resume to continue it or --out for a new one", file=sys.stderr)
-            return 2
-        if args.resume:
-            cfg, meta = resume_config(out, args.steps)
-            if args.print_config:
+        if args.seeds is not None:
+            if args.seed is not None:
+                raise ValueError("--seed and --seeds: give one of them")
+            if len(set(args.seeds)) < len(args.seeds):
+                raise ValueError(f"--seeds {' '.join(map(str, args.seeds))}: each seed once")
+            if parallel.num_processes > 1:
+                raise ValueError("--seeds trains in one process; a run over several processes takes one seed")
+        seeds = args.seeds or [flags.get("seed")]
+        runs = []  # (config, run directory) of each seed
+        for seed in seeds:
+            name, cfg = C.resolve(jax.default_backend(), args.preset, flags if seed is None else dict(flags, seed=seed),
+                                  args.set)
+            if args.print_config and not args.resume:
                 print(C.to_json(cfg))
-                return 0
-            ignored = args.set or args.preset or set(flags)
-            if ignored:
-                say("note: with --resume the run keeps its checkpoint's config; --preset, --set and the "
-                      "config flags other than --steps are ignored", file=sys.stderr)
-            if int(meta["chunk"]) + 1 >= C.derive(cfg).chunks:
-                say(f"{out}: the run is complete ({meta['env_steps']} env steps); "
-                      f"train it on with --resume --steps N (N > {meta['env_steps']})")
-                return 0
+                if seed == seeds[-1]:
+                    return 0
+                continue
+            agent = cfg.net.arch if cfg.algo == "sac" else f"{cfg.net.arch}-{cfg.algo}"
+            default = f"runs/{pathlib.Path(cfg.scene).stem}-{agent}-{cfg.env.obs}-s{cfg.seed}"
+            out = pathlib.Path(args.out if args.seeds is None and args.out else
+                               f"{args.out}/s{cfg.seed}" if args.out else default)
+            checked = _check_run(args, cfg, out, flags, say)
+            if isinstance(checked, int):
+                return checked
+            runs.append(checked + (out,))
+        cfg, meta, out = runs[0]
+        runs = [(c, o) for c, _, o in runs]
+        outs = [o for _, o in runs]
         if not args.resume:
             C.check_chunks(cfg)  # before the banner: the user's input, not a failure of the run
         if cfg.algo == "sac" and cfg.random_steps >= cfg.total_steps:
@@ -144,16 +149,23 @@ def main(argv=None) -> int:
         # not something that went wrong while compiling.
         scene = load_scene(cfg, meta.get("scene_toml") if args.resume else None)
         what = "resuming a run" if args.resume else f"{name} preset"
+        where = ", ".join(map(str, outs)) if len(outs) > 1 else str(out)
         say(f"jaxuav: {what} on {jax.default_backend()} ({jax.devices()[0].device_kind}{_spread(cfg, parallel)}); "
-            f"{cfg.net.arch}-{cfg.algo.upper()}, {cfg.env.obs}, {cfg.num_drones} drones, {cfg.total_steps} env steps -> {out}\n"
+            f"{cfg.net.arch}-{cfg.algo.upper()}, {cfg.env.obs}, {cfg.num_drones} drones, {cfg.total_steps} env steps"
+            f"{f', seeds {seeds} in one program' if len(outs) > 1 else ''} -> {where}\n"
             f"compiling; progress shows from the first chunk of {C.derive(cfg).env_steps_per_chunk} env steps",
             flush=True)
         limit = None if args.minutes is None else 60.0 * args.minutes
+        # One progress display: the first seed's (the others train in the same chunks).
         progress = _Progress(cfg, args.no_progress if SH.is_writer() else None)
+        common = dict(resume=args.resume, time_limit_s=limit, total_steps=args.steps if args.resume else None,
+                      scene=scene, say=lambda line: say(line, flush=True), wandb=args.wandb, devices=parallel.devices)
         try:
-            _, rows = fit(cfg, out, resume=args.resume, progress=progress, time_limit_s=limit,
-                          total_steps=args.steps if args.resume else None, scene=scene,
-                          say=lambda line: say(line, flush=True), wandb=args.wandb, devices=parallel.devices)
+            if len(runs) == 1:
+                results = [fit(cfg, out, progress=progress, **common)]
+            else:
+                results = fit_seeds([c for c, _ in runs], outs, progress=[progress] + [None] * (len(runs) - 1),
+                                    **common)
         finally:
             progress.close()
     except (SceneError, ConfigError, ValueError, CheckpointError, TrainingDiverged, WriteFailed) as e:
@@ -165,18 +177,56 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print(f"\n{_interrupted_line(out)}", file=sys.stderr)
         return 130
+    rows = results[0][1]
     if not SH.is_writer():
         return 130 if rows and rows[-1].get("stopped") == "interrupt" else 0
+    codes = [_report(args, c, o, r, scene, seeds if len(runs) > 1 else None) for (c, o), (_, r) in zip(runs, results)]
+    return max(codes)
+
+
+def _check_run(args, cfg, out: pathlib.Path, flags: dict, say):
+    """The checks of one run directory before anything compiles: (config, checkpoint
+    metadata), a resume's from its checkpoint, or an exit status where the command ends here."""
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: is a file, not a run directory")
+    blocker = next((p for p in out.parents if p.exists() and not p.is_dir()), None)
+    if blocker is not None:
+        raise ValueError(f"--out {out}: {blocker} is a file, not a directory")
+    if not args.resume and has_checkpoint(out):
+        print(f"error: {out} already holds a run; pass --resume to continue it or --out for a new one", file=sys.stderr)
+        return 2
+    if args.resume:
+        cfg, meta = resume_config(out, args.steps)
+        if args.print_config:
+            print(C.to_json(cfg))
+            return 0
+        ignored = args.set or args.preset or set(flags)
+        if ignored:
+            say("note: with --resume the run keeps its checkpoint's config; --preset, --set and the "
+                  "config flags other than --steps are ignored", file=sys.stderr)
+        if int(meta["chunk"]) + 1 >= C.derive(cfg).chunks:
+            say(f"{out}: the run is complete ({meta['env_steps']} env steps); "
+                  f"train it on with --resume --steps N (N > {meta['env_steps']})")
+            return 0
+        return cfg, meta
+    return cfg, {}
+
+
+def _report(args, cfg, out: pathlib.Path, rows: list[dict], scene, seeds) -> int:
+    """A finished run's curves and closing lines; its exit status."""
     try:
         plots.training_curves([rows], out / "curves.png", labels=[out.name], obstacles=scene[0].max_obstacles)
     except OSError as e:
         print(f"warning: {_os_error_line(e)}; the run's checkpoints and metrics are kept", file=sys.stderr)
     last_eval = next((r for r in reversed(rows) if "eval/success_rate" in r), {})
     stopped = rows[-1].get("stopped") if rows else None
+    if seeds is not None:
+        print(f"\nseed {cfg.seed}:", end="")
     if stopped:
         why = f"the {args.minutes:g}-minute limit" if stopped == "time_limit" else "the interrupt"
-        print(f"\nstopped at {why} after chunk {rows[-1]['chunk']}, with a checkpoint; "
-              f"continue with: python train.py --out {out} --resume")
+        again = (f"python train.py --seeds {' '.join(map(str, seeds))}{f' --out {args.out}' if args.out else ''} --resume"
+                 if seeds is not None else f"python train.py --out {out} --resume")
+        print(f"\nstopped at {why} after chunk {rows[-1]['chunk']}, with a checkpoint; continue with: {again}")
     print(f"\ndone: {rows[-1]['env_steps'] if rows else 0} env steps; eval success {last_eval.get('eval/success_rate', float('nan')):.2f}, "
           f"first obstacle passed in {last_eval.get('eval/first_obstacle_rate', float('nan')):.0%} of eval episodes; "
           f"checkpoints in {out / 'checkpoints'}, curves in {out / 'curves.png'}")
