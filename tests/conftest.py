@@ -30,6 +30,7 @@ FILE_SECONDS = {
     "test_env.py": 310,
     "test_encoder.py": 220,
     "test_train.py": 260,
+    "test_seeds.py": 170,
     "test_expert.py": 220,
     "test_sac.py": 220,
     "test_networks.py": 220,
