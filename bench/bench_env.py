@@ -225,9 +225,10 @@ def robust_rows(sensor, multi, counts, mm_counts, steps, reps, cam, camera_only=
             alone = S.SensorNoise(**{part: getattr(depth, part)})
             pair(f"camera, {part} alone", n, lambda: camera_ray_rate(sensor.world, cam, n, reps),
                  lambda: camera_ray_rate(sensor.world, cam, n, reps, alone), "rays/s")
-        noise_alone = S.SensorNoise(depth_noise=depth.depth_noise)
-        pair("camera, depth_noise alone, normal by erf_inv", n, lambda: camera_ray_rate(sensor.world, cam, n, reps),
-             lambda: camera_ray_rate(sensor.world, cam, n, reps, noise_alone, normal16=S.normal16_erf), "rays/s")
+            if part == "depth_noise":
+                pair("camera, depth_noise alone, normal by erf_inv", n,
+                     lambda: camera_ray_rate(sensor.world, cam, n, reps),
+                     lambda: camera_ray_rate(sensor.world, cam, n, reps, alone, normal16=S.normal16_erf), "rays/s")
         pair("camera, every model, normal by erf_inv", n, lambda: camera_ray_rate(sensor.world, cam, n, reps),
              lambda: camera_ray_rate(sensor.world, cam, n, reps, depth, normal16=S.normal16_erf), "rays/s")
     return rows
