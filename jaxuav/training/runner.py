@@ -211,20 +211,17 @@ def fit_seeds(cfgs: list[TrainConfig], outs: list, resume: bool = False, progres
 def _check_seeds(plans: list, outs: list[pathlib.Path]) -> None:
     """Runs that share one program: configs equal but for the seed, distinct seeds and
     directories, and (resumed) the same chunk and scene."""
-    def but_seed(cfg):
-        d = C.to_dict(cfg)
-        d.pop("seed")
-        return d
-
     first = plans[0]
+    base = _flat(C.to_dict(first[0]))
     seeds = [p[0].seed for p in plans]
     if len(set(seeds)) < len(seeds):
         raise ValueError(f"seeds {seeds}: each run of one program needs a seed of its own")
     if len(set(outs)) < len(outs):
         raise ValueError(f"run directories {[str(o) for o in outs]}: each seed needs its own")
     for (cfg, start, text, _), out in zip(plans[1:], outs[1:]):
-        if but_seed(cfg) != but_seed(first[0]):
-            diff = sorted(k for k, v in _flat(but_seed(cfg)).items() if _flat(but_seed(first[0])).get(k) != v)
+        flat = _flat(C.to_dict(cfg))
+        diff = sorted(k for k in flat.keys() | base.keys() if k != "seed" and flat.get(k) != base.get(k))
+        if diff:
             raise ValueError(f"{out}: its config differs from {outs[0]}'s in {', '.join(diff)}, not in the seed "
                              f"alone; runs of one program differ in their seed only")
         if start != first[1]:
