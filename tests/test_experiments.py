@@ -4,6 +4,7 @@ resuming where a stopped experiment left off, and the results table's figures by
 train.py itself is replaced by a stand-in that writes what a run leaves (metrics rows and a
 checkpoint), so these tests compile nothing; the runs it launches are train.py's own tests'."""
 
+import dataclasses
 import json
 import pathlib
 
@@ -58,6 +59,34 @@ def test_each_runs_config_is_the_one_train_py_builds(capsys):
             assert built == spec.config(cell, jax.default_backend()), cell.name
 
 
+def test_variants_run_every_cell_once_each_with_their_settings_last(tmp_path):
+    spec = S.parse({**GRID, "algorithms": ["sac"], "seeds": [0], "set": ["sac.n_step=3"],
+                    "variant": {"base": {"set": []}, "long": {"set": ["sac.n_step=10", "demos=8"]}}}, "grid.toml")
+    assert [c.name for c in spec.cells()] == ["sac-base-env1-sensor-s0", "sac-long-env1-sensor-s0"]
+    base, long = spec.cells()
+    assert spec.train_args(long, pathlib.Path("o"))[10:] == [
+        "--set", "algo=sac", "--set", "sac.n_step=3", "--set", "sac.n_step=10", "--set", "demos=8",
+        "--out", "o", "--no-progress"]
+    assert spec.config(base, "cpu").sac.n_step == 3 and spec.config(base, "cpu").demos == 16  # the cpu preset's
+    assert spec.config(long, "cpu").sac.n_step == 10 and spec.config(long, "cpu").demos == 8
+    assert long.label == "SAC [long]" and long.group == ("sac", "long", "env1", "sensor")
+    # The ablation the repository ships parses, each variant's config one change from the base.
+    ablation = S.load(pathlib.Path(__file__).parents[1] / "experiments" / "paper_ablation.toml")
+    configs = {c.variant: ablation.config(c, "cpu") for c in ablation.cells() if c.seed == 0}
+    assert configs["paper"].env.normalize_state is False and configs["paper"].sac.max_grad_norm == 0
+    assert configs["paper"].sac.reward_scale == 1 and configs["paper"].sac.n_step == 1
+    paper = configs["paper"]
+    assert configs["reward_scale"] == dataclasses.replace(paper, sac=dataclasses.replace(paper.sac, reward_scale=10.0))
+    assert configs["normalised_state"].env.normalize_state is True and len(configs) == 9
+    # A table row per variant, named after it.
+    _rows(tmp_path / "sac-base-env1-sensor-s0", [(200, 20.0, 5, 0.25)])
+    _rows(tmp_path / "sac-long-env1-sensor-s0", [(200, 20.0, 5, 1.0)])
+    rows = table.summarize(spec, tmp_path)["rows"]
+    assert [(r["variant"], r["label"], r["final_success_mean"]) for r in rows] == [
+        ("base", "SAC [base]", 0.25), ("long", "SAC [long]", 1.0)]
+    assert table.markdown(table.summarize(spec, tmp_path)).splitlines()[3].startswith("| 2 | SAC [long] | env1 | sensor | 1.00 |")
+
+
 @pytest.mark.parametrize("change, says", [
     ({"algorithms": ["sac", "dqn"]}, "grid.toml: algorithms = 'dqn': expected one of gtrxl_sac, sac, gtrxl_ppo, ppo"),
     ({"scenes": ["no_such_corridor"]}, "grid.toml: scenes = 'no_such_corridor': no such scene file"),
@@ -76,6 +105,11 @@ def test_each_runs_config_is_the_one_train_py_builds(capsys):
     ({"set": ["sac.gamma=1.5"]}, "grid.toml: run gtrxl_sac-env1-sensor-s0: sac.gamma = 1.5: expected in [0, 1)"),
     ({"set": ["sac.gama=0.9"]}, "grid.toml: run gtrxl_sac-env1-sensor-s0: unknown field 'sac.gama'"),
     ({"steps": 500}, "grid.toml: run gtrxl_sac-env1-sensor-s0: iters_per_chunk = 50: one chunk is 800 env steps"),
+    ({"variant": {"Big-One": {"set": []}}}, "grid.toml: variant.Big-One = {'set': []}: a variant's name names its run"),
+    ({"variant": {"x": {"set": ["demos=8"], "preset": "gpu"}}}, "grid.toml: variant.x = {'set': ['demos=8'], 'preset': "
+                                                                 "'gpu'}: expected a table of 'set' only"),
+    ({"variant": {"x": {"set": ["scene=env2"]}}}, "grid.toml: variant.x.set = 'scene=env2': scene is the grid's own"),
+    ({"variant": {"x": {"set": ["demos=-1"]}}}, "grid.toml: run gtrxl_sac-x-env1-sensor-s0: demos = -1"),
 ])
 def test_a_bad_spec_is_one_line_naming_file_field_and_value(change, says):
     with pytest.raises(S.ExperimentError) as e:

@@ -145,7 +145,8 @@ def run(spec: Spec, out, launch: Callable[[list[str], pathlib.Path, dict], int] 
             wall = time.perf_counter() - t0
             attempts += 1
         state = "done" if rc == 0 else "interrupted" if rc in STOPPED else "failed"
-        record = {"cell": {"algorithm": cell.algorithm, "scene": cell.scene, "obs": cell.obs, "seed": cell.seed},
+        record = {"cell": {"algorithm": cell.algorithm, **({"variant": cell.variant} if cell.variant else {}),
+                           "scene": cell.scene, "obs": cell.obs, "seed": cell.seed},
                   "command": command(spec, cell, out), "status": state, "exit_status": rc, "attempts": attempts,
                   "last_attempt_s": round(wall, 1), "runs_at_once": at_once}
         (d / STATUS).write_text(json.dumps(record, indent=1) + "\n")

@@ -15,6 +15,11 @@ file and checked whole before anything runs (`python -m jaxuav.experiments SPEC.
     preset = "gpu_ppo"                               #   its preset, and --set after the above
     set = ["ppo.epochs=8"]
 
+    [variant.base]                                   # optional, one table per variant: every
+    set = []                                         #   algorithm, corridor, mode and seed runs
+    [variant.reward_scale]                           #   once per variant, its --set last
+    set = ["sac.reward_scale=10"]                    #   (an ablation: experiments/paper_ablation.toml)
+
 Every run is one `python train.py` command (`Cell.train_args`), so each cell of the tables
 names the command that reproduces it. Bad input is refused in one line naming the file, the
 field and the value; every run's whole config is built here, so a bad `--set` fails before
@@ -26,6 +31,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import pathlib
+import re
 import tomllib
 
 from jaxuav.fields import ConfigError
@@ -36,7 +42,7 @@ from jaxuav.training import config as C
 ALGORITHMS = {"gtrxl_sac": ("sac", "gtrxl"), "sac": ("sac", "mlp"), "gtrxl_ppo": ("ppo", "gtrxl"), "ppo": ("ppo", "mlp")}
 LABELS = {"gtrxl_sac": "GTrXL-SAC", "sac": "SAC", "gtrxl_ppo": "GTrXL-PPO", "ppo": "PPO"}
 OBS = ("sensor", "multimodal")
-_KEYS = ("name", "algorithms", "scenes", "obs", "seeds", "steps", "minutes", "preset", "set", "algorithm")
+_KEYS = ("name", "algorithms", "scenes", "obs", "seeds", "steps", "minutes", "preset", "set", "algorithm", "variant")
 # The config paths the grid sets itself (and its own fields for them): a `set` may not.
 _OWNED = {"algo": "algorithms", "net.arch": "algorithms", "env.obs": "obs", "seed": "seeds", "scene": "scenes",
           "total_steps": "steps", "net": "algorithms (set net.* fields one by one)",
@@ -55,11 +61,17 @@ class Cell:
     scene: str  # as the spec names it
     obs: str
     seed: int
+    variant: str = ""  # "" in a spec without variants
 
     @property
-    def group(self) -> tuple[str, str, str]:
+    def group(self) -> tuple[str, str, str, str]:
         """The table row this run is a seed of."""
-        return self.algorithm, self.scene_name, self.obs
+        return self.algorithm, self.variant, self.scene_name, self.obs
+
+    @property
+    def label(self) -> str:
+        """The algorithm as the paper names it, and the variant after it."""
+        return LABELS[self.algorithm] + (f" [{self.variant}]" if self.variant else "")
 
     @property
     def scene_name(self) -> str:
@@ -68,7 +80,8 @@ class Cell:
     @property
     def name(self) -> str:
         """Its run directory's name under the experiment's folder."""
-        return f"{self.algorithm}-{self.scene_name}-{self.obs}-s{self.seed}"
+        variant = f"-{self.variant}" if self.variant else ""
+        return f"{self.algorithm}{variant}-{self.scene_name}-{self.obs}-s{self.seed}"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,12 +96,18 @@ class Spec:
     preset: str | None = None
     set: tuple[str, ...] = ()
     per_algorithm: tuple = ()  # ((algorithm, preset or None, set), ...)
+    variants: tuple = ()  # ((name, set), ...) in the file's order; () runs each cell once, as it is
     source: str = "<spec>"
 
     def cells(self) -> list[Cell]:
-        """Algorithm-major, then corridor, observation mode and seed: the seeds of one table
-        row run one after another."""
-        return [Cell(a, s, o, k) for a, s, o, k in itertools.product(self.algorithms, self.scenes, self.obs, self.seeds)]
+        """Algorithm-major, then variant, corridor, observation mode and seed: the seeds of one
+        table row run one after another."""
+        variants = [v for v, _ in self.variants] or [""]
+        return [Cell(a, s, o, k, v) for a, v, s, o, k in
+                itertools.product(self.algorithms, variants, self.scenes, self.obs, self.seeds)]
+
+    def _variant(self, cell: Cell) -> tuple[str, ...]:
+        return next((sets for v, sets in self.variants if v == cell.variant), ())
 
     def _own(self, algorithm: str) -> tuple[str | None, tuple[str, ...]]:
         for a, preset, sets in self.per_algorithm:
@@ -105,7 +124,7 @@ class Spec:
         args += ["--preset", preset] if preset else []
         args += ["--steps", str(self.steps)] if self.steps is not None else []
         args += ["--minutes", f"{self.minutes:g}"] if self.minutes is not None else []
-        for s in (f"algo={algo}", *self.set, *own_set):
+        for s in (f"algo={algo}", *self.set, *own_set, *self._variant(cell)):
             args += ["--set", s]
         return args + ["--out", str(out), "--no-progress"]
 
@@ -117,7 +136,8 @@ class Spec:
                      env={"obs": cell.obs})
         if self.steps is not None:
             flags["total_steps"] = self.steps
-        return C.resolve(backend, own_preset or self.preset, flags, [f"algo={algo}", *self.set, *own_set])[1]
+        sets = [f"algo={algo}", *self.set, *own_set, *self._variant(cell)]
+        return C.resolve(backend, own_preset or self.preset, flags, sets)[1]
 
 
 def _fail(source: str, field: str, value, why: str):
@@ -195,9 +215,20 @@ def parse(d: dict, source: str = "<spec>", backend: str = "cpu") -> Spec:
         if p is not None and p not in C.PRESETS:
             _fail(source, where + ".preset", p, f"expected one of {', '.join(C.PRESETS)}")
         per.append((a, p, _sets(t.get("set", []), source, where + ".set")))
+    table = d.get("variant", {})
+    if not isinstance(table, dict):
+        _fail(source, "variant", table, "expected tables [variant.NAME]")
+    variants = []
+    for v, t in table.items():
+        where = f"variant.{v}"
+        if not re.fullmatch(r"[a-z0-9_]+", v):
+            _fail(source, where, t, "a variant's name names its run directories: lower-case letters, digits and '_'")
+        if not isinstance(t, dict) or set(t) != {"set"}:
+            _fail(source, where, t, "expected a table of 'set' only")
+        variants.append((v, _sets(t["set"], source, where + ".set")))
     spec = Spec(name=name, algorithms=algorithms, scenes=scenes, obs=obs, seeds=seeds, steps=steps,
                 minutes=None if minutes is None else float(minutes), preset=preset, set=sets,
-                per_algorithm=tuple(per), source=source)
+                per_algorithm=tuple(per), variants=tuple(variants), source=source)
     for cell in spec.cells():
         try:
             C.check_chunks(spec.config(cell, backend))

@@ -1,5 +1,5 @@
-"""An experiment's results: one table row per algorithm, corridor and observation mode over
-its seeds (markdown and JSON), and the paper's training-curve figures (Figs. 12, 15-16)
+"""An experiment's results: one table row per algorithm (and variant), corridor and
+observation mode over its seeds (markdown and JSON), and the paper's training-curve figures (Figs. 12, 15-16)
 redrawn with a band over the seeds.
 
 Every figure of a row comes from its runs' own metrics.jsonl:
@@ -24,7 +24,7 @@ import numpy as np
 
 from jaxuav.evaluation import plots
 from jaxuav.experiments.run import command, read_status
-from jaxuav.experiments.spec import LABELS, Spec
+from jaxuav.experiments.spec import Spec
 from jaxuav.training.logs import read_episodes, read_metrics
 
 
@@ -50,18 +50,18 @@ def seed_result(run_dir: pathlib.Path) -> dict:
 
 
 def summarize(spec: Spec, out) -> dict:
-    """{'name', 'rows': [{'algorithm', 'label', 'scene', 'obs', 'command', 'seeds': {seed: result},
+    """{'name', 'rows': [{'algorithm', 'variant', 'label', 'scene', 'obs', 'command', 'seeds': {seed: result},
     'final_success_mean', 'reached_90'}]} for every row of the grid, in the spec's order."""
     out = pathlib.Path(out)
     groups: dict = {}
     for cell in spec.cells():
         groups.setdefault(cell.group, []).append(cell)
     rows = []
-    for (algorithm, scene, obs), cells in groups.items():
+    for (algorithm, variant, scene, obs), cells in groups.items():
         seeds = {c.seed: seed_result(out / c.name) for c in cells}
         done = [r for r in seeds.values() if "final_success" in r]
         rows.append({
-            "algorithm": algorithm, "label": LABELS[algorithm], "scene": scene, "obs": obs,
+            "algorithm": algorithm, "variant": variant, "label": cells[0].label, "scene": scene, "obs": obs,
             # The row's command with S for the seed, in its --seed and in its run directory.
             "command": command(spec, dataclasses.replace(cells[0], seed="S"), out),
             "seeds": seeds,
@@ -89,7 +89,7 @@ def _to(field: str, fmt: str):
 
 
 def markdown(summary: dict) -> str:
-    """The table: a row per algorithm, corridor and mode; per-seed figures in seed order,
+    """The table: a row per algorithm (and variant), corridor and mode; per-seed figures in seed order,
     separated by '/'; each row's command below it, with S for the seed."""
     seeds = "/".join(str(s) for s in summary["seeds"])
     head = (f"| row | algorithm | corridor | obs | final success (seeds {seeds}) | mean | reached 90% | "
@@ -126,14 +126,14 @@ def _fmt(x) -> str:
 
 
 def figures(spec: Spec, out) -> list[pathlib.Path]:
-    """curves-<corridor>-<obs>.png: `plots.training_curves` of every algorithm's seeds on one
-    corridor and mode, each algorithm one colour, its mean and min-max band over seeds."""
+    """curves-<corridor>-<obs>.png: `plots.training_curves` of every algorithm's (and variant's)
+    seeds on one corridor and mode, each one colour, its mean and min-max band over seeds."""
     out = pathlib.Path(out)
     paths = []
     for scene in dict.fromkeys(c.scene_name for c in spec.cells()):
         for obs in spec.obs:
             cells = [c for c in spec.cells() if c.scene_name == scene and c.obs == obs]
-            runs = [(read_metrics(out / c.name / "metrics.jsonl"), LABELS[c.algorithm]) for c in cells]
+            runs = [(read_metrics(out / c.name / "metrics.jsonl"), c.label) for c in cells]
             runs = [(r, g) for r, g in runs if r]
             if not runs:
                 continue
