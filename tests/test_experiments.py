@@ -94,6 +94,7 @@ def test_variants_run_every_cell_once_each_with_their_settings_last(tmp_path):
     ({"seeds": [0, 0]}, "grid.toml: seeds = [0, 0]: lists a value twice"),
     ({"seeds": [0, "1"]}, "grid.toml: seeds = '1': expected a int"),
     ({"minutes": 0}, "grid.toml: minutes = 0: expected a number of minutes > 0"),
+    ({"test_episodes": 0}, "grid.toml: test_episodes = 0: expected a whole number of episodes >= 1"),
     ({"preset": "fast"}, "grid.toml: preset = 'fast': expected one of cpu, "),
     ({"set": ["sac.gamma"]}, "grid.toml: set = ['sac.gamma']: expected a list of 'PATH=VALUE' strings"),
     ({"seed": [0]}, "grid.toml: seed = [0]: unknown field; known: name, "),
@@ -126,7 +127,17 @@ class FakeTrain:
         self.calls, self.wall, self.rc, self.success = [], wall, dict(rc or {}), success
         self.lost = dict(lost or {})  # {cell name: seconds of a chunk lost after the checkpoint}
 
-    def __call__(self, args, log, env):
+    def __call__(self, args, log, env, script=R.TRAIN):
+        if script == R.EVAL:  # test flights: eval.py's summary of one scene
+            run_dir = pathlib.Path(args[0])
+            self.calls.append((run_dir.name + " test", args))
+            rc = self.rc.get(run_dir.name + " test", 0)
+            if rc == 0:
+                (run_dir / "test").mkdir(exist_ok=True)
+                scene = {"success_rate": 0.75, "mean_speed_mps": 1.5, "mean_jerk_mps3": 12.25, "roll_std_deg": 3.0,
+                         "pitch_std_deg": 4.5, "episodes": 8}
+                (run_dir / "test" / "summary.json").write_text(json.dumps({"scenes": {"env1": scene}}))
+            return rc
         run_dir = pathlib.Path(args[args.index("--out") + 1])
         self.calls.append((run_dir.name, args))
         self.env = env
@@ -227,6 +238,28 @@ def test_runs_at_once_share_the_device_and_keep_the_order_of_their_results(tmp_p
     train = FakeTrain(rc={spec.cells()[0].name: -2})
     statuses = R.run(spec, tmp_path / "again", launch=train, say=lambda s: None)
     assert statuses == {spec.cells()[0].name: "interrupted"} and len(train.calls) == 1 and train.env == {}
+
+
+def test_test_flights_after_training_and_again_after_they_fail(tmp_path):
+    spec = S.parse({**GRID, "algorithms": ["sac"], "test_episodes": 8}, "grid.toml")
+    d0, d1 = tmp_path / "sac-env1-sensor-s0", tmp_path / "sac-env1-sensor-s1"
+    train = FakeTrain(rc={"sac-env1-sensor-s1 test": 1})
+    assert R.run(spec, tmp_path, launch=train, say=lambda s: None) == {"sac-env1-sensor-s0": "done",
+                                                                      "sac-env1-sensor-s1": "failed"}
+    assert [c for c, _ in train.calls] == ["sac-env1-sensor-s0", "sac-env1-sensor-s0 test",
+                                           "sac-env1-sensor-s1", "sac-env1-sensor-s1 test"]
+    assert train.calls[1][1] == [str(d0), "--episodes", "8", "--no-gif", "--out", str(d0 / "test")]
+    status = R.read_status(d1)
+    assert status["status"] == "done" and status["test"] == "failed" and status["test_exit_status"] == 1
+    assert status["test_command"] == f"python eval.py {d1} --episodes 8 --no-gif --out {d1 / 'test'}"
+    # Again: the trained run flies its test flights only; the one whose flights are done, nothing.
+    train = FakeTrain()
+    assert set(R.run(spec, tmp_path, launch=train, say=lambda s: None).values()) == {"done"}
+    assert [c for c, _ in train.calls] == ["sac-env1-sensor-s1 test"]
+    lines = table.markdown(table.summarize(spec, tmp_path)).splitlines()
+    assert lines[0].endswith("| test success (8 episodes) | test speed m/s | test jerk m/s^3 | test roll / pitch std deg |")
+    assert lines[2].endswith("| 0.75 / 0.75 | 1.50 / 1.50 | 12.2 / 12.2 | 3.0, 4.5 / 3.0, 4.5 |")
+    assert lines[6] == f"     python eval.py {tmp_path}/sac-env1-sensor-sS --episodes 8 --no-gif --out {tmp_path}/sac-env1-sensor-sS/test"
 
 
 def _rows(run_dir: pathlib.Path, evals):

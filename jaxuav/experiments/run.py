@@ -8,6 +8,10 @@ its status, written after every attempt:
   * failed: train.py exited with an error (its output is in the directory's train.log);
     the next `run` tries it again, from its last checkpoint when it has one;
   * interrupted: stopped by Ctrl-C; the next `run` resumes it.
+With `test_episodes` in the spec, a trained run then flies its test flights (`eval.py`, the
+paper's protocol from its best checkpoint, into `<run>/test/`); cell.json's `test` says
+whether they are done, and a run whose flights failed or were stopped flies them again at
+the next `run`, without training again.
 A run with a checkpoint is resumed (`train.py --out DIR --resume`), with what is left of its
 `minutes` (metrics.jsonl's `wall_s` counts across resumes); a run directory without one holds
 nothing to keep, and starts again. A process per run keeps each run's memory and compile apart,
@@ -34,6 +38,7 @@ from jaxuav.training.checkpoint import has_checkpoint, read_meta
 from jaxuav.training.logs import read_metrics
 
 TRAIN = pathlib.Path(__file__).resolve().parents[2] / "train.py"
+EVAL = TRAIN.with_name("eval.py")
 STATUS = "cell.json"
 INTERRUPTED = 130  # train.py's exit status after Ctrl-C
 # ... or a child's that Ctrl-C stopped before train.py took over its handling (importing jax)
@@ -43,6 +48,11 @@ STOPPED = (INTERRUPTED, -signal.SIGINT)
 def command(spec: Spec, cell: Cell, out: pathlib.Path) -> str:
     """The shell command that trains `cell` from scratch, as the tables list it."""
     return shlex.join(["python", "train.py", *spec.train_args(cell, out / cell.name)])
+
+
+def test_command(spec: Spec, cell: Cell, out: pathlib.Path) -> str:
+    """The shell command that flies `cell`'s test flights."""
+    return shlex.join(["python", "eval.py", *spec.test_args(out / cell.name)])
 
 
 def read_status(run_dir: pathlib.Path) -> dict:
@@ -73,11 +83,11 @@ def attempt_args(spec: Spec, cell: Cell, run_dir: pathlib.Path) -> list[str] | N
     return args
 
 
-def _launch(args: list[str], log: pathlib.Path, env: dict[str, str]) -> int:
+def _launch(args: list[str], log: pathlib.Path, env: dict[str, str], script: pathlib.Path = TRAIN) -> int:
     with open(log, "a") as f:
-        f.write(f"$ python train.py {shlex.join(args)}\n")
+        f.write(f"$ python {script.name} {shlex.join(args)}\n")
         f.flush()
-        return subprocess.call([sys.executable, str(TRAIN), *args], stdout=f, stderr=subprocess.STDOUT,
+        return subprocess.call([sys.executable, str(script), *args], stdout=f, stderr=subprocess.STDOUT,
                                env={**os.environ, **env})
 
 
@@ -90,12 +100,12 @@ def child_env(at_once: int) -> dict[str, str]:
     return {"XLA_PYTHON_CLIENT_MEM_FRACTION": f"{0.9 / at_once:.3f}"}
 
 
-def run(spec: Spec, out, launch: Callable[[list[str], pathlib.Path, dict], int] = _launch,
+def run(spec: Spec, out, launch: Callable[..., int] = _launch,
         say: Callable[[str], None] = print, at_once: int = 1) -> dict[str, str]:
     """Train every cell of `spec` not yet done into `out`; {cell name: status}.
 
-    `launch(args, log_path, env) -> exit status` runs one train.py (a process by default,
-    with `env` added to its environment). `at_once` runs train up to that many at a time,
+    `launch(args, log_path, env, script=TRAIN) -> exit status` runs one train.py (a process
+    by default, with `env` added to its environment), or with `script=EVAL` one eval.py. `at_once` runs train up to that many at a time,
     in the spec's order: small programs leave most of an accelerator idle, so several of them
     finish sooner together than one after another, while each one's wall-clock is then a
     shared device's (cell.json records `runs_at_once`). No new run starts after one is
@@ -120,7 +130,7 @@ def run(spec: Spec, out, launch: Callable[[list[str], pathlib.Path, dict], int] 
         d = out / cell.name
         status = read_status(d)
         if status.get("status") == "done":
-            statuses[cell.name] = "done"
+            statuses[cell.name] = test(cell, d, status)
             return
         if stop.is_set():
             return
@@ -155,6 +165,26 @@ def run(spec: Spec, out, launch: Callable[[list[str], pathlib.Path, dict], int] 
             say(f"  {cell.name}: {state} (exit status {rc}); its output is in {d / 'train.log'}")
         if state == "interrupted":
             stop.set()
+        if state == "done":
+            statuses[cell.name] = test(cell, d, record)
+
+    def test(cell: Cell, d: pathlib.Path, record: dict) -> str:
+        """Fly the trained run's test flights unless the spec has none or they are flown; the
+        cell's status: done once they are."""
+        if not spec.test_episodes or record.get("test") == "done":
+            return "done"
+        if stop.is_set():
+            return "interrupted"
+        say(f"  {cell.name}: test flights")
+        rc = launch(spec.test_args(d), d / "test.log", env, script=EVAL)
+        state = "done" if rc == 0 else "interrupted" if rc in STOPPED else "failed"
+        record = {**record, "test": state, "test_command": test_command(spec, cell, out), "test_exit_status": rc}
+        (d / STATUS).write_text(json.dumps(record, indent=1) + "\n")
+        if state != "done":
+            say(f"  {cell.name}: test flights {state} (exit status {rc}); their output is in {d / 'test.log'}")
+        if state == "interrupted":
+            stop.set()
+        return state
 
     with concurrent.futures.ThreadPoolExecutor(max_workers=at_once) as pool:
         futures = [pool.submit(one, i, c) for i, c in enumerate(cells)]

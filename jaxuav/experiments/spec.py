@@ -10,6 +10,8 @@ file and checked whole before anything runs (`python -m jaxuav.experiments SPEC.
     minutes = 5                                      # optional: each run's wall-clock limit
     preset = "gpu"                                   # optional: else train.py's default
     set = ["demos=64"]                               # optional: --set for every run
+    test_episodes = 64                               # optional: each trained run's test flights
+                                                     #   (eval.py, its best checkpoint)
 
     [algorithm.ppo]                                  # optional, one table per algorithm:
     preset = "gpu_ppo"                               #   its preset, and --set after the above
@@ -42,7 +44,8 @@ from jaxuav.training import config as C
 ALGORITHMS = {"gtrxl_sac": ("sac", "gtrxl"), "sac": ("sac", "mlp"), "gtrxl_ppo": ("ppo", "gtrxl"), "ppo": ("ppo", "mlp")}
 LABELS = {"gtrxl_sac": "GTrXL-SAC", "sac": "SAC", "gtrxl_ppo": "GTrXL-PPO", "ppo": "PPO"}
 OBS = ("sensor", "multimodal")
-_KEYS = ("name", "algorithms", "scenes", "obs", "seeds", "steps", "minutes", "preset", "set", "algorithm", "variant")
+_KEYS = ("name", "algorithms", "scenes", "obs", "seeds", "steps", "minutes", "preset", "set", "test_episodes",
+         "algorithm", "variant")
 # The config paths the grid sets itself (and its own fields for them): a `set` may not.
 _OWNED = {"algo": "algorithms", "net.arch": "algorithms", "env.obs": "obs", "seed": "seeds", "scene": "scenes",
           "total_steps": "steps", "net": "algorithms (set net.* fields one by one)",
@@ -95,6 +98,7 @@ class Spec:
     minutes: float | None = None
     preset: str | None = None
     set: tuple[str, ...] = ()
+    test_episodes: int | None = None
     per_algorithm: tuple = ()  # ((algorithm, preset or None, set), ...)
     variants: tuple = ()  # ((name, set), ...) in the file's order; () runs each cell once, as it is
     source: str = "<spec>"
@@ -127,6 +131,11 @@ class Spec:
         for s in (f"algo={algo}", *self.set, *own_set, *self._variant(cell)):
             args += ["--set", s]
         return args + ["--out", str(out), "--no-progress"]
+
+    def test_args(self, out: pathlib.Path) -> list[str]:
+        """`eval.py`'s arguments for the test flights of the run trained into `out`: the
+        paper's protocol (6.2) from its best checkpoint, into `out`/test."""
+        return [str(out), "--episodes", str(self.test_episodes), "--no-gif", "--out", str(out / "test")]
 
     def config(self, cell: Cell, backend: str) -> C.TrainConfig:
         """The config `train.py` builds for `cell` on `backend` (its preset choice included)."""
@@ -201,6 +210,9 @@ def parse(d: dict, source: str = "<spec>", backend: str = "cpu") -> Spec:
     if preset is not None and preset not in C.PRESETS:
         _fail(source, "preset", preset, f"expected one of {', '.join(C.PRESETS)}")
     sets = _sets(d.get("set", []), source, "set")
+    tests = d.get("test_episodes")
+    if tests is not None and (not isinstance(tests, int) or isinstance(tests, bool) or tests < 1):
+        _fail(source, "test_episodes", tests, "expected a whole number of episodes >= 1")
     own = d.get("algorithm", {})
     if not isinstance(own, dict):
         _fail(source, "algorithm", own, "expected tables [algorithm.NAME]")
@@ -227,7 +239,7 @@ def parse(d: dict, source: str = "<spec>", backend: str = "cpu") -> Spec:
             _fail(source, where, t, "expected a table of 'set' only")
         variants.append((v, _sets(t["set"], source, where + ".set")))
     spec = Spec(name=name, algorithms=algorithms, scenes=scenes, obs=obs, seeds=seeds, steps=steps,
-                minutes=None if minutes is None else float(minutes), preset=preset, set=sets,
+                minutes=None if minutes is None else float(minutes), preset=preset, set=sets, test_episodes=tests,
                 per_algorithm=tuple(per), variants=tuple(variants), source=source)
     for cell in spec.cells():
         try:

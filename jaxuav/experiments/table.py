@@ -11,7 +11,10 @@ Every figure of a row comes from its runs' own metrics.jsonl:
   * plateau: the paper's episodes to convergence, the episode from which the training
     return stays on its plateau (`plots.return_plateau` over episodes.jsonl, the rule of
     docs/training.md "Episodes to convergence"); "none" when it did not settle;
-  * obstacles: the final evaluation's mean obstacles passed, of the corridor's count.
+  * obstacles: the final evaluation's mean obstacles passed, of the corridor's count;
+  * test flights (with the spec's `test_episodes`): eval.py's statistics of the run's best
+    checkpoint (`report.summarize`, the paper's Figs. 13-14 and 17-18 in numbers): success,
+    mean speed, mean jerk (how smoothly it flies) and the roll and pitch spread.
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ import pathlib
 import numpy as np
 
 from jaxuav.evaluation import plots
-from jaxuav.experiments.run import command, read_status
+from jaxuav.experiments.run import command, read_status, test_command
 from jaxuav.experiments.spec import Spec
 from jaxuav.training.logs import read_episodes, read_metrics
 
@@ -43,10 +46,23 @@ def seed_result(run_dir: pathlib.Path) -> dict:
     except (OSError, ValueError, KeyError):
         drones = 1
     plateau = plots.return_plateau(episodes, plots.plateau_window(drones)) if episodes else None
-    return {"status": status, "env_steps": rows[-1]["env_steps"], "wall_s": rows[-1]["wall_s"],
+    return {"status": status, "test": test_result(run_dir), "env_steps": rows[-1]["env_steps"], "wall_s": rows[-1]["wall_s"],
             "final_success": last["eval/success_rate"], "final_obstacles": last.get("eval/obstacles_passed"),
             "best_success": max(r["eval/success_rate"] for r in evals), "evaluations": len(evals),
             "to_90": reached, "episodes": len(episodes), "plateau": plateau}
+
+
+TEST = ("success_rate", "mean_speed_mps", "mean_jerk_mps3", "roll_std_deg", "pitch_std_deg")
+
+
+def test_result(run_dir: pathlib.Path) -> dict | None:
+    """The run's test flights' TEST statistics (its test/summary.json, one scene), or None."""
+    try:
+        summary = json.loads((run_dir / "test" / "summary.json").read_text())
+        scene = next(iter(summary["scenes"].values()))
+    except (OSError, ValueError, KeyError, StopIteration):
+        return None
+    return {k: scene.get(k) for k in TEST}
 
 
 def summarize(spec: Spec, out) -> dict:
@@ -64,12 +80,15 @@ def summarize(spec: Spec, out) -> dict:
             "algorithm": algorithm, "variant": variant, "label": cells[0].label, "scene": scene, "obs": obs,
             # The row's command with S for the seed, in its --seed and in its run directory.
             "command": command(spec, dataclasses.replace(cells[0], seed="S"), out),
+            **({"test_command": test_command(spec, dataclasses.replace(cells[0], seed="S"), out)}
+               if spec.test_episodes else {}),
             "seeds": seeds,
             "final_success_mean": float(np.mean([r["final_success"] for r in done])) if done else None,
             "reached_90": sum(r["to_90"] is not None for r in done),
             "runs_with_results": len(done),
         })
-    return {"name": spec.name, "spec": spec.source, "seeds": list(spec.seeds), "rows": rows}
+    return {"name": spec.name, "spec": spec.source, "seeds": list(spec.seeds), "rows": rows,
+            "test_episodes": spec.test_episodes}
 
 
 def _each(seeds: dict, fmt) -> str:
@@ -95,6 +114,10 @@ def markdown(summary: dict) -> str:
     head = (f"| row | algorithm | corridor | obs | final success (seeds {seeds}) | mean | reached 90% | "
             f"env steps to 90% | wall s to 90% | episodes to 90% | episodes to the return plateau | "
             f"final obstacles passed | env steps run |")
+    tests = summary.get("test_episodes")
+    if tests:
+        head += (f" test success ({tests} episodes) | test speed m/s | test jerk m/s^3 | "
+                 f"test roll / pitch std deg |")
     lines = [head, "|" + "---|" * head.count(" | ") + "---|"]
     for i, row in enumerate(summary["rows"], 1):
         s = row["seeds"]
@@ -104,9 +127,29 @@ def markdown(summary: dict) -> str:
             f"{row['reached_90']} of {len(s)} | {_each(s, _to('env_steps', '{:,}'))} | "
             f"{_each(s, _to('wall_s', '{:.0f}'))} | {_each(s, _to('episodes', '{:,.0f}'))} | {_each(s, _plateau)} | "
             f"{_each(s, lambda r: _fmt(r.get('final_obstacles')) if 'final_success' in r else r['status'])} | "
-            f"{_each(s, _steps_run)} |")
-    lines += ["", "```"] + [f"{i:>3}  {row['command']}" for i, row in enumerate(summary["rows"], 1)] + ["```"]
+            f"{_each(s, _steps_run)} |" + (f" {_each(s, _test('success_rate', '{:.2f}'))} | "
+                                          f"{_each(s, _test('mean_speed_mps', '{:.2f}'))} | "
+                                          f"{_each(s, _test('mean_jerk_mps3', '{:.1f}'))} | "
+                                          f"{_each(s, _attitude)} |" if tests else ""))
+    lines += ["", "```"]
+    for i, row in enumerate(summary["rows"], 1):
+        lines += [f"{i:>3}  {row['command']}"] + ([f"     {row['test_command']}"] if "test_command" in row else [])
+    lines += ["```"]
     return "\n".join(lines) + "\n"
+
+
+def _test(field: str, fmt: str):
+    def f(r: dict) -> str:
+        t = r.get("test")
+        return "-" if t is None or t.get(field) is None else fmt.format(t[field])
+    return f
+
+
+def _attitude(r: dict) -> str:
+    t = r.get("test")
+    if t is None or t.get("roll_std_deg") is None:
+        return "-"
+    return f"{t['roll_std_deg']:.1f}, {t['pitch_std_deg']:.1f}"
 
 
 def _plateau(r: dict) -> str:
