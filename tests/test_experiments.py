@@ -240,7 +240,7 @@ def test_runs_at_once_share_the_device_and_keep_the_order_of_their_results(tmp_p
     assert statuses == {spec.cells()[0].name: "interrupted"} and len(train.calls) == 1 and train.env == {}
 
 
-def test_test_flights_after_training_and_again_after_they_fail(tmp_path):
+def test_test_flights_after_training_and_again_after_they_fail(tmp_path, capsys):
     spec = S.parse({**GRID, "algorithms": ["sac"], "test_episodes": 8}, "grid.toml")
     d0, d1 = tmp_path / "sac-env1-sensor-s0", tmp_path / "sac-env1-sensor-s1"
     train = FakeTrain(rc={"sac-env1-sensor-s1 test": 1})
@@ -252,6 +252,11 @@ def test_test_flights_after_training_and_again_after_they_fail(tmp_path):
     status = R.read_status(d1)
     assert status["status"] == "done" and status["test"] == "failed" and status["test_exit_status"] == 1
     assert status["test_command"] == f"python eval.py {d1} --episodes 8 --no-gif --out {d1 / 'test'}"
+    path = tmp_path / "grid.toml"
+    path.write_text('name = "grid"\nalgorithms = ["sac"]\nscenes = ["env1"]\nobs = ["sensor"]\nseeds = [0, 1]\n'
+                    'minutes = 2\nset = ["eval_every=5"]\ntest_episodes = 8\n')
+    assert cli.main([str(path), "--out", str(tmp_path), "--dry-run"]) == 0
+    assert [x.split()[0] for x in capsys.readouterr().out.splitlines()] == ["done", "untested"]
     # Again: the trained run flies its test flights only; the one whose flights are done, nothing.
     train = FakeTrain()
     assert set(R.run(spec, tmp_path, launch=train, say=lambda s: None).values()) == {"done"}

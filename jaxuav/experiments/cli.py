@@ -75,7 +75,10 @@ def main(argv=None, launch=None) -> int:
                                     f"checkout (pip install -e .)")
         if args.dry_run:
             for cell in spec.cells():
-                status = R.read_status(out / cell.name).get("status", "not run")
+                record = R.read_status(out / cell.name)
+                status = record.get("status", "not run")
+                if status == "done" and spec.test_episodes and record.get("test") != "done":
+                    status = "untested"  # trained; its test flights not yet flown
                 print(f"{status:>11}  {R.command(spec, cell, out)}")
             return 0
         statuses = {}
