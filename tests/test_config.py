@@ -145,3 +145,16 @@ def test_resolve_picks_the_preset_train_py_uses(backend, name, flags, sets, want
     chosen, cfg = C.resolve(backend, name, flags, sets)
     assert chosen == want
     assert cfg == C.override(C.preset(want, **flags), sets)
+
+
+def test_encoder_end_to_end_is_the_cnn_and_auto_waits_for_the_run():
+    """`encoder = "end_to_end"` is the paper's CNN (null, as the run records it); "auto" is
+    resolved by the run (jaxuav/encoder/cache.py) and names no encoder before."""
+    from jaxuav.training import program
+
+    images = C.preset("gpu_images")
+    assert C.override(images, ["encoder=end_to_end"]) == images and images.encoder is None
+    auto = C.override(C.preset("gpu", env={"obs": "multimodal"}), ["encoder=auto"])
+    assert auto.encoder == "auto" and C.from_dict(json.loads(C.to_json(auto))) == auto
+    with pytest.raises(ValueError, match="encoder = 'auto' names no encoder until a run resolves it"):
+        program.load_encoder(auto)

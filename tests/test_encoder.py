@@ -419,3 +419,35 @@ def test_an_agent_trained_on_latents_replays_them_not_frames(run, family):
         T.make_train(C.override(cfg, ["env.camera.height=72", "env.camera.width=128"]))
     with pytest.raises(ConfigError, match="an encoder reads camera frames"):
         C.override(cfg, ["env.obs=sensor"])
+
+
+def test_auto_is_the_cache_encoder_trained_once_then_found(family, tmp_path, monkeypatch):
+    """`encoder = "auto"`: the first run trains the camera's encoder into the cache (under a
+    temporary name, renamed when whole), the next finds it; another camera is another key,
+    and a directory without report.json (a run stopped while training) is no encoder."""
+    import dataclasses
+
+    from jaxuav.encoder import cache
+    from jaxuav.envs.corridor import EnvConfig
+    from jaxuav.training.config import TrainConfig
+
+    monkeypatch.setenv("JAXUAV_CACHE_DIR", str(tmp_path))
+    tiny = dataclasses.replace(TINY, steps=2, chunk_steps=2, batch_size=2, eval_frames=4)
+    said = []
+    d, how = cache.cached(TINY_CAMERA, said.append, tiny, family)
+    assert how.startswith("trained into the encoder cache in ") and d.parent == tmp_path / "encoders"
+    assert (d / "report.json").is_file() and [p.name for p in d.parent.iterdir()] == [d.name]
+    assert said[0].startswith("encoder: none in the cache for this camera (36 x 64); training one on tiny_family.toml")
+    assert E.frozen(d).camera == TINY_CAMERA
+    assert cache.cached(TINY_CAMERA, said.append, tiny, family) == (d, "found in the encoder cache")
+    other = dataclasses.replace(tiny, camera=cam.Camera(height=72, width=128))
+    assert cache.key(other, family.read_text()) != d.name
+    assert cache.key(dataclasses.replace(tiny, latent=8), family.read_text()) != d.name
+    # resolve: the run's config names the directory, so its resume reads this encoder.
+    cfg = TrainConfig(encoder="auto", env=EnvConfig(obs="multimodal", camera=TINY_CAMERA))
+    resolved = cache.resolve(cfg, said.append, tiny, family)
+    assert resolved == dataclasses.replace(cfg, encoder=str(d)) and said[-1] == f"encoder: auto: {d} (found in the encoder cache)"
+    assert cache.resolve(resolved, said.append, tiny, family) is resolved
+    (d / "report.json").unlink()  # a partial encoder: trained again, into the same place
+    d2, how = cache.cached(TINY_CAMERA, said.append, tiny, family)
+    assert d2 == d and how.startswith("trained") and (d / "report.json").is_file()

@@ -9,6 +9,8 @@ learn on its latent instead of raw images.
     train.py    train (the jitted lax.scan of Adam steps, held-out errors, checkpoint,
                 report.json, reconstructions.png), fit, load, read_meta, frozen (a
                 FrozenEncoder for `CorridorEnv(encoder=...)`: training on latents)
+    cache.py    the encoder cache of `encoder = "auto"`: cached (found, or trained into it),
+                resolve (a TrainConfig's "auto" replaced by the cache's directory)
     cli.py      `python -m jaxuav.encoder train --scene ... --out ...` (main); __main__.py runs it
 
 Same layer as the agents: it imports from fields, sim and envs only.

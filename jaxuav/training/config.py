@@ -57,6 +57,7 @@ from jaxuav.training.dagger import DaggerConfig
 
 SCHEMA = 2
 ALGOS = ("sac", "ppo")
+END_TO_END = "end_to_end"  # `encoder`: the paper's CNN on the images, no pretrained encoder
 
 
 @dataclass(frozen=True)
@@ -90,8 +91,9 @@ class TrainConfig:
     # The Aerial Gym recipe (Kulkarni & Alexis 2024): the frame is encoded once when acting and
     # the replay holds the latent, so the learner never runs a CNN.
     encoder: str | None = static(None, "multimodal: a trained depth encoder (the --out of python -m jaxuav.encoder "
-                                       "train); the agent learns on its latent and the state. null: the paper's "
-                                       "end-to-end CNN")
+                                       "train), or 'auto' (the encoder cache's for this camera, trained into it "
+                                       "first if it has none); the agent learns on its latent and the state. null "
+                                       "(or 'end_to_end'): the paper's end-to-end CNN")
     env: EnvConfig = section(EnvConfig, "the environment")
     net: NetworkConfig = section(NetworkConfig, "the actor and critic networks")
     sac: SACConfig = section(SACConfig, "soft actor-critic (algo = 'sac')")
@@ -99,6 +101,8 @@ class TrainConfig:
     dagger: DaggerConfig = section(DaggerConfig, "DAgger: the scripted expert labels the states flown")
 
     def __post_init__(self):
+        if self.encoder == END_TO_END:  # the CNN's own name; null in the config the run records
+            object.__setattr__(self, "encoder", None)
         F.check(self)
 
     def problems(self) -> list[str]:

@@ -76,6 +76,7 @@ from brax.envs.base import Env, State, Wrapper
 from flax import struct
 
 from jaxuav import encoder
+from jaxuav.encoder import cache as encoder_cache
 from jaxuav import fields as F
 from jaxuav.agents import policy as P
 from jaxuav.agents import sac as S
@@ -221,6 +222,9 @@ def load_encoder(cfg: TrainConfig):
     the path."""
     if cfg.encoder is None:
         return None
+    if cfg.encoder == encoder_cache.AUTO:
+        raise ValueError("encoder = 'auto' names no encoder until a run resolves it (training.runner.fit does; "
+                         "jaxuav.encoder.cache.resolve for a config of your own)")
     frozen = encoder.frozen(cfg.encoder)
     if frozen.camera != cfg.env.camera:
         raise ValueError(f"encoder = {cfg.encoder!r}: trained on {frozen.camera.height} x {frozen.camera.width} frames "

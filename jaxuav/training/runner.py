@@ -25,6 +25,7 @@ import numpy as np
 from brax.envs.base import Env
 
 from jaxuav.agents.networks import actor_obs
+from jaxuav.encoder import cache as encoder_cache
 from jaxuav.training import checkpoint as ckpt
 from jaxuav.training import config as C
 from jaxuav.training import episodes as EL
@@ -185,6 +186,8 @@ def fit_seeds(cfgs: list[TrainConfig], outs: list, resume: bool = False, progres
             plans.append((cfg, int(meta["chunk"]) + 1, meta.get("scene_toml"), meta))
         else:
             C.check_chunks(cfg)
+            # `encoder = "auto"` becomes the cache's encoder before the run records its config.
+            cfg = encoder_cache.resolve(cfg, say or print)
             plans.append((cfg, 0, None, {}))
     if len(plans) > 1:
         _check_seeds(plans, outs)

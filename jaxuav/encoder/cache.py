@@ -1,0 +1,84 @@
+"""The encoder cache: `encoder = "auto"` reads frames through the encoder trained for the run's
+camera on the family `SCENE`, found here or trained here first.
+
+    <cache>/encoders/<key>/     checkpoint/, report.json, reconstructions.png (encoder.train's)
+
+<cache> is $JAXUAV_CACHE_DIR, else ~/.cache/jaxuav. The key is a hash of everything that
+decides the encoder's weights: its whole config (the camera included), the family's TOML text
+and the checkpoint format, so a changed camera, family or default trains a new one and never
+reads an old one. An encoder is written under a temporary name and renamed into place when
+complete (report.json written last), so a run stopped while training one leaves nothing that
+a later run would take for an encoder.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import pathlib
+import shutil
+import time
+from typing import Callable
+
+from jaxuav import fields as F
+from jaxuav.encoder.model import EncoderConfig
+from jaxuav.encoder.train import FORMAT_VERSION, train
+from jaxuav.sim import scene as sc
+
+AUTO = "auto"
+SCENE = "random"  # scenes/random.toml: random layouts of every obstacle kind (Kulkarni & Alexis 2024 train on many)
+
+
+def cache_root() -> pathlib.Path:
+    return pathlib.Path(os.environ.get("JAXUAV_CACHE_DIR") or pathlib.Path.home() / ".cache" / "jaxuav")
+
+
+def key(config: EncoderConfig, scene_text: str) -> str:
+    """The cache key of an encoder trained with `config` on the scene of `scene_text`."""
+    blob = json.dumps({"config": F.to_dict(config), "scene": scene_text, "format_version": FORMAT_VERSION},
+                      sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def cached(camera, log: Callable[[str], None] = print, config: EncoderConfig | None = None,
+           scene=SCENE) -> tuple[pathlib.Path, str]:
+    """(directory, how) of the cache's encoder for frames of `camera` (an `env.camera`):
+    `config` (default: EncoderConfig's defaults) with that camera, trained on `scene` (a name
+    in scenes/ or a path). `how` says where it came from: found in the cache, or trained into
+    it now (and in how long)."""
+    config = dataclasses.replace(config or EncoderConfig(), camera=camera)
+    path = sc.scene_path(scene)
+    text = sc.read_text(path)
+    d = cache_root() / "encoders" / key(config, text)
+    if (d / "report.json").is_file():
+        return d, "found in the encoder cache"
+    log(f"encoder: none in the cache for this camera ({camera.height} x {camera.width}); training one on "
+        f"{path.name} into {d}")
+    tmp = d.with_name(f"{d.name}.tmp-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    t0 = time.perf_counter()
+    try:
+        train(path, config, tmp, log=log, scene_text=text)
+        if d.exists() and not (d / "report.json").is_file():
+            shutil.rmtree(d)  # not an encoder (one is only ever renamed into place whole)
+        try:
+            os.replace(tmp, d)
+        except OSError:
+            if not (d / "report.json").is_file():  # not another process's encoder, finished first
+                raise
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return d, f"trained into the encoder cache in {time.perf_counter() - t0:.0f} s"
+
+
+def resolve(cfg, log: Callable[[str], None] = print, config: EncoderConfig | None = None, scene=SCENE):
+    """`cfg` (a TrainConfig) with `encoder = "auto"` replaced by the cache's encoder for its
+    camera, and a line naming it said to `log`; any other config as it is. The run then
+    records the directory, so its resume and eval.py read that encoder, never another."""
+    if cfg.encoder != AUTO:
+        return cfg
+    d, how = cached(cfg.env.camera, log, config, scene)
+    log(f"encoder: auto: {d} ({how})")
+    return dataclasses.replace(cfg, encoder=str(d))
