@@ -49,9 +49,10 @@ def parse(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, epilog=FIELDS_HELP,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--preset", default=None,
-                    help="cpu | cpu_gtrxl | cpu_ppo | gpu | gpu_mlp | gpu_images | gpu_ppo | paper | paper_images "
-                         "(default: cpu, or on a GPU backend gpu, gpu_mlp with --agent mlp, gpu_images with --obs "
-                         "multimodal; with --set algo=ppo, cpu_ppo or gpu_ppo)")
+                    help="cpu | cpu_gtrxl | cpu_ppo | gpu | gpu_mlp | gpu_encoder | gpu_images | gpu_ppo | paper | "
+                         "paper_images (default: cpu, or on a GPU backend gpu, gpu_mlp with --agent mlp, gpu_encoder "
+                         "with --obs multimodal, gpu_images with that and --set encoder=end_to_end; with --set "
+                         "algo=ppo, cpu_ppo or gpu_ppo)")
     ap.add_argument("--scene", help="scene TOML file or name in scenes/ (default scenes/env1.toml)")
     ap.add_argument("--agent", choices=["gtrxl", "mlp"])
     ap.add_argument("--obs", choices=["sensor", "multimodal"])

@@ -37,6 +37,7 @@ if str(ROOT) not in sys.path:
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
+from jaxuav.encoder import cache as encoder_cache  # noqa: E402
 from jaxuav.training import config as C  # noqa: E402
 from jaxuav.training import program as T  # noqa: E402
 
@@ -110,7 +111,7 @@ def corridor(agent, obs, minutes, seed, scene, drones, image_hw, preset=None, as
     height, width = image_hw
     cfg = C.preset(preset, net=dict(arch=agent), env=dict(obs=obs, camera=dict(height=height, width=width)),
                    seed=seed, scene=scene, total_steps=10**9, eval_episodes=64, **sizes)
-    cfg = C.override(cfg, list(assignments))
+    cfg = encoder_cache.resolve(C.override(cfg, list(assignments)))  # encoder=auto: the cache's, as train.py's runs
     print(f"  config: {C.to_dict(cfg)}", flush=True)
     tr = T.make_train(cfg)
     t0 = time.perf_counter()

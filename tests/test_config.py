@@ -137,7 +137,11 @@ def test_a_run_directory_written_before_the_tree_evaluates_and_resumes(tmp_path,
     ("cpu", None, {}, ["env.obs=multimodal"], "cpu_gtrxl"),  # a set picks the preset as a flag does
     ("cpu", None, {}, ["algo=ppo"], "cpu_ppo"),
     ("gpu", None, {}, ["algo=ppo"], "gpu_ppo"),
-    ("gpu", None, {"env": {"obs": "multimodal"}}, [], "gpu_images"),
+    ("gpu", None, {"env": {"obs": "multimodal"}}, [], "gpu_encoder"),
+    ("gpu", None, {}, ["env.obs=multimodal"], "gpu_encoder"),
+    ("gpu", None, {"env": {"obs": "multimodal"}}, ["encoder=end_to_end"], "gpu_images"),  # the CNN: sized for images
+    ("gpu", None, {"env": {"obs": "multimodal"}}, ["encoder=null"], "gpu_images"),
+    ("gpu", None, {"env": {"obs": "multimodal"}}, ["encoder=runs/enc"], "gpu_encoder"),
     ("gpu", None, {}, ["net.arch=mlp"], "gpu_mlp"),
     ("gpu", "cpu", {}, ["net.arch=gtrxl"], "cpu"),  # a named preset stays, whatever the sets
 ])

@@ -451,3 +451,34 @@ def test_auto_is_the_cache_encoder_trained_once_then_found(family, tmp_path, mon
     (d / "report.json").unlink()  # a partial encoder: trained again, into the same place
     d2, how = cache.cached(TINY_CAMERA, said.append, tiny, family)
     assert d2 == d and how.startswith("trained") and (d / "report.json").is_file()
+
+
+def test_a_run_resolves_auto_before_it_builds_or_records_anything(run, tmp_path, monkeypatch):
+    """`training.runner.fit` replaces "auto" by the cache's directory, says so, and builds the
+    run from that config (the one config.json records), never from "auto"."""
+    import dataclasses
+
+    from jaxuav.encoder import cache
+    from jaxuav.training import config as C
+    from jaxuav.training import runner
+
+    out, _, _ = run
+    monkeypatch.setattr(cache, "cached", lambda camera, log, config=None, scene=cache.SCENE:
+                        (out, "found in the encoder cache"))
+    built = []
+
+    class Stop(Exception):
+        pass
+
+    def make_env(cfg, *a, **k):
+        built.append(cfg)
+        raise Stop
+
+    monkeypatch.setattr(runner, "make_env", make_env)
+    cfg = C.preset("gpu_encoder", num_drones=2, total_steps=100, iters_per_chunk=50)
+    said = []
+    with pytest.raises(Stop):
+        runner.fit(cfg, tmp_path / "r", say=said.append)
+    assert built == [dataclasses.replace(cfg, encoder=str(out))]
+    assert said == [f"encoder: auto: {out} (found in the encoder cache)"]
+    assert not (tmp_path / "r").exists()

@@ -716,11 +716,14 @@ def test_cli_default_preset_follows_the_backend_agent_and_obs(tmp_path, monkeypa
     monkeypatch.setattr(cli, "fit", record)
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     for i, argv in enumerate([[], ["--agent", "mlp"], ["--set", "net.arch=mlp"], ["--agent", "mlp", "--obs", "multimodal"],
-                              ["--preset", "gpu", "--agent", "mlp"], ["--set", "env.obs=multimodal"]]):
+                              ["--preset", "gpu", "--agent", "mlp"], ["--set", "env.obs=multimodal"],
+                              ["--obs", "multimodal", "--set", "encoder=end_to_end"]]):
         assert cli.main(argv + ["--out", str(tmp_path / str(i))]) == 130
-    got = [(c.net.arch, c.env.obs, c.sac.grad_updates_per_step, c.num_drones) for c in seen]
-    assert got == [("gtrxl", "sensor", 4, 1024), ("mlp", "sensor", 16, 1024), ("mlp", "sensor", 16, 1024),
-                   ("mlp", "multimodal", 4, 256), ("mlp", "sensor", 4, 1024), ("gtrxl", "multimodal", 4, 256)]
+    got = [(c.net.arch, c.env.obs, c.sac.grad_updates_per_step, c.num_drones, c.encoder) for c in seen]
+    assert got == [("gtrxl", "sensor", 4, 1024, None), ("mlp", "sensor", 16, 1024, None),
+                   ("mlp", "sensor", 16, 1024, None), ("mlp", "multimodal", 4, 1024, "auto"),
+                   ("mlp", "sensor", 4, 1024, None), ("gtrxl", "multimodal", 4, 1024, "auto"),
+                   ("gtrxl", "multimodal", 4, 256, None)]
     # On the CPU: MLP-SAC with demonstrations by default; GTrXL-SAC or a camera take cpu_gtrxl.
     seen.clear()
     monkeypatch.setattr(jax, "default_backend", lambda: "cpu")
@@ -750,7 +753,15 @@ def test_default_preset_and_replay_checkpointing_by_size():
     assert cpu == gtrxl
     assert C.default_preset("gpu") == "gpu" and C.default_preset("gpu", "sensor", "gtrxl") == "gpu"
     assert C.default_preset("gpu", "sensor", "mlp") == "gpu_mlp"
-    assert C.default_preset("gpu", "multimodal") == "gpu_images" == C.default_preset("gpu", "multimodal", "mlp")
+    assert C.default_preset("gpu", "multimodal") == "gpu_encoder" == C.default_preset("gpu", "multimodal", "mlp")
+    assert C.default_preset("gpu", "multimodal", end_to_end=True) == "gpu_images"
+    # gpu_encoder is the gpu recipe with the camera read through the cache's encoder, the
+    # demonstrations, layer-normalised critics and the observer, nothing else.
+    gpu, enc = C.to_dict(C.preset("gpu", env={"obs": "multimodal"})), C.to_dict(C.preset("gpu_encoder"))
+    assert (enc.pop("demos"), enc.pop("encoder"), gpu.pop("demos"), gpu.pop("encoder")) == (64, "auto", 0, None)
+    assert (enc["env"].pop("observer"), gpu["env"].pop("observer")) == (0.3, 0.0)
+    assert enc["net"].pop("critic_layer_norm") and not gpu["net"].pop("critic_layer_norm")
+    assert enc == gpu
     # gpu_mlp is the gpu recipe with MLP-SAC and 16 updates a step, nothing else.
     gpu, mlp = C.to_dict(C.preset("gpu", net={"arch": "mlp"})), C.to_dict(C.preset("gpu_mlp"))
     assert mlp["sac"].pop("grad_updates_per_step") == 16 and gpu["sac"].pop("grad_updates_per_step") == 4

@@ -28,8 +28,12 @@ Presets:
             `demos=64` and `net.critic_layer_norm=true` three of three within 0.41M
     gpu_mlp the gpu recipe for MLP-SAC (which `--agent mlp` takes on a GPU): 16 updates a
             step, not 4; three seeds of three reached 90% within 5 minutes
-    gpu_images  the gpu recipe, multimodal 144 x 256: 256 drones, batch 32, replay 300,000,
-            one-step targets, one CNN for both twin critics
+    gpu_encoder  the camera agent on a pretrained depth encoder's latent (`--obs multimodal`
+            on a GPU): the gpu recipe with demonstrations, layer-normalised critics, the
+            disturbance observer and `encoder = "auto"`; 90% at 0.41M env steps, held to the end
+    gpu_images  the gpu recipe with the paper's end-to-end CNN, multimodal 144 x 256: 256
+            drones, batch 32, replay 300,000, one-step targets, one CNN for both twin critics
+            (`--obs multimodal --set encoder=end_to_end` on a GPU)
     cpu_ppo MLP-PPO (`--set algo=ppo` on the CPU; `--agent gtrxl` for GTrXL-PPO), Table 3's
             coefficients, 64 drones
     gpu_ppo PPO at the gpu preset's drone count (`--set algo=ppo` on a GPU backend)
@@ -321,6 +325,14 @@ PRESETS: dict[str, dict[str, Any]] = {
     # 1: at 10 the camera agent passed at most 0.27 obstacles in 10 minutes. cnn_chunk stays 1:
     # all at once the chunk ran 1.57x faster on an H100, but with 13.9 GiB of temporaries where
     # 1 needs 1.1 (XLA's plan, beside 10.3 GiB of replay and state).
+    # The camera agent on a frozen encoder's latent (docs/results.md, "The encoder camera agent
+    # with the aids"): the gpu recipe, whose update runs no CNN, with the sensor agent's aids
+    # and the observer it was measured with. On an H200 it reached 90% at 409,600 env steps
+    # and ended at 100% (seed 0), where the same agent without the aids touched 75% and fell
+    # to 27%, and gpu_images reached 100% in 2 of 3 seeds within 10 minutes and fell back.
+    # Its replay holds latents, not frames: 2M transitions fit any card that fits the gpu preset.
+    "gpu_encoder": F.merge(_GPU, dict(
+        demos=64, encoder="auto", env=dict(obs="multimodal", observer=0.3), net=dict(critic_layer_norm=True))),
     "gpu_images": dict(
         num_drones=256, total_steps=4_000_000, random_steps=20_480, replay_size=300_000,
         iters_per_chunk=50, eval_every=2, eval_episodes=64,
@@ -358,16 +370,18 @@ def preset(name: str = "cpu", **overrides) -> TrainConfig:
     return F.build(TrainConfig, merged)
 
 
-def default_preset(backend: str, obs: str | None = None, arch: str | None = None, algo: str | None = None) -> str:
+def default_preset(backend: str, obs: str | None = None, arch: str | None = None, algo: str | None = None,
+                   end_to_end: bool = False) -> str:
     """The preset a run takes when none is named: on the CPU, cpu (sensor, MLP-SAC) or
-    cpu_gtrxl (GTrXL-SAC, or a camera); on a GPU backend gpu_images (multimodal), gpu_mlp
-    (sensor, MLP-SAC) or gpu (sensor, GTrXL-SAC). With algo 'ppo', cpu_ppo or gpu_ppo."""
+    cpu_gtrxl (GTrXL-SAC, or a camera); on a GPU backend gpu_encoder (multimodal; gpu_images
+    with `end_to_end`, the paper's CNN asked for), gpu_mlp (sensor, MLP-SAC) or gpu (sensor,
+    GTrXL-SAC). With algo 'ppo', cpu_ppo or gpu_ppo."""
     if algo == "ppo":
         return "gpu_ppo" if backend == "gpu" else "cpu_ppo"
     if backend != "gpu":
         return "cpu_gtrxl" if arch == "gtrxl" or obs == "multimodal" else "cpu"
     if obs == "multimodal":
-        return "gpu_images"
+        return "gpu_images" if end_to_end else "gpu_encoder"
     return "gpu_mlp" if arch == "mlp" else "gpu"
 
 
@@ -379,10 +393,13 @@ def resolve(backend: str, name: str | None, flags: dict, sets: list[str]) -> tup
     default preset as the flags do: the cpu preset's MLP-SAC with demonstrations is no
     PPO or camera config."""
     ask = lambda section, field: (flags.get(section) or {}).get(field)  # noqa: E731
-    chosen = name or default_preset(backend, ask("env", "obs"), ask("net", "arch"), assigned(sets, "algo"))
+    # `encoder=end_to_end` (or null) asks for the CNN, and so for the preset sized for images.
+    cnn = any(a.partition("=")[0].strip() == "encoder" for a in sets) and assigned(sets, "encoder") in (None, END_TO_END)
+    chosen = name or default_preset(backend, ask("env", "obs"), ask("net", "arch"), assigned(sets, "algo"), cnn)
     cfg = override(preset(chosen, **flags), sets)
-    if name is None and default_preset(backend, cfg.env.obs, cfg.net.arch, cfg.algo) != chosen:
-        chosen = default_preset(backend, cfg.env.obs, cfg.net.arch, cfg.algo)
+    again = default_preset(backend, cfg.env.obs, cfg.net.arch, cfg.algo, cnn)
+    if name is None and again != chosen:
+        chosen = again
         cfg = override(preset(chosen, **flags), sets)
     return chosen, cfg
 
