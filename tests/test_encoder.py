@@ -436,7 +436,7 @@ def test_auto_is_the_cache_encoder_trained_once_then_found(family, tmp_path, mon
     said = []
     d, how = cache.cached(TINY_CAMERA, said.append, tiny, family)
     assert how.startswith("trained into the encoder cache in ") and d.parent == tmp_path / "encoders"
-    assert (d / "report.json").is_file() and [p.name for p in d.parent.iterdir()] == [d.name]
+    assert (d / "report.json").is_file() and sorted(p.name for p in d.parent.iterdir()) == [d.name, d.name + ".lock"]
     assert said[0].startswith("encoder: none in the cache for this camera (36 x 64); training one on tiny_family.toml")
     assert E.frozen(d).camera == TINY_CAMERA
     assert cache.cached(TINY_CAMERA, said.append, tiny, family) == (d, "found in the encoder cache")
@@ -451,6 +451,22 @@ def test_auto_is_the_cache_encoder_trained_once_then_found(family, tmp_path, mon
     (d / "report.json").unlink()  # a partial encoder: trained again, into the same place
     d2, how = cache.cached(TINY_CAMERA, said.append, tiny, family)
     assert d2 == d and how.startswith("trained") and (d / "report.json").is_file()
+    # While another process holds the key's lock (training it), a run waits, then finds it.
+    import fcntl
+    import threading
+
+    with open(d.with_name(d.name + ".lock"), "w") as other:
+        fcntl.flock(other, fcntl.LOCK_EX)
+        (d / "report.json").rename(d / "report.json.held")
+        got = []
+        waiter = threading.Thread(target=lambda: got.append(cache.cached(TINY_CAMERA, said.append, tiny, family)))
+        waiter.start()
+        waiter.join(2.0)
+        assert waiter.is_alive() and said[-1].startswith("encoder: waiting for another process")
+        (d / "report.json.held").rename(d / "report.json")  # the other process's encoder, whole
+        fcntl.flock(other, fcntl.LOCK_UN)
+    waiter.join(30.0)
+    assert got[0][0] == d and got[0][1].startswith("found in the encoder cache after ")
 
 
 def test_a_run_resolves_auto_before_it_builds_or_records_anything(run, tmp_path, monkeypatch):

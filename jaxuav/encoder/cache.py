@@ -8,12 +8,14 @@ decides the encoder's weights: its whole config (the camera included), the famil
 and the checkpoint format, so a changed camera, family or default trains a new one and never
 reads an old one. An encoder is written under a temporary name and renamed into place when
 complete (report.json written last), so a run stopped while training one leaves nothing that
-a later run would take for an encoder.
+a later run would take for an encoder; a lock file beside it lets one process train it while
+the others wait.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import fcntl
 import hashlib
 import json
 import os
@@ -54,23 +56,36 @@ def cached(camera, log: Callable[[str], None] = print, config: EncoderConfig | N
     d = cache_root() / "encoders" / key(config, text)
     if (d / "report.json").is_file():
         return d, "found in the encoder cache"
-    log(f"encoder: none in the cache for this camera ({camera.height} x {camera.width}); training one on "
-        f"{path.name} into {d}")
-    tmp = d.with_name(f"{d.name}.tmp-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
+    d.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    try:
-        train(path, config, tmp, log=log, scene_text=text)
-        if d.exists() and not (d / "report.json").is_file():
-            shutil.rmtree(d)  # not an encoder (one is only ever renamed into place whole)
-        try:
-            os.replace(tmp, d)
-        except OSError:
-            if not (d / "report.json").is_file():  # not another process's encoder, finished first
-                raise
-    finally:
+    # One process trains a key's encoder; the others (runs started together, an experiment's
+    # runs at once) wait for it and find it.
+    with open(d.with_name(f"{d.name}.lock"), "w") as lock:
+        if not _try_lock(lock):
+            log(f"encoder: waiting for another process training the encoder of this camera into {d}")
+            fcntl.flock(lock, fcntl.LOCK_EX)
+        if (d / "report.json").is_file():
+            return d, f"found in the encoder cache after {time.perf_counter() - t0:.0f} s of waiting"
+        log(f"encoder: none in the cache for this camera ({camera.height} x {camera.width}); training one on "
+            f"{path.name} into {d}")
+        tmp = d.with_name(f"{d.name}.tmp-{os.getpid()}")
         shutil.rmtree(tmp, ignore_errors=True)
+        try:
+            train(path, config, tmp, log=log, scene_text=text)
+            if d.exists():
+                shutil.rmtree(d)  # no report.json: not an encoder (one is only renamed into place whole)
+            os.replace(tmp, d)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
     return d, f"trained into the encoder cache in {time.perf_counter() - t0:.0f} s"
+
+
+def _try_lock(f) -> bool:
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return True
+    except BlockingIOError:
+        return False
 
 
 def resolve(cfg, log: Callable[[str], None] = print, config: EncoderConfig | None = None, scene=SCENE):
