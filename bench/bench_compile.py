@@ -40,6 +40,7 @@ if str(ROOT) not in sys.path:
 
 import jax  # noqa: E402
 
+from jaxuav.encoder import cache as encoder_cache  # noqa: E402
 from jaxuav.training import config as C  # noqa: E402
 from jaxuav.training import program as T  # noqa: E402
 
@@ -58,7 +59,7 @@ def measure(agent: str, layout: str | None, args) -> dict:
         cfg = C.override(cfg, ["random_steps=0", "iters_per_chunk=2", "sac.batch_size=4", "replay_size=512",
                                "env.max_steps=20"])
     layers = [f"net.gtrxl.scan_layers={str(layout == 'scan').lower()}"] if layout else []
-    cfg = C.override(cfg, list(args.set) + layers)
+    cfg = encoder_cache.resolve(C.override(cfg, list(args.set) + layers))  # encoder=auto: the cache's
     tr = T.make_train(cfg)
     key = jax.random.PRNGKey(0)
     row = {"agent": cfg.net.arch, "layers": layout, "obs": cfg.env.obs, "drones": cfg.num_drones,

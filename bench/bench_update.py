@@ -80,6 +80,7 @@ import jax.numpy as jnp  # noqa: E402
 
 from jaxuav.agents import networks as N  # noqa: E402
 from jaxuav.agents import sac as S  # noqa: E402
+from jaxuav.encoder import cache as encoder_cache  # noqa: E402
 from jaxuav.training import config as C  # noqa: E402
 from jaxuav.training import program as T  # noqa: E402
 from jaxuav.training import replay as R  # noqa: E402
@@ -346,7 +347,7 @@ def main(argv=None):
     overrides = (QUICK if args.quick else []) + list(args.set)
     if args.quick:
         args.reps, args.warmup = min(args.reps, 2), 0
-    cfg = C.override(C.preset(preset), overrides + TIMING)
+    cfg = encoder_cache.resolve(C.override(C.preset(preset), overrides + TIMING))  # encoder=auto: the cache's
     sizes = C.derive(cfg)
     batch_size, length = cfg.sac.batch_size, sizes.sequence_length
 

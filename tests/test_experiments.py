@@ -265,6 +265,12 @@ def test_test_flights_after_training_and_again_after_they_fail(tmp_path, capsys)
     assert lines[0].endswith("| test success (8 episodes) | test speed m/s | test jerk m/s^3 | test roll / pitch std deg |")
     assert lines[2].endswith("| 0.75 / 0.75 | 1.50 / 1.50 | 12.2 / 12.2 | 3.0, 4.5 / 3.0, 4.5 |")
     assert lines[6] == f"     python eval.py {tmp_path}/sac-env1-sensor-sS --episodes 8 --no-gif --out {tmp_path}/sac-env1-sensor-sS/test"
+    # Another number of test episodes: both runs fly their test flights again, no training.
+    more = S.parse({**GRID, "algorithms": ["sac"], "test_episodes": 16}, "grid.toml")
+    train = FakeTrain()
+    assert set(R.run(more, tmp_path, launch=train, say=lambda s: None).values()) == {"done"}
+    assert [c for c, _ in train.calls] == ["sac-env1-sensor-s0 test", "sac-env1-sensor-s1 test"]
+    assert train.calls[0][1][2] == "16" and R.read_status(d0)["test_episodes"] == 16
 
 
 def _rows(run_dir: pathlib.Path, evals):

@@ -3,10 +3,12 @@ camera on the family `SCENE`, found here or trained here first.
 
     <cache>/encoders/<key>/     checkpoint/, report.json, reconstructions.png (encoder.train's)
 
-<cache> is $JAXUAV_CACHE_DIR, else ~/.cache/jaxuav. The key is a hash of everything that
-decides the encoder's weights: its whole config (the camera included), the family's TOML text
-and the checkpoint format, so a changed camera, family or default trains a new one and never
-reads an old one. An encoder is written under a temporary name and renamed into place when
+<cache> is $JAXUAV_CACHE_DIR, else ~/.cache/jaxuav. The key is a hash of the encoder's whole
+config (the camera included), the family's TOML text, the checkpoint format and the package's
+version, so a changed camera, family, default or release trains a new one and never reads an
+old one; a change to the training code within a version is not in the key (delete the cache
+after one). A run records the directory it read, not "auto": its resume and eval.py read that
+encoder, and refuse in one line naming the directory if the cache was cleared since. An encoder is written under a temporary name and renamed into place when
 complete (report.json written last), so a run stopped while training one leaves nothing that
 a later run would take for an encoder; a lock file beside it lets one process train it while
 the others wait.
@@ -24,6 +26,7 @@ import shutil
 import time
 from typing import Callable
 
+import jaxuav
 from jaxuav import fields as F
 from jaxuav.encoder.model import EncoderConfig
 from jaxuav.encoder.train import FORMAT_VERSION, train
@@ -39,8 +42,8 @@ def cache_root() -> pathlib.Path:
 
 def key(config: EncoderConfig, scene_text: str) -> str:
     """The cache key of an encoder trained with `config` on the scene of `scene_text`."""
-    blob = json.dumps({"config": F.to_dict(config), "scene": scene_text, "format_version": FORMAT_VERSION},
-                      sort_keys=True)
+    blob = json.dumps({"config": F.to_dict(config), "scene": scene_text, "format_version": FORMAT_VERSION,
+                       "version": jaxuav.__version__}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 

@@ -228,8 +228,9 @@ def train(scene, config: EncoderConfig, out_dir, log: Callable = print, *, scene
             "latent": config.latent, "input_hw": list(config.input_hw),
             "held_out_error_m": report["held_out_error_m"]}
     save(out, params, meta, config.steps)
-    (out / "report.json").write_text(json.dumps(report, indent=1) + "\n")
     reconstruction_figure(*figure, config, out / "reconstructions.png")
+    # Last: a directory with report.json holds a whole encoder (the cache relies on it).
+    (out / "report.json").write_text(json.dumps(report, indent=1) + "\n")
     log(f"wrote {out / 'checkpoint'}, {out / 'report.json'}, {out / 'reconstructions.png'}")
     return report
 

@@ -77,7 +77,8 @@ def main(argv=None, launch=None) -> int:
             for cell in spec.cells():
                 record = R.read_status(out / cell.name)
                 status = record.get("status", "not run")
-                if status == "done" and spec.test_episodes and record.get("test") != "done":
+                if status == "done" and spec.test_episodes and (record.get("test"), record.get("test_episodes")) != (
+                        "done", spec.test_episodes):
                     status = "untested"  # trained; its test flights not yet flown
                 print(f"{status:>11}  {R.command(spec, cell, out)}")
             return 0
@@ -103,7 +104,7 @@ def main(argv=None, launch=None) -> int:
         print(f"interrupted; the same command goes on from {out}", file=sys.stderr)
         return 130
     if bad:
-        print(f"{len(bad)} run(s) failed: {', '.join(bad)}; each one's train.log says why, and the same command "
+        print(f"{len(bad)} run(s) failed: {', '.join(bad)}; each one's train.log (test.log for its test flights) says why, and the same command "
               f"tries them again", file=sys.stderr)
         return 1
     return 0

@@ -169,16 +169,18 @@ def run(spec: Spec, out, launch: Callable[..., int] = _launch,
             statuses[cell.name] = test(cell, d, record)
 
     def test(cell: Cell, d: pathlib.Path, record: dict) -> str:
-        """Fly the trained run's test flights unless the spec has none or they are flown; the
+        """Fly the trained run's test flights unless the spec has none or they are flown (as
+        many episodes as the spec asks: a changed `test_episodes` flies them again); the
         cell's status: done once they are."""
-        if not spec.test_episodes or record.get("test") == "done":
+        if not spec.test_episodes or (record.get("test") == "done" and record.get("test_episodes") == spec.test_episodes):
             return "done"
         if stop.is_set():
             return "interrupted"
         say(f"  {cell.name}: test flights")
         rc = launch(spec.test_args(d), d / "test.log", env, script=EVAL)
         state = "done" if rc == 0 else "interrupted" if rc in STOPPED else "failed"
-        record = {**record, "test": state, "test_command": test_command(spec, cell, out), "test_exit_status": rc}
+        record = {**record, "test": state, "test_episodes": spec.test_episodes,
+                  "test_command": test_command(spec, cell, out), "test_exit_status": rc}
         (d / STATUS).write_text(json.dumps(record, indent=1) + "\n")
         if state != "done":
             say(f"  {cell.name}: test flights {state} (exit status {rc}); their output is in {d / 'test.log'}")

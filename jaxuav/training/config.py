@@ -329,7 +329,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     # with the aids"): the gpu recipe, whose update runs no CNN, with the sensor agent's aids
     # and the observer it was measured with. On an H200 it reached 90% at 409,600 env steps
     # and ended at 100% (seed 0), where the same agent without the aids touched 75% and fell
-    # to 27%, and gpu_images reached 100% in 2 of 3 seeds within 10 minutes and fell back.
+    # to 27%, and gpu_images reached 100% within 10 minutes in seeds 0 and 1, seed 0's later
+    # evaluations falling back to 0%.
     # Its replay holds latents, not frames: 2M transitions fit any card that fits the gpu preset.
     "gpu_encoder": F.merge(_GPU, dict(
         demos=64, encoder="auto", env=dict(obs="multimodal", observer=0.3), net=dict(critic_layer_norm=True))),
