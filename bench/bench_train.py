@@ -106,9 +106,7 @@ def ours_pendulum(steps, envs, grad, quick):
 
 
 def corridor(agent, obs, minutes, seed, scene, drones, image_hw, preset=None, assignments=()):
-    # As train.py chooses: `encoder=end_to_end` (or null) asks for the CNN's preset.
-    cnn = any(a.partition("=")[0].strip() == "encoder" for a in assignments) and \
-        C.assigned(list(assignments), "encoder") in (None, C.END_TO_END)
+    cnn = C.asks_for_cnn(list(assignments))  # as train.py chooses
     preset = preset or C.default_preset(jax.default_backend(), obs, agent, end_to_end=cnn)
     sizes = {} if drones is None else {"num_drones": drones}
     height, width = image_hw

@@ -177,6 +177,14 @@ def _sets(v, source: str, field: str) -> tuple[str, ...]:
     return tuple(v)
 
 
+def _tables(d: dict, source: str, field: str) -> dict:
+    """The spec's [field.NAME] tables ({} without any)."""
+    tables = d.get(field, {})
+    if not isinstance(tables, dict):
+        _fail(source, field, tables, f"expected tables [{field}.NAME]")
+    return tables
+
+
 def parse(d: dict, source: str = "<spec>", backend: str = "cpu") -> Spec:
     """A Spec from the TOML's table; ExperimentError naming `source`, the field and the value.
     Every cell's config is built for `backend`, so any field a run would refuse is refused now."""
@@ -213,11 +221,8 @@ def parse(d: dict, source: str = "<spec>", backend: str = "cpu") -> Spec:
     tests = d.get("test_episodes")
     if tests is not None and (not isinstance(tests, int) or isinstance(tests, bool) or tests < 1):
         _fail(source, "test_episodes", tests, "expected a whole number of episodes >= 1")
-    own = d.get("algorithm", {})
-    if not isinstance(own, dict):
-        _fail(source, "algorithm", own, "expected tables [algorithm.NAME]")
     per = []
-    for a, t in own.items():
+    for a, t in _tables(d, source, "algorithm").items():
         where = f"algorithm.{a}"
         if a not in algorithms:
             _fail(source, where, t, f"is not one of this spec's algorithms ({', '.join(algorithms)})")
@@ -227,11 +232,8 @@ def parse(d: dict, source: str = "<spec>", backend: str = "cpu") -> Spec:
         if p is not None and p not in C.PRESETS:
             _fail(source, where + ".preset", p, f"expected one of {', '.join(C.PRESETS)}")
         per.append((a, p, _sets(t.get("set", []), source, where + ".set")))
-    table = d.get("variant", {})
-    if not isinstance(table, dict):
-        _fail(source, "variant", table, "expected tables [variant.NAME]")
     variants = []
-    for v, t in table.items():
+    for v, t in _tables(d, source, "variant").items():
         where = f"variant.{v}"
         if not re.fullmatch(r"[a-z0-9_]+", v):
             _fail(source, where, t, "a variant's name names its run directories: lower-case letters, digits and '_'")

@@ -394,8 +394,7 @@ def resolve(backend: str, name: str | None, flags: dict, sets: list[str]) -> tup
     default preset as the flags do: the cpu preset's MLP-SAC with demonstrations is no
     PPO or camera config."""
     ask = lambda section, field: (flags.get(section) or {}).get(field)  # noqa: E731
-    # `encoder=end_to_end` (or null) asks for the CNN, and so for the preset sized for images.
-    cnn = any(a.partition("=")[0].strip() == "encoder" for a in sets) and assigned(sets, "encoder") in (None, END_TO_END)
+    cnn = asks_for_cnn(sets)
     chosen = name or default_preset(backend, ask("env", "obs"), ask("net", "arch"), assigned(sets, "algo"), cnn)
     cfg = override(preset(chosen, **flags), sets)
     again = default_preset(backend, cfg.env.obs, cfg.net.arch, cfg.algo, cnn)
@@ -403,6 +402,13 @@ def resolve(backend: str, name: str | None, flags: dict, sets: list[str]) -> tup
         chosen = again
         cfg = override(preset(chosen, **flags), sets)
     return chosen, cfg
+
+
+def asks_for_cnn(assignments: list[str]) -> bool:
+    """Whether `--set encoder=end_to_end` (or null) asks for the paper's CNN, and so for the
+    preset sized for images (`default_preset`'s `end_to_end`)."""
+    named = any(a.partition("=")[0].strip() == "encoder" for a in assignments)
+    return named and assigned(assignments, "encoder") in (None, END_TO_END)
 
 
 def assigned(assignments: list[str], path: str):
