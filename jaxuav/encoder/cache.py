@@ -8,10 +8,12 @@ config (the camera included), the family's TOML text, the checkpoint format and 
 version, so a changed camera, family, default or release trains a new one and never reads an
 old one; a change to the training code within a version is not in the key (delete the cache
 after one). A run records the directory it read, not "auto": its resume and eval.py read that
-encoder, and refuse in one line naming the directory if the cache was cleared since. An encoder is written under a temporary name and renamed into place when
-complete (report.json written last), so a run stopped while training one leaves nothing that
-a later run would take for an encoder; a lock file beside it lets one process train it while
-the others wait.
+encoder, and refuse in one line naming the directory if the cache was cleared since.
+
+An encoder is written under a temporary name and renamed into place when complete
+(report.json written last), so a run stopped while training one leaves nothing that a later
+run would take for an encoder; a lock file beside it lets one process train it while the
+others wait.
 """
 
 from __future__ import annotations

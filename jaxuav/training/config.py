@@ -30,7 +30,8 @@ Presets:
             step, not 4; three seeds of three reached 90% within 5 minutes
     gpu_encoder  the camera agent on a pretrained depth encoder's latent (`--obs multimodal`
             on a GPU): the gpu recipe with demonstrations, layer-normalised critics, the
-            disturbance observer and `encoder = "auto"`; 90% at 0.41M env steps, held to the end
+            disturbance observer and `encoder = "auto"`; 90% at 0.41M env steps and 100% at
+            the end (one seed, on an H200)
     gpu_images  the gpu recipe with the paper's end-to-end CNN, multimodal 144 x 256: 256
             drones, batch 32, replay 300,000, one-step targets, one CNN for both twin critics
             (`--obs multimodal --set encoder=end_to_end` on a GPU)
