@@ -105,8 +105,8 @@ def run(spec: Spec, out, launch: Callable[..., int] = _launch,
     """Train every cell of `spec` not yet done into `out`; {cell name: status}.
 
     `launch(args, log_path, env, script=TRAIN) -> exit status` runs one train.py (a process
-    by default, with `env` added to its environment), or with `script=EVAL` one eval.py. `at_once` runs train up to that many at a time,
-    in the spec's order: small programs leave most of an accelerator idle, so several of them
+    by default, with `env` added to its environment), or with `script=EVAL` one eval.py.
+    `at_once` runs train up to that many at a time, in the spec's order: small programs leave most of an accelerator idle, so several of them
     finish sooner together than one after another, while each one's wall-clock is then a
     shared device's (cell.json records `runs_at_once`). No new run starts after one is
     interrupted (the user's Ctrl-C, which reaches the children too)."""
