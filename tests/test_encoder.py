@@ -498,3 +498,11 @@ def test_a_run_resolves_auto_before_it_builds_or_records_anything(run, tmp_path,
     assert built == [dataclasses.replace(cfg, encoder=str(out))]
     assert said == [f"encoder: auto: {out} (found in the encoder cache)"]
     assert not (tmp_path / "r").exists()
+    # Seeds in one program look the encoder up once, and every seed's run reads it.
+    said.clear()
+    built.clear()
+    seeds = [dataclasses.replace(cfg, seed=s) for s in (0, 1)]
+    with pytest.raises(Stop):
+        runner.fit_seeds(seeds, [tmp_path / "s0", tmp_path / "s1"], say=said.append)
+    assert said == [f"encoder: auto: {out} (found in the encoder cache)"]
+    assert built == [dataclasses.replace(seeds[0], encoder=str(out))]

@@ -7,6 +7,7 @@ nesting is written down once, in `training.program`.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import fcntl
 import json
 import math
@@ -186,11 +187,14 @@ def fit_seeds(cfgs: list[TrainConfig], outs: list, resume: bool = False, progres
             plans.append((cfg, int(meta["chunk"]) + 1, meta.get("scene_toml"), meta))
         else:
             C.check_chunks(cfg)
-            # `encoder = "auto"` becomes the cache's encoder before the run records its config.
-            cfg = encoder_cache.resolve(cfg, say or print)
             plans.append((cfg, 0, None, {}))
     if len(plans) > 1:
         _check_seeds(plans, outs)
+    if not resume and plans[0][0].encoder == encoder_cache.AUTO:
+        # The cache's encoder replaces "auto" before the runs record their configs: looked up
+        # (or trained) once, since the seeds' configs are equal but for the seed.
+        encoder_dir = encoder_cache.resolve(plans[0][0], say or print).encoder
+        plans = [(dataclasses.replace(c, encoder=encoder_dir), *rest) for c, *rest in plans]
     cfg, _, scene_text, meta = plans[0]
     if env is None:
         # The run keeps its scene's text (scene.toml, checkpoint metadata): an edited or moved
