@@ -44,6 +44,39 @@ def test_metrics_of_a_run_still_writing_are_read(tmp_path, capsys):
         plots.load_metrics(tmp_path / "elsewhere")
 
 
+def _ppo_rows(chunks=4):
+    return [{"chunk": c, "env_steps": 100 * (c + 1), "episode/return": float(c), "train/policy_loss": -0.1 * c,
+             "train/value_loss": 2.0 / (c + 1), "train/entropy": 1.5 - 0.1 * c, "train/approx_kl": 0.01 * (c + 1),
+             "train/clip_fraction": 0.05 * c} for c in range(chunks)]
+
+
+def test_training_curves_draw_the_learner_panels_of_each_algorithm():
+    """A PPO run gets PPO's loss, entropy, KL and clip panels and none of SAC's; a grid of
+    both algorithms gets both sets; a run with no learner metrics yet keeps SAC's."""
+    import matplotlib.pyplot as plt
+
+    ppo, sac = _ppo_rows(), _rows()
+    assert plots.panels_for([ppo]) == plots.PANELS + plots.PPO_PANELS
+    assert plots.panels_for([sac, ppo]) == plots.PANELS + plots.SAC_PANELS + plots.PPO_PANELS
+    assert plots.panels_for([[{"env_steps": 1, "episode/return": 0.0}]]) == plots.PANELS + plots.SAC_PANELS
+    fig = plots.training_curves([ppo], obstacles=4)
+    titles = [p.title for p in plots.panels_for([ppo])]
+    assert [ax.get_title() for ax in fig.axes[:len(titles)]] == titles
+    assert all(not ax.axison for ax in fig.axes[len(titles):])  # 13 panels on a 4 x 4 grid
+    ax = fig.axes[titles.index("value loss (PPO eq. 9)")]
+    np.testing.assert_allclose(ax.lines[0].get_ydata(), [2.0, 1.0, 2 / 3, 0.5])
+    assert ax.get_yscale() == "log" and fig.axes[titles.index("clip fraction")].get_ylim() == (0.0, 1.0)
+    np.testing.assert_allclose(fig.axes[titles.index("policy change (approx. KL)")].lines[0].get_ydata(),
+                               [0.01, 0.02, 0.03, 0.04])
+    plt.close(fig)
+    fig = plots.training_curves([sac, ppo], groups=["SAC", "PPO"])
+    both = plots.panels_for([sac, ppo])
+    ax = fig.axes[[p.title for p in both].index("Q values")]
+    assert [line.get_color() for line in ax.lines] == ["C0", "C0"]  # SAC's only: PPO has no Q
+    plt.close(fig)
+    assert {"train/policy_loss", "train/clip_fraction", "train/q"} <= {k for k, _ in plots.CURVES}
+
+
 def test_seed_curves_cover_each_seed_only_over_the_steps_it_ran():
     """Seed a evaluates 0 at steps 1-4, seed b 0 then 1 at steps 1-2 and stops: their mean is
     0, 0.5, 0, 0 in either order (b is neither held at 1 past its end nor cuts a short)."""
@@ -145,9 +178,10 @@ def test_training_curves_label_every_panel_and_mark_each_evaluation():
     rows = _rows()
     rows[4]["chunk/episodes"] = 0.0  # no episode ended in chunk 4: its episode means are no values
     fig = plots.training_curves([rows], obstacles=4)
-    panels = {p.title: ax for p, ax in zip(plots.PANELS, fig.axes)}
+    assert plots.panels_for([rows]) == plots.PANELS + plots.SAC_PANELS
+    panels = {p.title: ax for p, ax in zip(plots.panels_for([rows]), fig.axes)}
     assert len(panels) == 12
-    for p, ax in zip(plots.PANELS, fig.axes):
+    for p, ax in zip(plots.panels_for([rows]), fig.axes):
         assert ax.get_xlabel() == "env steps (all drones)" and ax.get_ylabel() == (
             f"{p.ylabel} (of 4)" if p.total else p.ylabel), p.title
     for title in ("success", "first obstacle passed", "collisions"):

@@ -81,14 +81,35 @@ PANELS = (
                                                                 ("eval/min_clearance", "eval"))),
     Panel("episode length", "decisions per episode", (("episode/steps", "train"), ("eval/steps", "eval"))),
     Panel("time to goal (eval successes)", "time to goal [s]", (("eval/time_to_goal", "eval"),)),
-    # The learner's, as agents.sac reports them: means over a chunk's updates.
+)
+# The learner's, as each algorithm reports them: means over a chunk's updates.
+SAC_PANELS = (
     Panel("critic loss (eqs. 12-13)", "J_Q: 1/2 squared TD error", (("train/critic_loss", "train"),), log=True),
     Panel("actor loss (eq. 14)", "J_pi: alpha log pi - min Q", (("train/actor_loss", "train"),)),
     Panel("entropy temperature (eq. 16)", "alpha", (("train/alpha", "train"),), log=True),
     Panel("Q values", "Q(s, a) and its target y (batch means)", (("train/q", "train"), ("train/target_q", "target"))),
 )
-# Every (key, title) curves.png draws; TensorBoard's scalars hold each of them (`logs.log_scalars`).
-CURVES = tuple((k, p.title) for p in PANELS for k, _ in p.series)
+# agents.ppo's: the clipped surrogate and the value loss of Schulman et al. (2017), eqs. 7 and 9.
+PPO_PANELS = (
+    Panel("policy loss (PPO eq. 7)", "-L^CLIP: clipped surrogate", (("train/policy_loss", "train"),)),
+    Panel("value loss (PPO eq. 9)", "L_V: 1/2 squared error to the GAE return", (("train/value_loss", "train"),), log=True),
+    Panel("policy entropy", "H(pi) estimate [nats]", (("train/entropy", "train"),)),
+    Panel("policy change (approx. KL)", "E[(rho - 1) - log rho]", (("train/approx_kl", "train"),), log=True),
+    Panel("clip fraction", "fraction with |rho - 1| > eps", (("train/clip_fraction", "train"),), ylim=(0.0, 1.0)),
+)
+# Every (key, title) curves.png can draw; TensorBoard's scalars hold each of them (`logs.log_scalars`).
+CURVES = tuple((k, p.title) for p in PANELS + SAC_PANELS + PPO_PANELS for k, _ in p.series)
+
+
+def panels_for(runs) -> tuple:
+    """The panels of `runs`: the env's (`PANELS`), then each algorithm's learner panels
+    whose metrics some run holds (SAC's where none does, as a run's first chunk may not)."""
+    def holds(panels):
+        keys = {k for p in panels for k, _ in p.series}
+        return any(k in r for rows in runs for r in rows for k in keys)
+
+    learners = [p for p in (SAC_PANELS, PPO_PANELS) if holds(p)] or [SAC_PANELS]
+    return PANELS + sum(learners, ())
 _STYLE = {"train": dict(ls="-", lw=1.2), "eval": dict(ls="--", lw=1.0, marker="o", ms=4),
           "eval_scenes": dict(ls="-.", lw=1.0, marker="s", ms=4), "target": dict(ls=":", lw=1.4)}
 _STYLE_LABEL = {"train": "training (chunk mean)", "eval": "evaluation (deterministic), a marker each",
@@ -97,7 +118,9 @@ _STYLE_LABEL = {"train": "training (chunk mean)", "eval": "evaluation (determini
 
 def training_curves(runs, path=None, labels=None, groups=None, obstacles: int | None = None):
     """Training curves vs env steps (paper Figs. 12, 15, 16): returns, success, obstacles
-    passed, how episodes end, and the learner's losses, alpha and Q values (`PANELS`).
+    passed, how episodes end (`PANELS`), and the learner's own panels: SAC's losses, alpha
+    and Q values, PPO's losses, entropy and step size, or both for a grid of both
+    (`panels_for`).
 
     `runs`: list of metric-row lists (metrics.jsonl of each run), one colour per `groups`
     label; runs sharing one are drawn as their mean with a min-max band over seeds.
@@ -107,14 +130,15 @@ def training_curves(runs, path=None, labels=None, groups=None, obstacles: int | 
     """
     labels = labels or [f"run {i}" for i in range(len(runs))]
     groups = groups or labels
+    panels = panels_for(runs)
     ncols = 4
-    nrows = -(-len(PANELS) // ncols)
+    nrows = -(-len(panels) // ncols)
     fig, axes = plt.subplots(nrows, ncols, figsize=(4.2 * ncols, 3.0 * nrows + 0.6), layout="constrained")
     axes = axes.reshape(-1)
     colours = {g: f"C{i}" for i, g in enumerate(dict.fromkeys(groups))}
     seeds = {g: 0 for g in colours}
     styles = set()
-    for ax, panel in zip(axes, PANELS):
+    for ax, panel in zip(axes, panels):
         for key, kind in panel.series:
             for g, colour in colours.items():
                 series = [_series(r, key) for r, gg in zip(runs, groups) if gg == g]
@@ -137,7 +161,7 @@ def training_curves(runs, path=None, labels=None, groups=None, obstacles: int | 
                 if len(series) > 1:
                     ax.fill_between(grid, np.nanmin(ys, 0), np.nanmax(ys, 0), color=colour, alpha=0.15, lw=0)
         _finish_panel(ax, panel, obstacles)
-    for ax in axes[len(PANELS):]:
+    for ax in axes[len(panels):]:
         ax.set_axis_off()
     handles = [Line2D([], [], color=c, lw=2, label=g + (f" ({seeds[g]} seeds)" if seeds[g] > 1 else ""))
                for g, c in colours.items()]
