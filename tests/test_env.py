@@ -572,3 +572,26 @@ def test_the_privileged_observation_by_hand():
     p = np.asarray(flight.position(s.pipeline_state))
     hand = np.array([min(2.0 - abs(p[0] + x), p[2] + z, 3.0 - (p[2] + z)) - R for x, _, z in E.PROBES])
     np.testing.assert_allclose(np.asarray(s.obs["privileged"][10:]), np.clip(hand, -0.5, 2.5) / 2.5, atol=1e-6)
+
+
+def test_the_privileged_observation_holds_the_dynamics_draw():
+    """Under dynamics randomisation obs['privileged'] ends with the episode's draw: its
+    factors less 1, the wind and the gust over v_max, the wind as drawn at reset and the
+    gust as it stands after each step; the actor's observation holds none of it."""
+    from jaxuav.sim import randomize as rnd
+
+    dyn = rnd.DynamicsNoise(mass=(-0.3, 0.3), inertia=(-0.1, 0.1), drag=(0.0, 0.5), wind=(1.0, 2.0), gust=0.5)
+    env = E.CorridorEnv(scene.loads(EMPTY_CORRIDOR), E.EnvConfig(dynamics=dyn, **FAST), privileged=True)
+    assert env.observation_size == {"state": (10,), "privileged": (E.PRIVILEGED_SIZE + E.DYNAMICS_PRIVILEGED,)}
+    s = jax.jit(env.reset)(jax.random.PRNGKey(3))
+    step = jax.jit(env.step)
+    for t in range(3):
+        d, tail = s.info["dynamics"], np.asarray(s.obs["privileged"][E.PRIVILEGED_SIZE:])
+        want = np.concatenate([[d.mass - 1], np.asarray(d.inertia) - 1, [d.thrust - 1, d.torque - 1, d.motor_tau - 1,
+                               d.drag - 1], np.asarray(d.wind) / env.v_max, np.asarray(s.info["gust"]) / env.v_max])
+        np.testing.assert_allclose(tail, want, rtol=1e-6, atol=1e-7)
+        assert tail[0] != 0.0 and tail[5] == tail[6] == 0.0  # mass drawn; thrust and torque nominal
+        assert 1.0 <= np.hypot(*tail[8:10]) * env.v_max <= 2.0 and tail[10] == 0.0  # wind speed, horizontal
+        assert s.obs["state"].shape == (10,)
+        s = step(s, jnp.array([0.0, 1.0, 0.0]))
+    assert np.asarray(s.info["gust"]).any()

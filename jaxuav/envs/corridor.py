@@ -40,6 +40,10 @@ real drone does not: the true S1 (no sensor noise, no latency) followed by the c
 (distance to the nearest surface, minus the drone's radius) at each of `PROBES`, points on a
 grid ahead of the drone, clipped to [-PROBE_RANGE / 5, PROBE_RANGE] and divided by
 PROBE_RANGE. Any obstacle kind, wall or layout reads the same way, at no image's cost.
+With dynamics randomisation on (`EnvConfig.dynamics.active`) it ends with the episode's
+draw, `DYNAMICS_PRIVILEGED` floats: each factor less 1 (mass, inertia x 3, thrust, torque,
+motor lag, drag; 0 for the nominal drone), then the constant wind and the gust now, in
+m/s over v_max, so a critic can tell a heavy drone or a headwind from a poor action.
 
 Dynamics and sensor models (`EnvConfig.dynamics`, `sim/randomize.py`; `EnvConfig.sensors`,
 `sim/sensors.py`), zero by default: each drone's reset draws its own mass, inertia, rotor
@@ -124,7 +128,8 @@ OBS_MODES = ("sensor", "multimodal")
 PROBES = np.array([(x, y, z) for y in (0.5, 1.0, 1.5, 2.0, 3.0, 4.0) for x in (-0.8, 0.0, 0.8)
                    for z in (-0.6, 0.0, 0.6)], np.float32)
 PROBE_RANGE = 2.5  # m: clearances beyond it read as 1
-PRIVILEGED_SIZE = 10 + len(PROBES)
+PRIVILEGED_SIZE = 10 + len(PROBES)  # without dynamics randomisation
+DYNAMICS_PRIVILEGED = 8 + 3 + 3  # the draw's factors, the wind and the gust
 
 
 @dataclass(frozen=True)
@@ -283,7 +288,7 @@ class CorridorEnv(Env):
     def observation_size(self):
         size = self._sensed_size()
         if self.privileged:
-            size["privileged"] = (PRIVILEGED_SIZE,)
+            size["privileged"] = (PRIVILEGED_SIZE + DYNAMICS_PRIVILEGED * self.config.dynamics.active,)
         return size
 
     def _sensed_size(self) -> dict:
@@ -656,18 +661,24 @@ class CorridorEnv(Env):
             obs, line = sens.delay(line, obs)
             state = state.replace(info={**state.info, "obs_delay": line})
         if self.privileged:  # the simulator's own knowledge: no noise, no delay
-            obs = {**obs, "privileged": self.privileged_obs(drone, state.info["layout"])}
+            obs = {**obs, "privileged": self.privileged_obs(drone, state.info)}
         state = state.replace(obs=obs)
         ep = state.info["episode"]
         failed = self._end_non_finite(state.replace(info={**state.info, "episode": ep.replace(ret=ep.ret - state.reward)}))
         return _where(finite, state, failed)
 
-    def privileged_obs(self, drone, layout):
-        """f32[PRIVILEGED_SIZE]: the true S1 (scaled as `state_obs`) and the clipped,
-        scaled clearance at each of `PROBES` (module docstring)."""
-        clear = self.clearance(layout, flight.position(drone) + jnp.asarray(PROBES))
+    def privileged_obs(self, drone, info):
+        """f32[observation_size['privileged']]: the true S1 (scaled as `state_obs`), the
+        clipped, scaled clearance at each of `PROBES`, and under dynamics randomisation the
+        episode's draw, wind and gust (module docstring)."""
+        clear = self.clearance(info["layout"], flight.position(drone) + jnp.asarray(PROBES))
         probes = jnp.clip(clear, -0.2 * PROBE_RANGE, PROBE_RANGE) / PROBE_RANGE
-        return jnp.concatenate([self.state_obs(drone), probes.astype(jnp.float32)])
+        parts = [self.state_obs(drone), probes.astype(jnp.float32)]
+        if self.config.dynamics.active:
+            d = info["dynamics"]
+            factors = jnp.stack([d.mass, *d.inertia, d.thrust, d.torque, d.motor_tau, d.drag]) - 1.0
+            parts += [factors, d.wind / self.v_max, info["gust"] / self.v_max]
+        return jnp.concatenate(parts)
 
     def euler(self, state: State):
         return quat_to_euler(flight.quaternion(state.pipeline_state))
