@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxuav.envs import corridor as E
 from jaxuav.training import checkpoint as ckpt
 from jaxuav.training import config as C
 from jaxuav.training import logs, runner
@@ -867,6 +868,16 @@ def test_spread_starts_train_only():
         T.make_train(probe_cfg(env=dict(spread_starts=0.25)), env=OneStep())
     with pytest.raises(ValueError, match="spread_starts"):
         C.preset("cpu_gtrxl", env={"spread_starts": -0.1})
+
+
+@pytest.mark.parametrize("algo", ["sac", "ppo"])
+def test_evaluations_fly_without_the_privileged_vector(algo):
+    """A privileged critic's training env holds 'privileged'; the evaluation env, which flies
+    the actor alone, does not (no probe clearances a decision)."""
+    cfg = C.override(C.preset("cpu_ppo" if algo == "ppo" else "cpu"), ["net.critic_obs=privileged"])
+    tr = T.make_train(cfg)
+    assert tr.env.observation_size == {"state": (10,), "privileged": (E.PRIVILEGED_SIZE,)}
+    assert tr.eval_env.observation_size == {"state": (10,)} and tr.eval_env.world is tr.env.env.world
 
 
 def test_reward_coefficients_from_the_config_reach_both_envs():

@@ -282,6 +282,13 @@ class CorridorEnv(Env):
         fp = fp if "observer" not in changes else with_observer(fp, changes["observer"])
         return CorridorEnv(self.world, dataclasses.replace(self.config, **changes), fp, self.encoder, self.privileged)
 
+    def with_privileged(self, privileged: bool) -> "CorridorEnv":
+        """The same compiled world with or without the privileged entry (an evaluation,
+        which flies the actor alone, needs none)."""
+        if privileged == self.privileged:
+            return self
+        return CorridorEnv(self.world, self.config, self.flight, self.encoder, privileged)
+
     # ------------------------------------------------------------------ brax Env API
 
     @property

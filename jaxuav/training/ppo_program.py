@@ -62,7 +62,8 @@ from jaxuav.envs.corridor import AutoReset, CorridorEnv
 from jaxuav.training import episodes as EL
 from jaxuav.training import sharding as SH
 from jaxuav.training.config import TrainConfig, derive
-from jaxuav.training.program import EPISODE_KEYS, EPISODE_LOG, DictObs, Trainer, check_critic_obs, jitted_trainer, make_env
+from jaxuav.training.program import (EPISODE_KEYS, EPISODE_LOG, Trainer, check_critic_obs, dict_obs,
+                                     evaluation_env, jitted_trainer, make_env)
 
 
 @struct.dataclass
@@ -101,13 +102,14 @@ def make_train(config: TrainConfig, env: Env | None = None, devices: int = 0) ->
         raise F.ConfigError([refused])
     base = make_env(cfg) if env is None else env
     v_max = float(getattr(base, "action_limit", 1.0))
-    eval_env = base if isinstance(base.observation_size, dict) else DictObs(base)
+    eval_env = evaluation_env(base)
     spread = cfg.env.spread_starts
     if spread > 0.0 and not isinstance(base, CorridorEnv):
         raise ValueError(f"env.spread_starts = {spread}: only a CorridorEnv can start along its corridor")
-    train_env = AutoReset(base.replace_config(spread_starts=spread) if spread > 0.0 else eval_env)
+    train_env = AutoReset(base.replace_config(spread_starts=spread) if spread > 0.0
+                          else dict_obs(base))
     sizes = derive(cfg, base.observation_size, base.action_size)
-    check_critic_obs(cfg, eval_env)
+    check_critic_obs(cfg, base)
     nets = make_networks(sizes.network)
     vnet = make_value_network(sizes.network)
     init_ppo, update = PPO.make_ppo(nets, vnet, cfg.ppo, v_max, sizes.ppo_minibatches)

@@ -255,6 +255,19 @@ def check_critic_obs(cfg: TrainConfig, env: Env) -> None:
                              f"privileged=True, or set net.critic_obs = 'actor'"])
 
 
+def dict_obs(env: Env) -> Env:
+    """`env`, its observation a dict (`DictObs` around an array one)."""
+    return env if isinstance(env.observation_size, dict) else DictObs(env)
+
+
+def evaluation_env(env: Env) -> Env:
+    """The env that evaluations fly: `dict_obs(env)`, and for a CorridorEnv without the
+    privileged entry, which the actor never reads (the critics are not flown) and which
+    costs the clearance at every probe each decision."""
+    env = dict_obs(env)
+    return env.with_privileged(False) if isinstance(env, CorridorEnv) else env
+
+
 def make_train(config: TrainConfig, env: Env | None = None, devices: int = 0) -> Trainer:
     """Build the pure functions of training; `env` defaults to the config's corridor (any
     brax Env with a dict or array observation will do). The drones are split over the first
@@ -274,8 +287,8 @@ def make_train(config: TrainConfig, env: Env | None = None, devices: int = 0) ->
     # The bound the actor's tanh scales to: the env's `action_limit` (v_max m/s for a
     # CorridorEnv, 1 with its unit actions), 1 for a brax env that has none.
     v_max = float(getattr(base, "action_limit", 1.0))
-    eval_env = base if isinstance(base.observation_size, dict) else DictObs(base)
-    train_env = AutoReset(eval_env)
+    eval_env = evaluation_env(base)
+    train_env = AutoReset(dict_obs(base))
     spread = cfg.env.spread_starts
     if (spread > 0.0 or cfg.demos) and not isinstance(base, CorridorEnv):
         what = f"env.spread_starts = {spread}" if spread > 0.0 else f"demos = {cfg.demos}"
@@ -285,7 +298,7 @@ def make_train(config: TrainConfig, env: Env | None = None, devices: int = 0) ->
     if spread > 0.0:
         train_env = AutoReset(episode_env)
     sizes = derive(cfg, base.observation_size, base.action_size)
-    check_critic_obs(cfg, eval_env)
+    check_critic_obs(cfg, base)
     nets = make_networks(sizes.network)
     init_sac, update = S.make_sac(nets, cfg.sac, base.action_size, v_max, rl=not cfg.dagger.imitation_only)
     n = cfg.num_drones
@@ -518,7 +531,7 @@ def scene_evaluations(trainer: Trainer, scenes: dict[str, tuple]) -> Callable:
     cfg = trainer.config
     flights = {}
     for name, (parsed, _) in scenes.items():
-        env = make_env(cfg, parsed)
+        env = evaluation_env(make_env(cfg, parsed))
         obs = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs
         want = jax.eval_shape(trainer.eval_env.reset, jax.random.PRNGKey(0)).obs
         shapes = jax.tree.map(lambda x: x.shape, obs)
