@@ -77,6 +77,39 @@ def test_training_curves_draw_the_learner_panels_of_each_algorithm():
     assert {"train/policy_loss", "train/clip_fraction", "train/q"} <= {k for k, _ in plots.CURVES}
 
 
+def test_generalisation_curves_against_env_steps_and_wall_clock():
+    """Held-out success (eval_scenes) and the training scene's, each group's seed mean and
+    band, against env steps in one panel and wall-clock in the other; a run without
+    eval_scenes is refused by its group's name."""
+    import matplotlib.pyplot as plt
+
+    def rows(wall, held, train):
+        return [{"env_steps": 100 * (i + 1), "wall_s": w, "eval_scenes/success_rate": h, "eval/success_rate": t}
+                for i, (w, h, t) in enumerate(zip(wall, held, train))]
+
+    a = rows([10.0, 20.0, 30.0], [0.0, 0.5, 1.0], [0.2, 0.6, 1.0])
+    b = rows([12.0, 24.0, 36.0], [0.0, 0.25, 0.5], [0.0, 1.0, 1.0])
+    fig = plots.generalisation_curves([a, b], groups=["fam", "fam"])
+    steps, wall = fig.axes
+    held, train = steps.lines[:2]
+    np.testing.assert_array_equal(held.get_xdata(), [100, 200, 300])
+    np.testing.assert_allclose(held.get_ydata(), [0.0, 0.375, 0.75])
+    np.testing.assert_allclose(train.get_ydata(), [0.1, 0.8, 1.0])
+    assert held.get_marker() == "s" and train.get_linestyle() == "--"
+    band = steps.collections[0].get_paths()[0].vertices[:, 1]
+    assert band.min() == 0.0 and band.max() == 1.0
+    # Wall-clock: each seed over the seconds it ran, so past a's 30 s only b's points count.
+    np.testing.assert_array_equal(wall.lines[0].get_xdata(), [10, 12, 20, 24, 30, 36])
+    np.testing.assert_allclose(wall.lines[0].get_ydata()[-1], 0.5)
+    assert steps.get_ylim() == (0.0, 1.0) and wall.get_xlabel() == "wall-clock [s]"
+    assert any(np.array_equal(line.get_ydata(), [0.9, 0.9]) for line in steps.lines)  # the 90% line
+    assert "fam (2 seeds)" in [t.get_text() for t in fig.legends[0].get_texts()]
+    plt.close(fig)
+    with pytest.raises(ValueError, match="env1 evaluated on no eval_scenes"):
+        plots.generalisation_curves([a, [{"env_steps": 1, "wall_s": 1.0, "eval/success_rate": 1.0}]],
+                                    groups=["fam", "env1"])
+
+
 def test_seed_curves_cover_each_seed_only_over_the_steps_it_ran():
     """Seed a evaluates 0 at steps 1-4, seed b 0 then 1 at steps 1-2 and stops: their mean is
     0, 0.5, 0, 0 in either order (b is neither held at 1 past its end nor cuts a short)."""

@@ -40,16 +40,32 @@ from jaxuav.evaluation import report
 from jaxuav.training.logs import has_episode_means, read_metrics
 
 
-def _series(rows, key):
-    """(env steps, values) of `key` over the rows that hold it (not NaN); an `episode/` mean
-    only where the chunk ended episodes (`logs.has_episode_means`)."""
+def _series(rows, key, x="env_steps"):
+    """(x, values) of `key` over the rows that hold it (not NaN), x a row field (env steps,
+    or `wall_s`); an `episode/` mean only where the chunk ended episodes
+    (`logs.has_episode_means`)."""
     chunk_means = key.startswith("episode/")
-    pts = [(r["env_steps"], r[key]) for r in rows
+    pts = [(r[x], r[key]) for r in rows
            if key in r and r[key] == r[key] and (not chunk_means or has_episode_means(r))]
     if not pts:
         return np.zeros(0), np.zeros(0)
-    x, y = zip(*pts)
-    return np.asarray(x, float), np.asarray(y, float)
+    xs, ys = zip(*pts)
+    return np.asarray(xs, float), np.asarray(ys, float)
+
+
+def _seed_band(ax, series, colour, style, clip_on=True):
+    """The mean of `series` (one (x, y) per seed) and, for several, their min-max band. Each
+    seed counts only over the x it ran: one that stopped early is neither held at its last
+    value nor cuts the others short."""
+    grid = np.unique(np.concatenate([x for x, _ in series]))
+    ys = np.stack([np.where((grid >= x[0]) & (grid <= x[-1]), np.interp(grid, x, y), np.nan) for x, y in series])
+    style = dict(style)
+    if len(grid) < 3:  # a training series of one or two chunks is points too
+        style.setdefault("marker", "o")
+        style.setdefault("ms", 3)
+    ax.plot(grid, np.nanmean(ys, 0), color=colour, clip_on=clip_on, **style)
+    if len(series) > 1:
+        ax.fill_between(grid, np.nanmin(ys, 0), np.nanmax(ys, 0), color=colour, alpha=0.15, lw=0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -147,19 +163,8 @@ def training_curves(runs, path=None, labels=None, groups=None, obstacles: int | 
                     continue
                 styles.add(kind)
                 seeds[g] = max(seeds[g], len(series))
-                # Every seed's points, each seed drawn only over the steps it ran: a seed that
-                # stopped early is neither held at its last value nor cuts the others short.
-                grid = np.unique(np.concatenate([x for x, _ in series]))
-                ys = np.stack([np.where((grid >= x[0]) & (grid <= x[-1]), np.interp(grid, x, y), np.nan)
-                               for x, y in series])
-                style = dict(_STYLE[kind])
-                if len(grid) < 3:  # a training series of one or two chunks is points too
-                    style.setdefault("marker", "o")
-                    style.setdefault("ms", 3)
                 # Markers at 0 and 1 of a rate drawn whole, not cut by the panel's edge.
-                ax.plot(grid, np.nanmean(ys, 0), color=colour, clip_on=panel.ylim is None, **style)
-                if len(series) > 1:
-                    ax.fill_between(grid, np.nanmin(ys, 0), np.nanmax(ys, 0), color=colour, alpha=0.15, lw=0)
+                _seed_band(ax, series, colour, _STYLE[kind], clip_on=panel.ylim is None)
         _finish_panel(ax, panel, obstacles)
     for ax in axes[len(panels):]:
         ax.set_axis_off()
@@ -168,6 +173,45 @@ def training_curves(runs, path=None, labels=None, groups=None, obstacles: int | 
     handles += [Line2D([], [], color="0.3", label=_STYLE_LABEL[k], **_STYLE[k]) for k in _STYLE if k in styles]
     if handles:
         fig.legend(handles=handles, loc="outside upper center", ncols=min(len(handles), 6), fontsize=9, frameon=False)
+    if path is not None:
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+    return fig
+
+
+def generalisation_curves(runs, path=None, groups=None, threshold: float = 0.9):
+    """Success on corridors never trained on against env steps and against wall-clock, seed
+    bands per group (`training_curves`' rule): each group's mean over its runs'
+    `eval_scenes` (solid, squares) beside its evaluation on the training scene (dashed), and
+    `threshold` drawn. `runs`: metric-row lists of runs trained with `eval_scenes`; a run
+    without them is refused by name."""
+    groups = groups or [f"run {i}" for i in range(len(runs))]
+    lacking = [g for rows, g in zip(runs, groups) if not any("eval_scenes/success_rate" in r for r in rows)]
+    if lacking:
+        raise ValueError(f"generalisation_curves: {', '.join(lacking)} evaluated on no eval_scenes "
+                         "(train with --set eval_scenes=heldout)")
+    fig, axes = plt.subplots(1, 2, figsize=(10.5, 3.8), layout="constrained", sharey=True)
+    colours = {g: f"C{i}" for i, g in enumerate(dict.fromkeys(groups))}
+    for ax, x, xlabel in zip(axes, ("env_steps", "wall_s"), ("env steps (all drones)", "wall-clock [s]")):
+        for g, colour in colours.items():
+            mine = [rows for rows, gg in zip(runs, groups) if gg == g]
+            for key, kind in (("eval_scenes/success_rate", "eval_scenes"), ("eval/success_rate", "eval")):
+                series = [t for t in (_series(rows, key, x) for rows in mine) if len(t[0])]
+                if series:
+                    _seed_band(ax, series, colour, _STYLE[kind], clip_on=False)
+        ax.axhline(threshold, color="0.3", ls=":", lw=1)
+        ax.set_xlabel(xlabel)
+        ax.set_ylim(0.0, 1.0)
+        ax.grid(alpha=0.3)
+        if x == "env_steps":
+            ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 3))
+    axes[0].set_ylabel("evaluation success rate")
+    seeds = {g: groups.count(g) for g in colours}
+    handles = [Line2D([], [], color=c, lw=2, label=g + (f" ({seeds[g]} seeds)" if seeds[g] > 1 else ""))
+               for g, c in colours.items()]
+    handles += [Line2D([], [], color="0.3", label=label, **_STYLE[k]) for k, label in
+                (("eval_scenes", "held-out corridors (mean)"), ("eval", "training scene"))]
+    fig.legend(handles=handles, loc="outside upper center", ncols=min(len(handles), 5), fontsize=9, frameon=False)
     if path is not None:
         fig.savefig(path, dpi=110)
         plt.close(fig)
