@@ -342,8 +342,11 @@ class CorridorEnv(Env):
         command = jnp.asarray(action, jnp.float32)
         return command * jnp.float32(self.v_max) if self.config.unit_actions else command
 
-    def reset(self, rng) -> State:
-        return self.observe(self.reset_physics(rng))
+    def reset(self, rng, most_obstacles=None) -> State:
+        """A fresh episode; `most_obstacles` (an int32, a curriculum's level) caps a pool
+        family's drawn count, and is kept in `info['most_obstacles']` so that `AutoReset`
+        draws every later layout under the same cap."""
+        return self.observe(self.reset_physics(rng, most_obstacles))
 
     def step(self, state: State, action) -> State:
         brax_keys = sorted(k for k in BRAX_TRAINING_KEYS if k in state.info)
@@ -358,11 +361,15 @@ class CorridorEnv(Env):
 
     # ------------------------------------------------------------------ pieces
 
-    def reset_physics(self, rng) -> State:
-        """A fresh episode without its observation (see `observe`): new layout and start."""
+    def reset_physics(self, rng, most_obstacles=None) -> State:
+        """A fresh episode without its observation (see `observe`): new layout and start,
+        the layout's count capped by `most_obstacles` (`reset`)."""
         k_layout, k_start, k_spread = jax.random.split(rng, 3)
         world, c = self.world, self.world.corridor
-        layout = world.sample_layout(k_layout)
+        if most_obstacles is not None and not world.is_pool:
+            raise ValueError(f"most_obstacles: scene {world.scene.name!r} draws no pool ([pool] table), so it has no "
+                             "obstacle count to cap")
+        layout = world.sample_layout(k_layout, most_obstacles)
         jitter = jnp.asarray(c.start_jitter, jnp.float32)
         start = jnp.asarray(c.start, jnp.float32) + jitter * jax.random.uniform(k_start, (3,), minval=-1.0, maxval=1.0)
         if self.config.spread_starts > 0.0:
@@ -383,6 +390,8 @@ class CorridorEnv(Env):
             "clearance": self.clearance(layout, start),
             "episode": EpisodeStats.zeros().replace(passed=passed),
         }
+        if most_obstacles is not None:
+            info["most_obstacles"] = jnp.asarray(most_obstacles, jnp.int32)
         if self.config.dynamics.active or self.config.sensors.active:
             # fold_in, not another split of `rng`: the default draws above stay what they were.
             info.update(self._reset_models(jax.random.fold_in(rng, 1)))
@@ -713,9 +722,11 @@ class AutoReset(Wrapper):
         info["reset_key"] = key
         return state.replace(info=info)
 
-    def reset(self, rng) -> State:
+    def reset(self, rng, **kwargs) -> State:
+        """The env's reset; `kwargs` (a CorridorEnv's `most_obstacles`) go to it, and the
+        env keeps them in `info` for the resets that follow."""
         k_env, k_next = jax.random.split(rng)
-        return self._mark(self.env.reset(k_env), 1.0, k_next)
+        return self._mark(self.env.reset(k_env, **kwargs), 1.0, k_next)
 
     def step(self, state: State, action) -> State:
         env = self.env
@@ -725,7 +736,10 @@ class AutoReset(Wrapper):
         # step_physics too, and calling it would skip the wrapper's own step.
         split = isinstance(env, CorridorEnv)
         stepped = env.step_physics(inner, action) if split else env.step(inner, action)
-        fresh = env.reset_physics(k_env) if split else env.reset(k_env)
+        most = state.info.get("most_obstacles")  # a curriculum's cap, for every episode after the first
+        if most is not None and not split:
+            raise TypeError(f"AutoReset: info['most_obstacles'] needs a CorridorEnv, not a {type(env).__name__}")
+        fresh = env.reset_physics(k_env, most) if split else env.reset(k_env)
         # A reset updates the env's metrics too, and keeps the keys a wrapper added.
         fresh = fresh.replace(metrics={**stepped.metrics, **fresh.metrics})
         stepped = self._mark(stepped, 0.0, state.info["reset_key"])

@@ -88,7 +88,8 @@ PANELS = (
     Panel("success", "success rate", (("episode/success", "train"), ("eval/success_rate", "eval"),
                                       ("eval_scenes/success_rate", "eval_scenes")), ylim=(0.0, 1.0)),
     Panel("obstacles passed", "obstacles passed per episode", (("episode/obstacles_passed", "train"),
-                                                               ("eval/obstacles_passed", "eval")), total=True),
+                                                               ("eval/obstacles_passed", "eval"),
+                                                               ("curriculum/most_obstacles", "curriculum")), total=True),
     Panel("first obstacle passed", "fraction of eval episodes", (("eval/first_obstacle_rate", "eval"),),
           ylim=(0.0, 1.0)),
     Panel("collisions", "collision rate", (("episode/collision", "train"), ("eval/collision", "eval"),
@@ -127,9 +128,11 @@ def panels_for(runs) -> tuple:
     learners = [p for p in (SAC_PANELS, PPO_PANELS) if holds(p)] or [SAC_PANELS]
     return PANELS + sum(learners, ())
 _STYLE = {"train": dict(ls="-", lw=1.2), "eval": dict(ls="--", lw=1.0, marker="o", ms=4),
-          "eval_scenes": dict(ls="-.", lw=1.0, marker="s", ms=4), "target": dict(ls=":", lw=1.4)}
+          "eval_scenes": dict(ls="-.", lw=1.0, marker="s", ms=4), "target": dict(ls=":", lw=1.4),
+          "curriculum": dict(ls=(0, (1, 1)), lw=1.2, drawstyle="steps-post")}
 _STYLE_LABEL = {"train": "training (chunk mean)", "eval": "evaluation (deterministic), a marker each",
-                "eval_scenes": "evaluation on eval_scenes (their mean)", "target": "critic target y"}
+                "eval_scenes": "evaluation on eval_scenes (their mean)", "target": "critic target y",
+                "curriculum": "curriculum: most obstacles a training layout holds"}
 
 
 def training_curves(runs, path=None, labels=None, groups=None, obstacles: int | None = None):

@@ -9,6 +9,7 @@
       sac:  SACConfig              agents/sac.py: eqs. 12-16, Table 4
       ppo:  PPOConfig              agents/ppo.py: Table 3 (algo = 'ppo')
       dagger: DaggerConfig         training/dagger.py: the expert labels the states flown (DAgger)
+      curriculum: CurriculumConfig training/curriculum.py: a pool family's obstacle count rising with success
 
 Each section is a frozen dataclass declared beside the code that reads it; every field is
 marked static (it shapes the jitted program) or dynamic (a number the program reads;
@@ -58,6 +59,7 @@ from jaxuav.agents.ppo import PPOConfig
 from jaxuav.agents.sac import SACConfig
 from jaxuav.envs.corridor import EnvConfig
 from jaxuav.fields import ConfigError, section, static
+from jaxuav.training.curriculum import CurriculumConfig
 from jaxuav.training.dagger import DaggerConfig
 
 SCHEMA = 2
@@ -104,6 +106,8 @@ class TrainConfig:
     sac: SACConfig = section(SACConfig, "soft actor-critic (algo = 'sac')")
     ppo: PPOConfig = section(PPOConfig, "proximal policy optimisation (algo = 'ppo')")
     dagger: DaggerConfig = section(DaggerConfig, "DAgger: the scripted expert labels the states flown")
+    curriculum: CurriculumConfig = section(CurriculumConfig, "a pool family's obstacle count, rising with training "
+                                                             "success")
 
     def __post_init__(self):
         if self.encoder == END_TO_END:  # the CNN's own name; null in the config the run records

@@ -59,6 +59,7 @@ from jaxuav.agents import policy as P
 from jaxuav.agents import ppo as PPO
 from jaxuav.agents.networks import make_networks, make_value_network, squashed_gaussian
 from jaxuav.envs.corridor import AutoReset, CorridorEnv
+from jaxuav.training import curriculum as CU
 from jaxuav.training import episodes as EL
 from jaxuav.training import sharding as SH
 from jaxuav.training.config import TrainConfig, derive
@@ -117,7 +118,8 @@ def make_train(config: TrainConfig, env: Env | None = None, devices: int = 0) ->
     vstep = jax.vmap(train_env.step)
     D, SHARED, TD = (jax.sharding.PartitionSpec(SH.DRONES), jax.sharding.PartitionSpec(),
                      jax.sharding.PartitionSpec(None, SH.DRONES))
-    vreset = SH.spread(mesh, jax.vmap(train_env.reset), D, D)
+    span = CU.levels(cfg.curriculum, base)  # the pool's count range where the curriculum is on
+    vreset = SH.spread(mesh, CU.batched_reset(train_env, span), D, D)
     shardings = ppo_state_shardings(mesh)
 
     def batch_memory(m, count):
@@ -222,6 +224,9 @@ def make_train(config: TrainConfig, env: Env | None = None, devices: int = 0) ->
         for k, v in outs.items():
             if k.startswith("train/"):
                 m[k] = jnp.mean(v)
+        if span is not None:
+            env, level = CU.advance(cfg.curriculum, ts.env, m["episode/success"], episodes, span)
+            ts, m = ts.replace(env=env), {**m, **level}
         return ts, m
 
     return jitted_trainer(cfg, sizes, train_env, eval_env, nets, v_max, init, run_chunk, act, mesh, shardings)

@@ -85,6 +85,7 @@ from jaxuav.envs.corridor import AutoReset, CorridorEnv
 from jaxuav.envs.expert import expert_policy
 from jaxuav.envs.rollout import rollout
 from jaxuav.sim import scene
+from jaxuav.training import curriculum as CU
 from jaxuav.training import dagger as DG
 from jaxuav.training import episodes as EL
 from jaxuav.training import replay as R
@@ -307,7 +308,8 @@ def make_train(config: TrainConfig, env: Env | None = None, devices: int = 0) ->
     length = sizes.sequence_length
     vstep = jax.vmap(train_env.step)
     D, SHARED = jax.sharding.PartitionSpec(SH.DRONES), jax.sharding.PartitionSpec()
-    vreset = SH.spread(mesh, jax.vmap(train_env.reset), D, D)
+    span = CU.levels(cfg.curriculum, base)  # the pool's count range where the curriculum is on
+    vreset = SH.spread(mesh, CU.batched_reset(train_env, span), D, D)
     fetch = SH.gather_windows(mesh)
     split_batch = SH.split_batch(mesh, cfg.sac.batch_size)
     shardings = state_shardings(mesh, bool(cfg.demos), teacher is not None)
@@ -459,6 +461,9 @@ def make_train(config: TrainConfig, env: Env | None = None, devices: int = 0) ->
         for k, v in outs.items():
             if k.startswith("train/"):
                 m[k] = jnp.sum(v * outs["learning"]) / learned
+        if span is not None:
+            env, level = CU.advance(cfg.curriculum, ts.env, m["episode/success"], episodes, span)
+            ts, m = ts.replace(env=env), {**m, **level}
         return ts, m
 
     return jitted_trainer(cfg, sizes, train_env, eval_env, nets, v_max, init, run_chunk, act, mesh, shardings)

@@ -41,12 +41,15 @@ def line_up(present, rank, obstacle_y, first_y, gaps, back_y: float):
     return near - obstacle_y[:, 0]
 
 
-def draw(pool: Pool, key, obstacle_y, back_y: float):
+def draw(pool: Pool, key, obstacle_y, back_y: float, most=None):
     """One layout's draw: (present [N] bool, y shift [N]) for obstacles whose edges before
-    the move are `obstacle_y` [N, 2] (pure, jittable, vmappable over keys)."""
+    the move are `obstacle_y` [N, 2] (pure, jittable, vmappable over keys). `most` (an
+    integer, traced or not; a curriculum's level) caps the count: n uniform in
+    [count[0], min(count[1], max(most, count[0]))]; None draws over the whole range."""
     n_obs = obstacle_y.shape[0]
     k_n, k_pick, k_order, k_first, k_gap = jax.random.split(key, 5)
-    n = jax.random.randint(k_n, (), pool.count[0], pool.count[1] + 1)
+    hi = pool.count[1] if most is None else jnp.clip(most, pool.count[0], pool.count[1])
+    n = jax.random.randint(k_n, (), pool.count[0], hi + 1)
     # n of the pool without replacement, each in proportion to its weight: the n largest of
     # log(weight) + Gumbel noise (with equal weights, every n-subset equally likely).
     score = jnp.log(jnp.asarray(pool.weights, jnp.float32)) + jax.random.gumbel(k_pick, (n_obs,))

@@ -224,10 +224,12 @@ class World:
         c = self.corridor
         return (np.array([-c.width / 2, c.back_y, 0.0]), np.array([c.width / 2, c.length, c.height]))
 
-    def sample_layout(self, key) -> Layout:
+    def sample_layout(self, key, most=None) -> Layout:
         """Draw one corridor of the family (pure, jittable, vmappable over keys).
 
-        A scene without ranges returns its nominal layout for every key.
+        A scene without ranges returns its nominal layout for every key. `most` caps a
+        pool's drawn count (`pool.draw`; a curriculum's level); a scene without a pool
+        ignores it.
         """
         if not self.scene.is_family:
             return self.nominal
@@ -240,7 +242,7 @@ class World:
         layout = _layout_from(prims, obstacle_y)
         if pool is None:
             return layout
-        present, shift = P.draw(pool, k_pool, obstacle_y, self.corridor.back_y)
+        present, shift = P.draw(pool, k_pool, obstacle_y, self.corridor.back_y, most)
         return P.place(layout, present, shift, self.obstacle_spans)
 
     def model_for(self, layout: Layout, model=None):

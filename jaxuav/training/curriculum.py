@@ -1,0 +1,87 @@
+"""A curriculum on a pool family's obstacle count: few obstacles first, one more each time the
+training episodes succeed.
+
+A pool family (`[pool]` in the scene file, docs/scenes.md) draws each layout's obstacle
+count n uniformly in its `count` = [lo, hi]. With `curriculum.on` the training env draws n
+in [lo, level] instead, where the level starts at lo and, at the end of every chunk,
+
+    level <- min(level + 1, hi)   if the chunk ended >= `min_episodes` training episodes
+                                  and their success rate is >= `promote_at`
+    level <- level                otherwise
+
+so the difficulty rises with the success rate and never falls. The level lives in each
+drone's env state (`info['most_obstacles']`, all drones alike), which `AutoReset` hands to
+every reset, so a checkpoint and a resume keep it and the seeds of one program
+(`runner.fit_seeds`) each have their own. A new level takes effect at each drone's next
+reset; no episode is cut short. Evaluation (and demonstrations and DAgger's teacher) fly
+the whole family: the success the run reports is the task's, not the curriculum's.
+
+The chunk's metrics row holds `curriculum/most_obstacles`, the level its episodes after the
+update will draw under. Training success counts episodes from `env.spread_starts`' starts
+too, which pass fewer obstacles: a run that spreads its starts rises sooner.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+
+from jaxuav import fields as F
+from jaxuav.fields import check, dynamic, static
+
+KEY = "most_obstacles"  # the env state's info key (envs.corridor.CorridorEnv.reset)
+METRIC = "curriculum/most_obstacles"
+
+
+@dataclass(frozen=True)
+class CurriculumConfig:
+    """The `curriculum` config section (module docstring)."""
+
+    on: bool = static(False, "raise a pool family's obstacle count with the training success rate, from its low end")
+    promote_at: float = dynamic(0.8, "training success rate over a chunk's episodes that adds one obstacle")
+    min_episodes: int = dynamic(32, "training episodes a chunk must end for its success rate to count")
+
+    def __post_init__(self):
+        check(self)
+
+    def problems(self) -> list[str]:
+        out = []
+        if not 0.0 <= self.promote_at <= 1.0:
+            out.append(f"promote_at = {self.promote_at}: expected a rate in [0, 1]")
+        if self.min_episodes < 1:
+            out.append(f"min_episodes = {self.min_episodes}: expected >= 1")
+        return out
+
+
+def levels(cfg: CurriculumConfig, env) -> tuple[int, int] | None:
+    """(lo, hi) of the env's pool count where the curriculum is on, None where it is off;
+    ConfigError naming `curriculum.on` where the env has no pool to draw from."""
+    if not cfg.on:
+        return None
+    world = getattr(env, "world", None)
+    if world is None or not hasattr(env, "reset_physics"):
+        raise F.ConfigError([f"curriculum.on = true: the env is a {type(env).__name__}, and only a corridor "
+                             "env draws layouts"])
+    if not world.is_pool:
+        raise F.ConfigError([f"curriculum.on = true: scene {world.scene.name!r} draws no pool ([pool] table), so "
+                             "there is no obstacle count to raise (e.g. scenes/families/pool_family.toml)"])
+    return tuple(int(c) for c in world.scene.pool.count)
+
+
+def batched_reset(env, span: tuple[int, int] | None):
+    """`reset(keys) -> states`, vmapped over drones: each drone's first layout drawn at the
+    curriculum's first level where `span` (`levels`) is given."""
+    if span is None:
+        return jax.vmap(env.reset)
+    return jax.vmap(lambda k: env.reset(k, most_obstacles=jnp.int32(span[0])))
+
+
+def advance(cfg: CurriculumConfig, env_state, success, episodes, span: tuple[int, int]):
+    """(env_state with the next level, {METRIC: that level}): the module docstring's rule
+    for a chunk whose training episodes, `episodes` of them, succeeded at rate `success`."""
+    level = env_state.info[KEY]
+    up = (episodes >= cfg.min_episodes) & (success >= cfg.promote_at)
+    nxt = jnp.where(up, jnp.minimum(level + 1, span[1]), level).astype(jnp.int32)
+    return env_state.replace(info={**env_state.info, KEY: nxt}), {METRIC: jnp.max(nxt).astype(jnp.float32)}

@@ -1,0 +1,104 @@
+"""The obstacle-count curriculum (training/curriculum.py): the capped pool draw, the level's
+rule by hand, the refusals, and a training program whose level rises chunk by chunk, its
+resets (AutoReset's) drawn under it, while its evaluation flies the whole family."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxuav import fields as F
+from jaxuav.envs import corridor as E
+from jaxuav.sim import scene
+from jaxuav.training import config as C
+from jaxuav.training import curriculum as CU
+from jaxuav.training import program as T
+
+from probe_envs import EMPTY_CORRIDOR
+from test_pool import OBSTACLES, POOL
+
+POOL_SCENE = EMPTY_CORRIDOR + POOL + OBSTACLES  # a pool of five, count [1, 4]
+
+
+@pytest.fixture(scope="module")
+def pool_world():
+    return scene.compile(scene.loads(POOL_SCENE, "pool.toml"))
+
+
+def test_the_capped_draw_stays_under_the_cap_and_the_uncapped_one_is_unchanged(pool_world):
+    keys = jax.random.split(jax.random.PRNGKey(4), 2000)
+    draw = jax.jit(jax.vmap(pool_world.sample_layout, in_axes=(0, None)))
+    free = jax.jit(jax.vmap(pool_world.sample_layout))(keys)
+    for most, counts in ((None, (1, 2, 3, 4)), (4, (1, 2, 3, 4)), (2, (1, 2)), (1, (1,)), (0, (1,)), (9, (1, 2, 3, 4))):
+        got = free if most is None else draw(keys, jnp.int32(most))
+        n = np.asarray(got.obstacle_present).sum(-1)
+        assert sorted(set(n.tolist())) == list(counts), most  # every count of [lo, min(hi, most)], no other
+        if most is not None and most >= 4:
+            # At or past the pool's top the cap changes nothing: the same layouts as no cap.
+            for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(free)):
+                np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_the_level_rises_by_one_on_success_and_never_past_the_pool():
+    cfg = CU.CurriculumConfig(on=True, promote_at=0.75, min_episodes=10)
+    state = E.State(pipeline_state=None, obs={}, reward=jnp.zeros(3), done=jnp.zeros(3), metrics={},
+                    info={"most_obstacles": jnp.full(3, 2, jnp.int32), "first": jnp.zeros(3)})
+    cases = [((0.75, 10), 3), ((0.9, 40), 3), ((0.74, 40), 2), ((1.0, 9), 2)]
+    for (success, episodes), want in cases:
+        got, m = CU.advance(cfg, state, jnp.float32(success), jnp.float32(episodes), (1, 4))
+        np.testing.assert_array_equal(np.asarray(got.info["most_obstacles"]), [want] * 3)
+        assert m == {"curriculum/most_obstacles": float(want)} and "first" in got.info
+    top = state.replace(info={**state.info, "most_obstacles": jnp.full(3, 4, jnp.int32)})
+    got, _ = CU.advance(cfg, top, jnp.float32(1.0), jnp.float32(100), (1, 4))
+    assert np.all(np.asarray(got.info["most_obstacles"]) == 4)
+
+
+def test_the_curriculum_needs_a_pool_and_sane_rates(pool_world):
+    on = CU.CurriculumConfig(on=True)
+    assert CU.levels(CU.CurriculumConfig(), None) is None
+    assert CU.levels(on, E.CorridorEnv(pool_world)) == (1, 4)
+    with pytest.raises(F.ConfigError, match=r"curriculum.on = true: scene 'env1' draws no pool \(\[pool\] table\)"):
+        T.make_train(C.override(C.preset("cpu"), ["curriculum.on=true"]))
+    with pytest.raises(ValueError, match="curriculum.promote_at = 1.5: expected a rate in"):
+        C.override(C.preset("cpu"), ["curriculum.promote_at=1.5"])
+    with pytest.raises(ValueError, match="curriculum.min_episodes = 0: expected >= 1"):
+        C.override(C.preset("cpu"), ["curriculum.min_episodes=0"])
+
+
+@pytest.mark.slow
+def test_a_training_program_raises_its_level_chunk_by_chunk(tmp_path, pool_world):
+    """promote_at 0: every chunk that ends an episode adds an obstacle. Each chunk's resets
+    draw under the level it began with, the row reports the next, and evaluation flies the
+    whole family (its env has no cap)."""
+    path = tmp_path / "pool.toml"
+    path.write_text(POOL_SCENE)
+    cfg = C.override(C.preset("cpu"), [f"scene={path}", "num_drones=8", "iters_per_chunk=6", "random_steps=48",
+                                       "env.max_steps=3", "env.spread_starts=0", "demos=0", "curriculum.on=true",
+                                       "curriculum.promote_at=0", "curriculum.min_episodes=1",
+                                       "sac.batch_size=8", "replay_size=512", "sac.grad_updates_per_step=0"])
+    tr = T.make_train(cfg)
+    assert "most_obstacles" not in jax.eval_shape(tr.eval_env.reset, jax.random.PRNGKey(0)).info
+    ts = tr.init(jax.random.PRNGKey(0))
+    counts = lambda s: np.asarray(s.env.info["layout"].obstacle_present).sum(-1)
+    assert np.all(np.asarray(ts.env.info["most_obstacles"]) == 1) and np.all(counts(ts) == 1)
+    levels = []
+    for chunk in range(4):
+        before = int(np.asarray(ts.env.info["most_obstacles"])[0])
+        ts, m = tr.run_chunk(ts)
+        assert float(m["chunk/episodes"]) >= 8  # every drone ended two episodes
+        assert counts(ts).max() <= before  # AutoReset drew under the chunk's own level
+        if chunk == 0:  # its 8 or more resets drew at level 1: the cap reached the resets after the first
+            assert np.all(counts(ts) == 1)
+        levels.append(float(m["curriculum/most_obstacles"]))
+    assert levels == [2.0, 3.0, 4.0, 4.0] and counts(ts).max() >= 3
+
+
+def test_ppo_carries_and_reports_the_level_too(tmp_path):
+    """PPO's program (traced, not compiled): the level in each drone's state and in the row."""
+    path = tmp_path / "pool.toml"
+    path.write_text(POOL_SCENE)
+    tr = T.make_train(C.override(C.preset("cpu_ppo"), [f"scene={path}", "curriculum.on=true"]))
+    ts = jax.eval_shape(tr.init, jax.random.PRNGKey(0))
+    nxt, m = jax.eval_shape(tr.run_chunk, ts)
+    assert ts.env.info["most_obstacles"].shape == (tr.config.num_drones,) == nxt.env.info["most_obstacles"].shape
+    assert m["curriculum/most_obstacles"].shape == ()
