@@ -59,6 +59,17 @@ def test_each_runs_config_is_the_one_train_py_builds(capsys):
             assert built == spec.config(cell, jax.default_backend()), cell.name
 
 
+@pytest.mark.parametrize("path", sorted((pathlib.Path(__file__).parents[1] / "experiments").glob("*.toml")),
+                         ids=lambda p: p.stem)
+@pytest.mark.parametrize("backend", ["cpu", "gpu"])
+def test_every_shipped_spec_builds_each_runs_config(path, backend):
+    """The specs of experiments/ as their runs would start them: every cell's config builds
+    (each field known and in range) on either backend's presets."""
+    spec = S.load(path, backend)
+    for cell in spec.cells():
+        assert spec.config(cell, backend).seed == cell.seed, cell.name
+
+
 def test_variants_run_every_cell_once_each_with_their_settings_last(tmp_path):
     spec = S.parse({**GRID, "algorithms": ["sac"], "seeds": [0], "set": ["sac.n_step=3"],
                     "variant": {"base": {"set": []}, "long": {"set": ["sac.n_step=10", "demos=8"]}}}, "grid.toml")
@@ -308,6 +319,40 @@ def test_the_table_by_hand(tmp_path):
                         "21 / never | 240 / - | 2.00 / 1.00 | 600 / 400 |")
     assert lines[5] == (f"  1  python train.py --scene env1 --obs sensor --agent mlp --seed S --minutes 2 --set algo=sac "
                         f"--set eval_every=5 --out {tmp_path}/sac-env1-sensor-sS --no-progress")
+
+
+def test_the_table_reports_each_eval_scenes_entry_a_suite_by_its_mean_and_worst(tmp_path):
+    """A run trained with eval_scenes = ["heldout", "env1"]: its last evaluation's success on
+    the suite (mean over its corridors, and the worst) and on env1, one column each, and the
+    generalisation figure; a run without them reads '-'."""
+    from jaxuav.sim import scene
+
+    spec = S.parse({**GRID, "algorithms": ["sac"]}, "grid.toml")
+    heldout = [f.stem for f in scene.suite_scenes("heldout")]
+    for seed, worst in ((0, 0.5), (1, None)):
+        run = tmp_path / f"sac-env1-sensor-s{seed}"
+        _rows(run, [(200, 20.0, 5, 0.5), (400, 40.0, 5, 1.0)])
+        (run / "config.json").write_text(json.dumps({"num_drones": 4, "eval_scenes": ["heldout", "env1"]}))
+        if worst is None:
+            continue
+        rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+        for i, r in enumerate(rows):  # the first evaluation all 0; the last 1.0 but one corridor at 0.5
+            r.update({f"eval_scenes/{n}/success_rate": 0.0 if i == 0 else (worst if n == "slalom" else 1.0)
+                      for n in heldout + ["env1"]})
+            r["eval_scenes/success_rate"] = 0.0
+        (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    summary = table.summarize(spec, tmp_path)
+    assert summary["eval_scenes"] == ["heldout", "env1"]
+    got = summary["rows"][0]["seeds"][0]["eval_scenes"]
+    assert got["heldout"]["mean"] == pytest.approx((len(heldout) - 0.5) / len(heldout))
+    assert (got["heldout"]["worst"], got["heldout"]["worst_scene"]) == (0.5, "slalom")
+    assert sorted(got["heldout"]["scenes"]) == heldout and got["env1"]["scenes"] == {"env1": 1.0}
+    assert summary["rows"][0]["seeds"][1]["eval_scenes"] == {}
+    lines = table.markdown(summary).splitlines()
+    assert lines[0].endswith("| final success on heldout | final success on env1 |")
+    mean = (len(heldout) - 0.5) / len(heldout)
+    assert lines[2].endswith(f"| {mean:.2f} (worst 0.50, slalom) / - | 1.00 / - |")
+    assert tmp_path / "generalisation-env1-sensor.png" in table.figures(spec, tmp_path)
 
 
 def test_the_command_runs_the_grid_and_writes_the_tables(tmp_path, capsys):

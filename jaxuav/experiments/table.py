@@ -14,7 +14,10 @@ Every figure of a row comes from its runs' own metrics.jsonl:
   * obstacles: the final evaluation's mean obstacles passed, of the corridor's count;
   * test flights (with the spec's `test_episodes`): eval.py's statistics of the run's best
     checkpoint (`report.summarize`, the paper's Figs. 13-14 and 17-18 in numbers): success,
-    mean speed, mean jerk (how smoothly it flies) and the roll and pitch spread.
+    mean speed, mean jerk (how smoothly it flies) and the roll and pitch spread;
+  * generalisation (runs trained with `eval_scenes`): the last evaluation's success on each
+    entry of `eval_scenes`, a suite's as the mean over its corridors and its worst corridor,
+    and generalisation-<corridor>-<obs>.png (`plots.generalisation_curves`).
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ import pathlib
 import numpy as np
 
 from jaxuav.evaluation import plots
+from jaxuav.sim import scene as sc
 from jaxuav.experiments.run import command, read_status, test_command
 from jaxuav.experiments.spec import Spec
 from jaxuav.training.logs import read_episodes, read_metrics
@@ -49,7 +53,33 @@ def seed_result(run_dir: pathlib.Path) -> dict:
     return {"status": status, "test": test_result(run_dir), "env_steps": rows[-1]["env_steps"], "wall_s": rows[-1]["wall_s"],
             "final_success": last["eval/success_rate"], "final_obstacles": last.get("eval/obstacles_passed"),
             "best_success": max(r["eval/success_rate"] for r in evals), "evaluations": len(evals),
-            "to_90": reached, "episodes": len(episodes), "plateau": plateau}
+            "to_90": reached, "episodes": len(episodes), "plateau": plateau, "eval_scenes": scenes_result(run_dir, rows)}
+
+
+def scenes_result(run_dir: pathlib.Path, rows: list[dict]) -> dict:
+    """{entry: {'mean', 'worst', 'worst_scene', 'scenes': {corridor: success}}} of the run's
+    last evaluation on its `eval_scenes`, one item per entry of its config's list (a suite's
+    corridors together); {} for a run without them."""
+    last = next((r for r in reversed(rows) if "eval_scenes/success_rate" in r), None)
+    if last is None:
+        return {}
+    try:
+        entries = json.loads((run_dir / "config.json").read_text())["eval_scenes"]
+    except (OSError, ValueError, KeyError):
+        return {}
+    out = {}
+    for entry in entries:
+        try:
+            suite, files = sc.entry_scenes(entry)
+        except (OSError, sc.SceneError):
+            continue  # a suite renamed since the run: its corridors are still in the JSON
+        got = {f.stem: last[f"eval_scenes/{f.stem}/success_rate"] for f in files
+               if f"eval_scenes/{f.stem}/success_rate" in last}
+        if got:
+            worst = min(got, key=got.get)
+            out[entry if suite else files[0].stem] = {"mean": float(np.mean(list(got.values()))), "worst": got[worst],
+                                                     "worst_scene": worst, "scenes": got}
+    return out
 
 
 TEST = ("success_rate", "mean_speed_mps", "mean_jerk_mps3", "roll_std_deg", "pitch_std_deg")
@@ -87,8 +117,10 @@ def summarize(spec: Spec, out) -> dict:
             "reached_90": sum(r["to_90"] is not None for r in done),
             "runs_with_results": len(done),
         })
+    # The eval_scenes entries of any run, in order of first appearance: the table's columns.
+    entries = list(dict.fromkeys(e for row in rows for r in row["seeds"].values() for e in r.get("eval_scenes", {})))
     return {"name": spec.name, "spec": spec.source, "seeds": list(spec.seeds), "rows": rows,
-            "test_episodes": spec.test_episodes}
+            "test_episodes": spec.test_episodes, "eval_scenes": entries}
 
 
 def _each(seeds: dict, fmt) -> str:
@@ -118,6 +150,9 @@ def markdown(summary: dict) -> str:
     if tests:
         head += (f" test success ({tests} episodes) | test speed m/s | test jerk m/s^3 | "
                  f"test roll / pitch std deg |")
+    entries = summary.get("eval_scenes", [])
+    for e in entries:
+        head += f" final success on {e} |"
     lines = [head, "|" + "---|" * head.count(" | ") + "---|"]
     for i, row in enumerate(summary["rows"], 1):
         s = row["seeds"]
@@ -130,12 +165,27 @@ def markdown(summary: dict) -> str:
             f"{_each(s, _steps_run)} |" + (f" {_each(s, _test('success_rate', '{:.2f}'))} | "
                                           f"{_each(s, _test('mean_speed_mps', '{:.2f}'))} | "
                                           f"{_each(s, _test('mean_jerk_mps3', '{:.1f}'))} | "
-                                          f"{_each(s, _attitude)} |" if tests else ""))
+                                          f"{_each(s, _attitude)} |" if tests else "")
+            + "".join(f" {_each(s, _on(e))} |" for e in entries))
     lines += ["", "```"]
     for i, row in enumerate(summary["rows"], 1):
         lines += [f"{i:>3}  {row['command']}"] + ([f"     {row['test_command']}"] if "test_command" in row else [])
     lines += ["```"]
     return "\n".join(lines) + "\n"
+
+
+def _on(entry: str):
+    """A seed's final success on one eval_scenes entry: a suite's mean and its worst corridor."""
+    def f(r: dict) -> str:
+        if "final_success" not in r:
+            return r["status"]
+        got = r.get("eval_scenes", {}).get(entry)
+        if got is None:
+            return "-"
+        if len(got["scenes"]) == 1:
+            return f"{got['mean']:.2f}"
+        return f"{got['mean']:.2f} (worst {got['worst']:.2f}, {got['worst_scene']})"
+    return f
 
 
 def _test(field: str, fmt: str):
@@ -185,6 +235,11 @@ def figures(spec: Spec, out) -> list[pathlib.Path]:
             plots.training_curves([r for r, _ in runs], path, labels=[g for _, g in runs], groups=[g for _, g in runs],
                                   obstacles=obstacles)
             paths.append(path)
+            held = [(r, g) for r, g in runs if any("eval_scenes/success_rate" in row for row in r)]
+            if held:
+                path = out / f"generalisation-{scene}-{obs}.png"
+                plots.generalisation_curves([r for r, _ in held], path, groups=[g for _, g in held])
+                paths.append(path)
     return paths
 
 

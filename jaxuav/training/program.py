@@ -198,10 +198,7 @@ def load_eval_scenes(cfg: TrainConfig, texts: dict[str, str] | None = None) -> d
                 for name, text in texts.items()}
     paths = []
     for entry in cfg.eval_scenes:
-        found = scene.scene_path(entry)
-        # Not a scene file: a suite (whose error names the suites there are).
-        suite = not found.is_file() and pathlib.Path(entry).suffix != ".toml"
-        paths += [(entry, f) for f in scene.suite_scenes(entry)] if suite else [(entry, found)]
+        paths += [(entry, f) for f in scene.entry_scenes(entry)[1]]
     out = {}
     for entry, path in paths:
         name = path.stem

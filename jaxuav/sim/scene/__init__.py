@@ -28,7 +28,7 @@ The package, by layer (each module imports only those above it):
     pool.py      a [pool]'s draw: which obstacles a layout holds, their order and places along
                  y, the parking of the others (draw, place, PARK_GAP)
     parse.py     TOML -> validated Scene (loads, load, load_with_text), scene_path, suites of
-                 scenes (suite_path, suite_scenes, suites), EVALUATION_ONLY and
+                 scenes (suite_path, suite_scenes, suites, entry_scenes), EVALUATION_ONLY and
                  check_trainable, _validate
     world.py     World, compile, MJCF text, load_world, the check of a family's draws
     draw.py      matplotlib top and side views (corridor_figure); imports matplotlib only to draw
@@ -58,8 +58,9 @@ from jaxuav.sim.scene.layout import (
     Prim,
     prim_aabb,
 )
-from jaxuav.sim.scene.parse import (EVALUATION_ONLY, SCENES_DIR, check_trainable, config_name, evaluation_only, load,
-                                    load_with_text, loads, read_text, scene_path, suite_path, suite_scenes, suites)
+from jaxuav.sim.scene.parse import (EVALUATION_ONLY, SCENES_DIR, check_trainable, config_name, entry_scenes,
+                                    evaluation_only, load, load_with_text, loads, read_text, scene_path, suite_path,
+                                    suite_scenes, suites)
 from jaxuav.sim.scene.path import closed_section
 from jaxuav.sim.scene.pool import PARK_GAP, geom_obstacle
 from jaxuav.sim.scene.world import (
@@ -73,6 +74,6 @@ __all__ = [
     "FAMILY_CHECK_LAYOUTS", "FAMILY_PATH_LAYOUTS", "NUM_WALLS", "OBSTACLE_FIELDS", "PARK_GAP", "POOL_ORDERS",
     "SCENES_DIR", "SHIPPED_GEOMS", "WALL_OVERLAP", "Corridor", "FieldSpec", "Layout", "Obstacle", "Pool", "Prim",
     "Scene", "SceneCostWarning", "SceneError", "World", "check_trainable", "closed_section", "compile", "config_name",
-    "draw_seconds", "evaluation_only", "geom_obstacle", "load", "load_with_text", "load_world", "loads", "main", "prim_aabb",
+    "draw_seconds", "entry_scenes", "evaluation_only", "geom_obstacle", "load", "load_with_text", "load_world", "loads", "main", "prim_aabb",
     "read_text", "scene_path", "step_compile_seconds", "suite_path", "suite_scenes", "suites", "summary",
 ]

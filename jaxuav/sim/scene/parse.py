@@ -372,6 +372,16 @@ def suite_scenes(name_or_path) -> list[pathlib.Path]:
     return sorted(suite_path(name_or_path).glob("*.toml"))
 
 
+def entry_scenes(entry) -> tuple[bool, list[pathlib.Path]]:
+    """An `eval_scenes` entry's scene files: (False, [the file]) for a scene file or a name in
+    scenes/, (True, its files) for a suite. A missing suite raises SceneError naming the
+    suites there are."""
+    found = scene_path(entry)
+    if found.is_file() or pathlib.Path(str(entry)).suffix == ".toml":
+        return False, [found]
+    return True, suite_scenes(entry)
+
+
 # ----------------------------------------------------------------------------- validation
 
 
