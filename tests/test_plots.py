@@ -198,7 +198,8 @@ def _rows(chunks=12, every=3):
     for c in range(chunks):
         r = {"chunk": c, "env_steps": 100 * (c + 1), "episode/return": float(c), "episode/success": c / 20,
              "episode/obstacles_passed": c / 4, "train/critic_loss": 1.0 / (c + 1), "train/actor_loss": -float(c),
-             "train/alpha": 0.2 / (c + 1), "train/q": 0.5 * c, "train/target_q": 0.5 * c + 0.1}
+             "train/alpha": 0.2 / (c + 1), "train/q": 0.5 * c, "train/target_q": 0.5 * c + 0.1,
+             "train/entropy": -3.0}  # SAC reports one too: its panels stay SAC's alone
         if (c + 1) % every == 0:
             r.update({"eval/success_rate": 0.0 if c < 6 else 0.25, "eval/obstacles_passed": c / 3})
         rows.append(r)
@@ -225,7 +226,7 @@ def test_training_curves_label_every_panel_and_mark_each_evaluation():
     from jaxuav.training import logs
 
     assert sorted(logs.scalars(rows[4])) == ["chunk/episodes", "train/actor_loss", "train/alpha",
-                                             "train/critic_loss", "train/q", "train/target_q"]
+                                             "train/critic_loss", "train/entropy", "train/q", "train/target_q"]
     assert evals.get_marker() == "o" and evals.get_linestyle() == "--"
     np.testing.assert_array_equal(evals.get_xdata(), [300, 600, 900, 1200])
     np.testing.assert_array_equal(evals.get_ydata(), [0, 0, 0.25, 0.25])

@@ -19,7 +19,7 @@ from jaxuav.training import config as C
 from jaxuav.training import logs, runner
 from jaxuav.training import program as T
 
-from probe_envs import SHORT_SCENE, Lasting, OneStep, Recall, probe_config
+from probe_envs import SHORT_SCENE, ArrayObs, Lasting, OneStep, Recall, probe_config
 from repo_scripts import script
 
 
@@ -878,6 +878,13 @@ def test_evaluations_fly_without_the_privileged_vector(algo):
     tr = T.make_train(cfg)
     assert tr.env.observation_size == {"state": (10,), "privileged": (E.PRIVILEGED_SIZE,)}
     assert tr.eval_env.observation_size == {"state": (10,)} and tr.eval_env.world is tr.env.env.world
+
+
+def test_a_privileged_critic_on_an_array_observation_is_refused_by_name():
+    from jaxuav.fields import ConfigError
+
+    with pytest.raises(ConfigError, match=r"net.critic_obs = 'privileged': .* \(it is one array of 2\)"):
+        T.make_train(probe_cfg(net=dict(critic_obs="privileged")), env=ArrayObs())
 
 
 def test_reward_coefficients_from_the_config_reach_both_envs():

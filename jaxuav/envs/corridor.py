@@ -43,7 +43,8 @@ PROBE_RANGE. Any obstacle kind, wall or layout reads the same way, at no image's
 With dynamics randomisation on (`EnvConfig.dynamics.active`) it ends with the episode's
 draw, `DYNAMICS_PRIVILEGED` floats: each factor less 1 (mass, inertia x 3, thrust, torque,
 motor lag, drag; 0 for the nominal drone), then the constant wind and the gust now, in
-m/s over v_max, so a critic can tell a heavy drone or a headwind from a poor action.
+m/s over v_max (0 where the wind exerts no force), so a critic can tell a heavy drone or a
+headwind from a poor action.
 
 Dynamics and sensor models (`EnvConfig.dynamics`, `sim/randomize.py`; `EnvConfig.sensors`,
 `sim/sensors.py`), zero by default: each drone's reset draws its own mass, inertia, rotor
@@ -128,6 +129,8 @@ OBS_MODES = ("sensor", "multimodal")
 PROBES = np.array([(x, y, z) for y in (0.5, 1.0, 1.5, 2.0, 3.0, 4.0) for x in (-0.8, 0.0, 0.8)
                    for z in (-0.6, 0.0, 0.6)], np.float32)
 PROBE_RANGE = 2.5  # m: clearances beyond it read as 1
+# `info` key of a curriculum's cap on a pool's drawn count (`CorridorEnv.reset`, training/curriculum.py).
+MOST_OBSTACLES = "most_obstacles"
 PRIVILEGED_SIZE = 10 + len(PROBES)  # without dynamics randomisation
 DYNAMICS_PRIVILEGED = 8 + 3 + 3  # the draw's factors, the wind and the gust
 
@@ -391,7 +394,7 @@ class CorridorEnv(Env):
             "episode": EpisodeStats.zeros().replace(passed=passed),
         }
         if most_obstacles is not None:
-            info["most_obstacles"] = jnp.asarray(most_obstacles, jnp.int32)
+            info[MOST_OBSTACLES] = jnp.asarray(most_obstacles, jnp.int32)
         if self.config.dynamics.active or self.config.sensors.active:
             # fold_in, not another split of `rng`: the default draws above stay what they were.
             info.update(self._reset_models(jax.random.fold_in(rng, 1)))
@@ -693,7 +696,9 @@ class CorridorEnv(Env):
         if self.config.dynamics.active:
             d = info["dynamics"]
             factors = jnp.stack([d.mass, *d.inertia, d.thrust, d.torque, d.motor_tau, d.drag]) - 1.0
-            parts += [factors, d.wind / self.v_max, info["gust"] / self.v_max]
+            # Without drag on the wind (`windy` false) a drawn wind pushes nothing: it reads 0.
+            wind, gust = (d.wind, info["gust"]) if self.config.dynamics.windy else (jnp.zeros(3), jnp.zeros(3))
+            parts += [factors, wind / self.v_max, gust / self.v_max]
         return jnp.concatenate(parts)
 
     def euler(self, state: State):
@@ -736,9 +741,9 @@ class AutoReset(Wrapper):
         # step_physics too, and calling it would skip the wrapper's own step.
         split = isinstance(env, CorridorEnv)
         stepped = env.step_physics(inner, action) if split else env.step(inner, action)
-        most = state.info.get("most_obstacles")  # a curriculum's cap, for every episode after the first
+        most = state.info.get(MOST_OBSTACLES)  # a curriculum's cap, for every episode after the first
         if most is not None and not split:
-            raise TypeError(f"AutoReset: info['most_obstacles'] needs a CorridorEnv, not a {type(env).__name__}")
+            raise TypeError(f"AutoReset: info['{MOST_OBSTACLES}'] needs a CorridorEnv, not a {type(env).__name__}")
         fresh = env.reset_physics(k_env, most) if split else env.reset(k_env)
         # A reset updates the env's metrics too, and keeps the keys a wrapper added.
         fresh = fresh.replace(metrics={**stepped.metrics, **fresh.metrics})

@@ -37,6 +37,7 @@ from jaxuav.sim.scene.draw import (  # noqa: F401  (re-exported: plots.corridor_
     prim_points,
 )
 from jaxuav.evaluation import report
+from jaxuav.training.curriculum import METRIC as CURRICULUM_METRIC
 from jaxuav.training.logs import has_episode_means, read_metrics
 
 
@@ -89,7 +90,7 @@ PANELS = (
                                       ("eval_scenes/success_rate", "eval_scenes")), ylim=(0.0, 1.0)),
     Panel("obstacles passed", "obstacles passed per episode", (("episode/obstacles_passed", "train"),
                                                                ("eval/obstacles_passed", "eval"),
-                                                               ("curriculum/most_obstacles", "curriculum")), total=True),
+                                                               (CURRICULUM_METRIC, "curriculum")), total=True),
     Panel("first obstacle passed", "fraction of eval episodes", (("eval/first_obstacle_rate", "eval"),),
           ylim=(0.0, 1.0)),
     Panel("collisions", "collision rate", (("episode/collision", "train"), ("eval/collision", "eval"),
@@ -118,14 +119,18 @@ PPO_PANELS = (
 CURVES = tuple((k, p.title) for p in PANELS + SAC_PANELS + PPO_PANELS for k, _ in p.series)
 
 
+# Metrics only one algorithm reports (SAC reports an entropy too), which say whose run it is.
+SAC_KEYS = ("train/critic_loss", "train/alpha", "train/q")
+PPO_KEYS = ("train/policy_loss", "train/value_loss", "train/approx_kl", "train/clip_fraction")
+
+
 def panels_for(runs) -> tuple:
-    """The panels of `runs`: the env's (`PANELS`), then each algorithm's learner panels
-    whose metrics some run holds (SAC's where none does, as a run's first chunk may not)."""
-    def holds(panels):
-        keys = {k for p in panels for k, _ in p.series}
+    """The panels of `runs`: the env's (`PANELS`), then the learner panels of each algorithm
+    that some run is of, by `SAC_KEYS` and `PPO_KEYS` (SAC's where no run has learned yet)."""
+    def holds(keys):
         return any(k in r for rows in runs for r in rows for k in keys)
 
-    learners = [p for p in (SAC_PANELS, PPO_PANELS) if holds(p)] or [SAC_PANELS]
+    learners = [p for p, keys in ((SAC_PANELS, SAC_KEYS), (PPO_PANELS, PPO_KEYS)) if holds(keys)] or [SAC_PANELS]
     return PANELS + sum(learners, ())
 _STYLE = {"train": dict(ls="-", lw=1.2), "eval": dict(ls="--", lw=1.0, marker="o", ms=4),
           "eval_scenes": dict(ls="-.", lw=1.0, marker="s", ms=4), "target": dict(ls=":", lw=1.4),

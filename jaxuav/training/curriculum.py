@@ -29,9 +29,9 @@ import jax
 import jax.numpy as jnp
 
 from jaxuav import fields as F
+from jaxuav.envs.corridor import MOST_OBSTACLES
 from jaxuav.fields import check, dynamic, static
 
-KEY = "most_obstacles"  # the env state's info key (envs.corridor.CorridorEnv.reset)
 METRIC = "curriculum/most_obstacles"
 
 
@@ -81,7 +81,7 @@ def batched_reset(env, span: tuple[int, int] | None):
 def advance(cfg: CurriculumConfig, env_state, success, episodes, span: tuple[int, int]):
     """(env_state with the next level, {METRIC: that level}): the module docstring's rule
     for a chunk whose training episodes, `episodes` of them, succeeded at rate `success`."""
-    level = env_state.info[KEY]
+    level = env_state.info[MOST_OBSTACLES]
     up = (episodes >= cfg.min_episodes) & (success >= cfg.promote_at)
     nxt = jnp.where(up, jnp.minimum(level + 1, span[1]), level).astype(jnp.int32)
-    return env_state.replace(info={**env_state.info, KEY: nxt}), {METRIC: jnp.max(nxt).astype(jnp.float32)}
+    return env_state.replace(info={**env_state.info, MOST_OBSTACLES: nxt}), {METRIC: jnp.max(nxt).astype(jnp.float32)}

@@ -118,7 +118,7 @@ def make_train(config: TrainConfig, env: Env | None = None, devices: int = 0) ->
     vstep = jax.vmap(train_env.step)
     D, SHARED, TD = (jax.sharding.PartitionSpec(SH.DRONES), jax.sharding.PartitionSpec(),
                      jax.sharding.PartitionSpec(None, SH.DRONES))
-    span = CU.levels(cfg.curriculum, base)  # the pool's count range where the curriculum is on
+    span = CU.levels(cfg.curriculum, base)
     vreset = SH.spread(mesh, CU.batched_reset(train_env, span), D, D)
     shardings = ppo_state_shardings(mesh)
 

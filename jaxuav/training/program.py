@@ -247,10 +247,11 @@ def make_env(cfg: TrainConfig, source=None, privileged: bool | None = None):
 def check_critic_obs(cfg: TrainConfig, env: Env) -> None:
     """A privileged critic needs an env whose observation holds 'privileged' (make_env's
     CorridorEnv does); ConfigError naming the field otherwise."""
-    if cfg.net.critic_obs == "privileged" and "privileged" not in env.observation_size:
+    size = env.observation_size
+    if cfg.net.critic_obs == "privileged" and not (isinstance(size, dict) and "privileged" in size):
+        held = f"it holds {', '.join(size)}" if isinstance(size, dict) else f"it is one array of {size}"
         raise F.ConfigError([f"net.critic_obs = 'privileged': the env's observation has no 'privileged' entry "
-                             f"(it holds {', '.join(env.observation_size)}); build the CorridorEnv with "
-                             f"privileged=True, or set net.critic_obs = 'actor'"])
+                             f"({held}); build the CorridorEnv with privileged=True, or set net.critic_obs = 'actor'"])
 
 
 def dict_obs(env: Env) -> Env:
@@ -305,7 +306,7 @@ def make_train(config: TrainConfig, env: Env | None = None, devices: int = 0) ->
     length = sizes.sequence_length
     vstep = jax.vmap(train_env.step)
     D, SHARED = jax.sharding.PartitionSpec(SH.DRONES), jax.sharding.PartitionSpec()
-    span = CU.levels(cfg.curriculum, base)  # the pool's count range where the curriculum is on
+    span = CU.levels(cfg.curriculum, base)
     vreset = SH.spread(mesh, CU.batched_reset(train_env, span), D, D)
     fetch = SH.gather_windows(mesh)
     split_batch = SH.split_batch(mesh, cfg.sac.batch_size)
