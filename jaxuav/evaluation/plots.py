@@ -110,7 +110,8 @@ SAC_PANELS = (
 # agents.ppo's: the clipped surrogate and the value loss of Schulman et al. (2017), eqs. 7 and 9.
 PPO_PANELS = (
     Panel("policy loss (PPO eq. 7)", "-L^CLIP: clipped surrogate", (("train/policy_loss", "train"),)),
-    Panel("value loss (PPO eq. 9)", "L_V: 1/2 squared error to the GAE return", (("train/value_loss", "train"),), log=True),
+    Panel("value loss (PPO eq. 9)", "L_V: 1/2 squared error to the GAE return", (("train/value_loss", "train"),),
+          log=True),
     Panel("policy entropy", "H(pi) estimate [nats]", (("train/entropy", "train"),)),
     Panel("policy change (approx. KL)", "E[(rho - 1) - log rho]", (("train/approx_kl", "train"),), log=True),
     Panel("clip fraction", "fraction with |rho - 1| > eps", (("train/clip_fraction", "train"),), ylim=(0.0, 1.0)),

@@ -29,9 +29,9 @@ import pathlib
 import numpy as np
 
 from jaxuav.evaluation import plots
-from jaxuav.sim import scene as sc
 from jaxuav.experiments.run import command, read_status, test_command
 from jaxuav.experiments.spec import Spec
+from jaxuav.sim import scene as sc
 from jaxuav.training.logs import read_episodes, read_metrics
 
 
@@ -53,7 +53,8 @@ def seed_result(run_dir: pathlib.Path) -> dict:
     return {"status": status, "test": test_result(run_dir), "env_steps": rows[-1]["env_steps"], "wall_s": rows[-1]["wall_s"],
             "final_success": last["eval/success_rate"], "final_obstacles": last.get("eval/obstacles_passed"),
             "best_success": max(r["eval/success_rate"] for r in evals), "evaluations": len(evals),
-            "to_90": reached, "episodes": len(episodes), "plateau": plateau, "eval_scenes": scenes_result(run_dir, rows)}
+            "to_90": reached, "episodes": len(episodes), "plateau": plateau,
+            "eval_scenes": scenes_result(run_dir, rows)}
 
 
 def scenes_result(run_dir: pathlib.Path, rows: list[dict]) -> dict:

@@ -107,8 +107,7 @@ def make_train(config: TrainConfig, env: Env | None = None, devices: int = 0) ->
     spread = cfg.env.spread_starts
     if spread > 0.0 and not isinstance(base, CorridorEnv):
         raise ValueError(f"env.spread_starts = {spread}: only a CorridorEnv can start along its corridor")
-    train_env = AutoReset(base.replace_config(spread_starts=spread) if spread > 0.0
-                          else dict_obs(base))
+    train_env = AutoReset(base.replace_config(spread_starts=spread) if spread > 0.0 else dict_obs(base))
     sizes = derive(cfg, base.observation_size, base.action_size)
     check_critic_obs(cfg, base)
     nets = make_networks(sizes.network)

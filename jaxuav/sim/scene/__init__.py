@@ -74,6 +74,7 @@ __all__ = [
     "FAMILY_CHECK_LAYOUTS", "FAMILY_PATH_LAYOUTS", "NUM_WALLS", "OBSTACLE_FIELDS", "PARK_GAP", "POOL_ORDERS",
     "SCENES_DIR", "SHIPPED_GEOMS", "WALL_OVERLAP", "Corridor", "FieldSpec", "Layout", "Obstacle", "Pool", "Prim",
     "Scene", "SceneCostWarning", "SceneError", "World", "check_trainable", "closed_section", "compile", "config_name",
-    "draw_seconds", "entry_scenes", "evaluation_only", "geom_obstacle", "load", "load_with_text", "load_world", "loads", "main", "prim_aabb",
-    "read_text", "scene_path", "step_compile_seconds", "suite_path", "suite_scenes", "suites", "summary",
+    "draw_seconds", "entry_scenes", "evaluation_only", "geom_obstacle", "load", "load_with_text", "load_world",
+    "loads", "main", "prim_aabb", "read_text", "scene_path", "step_compile_seconds", "suite_path", "suite_scenes",
+    "suites", "summary",
 ]
