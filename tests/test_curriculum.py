@@ -43,14 +43,28 @@ def test_the_level_rises_by_one_on_success_and_never_past_the_pool():
     cfg = CU.CurriculumConfig(on=True, promote_at=0.75, min_episodes=10)
     state = E.State(pipeline_state=None, obs={}, reward=jnp.zeros(3), done=jnp.zeros(3), metrics={},
                     info={"most_obstacles": jnp.full(3, 2, jnp.int32), "first": jnp.zeros(3)})
-    cases = [((0.75, 10), 3), ((0.9, 40), 3), ((0.74, 40), 2), ((1.0, 9), 2)]
-    for (success, episodes), want in cases:
-        got, m = CU.advance(cfg, state, jnp.float32(success), jnp.float32(episodes), (1, 4))
+    # (episodes judged, of them successes) -> the next level
+    cases = [((10, 7.5), 3), ((40, 36), 3), ((40, 29.6), 2), ((9, 9), 2), ((0, 0), 2)]
+    for (counted, succeeded), want in cases:
+        got, m = CU.advance(cfg, state, jnp.float32(counted), jnp.float32(succeeded), (1, 4))
         np.testing.assert_array_equal(np.asarray(got.info["most_obstacles"]), [want] * 3)
-        assert m == {"curriculum/most_obstacles": float(want)} and "first" in got.info
+        assert {k: float(v) for k, v in m.items()} == {
+            "curriculum/most_obstacles": want, "curriculum/judged": counted,
+            "curriculum/judged_success": pytest.approx(succeeded / max(counted, 1))}
+        assert "first" in got.info
     top = state.replace(info={**state.info, "most_obstacles": jnp.full(3, 4, jnp.int32)})
-    got, _ = CU.advance(cfg, top, jnp.float32(1.0), jnp.float32(100), (1, 4))
+    got, _ = CU.advance(cfg, top, jnp.float32(100), jnp.float32(100), (1, 4))
     assert np.all(np.asarray(got.info["most_obstacles"]) == 4)
+
+
+def test_only_episodes_drawn_under_the_level_are_judged():
+    """Four drones' last step: three ended, of which one was drawn under an earlier level."""
+    state = E.State(pipeline_state=None, obs={}, reward=jnp.zeros(4), done=jnp.array([1.0, 1.0, 1.0, 0.0]),
+                    metrics={"episode/success": jnp.array([1.0, 1.0, 0.0, 1.0])},
+                    info={"most_obstacles": jnp.full(4, 3, jnp.int32), "drawn_under": jnp.array([2, 3, 3, 3])})
+    counted, succeeded = CU.judged(state, state.done > 0)
+    np.testing.assert_array_equal(np.asarray(counted), [0.0, 1.0, 1.0, 0.0])
+    np.testing.assert_array_equal(np.asarray(succeeded), [0.0, 1.0, 0.0, 0.0])
 
 
 def test_the_curriculum_needs_a_pool_and_sane_rates(pool_world):
@@ -67,9 +81,16 @@ def test_the_curriculum_needs_a_pool_and_sane_rates(pool_world):
 
 @pytest.mark.slow
 def test_a_training_program_raises_its_level_chunk_by_chunk(tmp_path, pool_world):
-    """promote_at 0: every chunk that ends an episode adds an obstacle. Each chunk's resets
-    draw under the level it began with, the row reports the next, and evaluation flies the
-    whole family (its env has no cap)."""
+    """promote_at 0: a chunk that ends an episode drawn under its level adds an obstacle.
+
+    With max_steps 3 every drone's episodes run on a period of 4 iterations: reset at
+    iteration 4k (the first by `init`), end at 4k + 3. A chunk is 6 iterations, c's the
+    iterations 6c + 1 to 6c + 6, and its resets draw under its level L_c:
+      chunk 0 (L 1): ends at 3, drawn at 0 under 1: 8 judged -> 2
+      chunk 1 (L 2): ends at 7 (drawn at 4 under 1) and 11 (at 8 under 2): 8 of 16 -> 3
+      chunk 2 (L 3): ends at 15, drawn at 12 under 2: none judged -> 3
+      chunk 3 (L 3): ends at 19 and 23, drawn at 16 and 20 under 3: 16 -> 4
+    Evaluation flies the whole family (its env has no cap)."""
     path = tmp_path / "pool.toml"
     path.write_text(POOL_SCENE)
     cfg = C.override(C.preset("cpu"), [f"scene={path}", "num_drones=8", "iters_per_chunk=6", "random_steps=48",
@@ -81,16 +102,16 @@ def test_a_training_program_raises_its_level_chunk_by_chunk(tmp_path, pool_world
     ts = tr.init(jax.random.PRNGKey(0))
     counts = lambda s: np.asarray(s.env.info["layout"].obstacle_present).sum(-1)
     assert np.all(np.asarray(ts.env.info["most_obstacles"]) == 1) and np.all(counts(ts) == 1)
-    levels = []
+    rows = []
     for chunk in range(4):
         before = int(np.asarray(ts.env.info["most_obstacles"])[0])
         ts, m = tr.run_chunk(ts)
-        assert float(m["chunk/episodes"]) >= 8  # every drone ended two episodes
         assert counts(ts).max() <= before  # AutoReset drew under the chunk's own level
-        if chunk == 0:  # its 8 or more resets drew at level 1: the cap reached the resets after the first
+        if chunk == 0:  # its resets drew at level 1: the cap reached the resets after the first
             assert np.all(counts(ts) == 1)
-        levels.append(float(m["curriculum/most_obstacles"]))
-    assert levels == [2.0, 3.0, 4.0, 4.0] and counts(ts).max() >= 3
+        rows.append(tuple(float(m[k]) for k in ("chunk/episodes", "curriculum/judged", "curriculum/most_obstacles")))
+    assert rows == [(8, 8, 2), (16, 8, 3), (8, 0, 3), (16, 16, 4)]
+    assert counts(ts).max() >= 2
 
 
 def test_ppo_carries_and_reports_the_level_too(tmp_path):

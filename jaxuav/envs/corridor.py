@@ -41,7 +41,7 @@ real drone does not: the true S1 (no sensor noise, no latency) followed by the c
 grid ahead of the drone, clipped to [-PROBE_RANGE / 5, PROBE_RANGE] and divided by
 PROBE_RANGE. Any obstacle kind, wall or layout reads the same way, at no image's cost.
 With dynamics randomisation on (`EnvConfig.dynamics.active`) it ends with the episode's
-draw, `DYNAMICS_PRIVILEGED` floats: each factor less 1 (mass, inertia x 3, thrust, torque,
+draw, `DYNAMICS_PRIVILEGED` floats more: each factor less 1 (mass, inertia x 3, thrust, torque,
 motor lag, drag; 0 for the nominal drone), then the constant wind and the gust now, in
 m/s over v_max (0 where the wind exerts no force), so a critic can tell a heavy drone or a
 headwind from a poor action.
@@ -129,8 +129,11 @@ OBS_MODES = ("sensor", "multimodal")
 PROBES = np.array([(x, y, z) for y in (0.5, 1.0, 1.5, 2.0, 3.0, 4.0) for x in (-0.8, 0.0, 0.8)
                    for z in (-0.6, 0.0, 0.6)], np.float32)
 PROBE_RANGE = 2.5  # m: clearances beyond it read as 1
-# `info` key of a curriculum's cap on a pool's drawn count (`CorridorEnv.reset`, training/curriculum.py).
+# `info` keys of a curriculum's cap on a pool's drawn count (`CorridorEnv.reset`, training/curriculum.py):
+# the cap the next reset draws under, which the curriculum raises, and the cap this episode's
+# layout was drawn under, which only a reset sets.
 MOST_OBSTACLES = "most_obstacles"
+DRAWN_UNDER = "drawn_under"
 PRIVILEGED_SIZE = 10 + len(PROBES)  # without dynamics randomisation
 DYNAMICS_PRIVILEGED = 8 + 3 + 3  # the draw's factors, the wind and the gust
 
@@ -348,7 +351,8 @@ class CorridorEnv(Env):
     def reset(self, rng, most_obstacles=None) -> State:
         """A fresh episode; `most_obstacles` (an int32, a curriculum's level) caps a pool
         family's drawn count, and is kept in `info['most_obstacles']` so that `AutoReset`
-        draws every later layout under the same cap."""
+        draws every later layout under the same cap, and in `info['drawn_under']`, which
+        tells this episode's cap when a curriculum has raised the next one."""
         return self.observe(self.reset_physics(rng, most_obstacles))
 
     def step(self, state: State, action) -> State:
@@ -394,7 +398,7 @@ class CorridorEnv(Env):
             "episode": EpisodeStats.zeros().replace(passed=passed),
         }
         if most_obstacles is not None:
-            info[MOST_OBSTACLES] = jnp.asarray(most_obstacles, jnp.int32)
+            info[MOST_OBSTACLES] = info[DRAWN_UNDER] = jnp.asarray(most_obstacles, jnp.int32)
         if self.config.dynamics.active or self.config.sensors.active:
             # fold_in, not another split of `rng`: the default draws above stay what they were.
             info.update(self._reset_models(jax.random.fold_in(rng, 1)))

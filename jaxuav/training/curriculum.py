@@ -1,24 +1,34 @@
 """A curriculum on a pool family's obstacle count: few obstacles first, one more each time the
-training episodes succeed.
+training episodes at the current level succeed.
 
 A pool family (`[pool]` in the scene file, docs/scenes.md) draws each layout's obstacle
 count n uniformly in its `count` = [lo, hi]. With `curriculum.on` the training env draws n
 in [lo, level] instead, where the level starts at lo and, at the end of every chunk,
 
     level <- min(level + 1, hi)   if the chunk ended >= `min_episodes` training episodes
-                                  and their success rate is >= `promote_at`
+                                  drawn under the level, and their success rate is
+                                  >= `promote_at`
     level <- level                otherwise
 
-so the difficulty rises with the success rate and never falls. The level lives in each
-drone's env state (`info['most_obstacles']`, all drones alike), which `AutoReset` hands to
-every reset, so a checkpoint and a resume keep it and the seeds of one program
-(`runner.fit_seeds`) each have their own. A new level takes effect at each drone's next
-reset; no episode is cut short. Evaluation (and demonstrations and DAgger's teacher) fly
-the whole family: the success the run reports is the task's, not the curriculum's.
+so the difficulty rises with the success rate and never falls. An episode counts only
+where its layout was drawn under the level now in force (`info['drawn_under']`, set at its
+reset): the episodes that end just after a promotion were mostly drawn under the one
+before, and counting them could raise the level again before any episode at the new one
+was judged. So a chunk shorter than an episode may judge nothing and keep the level.
+
+The level lives in each drone's env state (`info['most_obstacles']`, all drones alike),
+which `AutoReset` hands to every reset, so a checkpoint and a resume keep it and the seeds
+of one program (`runner.fit_seeds`) each have their own. A new level takes effect at each
+drone's next reset; no episode is cut short. Evaluation and demonstrations fly the whole
+family: the success the run reports is the task's, not the curriculum's. DAgger's teacher
+labels, and in its turns flies, the training drones on their capped layouts, so while its
+share `beta` is high the training success it promotes on is partly the teacher's.
 
 The chunk's metrics row holds `curriculum/most_obstacles`, the level its episodes after the
-update will draw under. Training success counts episodes from `env.spread_starts`' starts
-too, which pass fewer obstacles: a run that spreads its starts rises sooner.
+update will draw under, and `curriculum/judged` and `curriculum/judged_success`, the
+episodes at the level that the rule read and their success rate. Training success counts
+episodes from `env.spread_starts`' starts too, which pass fewer obstacles: a run that
+spreads its starts rises sooner.
 """
 
 from __future__ import annotations
@@ -29,10 +39,11 @@ import jax
 import jax.numpy as jnp
 
 from jaxuav import fields as F
-from jaxuav.envs.corridor import MOST_OBSTACLES
+from jaxuav.envs.corridor import DRAWN_UNDER, MOST_OBSTACLES, CorridorEnv
 from jaxuav.fields import check, dynamic, static
 
 METRIC = "curriculum/most_obstacles"
+JUDGED, JUDGED_SUCCESS = "curriculum/judged", "curriculum/judged_success"
 
 
 @dataclass(frozen=True)
@@ -41,7 +52,8 @@ class CurriculumConfig:
 
     on: bool = static(False, "raise a pool family's obstacle count with the training success rate, from its low end")
     promote_at: float = dynamic(0.8, "training success rate over a chunk's episodes that adds one obstacle")
-    min_episodes: int = dynamic(32, "training episodes a chunk must end for its success rate to count")
+    min_episodes: int = dynamic(32, "training episodes drawn under the level a chunk must end for their success "
+                                    "rate to count")
 
     def __post_init__(self):
         check(self)
@@ -61,7 +73,8 @@ def levels(cfg: CurriculumConfig, env) -> tuple[int, int] | None:
     if not cfg.on:
         return None
     world = getattr(env, "world", None)
-    if world is None or not hasattr(env, "reset_physics"):
+    # Not hasattr: a brax Wrapper forwards attribute lookups, and only the env itself takes a cap.
+    if world is None or not isinstance(env, CorridorEnv):
         raise F.ConfigError([f"curriculum.on = true: the env is a {type(env).__name__}, and only a corridor "
                              "env draws layouts"])
     if not world.is_pool:
@@ -78,10 +91,21 @@ def batched_reset(env, span: tuple[int, int] | None):
     return jax.vmap(lambda k: env.reset(k, most_obstacles=jnp.int32(span[0])))
 
 
-def advance(cfg: CurriculumConfig, env_state, success, episodes, span: tuple[int, int]):
-    """(env_state with the next level, {METRIC: that level}): the module docstring's rule
-    for a chunk whose training episodes, `episodes` of them, succeeded at rate `success`."""
+def judged(state, ended):
+    """(counted, succeeded), f32 like `ended`: 1 where a drone's episode ended (`ended`, from
+    `state`, the step's states before AutoReset's next reset) and its layout was drawn under
+    the level now in force, and of those the ones that reached the goal."""
+    at_level = ended & (state.info[DRAWN_UNDER] == state.info[MOST_OBSTACLES])
+    return at_level.astype(jnp.float32), jnp.where(at_level, state.metrics["episode/success"], 0.0)
+
+
+def advance(cfg: CurriculumConfig, env_state, counted, succeeded, span: tuple[int, int]):
+    """(env_state with the next level, the row's metrics): the module docstring's rule for a
+    chunk whose `judged` episodes, `counted` of them (a sum), had `succeeded` successes."""
     level = env_state.info[MOST_OBSTACLES]
-    up = (episodes >= cfg.min_episodes) & (success >= cfg.promote_at)
+    success = succeeded / jnp.maximum(counted, 1.0)
+    up = (counted >= cfg.min_episodes) & (success >= cfg.promote_at)
     nxt = jnp.where(up, jnp.minimum(level + 1, span[1]), level).astype(jnp.int32)
-    return env_state.replace(info={**env_state.info, MOST_OBSTACLES: nxt}), {METRIC: jnp.max(nxt).astype(jnp.float32)}
+    row = {METRIC: jnp.max(nxt).astype(jnp.float32), JUDGED: jnp.asarray(counted, jnp.float32),
+           JUDGED_SUCCESS: jnp.asarray(success, jnp.float32)}
+    return env_state.replace(info={**env_state.info, MOST_OBSTACLES: nxt}), row
