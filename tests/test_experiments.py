@@ -64,10 +64,15 @@ def test_each_runs_config_is_the_one_train_py_builds(capsys):
 @pytest.mark.parametrize("backend", ["cpu", "gpu"])
 def test_every_shipped_spec_builds_each_runs_config(path, backend):
     """The specs of experiments/ as their runs would start them: every cell's config builds
-    (each field known and in range) on either backend's presets."""
+    (each field known and in range) on either backend's presets, and its eval_scenes load
+    (each entry found, no two corridors of one name)."""
+    from jaxuav.training.program import load_eval_scenes
+
     spec = S.load(path, backend)
     for cell in spec.cells():
-        assert spec.config(cell, backend).seed == cell.seed, cell.name
+        cfg = spec.config(cell, backend)
+        assert cfg.seed == cell.seed, cell.name
+        assert len(load_eval_scenes(cfg)) >= len(cfg.eval_scenes), cell.name
 
 
 def test_variants_run_every_cell_once_each_with_their_settings_last(tmp_path):
@@ -353,6 +358,13 @@ def test_the_table_reports_each_eval_scenes_entry_a_suite_by_its_mean_and_worst(
     mean = (len(heldout) - 0.5) / len(heldout)
     assert lines[2].endswith(f"| {mean:.2f} (worst 0.50, slalom) / - | 1.00 / - |")
     assert tmp_path / "generalisation-env1-sensor.png" in table.figures(spec, tmp_path)
+    # A suite renamed since the run: its corridors, which the rows still hold, under its old name.
+    gone = tmp_path / "sac-env1-sensor-s0" / "config.json"
+    gone.write_text(json.dumps({"num_drones": 4, "eval_scenes": ["old_suite", "env1"]}))
+    got = table.scenes_result(gone.parent, [json.loads(line) for line in
+                                            (gone.parent / "metrics.jsonl").read_text().splitlines()])
+    assert list(got) == ["env1", "old_suite"] and sorted(got["old_suite"]["scenes"]) == heldout
+    assert got["old_suite"]["worst_scene"] == "slalom" and got["env1"]["scenes"] == {"env1": 1.0}
 
 
 def test_the_command_runs_the_grid_and_writes_the_tables(tmp_path, capsys):

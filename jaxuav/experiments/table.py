@@ -60,7 +60,9 @@ def seed_result(run_dir: pathlib.Path) -> dict:
 def scenes_result(run_dir: pathlib.Path, rows: list[dict]) -> dict:
     """{entry: {'mean', 'worst', 'worst_scene', 'scenes': {corridor: success}}} of the run's
     last evaluation on its `eval_scenes`, one item per entry of its config's list (a suite's
-    corridors together); {} for a run without them."""
+    corridors together); {} for a run without them. Entries that no longer resolve (a suite
+    renamed or moved since the run) share one item, named after them, of the corridors the
+    row holds that no other entry claims."""
     last = next((r for r in reversed(rows) if "eval_scenes/success_rate" in r), None)
     if last is None:
         return {}
@@ -68,18 +70,28 @@ def scenes_result(run_dir: pathlib.Path, rows: list[dict]) -> dict:
         entries = json.loads((run_dir / "config.json").read_text())["eval_scenes"]
     except (OSError, ValueError, KeyError):
         return {}
-    out = {}
+    prefix, suffix = "eval_scenes/", "/success_rate"
+    # Each corridor's key, not the mean's ("eval_scenes/success_rate", too short to hold a name).
+    held = {k[len(prefix):-len(suffix)]: v for k, v in last.items()
+            if k.startswith(prefix) and k.endswith(suffix) and len(k) > len(prefix) + len(suffix)}
+    groups, lost = {}, []
     for entry in entries:
         try:
             suite, files = sc.entry_scenes(entry)
         except (OSError, sc.SceneError):
-            continue  # a suite renamed since the run: its corridors are still in the JSON
-        got = {f.stem: last[f"eval_scenes/{f.stem}/success_rate"] for f in files
-               if f"eval_scenes/{f.stem}/success_rate" in last}
+            lost.append(entry)
+            continue
+        groups[entry if suite else files[0].stem] = [f.stem for f in files]
+    if lost:
+        claimed = {name for names in groups.values() for name in names}
+        groups[" + ".join(map(str, lost))] = [name for name in held if name not in claimed]
+    out = {}
+    for name, corridors in groups.items():
+        got = {c: held[c] for c in corridors if c in held}
         if got:
             worst = min(got, key=got.get)
-            out[entry if suite else files[0].stem] = {"mean": float(np.mean(list(got.values()))), "worst": got[worst],
-                                                     "worst_scene": worst, "scenes": got}
+            out[name] = {"mean": float(np.mean(list(got.values()))), "worst": got[worst], "worst_scene": worst,
+                         "scenes": got}
     return out
 
 
@@ -221,7 +233,9 @@ def _fmt(x) -> str:
 
 def figures(spec: Spec, out) -> list[pathlib.Path]:
     """curves-<corridor>-<obs>.png: `plots.training_curves` of every algorithm's (and variant's)
-    seeds on one corridor and mode, each one colour, its mean and min-max band over seeds."""
+    seeds on one corridor and mode, each one colour, its mean and min-max band over seeds; and
+    where some of them evaluated on eval_scenes, generalisation-<corridor>-<obs>.png: their
+    held-out success against env steps and wall-clock (`plots.generalisation_curves`)."""
     out = pathlib.Path(out)
     paths = []
     for scene in dict.fromkeys(c.scene_name for c in spec.cells()):
