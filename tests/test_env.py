@@ -590,7 +590,7 @@ def test_the_privileged_observation_holds_the_dynamics_draw():
         want = np.concatenate([[d.mass - 1], np.asarray(d.inertia) - 1, [d.thrust - 1, d.torque - 1, d.motor_tau - 1,
                                d.drag - 1], np.asarray(d.wind) / env.v_max, np.asarray(s.info["gust"]) / env.v_max])
         np.testing.assert_allclose(tail, want, rtol=1e-6, atol=1e-7)
-        assert tail[0] != 0.0 and tail[5] == tail[6] == 0.0  # mass drawn; thrust and torque nominal
+        assert tail[0] != 0.0 and tail[5] == tail[6] == 0.0  # mass drawn; torque and motor lag nominal
         assert 1.0 <= np.hypot(*tail[8:10]) * env.v_max <= 2.0 and tail[10] == 0.0  # wind speed, horizontal
         assert s.obs["state"].shape == (10,)
         s = step(s, jnp.array([0.0, 1.0, 0.0]))

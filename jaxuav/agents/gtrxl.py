@@ -359,7 +359,6 @@ class GTrXL(nn.Module):
         A step with ``first`` True forgets the whole memory before attending, so acting matches
         the window path's episode masking.
         """
-        cfg = self.config
         valid = memory.valid & ~jnp.asarray(first, bool)
         allowed = jnp.concatenate([valid, jnp.ones((1,), bool)])[None, :]
         dist = np.arange(self.mem_len, -1, -1)[None, :]

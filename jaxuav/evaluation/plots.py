@@ -133,6 +133,8 @@ def panels_for(runs) -> tuple:
 
     learners = [p for p, keys in ((SAC_PANELS, SAC_KEYS), (PPO_PANELS, PPO_KEYS)) if holds(keys)] or [SAC_PANELS]
     return PANELS + sum(learners, ())
+
+
 _STYLE = {"train": dict(ls="-", lw=1.2), "eval": dict(ls="--", lw=1.0, marker="o", ms=4),
           "eval_scenes": dict(ls="-.", lw=1.0, marker="s", ms=4), "target": dict(ls=":", lw=1.4),
           "curriculum": dict(ls=(0, (1, 1)), lw=1.2, drawstyle="steps-post")}
