@@ -67,6 +67,16 @@ def test_only_episodes_drawn_under_the_level_are_judged():
     np.testing.assert_array_equal(np.asarray(succeeded), [0.0, 1.0, 0.0, 0.0])
 
 
+def test_a_chunk_that_judged_nothing_gives_no_success_rate_to_tensorboard():
+    from jaxuav.training import logs
+
+    row = {"chunk/episodes": 4.0, "curriculum/most_obstacles": 3.0, "curriculum/judged": 0.0,
+           "curriculum/judged_success": 0.0}
+    assert sorted(logs.scalars(row)) == ["chunk/episodes", "curriculum/judged", "curriculum/most_obstacles"]
+    judged = {**row, "curriculum/judged": 5.0}
+    assert logs.scalars(judged)["curriculum/judged_success"] == 0.0  # judged, none succeeded: a real 0
+
+
 def test_the_curriculum_needs_a_pool_and_sane_rates(pool_world):
     on = CU.CurriculumConfig(on=True)
     assert CU.levels(CU.CurriculumConfig(), None) is None
@@ -106,6 +116,7 @@ def test_a_training_program_raises_its_level_chunk_by_chunk(tmp_path, pool_world
     for chunk in range(4):
         before = int(np.asarray(ts.env.info["most_obstacles"])[0])
         ts, m = tr.run_chunk(ts)
+        assert float(m["episode/steps"]) == 3.0  # the counts below assume no episode ends early
         assert counts(ts).max() <= before  # AutoReset drew under the chunk's own level
         if chunk == 0:  # its resets drew at level 1: the cap reached the resets after the first
             assert np.all(counts(ts) == 1)
@@ -122,4 +133,5 @@ def test_ppo_carries_and_reports_the_level_too(tmp_path):
     ts = jax.eval_shape(tr.init, jax.random.PRNGKey(0))
     nxt, m = jax.eval_shape(tr.run_chunk, ts)
     assert ts.env.info["most_obstacles"].shape == (tr.config.num_drones,) == nxt.env.info["most_obstacles"].shape
-    assert m["curriculum/most_obstacles"].shape == ()
+    assert m["curriculum/most_obstacles"].shape == m["curriculum/judged"].shape == ()
+    assert m["curriculum/judged_success"].shape == ()

@@ -363,7 +363,7 @@ def test_the_table_reports_each_eval_scenes_entry_a_suite_by_its_mean_and_worst(
     gone.write_text(json.dumps({"num_drones": 4, "eval_scenes": ["old_suite", "env1"]}))
     got = table.scenes_result(gone.parent, [json.loads(line) for line in
                                             (gone.parent / "metrics.jsonl").read_text().splitlines()])
-    assert list(got) == ["env1", "old_suite"] and sorted(got["old_suite"]["scenes"]) == heldout
+    assert list(got) == ["old_suite", "env1"] and sorted(got["old_suite"]["scenes"]) == heldout
     assert got["old_suite"]["worst_scene"] == "slalom" and got["env1"]["scenes"] == {"env1": 1.0}
 
 

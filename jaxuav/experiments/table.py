@@ -61,8 +61,8 @@ def scenes_result(run_dir: pathlib.Path, rows: list[dict]) -> dict:
     """{entry: {'mean', 'worst', 'worst_scene', 'scenes': {corridor: success}}} of the run's
     last evaluation on its `eval_scenes`, one item per entry of its config's list (a suite's
     corridors together); {} for a run without them. Entries that no longer resolve (a suite
-    renamed or moved since the run) share one item, named after them, of the corridors the
-    row holds that no other entry claims."""
+    renamed or moved since the run) share one item, named after them and in the place of the
+    first, of the corridors the row holds that no other entry claims."""
     last = next((r for r in reversed(rows) if "eval_scenes/success_rate" in r), None)
     if last is None:
         return {}
@@ -74,19 +74,21 @@ def scenes_result(run_dir: pathlib.Path, rows: list[dict]) -> dict:
     # Each corridor's key, not the mean's ("eval_scenes/success_rate", too short to hold a name).
     held = {k[len(prefix):-len(suffix)]: v for k, v in last.items()
             if k.startswith(prefix) and k.endswith(suffix) and len(k) > len(prefix) + len(suffix)}
-    groups, lost = {}, []
+    groups, lost = [], []
     for entry in entries:
         try:
             suite, files = sc.entry_scenes(entry)
         except (OSError, sc.SceneError):
-            lost.append(entry)
+            if not lost:
+                groups.append((None, None))  # the place of the first entry that no longer resolves
+            lost.append(str(entry))
             continue
-        groups[entry if suite else files[0].stem] = [f.stem for f in files]
-    if lost:
-        claimed = {name for names in groups.values() for name in names}
-        groups[" + ".join(map(str, lost))] = [name for name in held if name not in claimed]
+        groups.append((entry if suite else files[0].stem, [f.stem for f in files]))
+    claimed = {c for _, corridors in groups if corridors for c in corridors}
     out = {}
-    for name, corridors in groups.items():
+    for name, corridors in groups:
+        if corridors is None:
+            name, corridors = " + ".join(lost), [c for c in held if c not in claimed]
         got = {c: held[c] for c in corridors if c in held}
         if got:
             worst = min(got, key=got.get)

@@ -26,9 +26,10 @@ share `beta` is high the training success it promotes on is partly the teacher's
 
 The chunk's metrics row holds `curriculum/most_obstacles`, the level its episodes after the
 update will draw under, and `curriculum/judged` and `curriculum/judged_success`, the
-episodes at the level that the rule read and their success rate. Training success counts
-episodes from `env.spread_starts`' starts too, which pass fewer obstacles: a run that
-spreads its starts rises sooner.
+episodes at the level that the rule read and their success rate (0 where it read none;
+TensorBoard and W&B are not given that 0). Training success counts episodes from
+`env.spread_starts`' starts too, which pass fewer obstacles: a run that spreads its starts
+rises sooner.
 """
 
 from __future__ import annotations
@@ -51,7 +52,8 @@ class CurriculumConfig:
     """The `curriculum` config section (module docstring)."""
 
     on: bool = static(False, "raise a pool family's obstacle count with the training success rate, from its low end")
-    promote_at: float = dynamic(0.8, "training success rate over a chunk's episodes that adds one obstacle")
+    promote_at: float = dynamic(0.8, "success rate of a chunk's training episodes drawn under the level that adds "
+                                     "one obstacle")
     min_episodes: int = dynamic(32, "training episodes drawn under the level a chunk must end for their success "
                                     "rate to count")
 

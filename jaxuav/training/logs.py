@@ -13,6 +13,8 @@ import sys
 
 import numpy as np
 
+from jaxuav.training.curriculum import JUDGED, JUDGED_SUCCESS
+
 
 # Beside metrics.jsonl: one row per training episode, in the order they ended
 # (`training.episodes`; docs/training.md, "The run directory").
@@ -107,10 +109,12 @@ def has_episode_means(row: dict) -> bool:
 
 def scalars(row: dict) -> dict:
     """The row's float metrics, those named `group/name`, but the `episode/` ones of a chunk
-    in which no episode ended: what TensorBoard and W&B are given (every curve
-    `evaluation.plots.training_curves` draws is one)."""
-    means = has_episode_means(row)
-    return {k: v for k, v in row.items() if isinstance(v, float) and "/" in k and (means or not k.startswith("episode/"))}
+    in which no episode ended and the curriculum's success rate of one in which it judged no
+    episode (both written as 0, no episode's value): what TensorBoard and W&B are given
+    (every curve `evaluation.plots.training_curves` draws is one)."""
+    means, judged = has_episode_means(row), row.get(JUDGED, 1.0) > 0
+    return {k: v for k, v in row.items() if isinstance(v, float) and "/" in k
+            and (means or not k.startswith("episode/")) and (judged or k != JUDGED_SUCCESS)}
 
 
 def flat_hparams(tree: dict, prefix: str = "") -> dict:
