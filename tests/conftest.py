@@ -1,4 +1,4 @@
-"""XLA's optimisation level for the suite, and the test order for pytest-xdist: the slowest
+"""XLA's CPU compile flags for the suite, and the test order for pytest-xdist: the slowest
 files first.
 
 The suite is bound by XLA's compiles on the CPU, most of which is LLVM optimising code that
@@ -7,10 +7,15 @@ that train (tests/test_sac.py's learning tests) took 110 s where they took 184 s
 default, on the 2-core CPU: their programs compile in about half the time and their runs
 are short. A test that runs a long program runs longer at level 0: the encoder's tiny
 training (121 s at level 0, 31 s at the default) runs in a process of its own at the default
-level (tests/test_encoder.py); the expert's whole flights stay, their time mostly compiling.
-The costs below are level 0's. The suite's numerical checks (parity with MuJoCo C, numbers
-recorded by an earlier version) pass at either level; set XLA_FLAGS with that flag to choose
-another.
+level (tests/test_encoder.py). The expert's whole flights stay: their 4,000 substeps take
+about 20 s at any level, bound by the cost of each small op, not by its code.
+
+`--xla_cpu_use_fusion_emitters=false` emits the fused loops by XLA's older elemental emitter,
+which compiles them in about half the time: the expert's env1 flight compiled in 2.7-3.6 s
+against 6.2-6.7 s (whole test 21 s against 27 s), and the whole suite took 876 s against
+1,274 s on the 2-core CI (jax 0.10.2). The suite's numerical checks (parity with MuJoCo C,
+numbers recorded by an earlier version) pass with either flag at either value; XLA_FLAGS that
+names a flag keeps its own value. The costs below are these flags'.
 
 pyproject runs `-n 2 --dist loadfile`: each file goes whole to one of two workers, handed out
 in collection order as workers free up. Collected alphabetically, test_train.py (about 5
@@ -22,32 +27,35 @@ keeps its place after them.
 
 import os
 
-if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+for flag, value in (("--xla_backend_optimization_level", "0"), ("--xla_cpu_use_fusion_emitters", "false")):
+    if flag not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" {flag}={value}").strip()
 
 FILE_SECONDS = {
-    "test_eval.py": 340,
-    "test_env.py": 310,
-    "test_encoder.py": 220,
-    "test_train.py": 260,
-    "test_seeds.py": 170,
-    "test_expert.py": 220,
-    "test_sac.py": 220,
-    "test_networks.py": 220,
-    "test_smoke.py": 60,
-    "test_config.py": 130,
-    "test_flight.py": 130,
-    "test_sharding.py": 110,
-    "test_robust.py": 90,
-    "test_scene.py": 100,
-    "test_ppo.py": 105,
-    "test_dagger.py": 50,
-    "test_episodes.py": 30,
-    "test_pool.py": 40,
-    "test_brax.py": 40,
-    "test_suite.py": 25,
-    "test_gtrxl.py": 30,
-    "test_camera.py": 25,
+    "test_eval.py": 190,
+    "test_train.py": 190,
+    "test_env.py": 150,
+    "test_expert.py": 140,
+    "test_sac.py": 130,
+    "test_networks.py": 110,
+    "test_seeds.py": 105,
+    "test_encoder.py": 95,
+    "test_config.py": 85,
+    "test_ppo.py": 70,
+    "test_sharding.py": 65,
+    "test_flight.py": 45,
+    "test_robust.py": 45,
+    "test_curriculum.py": 40,
+    "test_smoke.py": 40,
+    "test_dagger.py": 35,
+    "test_scene.py": 35,
+    "test_experiments.py": 30,
+    "test_brax.py": 20,
+    "test_suite.py": 17,
+    "test_episodes.py": 12,
+    "test_gtrxl.py": 10,
+    "test_pool.py": 8,
+    "test_camera.py": 8,
     "test_packaging.py": 5,
 }
 

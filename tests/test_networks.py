@@ -565,12 +565,14 @@ def test_sample_action_log_prob_includes_tanh_and_scale_jacobian():
     action, log_prob = N.sample_action(key, mean, log_std, v_max)
     assert action.shape == (2, 3) and log_prob.shape == (2,)
     assert np.all(np.abs(action) <= v_max)
-    # Same draw by hand: density of u, minus log |da/du| with da/du = v_max (1 - tanh(u)^2).
-    eps = jax.random.normal(key, mean.shape)
-    u = mean + jnp.exp(log_std) * eps
-    log_normal = jax.scipy.stats.norm.logpdf(u, mean, jnp.exp(log_std))
-    expected = jnp.sum(log_normal - jnp.log(v_max * (1.0 - jnp.tanh(u) ** 2)), axis=-1)
-    np.testing.assert_allclose(action, v_max * jnp.tanh(u), rtol=1e-6)
+    # Same draw by hand, in float64: density of u, minus log |da/du| with da/du = v_max (1 - tanh(u)^2).
+    # (1 - tanh(u)^2 in float32 loses digits where tanh nears 1; float64 keeps them at these u.)
+    eps = np.asarray(jax.random.normal(key, mean.shape), np.float64)
+    mu, sd, vm = (np.asarray(x, np.float64) for x in (mean, jnp.exp(log_std), v_max))
+    u = mu + sd * eps
+    log_normal = -0.5 * eps**2 - np.log(sd) - 0.5 * np.log(2.0 * np.pi)
+    expected = np.sum(log_normal - np.log(vm * (1.0 - np.tanh(u) ** 2)), axis=-1)
+    np.testing.assert_allclose(action, vm * np.tanh(u), rtol=1e-6)
     np.testing.assert_allclose(log_prob, expected, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(N.deterministic_action(mean, v_max), v_max * jnp.tanh(mean))
 
