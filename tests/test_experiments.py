@@ -69,10 +69,13 @@ def test_every_shipped_spec_builds_each_runs_config(path, backend):
     from jaxuav.training.program import load_eval_scenes
 
     spec = S.load(path, backend)
+    loaded = set()  # each list of eval_scenes once: cells share them, and each load compiles its corridors
     for cell in spec.cells():
         cfg = spec.config(cell, backend)
         assert cfg.seed == cell.seed, cell.name
-        assert len(load_eval_scenes(cfg)) >= len(cfg.eval_scenes), cell.name
+        if cfg.eval_scenes not in loaded:
+            assert len(load_eval_scenes(cfg)) >= len(cfg.eval_scenes), cell.name
+            loaded.add(cfg.eval_scenes)
 
 
 def test_variants_run_every_cell_once_each_with_their_settings_last(tmp_path):
