@@ -1,6 +1,7 @@
 """The obstacle-count curriculum (training/curriculum.py): the capped pool draw, the level's
-rule by hand, the refusals, and a training program whose level rises chunk by chunk, its
-resets (AutoReset's) drawn under it, while its evaluation flies the whole family."""
+rule by hand, the refusals, a training program whose level rises chunk by chunk, its resets
+(AutoReset's) drawn under it, while its evaluation flies the whole family, and a resume that
+goes on from the level its checkpoint kept."""
 
 import jax
 import jax.numpy as jnp
@@ -89,6 +90,22 @@ def test_the_curriculum_needs_a_pool_and_sane_rates(pool_world):
         C.override(C.preset("cpu"), ["curriculum.min_episodes=0"])
 
 
+def _every_chunk_promotes(tmp_path, *sets):
+    """The cpu preset on POOL_SCENE with 3-step episodes, 6-iteration chunks of 8 drones, no
+    learning, and promote_at 0: every chunk that judges an episode promotes."""
+    path = tmp_path / "pool.toml"
+    path.write_text(POOL_SCENE)
+    return C.override(C.preset("cpu"), [f"scene={path}", "num_drones=8", "iters_per_chunk=6", "random_steps=48",
+                                        "env.max_steps=3", "env.spread_starts=0", "demos=0", "curriculum.on=true",
+                                        "curriculum.promote_at=0", "curriculum.min_episodes=1", "sac.batch_size=8",
+                                        "replay_size=512", "sac.grad_updates_per_step=0", *sets])
+
+
+# (chunk/episodes, curriculum/judged, curriculum/most_obstacles) of `_every_chunk_promotes`'
+# first four chunks (test_a_training_program_raises_its_level_chunk_by_chunk derives them).
+ROWS = [(8, 8, 2), (16, 8, 3), (8, 0, 3), (16, 16, 4)]
+
+
 @pytest.mark.slow
 def test_a_training_program_raises_its_level_chunk_by_chunk(tmp_path, pool_world):
     """promote_at 0: a chunk that ends an episode drawn under its level adds an obstacle.
@@ -101,13 +118,7 @@ def test_a_training_program_raises_its_level_chunk_by_chunk(tmp_path, pool_world
       chunk 2 (L 3): ends at 15, drawn at 12 under 2: none judged -> 3
       chunk 3 (L 3): ends at 19 and 23, drawn at 16 and 20 under 3: 16 -> 4
     Evaluation flies the whole family (its env has no cap)."""
-    path = tmp_path / "pool.toml"
-    path.write_text(POOL_SCENE)
-    cfg = C.override(C.preset("cpu"), [f"scene={path}", "num_drones=8", "iters_per_chunk=6", "random_steps=48",
-                                       "env.max_steps=3", "env.spread_starts=0", "demos=0", "curriculum.on=true",
-                                       "curriculum.promote_at=0", "curriculum.min_episodes=1",
-                                       "sac.batch_size=8", "replay_size=512", "sac.grad_updates_per_step=0"])
-    tr = T.make_train(cfg)
+    tr = T.make_train(_every_chunk_promotes(tmp_path))
     assert "most_obstacles" not in jax.eval_shape(tr.eval_env.reset, jax.random.PRNGKey(0)).info
     ts = tr.init(jax.random.PRNGKey(0))
     counts = lambda s: np.asarray(s.env.info["layout"].obstacle_present).sum(-1)
@@ -121,8 +132,31 @@ def test_a_training_program_raises_its_level_chunk_by_chunk(tmp_path, pool_world
         if chunk == 0:  # its resets drew at level 1: the cap reached the resets after the first
             assert np.all(counts(ts) == 1)
         rows.append(tuple(float(m[k]) for k in ("chunk/episodes", "curriculum/judged", "curriculum/most_obstacles")))
-    assert rows == [(8, 8, 2), (16, 8, 3), (8, 0, 3), (16, 16, 4)]
+    assert rows == ROWS
     assert counts(ts).max() >= 2
+
+
+@pytest.mark.slow
+def test_a_resumed_run_goes_on_from_the_level_its_checkpoint_kept(tmp_path):
+    """Cut after chunk 1's checkpoint (level 3), the resumed run judges and promotes as the
+    program run straight through does (ROWS): the level and each drone's drawn_under come back
+    with the env state."""
+    from jaxuav.training import runner
+    from test_train import Stop
+
+    cfg = _every_chunk_promotes(tmp_path, "total_steps=192", "eval_every=2", "eval_episodes=2")
+
+    rows = lambda got: [tuple(r[k] for k in ("chunk/episodes", "curriculum/judged", "curriculum/most_obstacles"))
+                        for r in got]
+
+    def stop_after_checkpoint(row, n):
+        if row["chunk"] == 1:
+            raise Stop
+
+    with pytest.raises(Stop):
+        runner.fit(cfg, tmp_path / "cut", progress=stop_after_checkpoint)
+    _, resumed = runner.fit(cfg, tmp_path / "cut", resume=True)
+    assert [r["chunk"] for r in resumed] == [0, 1, 2, 3] and rows(resumed) == ROWS
 
 
 def test_ppo_carries_and_reports_the_level_too(tmp_path):
