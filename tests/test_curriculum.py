@@ -47,14 +47,15 @@ def test_the_level_rises_by_one_on_success_and_never_past_the_pool():
     # (episodes judged, of them successes) -> the next level
     cases = [((10, 7.5), 3), ((40, 36), 3), ((40, 29.6), 2), ((9, 9), 2), ((0, 0), 2)]
     for (counted, succeeded), want in cases:
-        got, m = CU.advance(cfg, state, jnp.float32(counted), jnp.float32(succeeded), (1, 4))
+        got, m = CU.advance(cfg, state, {"judged": jnp.float32(counted), "judged_success": jnp.float32(succeeded)},
+                            (1, 4))
         np.testing.assert_array_equal(np.asarray(got.info["most_obstacles"]), [want] * 3)
         assert {k: float(v) for k, v in m.items()} == {
             "curriculum/most_obstacles": want, "curriculum/judged": counted,
             "curriculum/judged_success": pytest.approx(succeeded / max(counted, 1))}
         assert "first" in got.info
     top = state.replace(info={**state.info, "most_obstacles": jnp.full(3, 4, jnp.int32)})
-    got, _ = CU.advance(cfg, top, jnp.float32(100), jnp.float32(100), (1, 4))
+    got, _ = CU.advance(cfg, top, {"judged": jnp.float32(100), "judged_success": jnp.float32(100)}, (1, 4))
     assert np.all(np.asarray(got.info["most_obstacles"]) == 4)
 
 
@@ -63,7 +64,8 @@ def test_only_episodes_drawn_under_the_level_are_judged():
     state = E.State(pipeline_state=None, obs={}, reward=jnp.zeros(4), done=jnp.array([1.0, 1.0, 1.0, 0.0]),
                     metrics={"episode/success": jnp.array([1.0, 1.0, 0.0, 1.0])},
                     info={"most_obstacles": jnp.full(4, 3, jnp.int32), "drawn_under": jnp.array([2, 3, 3, 3])})
-    counted, succeeded = CU.judged(state, state.done > 0)
+    got = CU.judged(state, state.done > 0)
+    counted, succeeded = got["judged"], got["judged_success"]
     np.testing.assert_array_equal(np.asarray(counted), [0.0, 1.0, 1.0, 0.0])
     np.testing.assert_array_equal(np.asarray(succeeded), [0.0, 1.0, 0.0, 0.0])
 

@@ -45,6 +45,7 @@ from jaxuav.fields import check, dynamic, static
 
 METRIC = "curriculum/most_obstacles"
 JUDGED, JUDGED_SUCCESS = "curriculum/judged", "curriculum/judged_success"
+COUNTS = ("judged", "judged_success")  # `judged`'s outputs, which a program sums for `advance`
 
 
 @dataclass(frozen=True)
@@ -93,17 +94,21 @@ def batched_reset(env, span: tuple[int, int] | None):
     return jax.vmap(lambda k: env.reset(k, most_obstacles=jnp.int32(span[0])))
 
 
-def judged(state, ended):
-    """(counted, succeeded), f32 like `ended`: 1 where a drone's episode ended (`ended`, from
-    `state`, the step's states before AutoReset's next reset) and its layout was drawn under
-    the level now in force, and of those the ones that reached the goal."""
+def judged(state, ended) -> dict:
+    """{'judged': counted, 'judged_success': succeeded} (`COUNTS`), f32 like `ended`: 1 where
+    a drone's episode ended (`ended`, from `state`, the step's states before AutoReset's next
+    reset) and its layout was drawn under the level now in force, and of those the ones that
+    reached the goal. A program keeps them among its per-step outputs, summed as it likes;
+    `advance` sums the rest."""
     at_level = ended & (state.info[DRAWN_UNDER] == state.info[MOST_OBSTACLES])
-    return at_level.astype(jnp.float32), jnp.where(at_level, state.metrics["episode/success"], 0.0)
+    succeeded = jnp.where(at_level, state.metrics["episode/success"], 0.0)
+    return dict(zip(COUNTS, (at_level.astype(jnp.float32), succeeded)))
 
 
-def advance(cfg: CurriculumConfig, env_state, counted, succeeded, span: tuple[int, int]):
+def advance(cfg: CurriculumConfig, env_state, outs: dict, span: tuple[int, int]):
     """(env_state with the next level, the row's metrics): the module docstring's rule for a
-    chunk whose `judged` episodes, `counted` of them (a sum), had `succeeded` successes."""
+    chunk whose outputs `outs` hold its `judged` counts (any shape: they are summed)."""
+    counted, succeeded = (jnp.sum(outs[k]) for k in COUNTS)
     level = env_state.info[MOST_OBSTACLES]
     success = succeeded / jnp.maximum(counted, 1.0)
     up = (counted >= cfg.min_episodes) & (success >= cfg.promote_at)

@@ -160,7 +160,7 @@ def make_train(config: TrainConfig, env: Env | None = None, devices: int = 0) ->
                    for k in EPISODE_KEYS},
             }
             if span is not None:
-                record["judged"], record["judged_success"] = CU.judged(nxt, ended)
+                record.update(CU.judged(nxt, ended))
             return (nxt, memory, value_memory), record
 
         (s, memory, value_memory), records = jax.lax.scan(one, (s, memory, value_memory), eps)
@@ -204,7 +204,7 @@ def make_train(config: TrainConfig, env: Env | None = None, devices: int = 0) ->
             "flown": jnp.sum(recs["flown"]),
             "reward": jnp.sum(recs["flown_reward"]),
             **{f"episode/{k}": jnp.sum(recs[f"episode/{k}"]) for k in EPISODE_KEYS},
-            **{k: jnp.sum(recs[k]) for k in ("judged", "judged_success") if k in recs},
+            **{k: jnp.sum(recs[k]) for k in CU.COUNTS if k in recs},
             **losses,
         }
         ts = ts.replace(ppo=ppo_state, env=s, memory=memory, value_memory=value_memory, key=key,
@@ -227,8 +227,7 @@ def make_train(config: TrainConfig, env: Env | None = None, devices: int = 0) ->
             if k.startswith("train/"):
                 m[k] = jnp.mean(v)
         if span is not None:
-            env, level = CU.advance(cfg.curriculum, ts.env, jnp.sum(outs["judged"]), jnp.sum(outs["judged_success"]),
-                                    span)
+            env, level = CU.advance(cfg.curriculum, ts.env, outs, span)
             ts, m = ts.replace(env=env), {**m, **level}
         return ts, m
 

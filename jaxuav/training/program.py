@@ -440,7 +440,7 @@ def make_train(config: TrainConfig, env: Env | None = None, devices: int = 0) ->
             **({"train/dagger_beta": beta} if teacher is not None else {}),
         }
         if span is not None:
-            out["judged"], out["judged_success"] = jax.tree.map(jnp.sum, CU.judged(nxt, ended))
+            out.update(jax.tree.map(jnp.sum, CU.judged(nxt, ended)))
         ts = ts.replace(sac=sac_state, env=nxt, memory=memory, replay=buf, key=key,
                         iteration=ts.iteration + 1, env_steps=ts.env_steps + n, teacher=plans)
         return (ts, log), out
@@ -462,8 +462,7 @@ def make_train(config: TrainConfig, env: Env | None = None, devices: int = 0) ->
             if k.startswith("train/"):
                 m[k] = jnp.sum(v * outs["learning"]) / learned
         if span is not None:
-            env, level = CU.advance(cfg.curriculum, ts.env, jnp.sum(outs["judged"]), jnp.sum(outs["judged_success"]),
-                                    span)
+            env, level = CU.advance(cfg.curriculum, ts.env, outs, span)
             ts, m = ts.replace(env=env), {**m, **level}
         return ts, m
 
