@@ -16,7 +16,8 @@ Batches that do not fit are reported as such; the largest batch tried that fits 
 With --robust, instead: the env's decision steps/s (sensor and multimodal) and the camera's
 rays/s (render + grayscale) with every dynamics randomisation and sensor model on (`ROBUST`)
 against all off, in the same run, and their ratios; then the camera with each depth model
-alone, and with the range noise's normal by erf_inv (the code before its table).
+alone, and with the range noise's normal by erf_inv (the code before its table). Each
+off / on pair is timed in turns, `--reps` calls of each, and compared by their medians.
 Writes $OUT/bench_env.json when $OUT is set.
 """
 
@@ -85,11 +86,34 @@ def env_program(env, n, steps):
     return reset, run
 
 
-def env_rate(env, n, steps, reps):
-    """Decision steps/s of jit(scan(vmap(AutoReset(env).step))) for n drones."""
+def env_call(env, n, steps):
+    """(call, decision steps): one blocking call of jit(scan(vmap(AutoReset(env).step))) for
+    n drones, compiled by a first call here, and the decision steps it takes."""
     reset, run = env_program(env, n, steps)
     s = reset(jax.random.split(jax.random.PRNGKey(0), n))
-    return n * steps / timeit(run, s, reps)
+    call = lambda: jax.block_until_ready(run(s))  # noqa: E731
+    call()
+    return call, n * steps
+
+
+def env_rate(env, n, steps, reps):
+    """Decision steps/s of jit(scan(vmap(AutoReset(env).step))) for n drones."""
+    call, work = env_call(env, n, steps)
+    return work / timeit(lambda _: call(), None, reps)
+
+
+def interleaved(a, b, reps):
+    """Median seconds of `reps` calls of each of two compiled `*_call` thunks, taken in turns
+    (a, b, a, b, ...), so that a drift of the card's clocks or of the host falls on both
+    alike: timed as all of one, then all of the other, 3 calls each, the "off" rates of one
+    run's camera rows spread by 8% and an "on" came out 14% faster than its "off"."""
+    times = ([], [])
+    for _ in range(reps):
+        for call, out in zip((a, b), times):
+            t = time.perf_counter()
+            call()
+            out.append(time.perf_counter() - t)
+    return tuple(sorted(t)[len(t) // 2] for t in times)
 
 
 _INSTR = re.compile(r"^\s*(?:ROOT )?%?([\w.-]+) = (.*?) ([a-z][\w-]*)\(")
@@ -171,9 +195,10 @@ def mjx_ray_rate(world, cam, n, reps):
     return n / timeit(lambda x: f(*x), (pos, quat), reps)
 
 
-def camera_ray_rate(world, cam, n, reps, noise=None, **patch):
-    """Rays/s of jit(vmap(render_depth -> [noisy_depth] -> to_grayscale)) for n drones;
-    each `patch` NAME=FN in place of `sensors.NAME` while it traces."""
+def camera_call(world, cam, n, noise=None, **patch):
+    """(call, rays): one blocking call of jit(vmap(render_depth -> [noisy_depth] ->
+    to_grayscale)) for n drones, compiled here with each `patch` NAME=FN in place of
+    `sensors.NAME` while it traces, and the rays it casts."""
     layout = world.nominal
     pos = jnp.tile(jnp.asarray(world.corridor.start, jnp.float32), (n, 1))
     quat = jnp.tile(jnp.array([1.0, 0, 0, 0], jnp.float32), (n, 1))
@@ -186,14 +211,16 @@ def camera_ray_rate(world, cam, n, reps, noise=None, **patch):
         return C.to_grayscale(depth, cam.max_range)
 
     f = jax.jit(jax.vmap(frame))
+    call = lambda: jax.block_until_ready(f(pos, quat, keys))  # noqa: E731
     saved = {name: getattr(S, name) for name in patch}
-    try:  # timeit's first call traces f, with the patches in place
+    try:  # the first call traces f, with the patches in place
         for name, fn in patch.items():
             setattr(S, name, fn)
-        return n * cam.height * cam.width / timeit(lambda x: f(*x), (pos, quat, keys), reps)
+        call()
     finally:
         for name, fn in saved.items():
             setattr(S, name, fn)
+    return call, n * cam.height * cam.width
 
 
 def robust_rows(sensor, multi, counts, mm_counts, steps, reps, cam, camera_only=False):
@@ -202,35 +229,38 @@ def robust_rows(sensor, multi, counts, mm_counts, steps, reps, cam, camera_only=
     rows = []
 
     def pair(label, n, off, on, unit):
-        r_off, r_on = off(), on()
-        rows.append({"what": label, "drones": n, f"off_{unit}": r_off, f"on_{unit}": r_on, "ratio": r_on / r_off})
+        (call_off, work), (call_on, _) = off(), on()
+        t_off, t_on = interleaved(call_off, call_on, reps)
+        r_off, r_on = work / t_off, work / t_on
+        rows.append({"what": label, "drones": n, f"off_{unit}": r_off, f"on_{unit}": r_on, "ratio": r_on / r_off,
+                     "calls": reps})
         print(f"{label:<34} {n:>6} drones  off {r_off:10.3e}  on {r_on:10.3e} {unit}  on/off {r_on / r_off:.3f}",
               flush=True)
 
     sensor_on = sensor.replace_config(**ROBUST)
     multi_on = multi.replace_config(**ROBUST)
     for n in [] if camera_only else counts:
-        pair("env sensor", n, lambda: env_rate(sensor, n, steps, reps), lambda: env_rate(sensor_on, n, steps, reps),
+        pair("env sensor", n, lambda: env_call(sensor, n, steps), lambda: env_call(sensor_on, n, steps),
              "steps/s")
     for n in mm_counts:
         if not camera_only:
-            pair(f"env multimodal {cam.height}x{cam.width}", n, lambda: env_rate(multi, n, steps, reps),
-                 lambda: env_rate(multi_on, n, steps, reps), "steps/s")
-        pair(f"camera {cam.height}x{cam.width} + grayscale", n, lambda: camera_ray_rate(sensor.world, cam, n, reps),
-             lambda: camera_ray_rate(sensor.world, cam, n, reps, ROBUST["sensors"]), "rays/s")
+            pair(f"env multimodal {cam.height}x{cam.width}", n, lambda: env_call(multi, n, steps),
+                 lambda: env_call(multi_on, n, steps), "steps/s")
+        pair(f"camera {cam.height}x{cam.width} + grayscale", n, lambda: camera_call(sensor.world, cam, n),
+             lambda: camera_call(sensor.world, cam, n, ROBUST["sensors"]), "rays/s")
         # Each depth model alone, to say which one the camera's cost is, and the range
         # noise's normal by erf_inv (the code before its table) in place of the table.
         depth = ROBUST["sensors"]
         for part in ("depth_noise", "depth_quantum", "dropout", "edge_dropout"):
             alone = S.SensorNoise(**{part: getattr(depth, part)})
-            pair(f"camera, {part} alone", n, lambda: camera_ray_rate(sensor.world, cam, n, reps),
-                 lambda: camera_ray_rate(sensor.world, cam, n, reps, alone), "rays/s")
+            pair(f"camera, {part} alone", n, lambda: camera_call(sensor.world, cam, n),
+                 lambda: camera_call(sensor.world, cam, n, alone), "rays/s")
             if part == "depth_noise":
                 pair("camera, depth_noise alone, normal by erf_inv", n,
-                     lambda: camera_ray_rate(sensor.world, cam, n, reps),
-                     lambda: camera_ray_rate(sensor.world, cam, n, reps, alone, normal16=S.normal16_erf), "rays/s")
-        pair("camera, every model, normal by erf_inv", n, lambda: camera_ray_rate(sensor.world, cam, n, reps),
-             lambda: camera_ray_rate(sensor.world, cam, n, reps, depth, normal16=S.normal16_erf), "rays/s")
+                     lambda: camera_call(sensor.world, cam, n),
+                     lambda: camera_call(sensor.world, cam, n, alone, normal16=S.normal16_erf), "rays/s")
+        pair("camera, every model, normal by erf_inv", n, lambda: camera_call(sensor.world, cam, n),
+             lambda: camera_call(sensor.world, cam, n, depth, normal16=S.normal16_erf), "rays/s")
     return rows
 
 
@@ -242,7 +272,7 @@ def main(argv=None):
     ap.add_argument("--mm-counts", type=int, nargs="*", help="multimodal-env drone counts (default 256 .. 4096)")
     ap.add_argument("--ray-counts", type=int, nargs="*", help="vmapped mjx.ray drone counts (default 256, 1024)")
     ap.add_argument("--steps", type=int, help="decisions per timed call (default 10)")
-    ap.add_argument("--reps", type=int, help="timed calls (default 3)")
+    ap.add_argument("--reps", type=int, help="timed calls (default 3; with --robust, of each side of a pair)")
     ap.add_argument("--robust", action="store_true",
                     help="time the env and the camera with dynamics randomisation and sensor models on against off")
     ap.add_argument("--camera-only", action="store_true", help="with --robust: the camera's rows alone")

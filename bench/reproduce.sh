@@ -61,7 +61,7 @@ step env_h200 gpu-large 900 shared 'python bench/bench_env.py --counts 16384 --m
 step env_sensor_65k gpu 600 shared 'python bench/bench_env.py --counts 65536 --mm-counts --ray-counts'
 step env_memory gpu-large 900 shared 'python bench/bench_env.py --memory --mm-counts 393216 524288 262144 131072 --steps 4'
 step env_mm_524k gpu-large 900 shared 'python bench/bench_env.py --counts --mm-counts 524288 --ray-counts 1024 --steps 4 --reps 2'
-step env_robust gpu 900 shared 'python bench/bench_env.py --robust --counts 4096 --mm-counts 1024 --reps 3'
+step env_robust gpu 900 shared 'python bench/bench_env.py --robust --counts 4096 --mm-counts 1024 4096 --reps 30'
 # Networks at the paper's batch
 step networks gpu 900 shared 'python bench/bench_networks.py --agents gtrxl --dtypes float32,bfloat16 --cases actor_fwd,actor_fwd_bwd,critic_fwd,critic_fwd_bwd --iters 10'
 step cnn_pool_cpu cpu 1800 shared 'python bench/bench_cnn.py --images 16 --iters 3 --warmup 1'
@@ -105,6 +105,7 @@ step cpu_seeds cpu 5400 shared 'for s in 0 1 2; do for n in 10 1; do $TIME pytho
 step cpu_scale1 cpu 1200 shared '$TIME python train.py --preset cpu_gtrxl --no-progress --out $D/run --steps 40000 --set sac.n_step=1 --set sac.reward_scale=1'
 # Compile times
 step compile_gpu gpu 900 cold 'python bench/bench_compile.py --agents gtrxl --layouts scan --drones 1024 --chunks 2 --set sac.batch_size=512 --set sac.grad_updates_per_step=4 --set replay_size=2000000 --set random_steps=20480 --set iters_per_chunk=50 --set eval_every=2 --set sac.reward_scale=10 --set env.spread_starts=0.5 --set sac.n_step=1'
+step compile_enc gpu 1800 cold 'export JAXUAV_CACHE_DIR=$D/cache; python -c "from jaxuav.encoder import cache; from jaxuav.envs.corridor import EnvConfig; cache.cached(EnvConfig().camera)" || rc=$?; B="python bench/bench_compile.py --obs multimodal --preset gpu_encoder --layouts unrolled --chunks 3"; JAX_COMPILATION_CACHE_DIR=$D/jaxcache_default OUT=$D/default $B --agents gtrxl mlp || rc=$?; XLA_FLAGS=--xla_gpu_autotune_level=0 JAX_COMPILATION_CACHE_DIR=$D/jaxcache_noautotune OUT=$D/noautotune $B --agents gtrxl || rc=$?; exit ${rc:-0}'
 step compile_cpu_quick cpu 1200 cold 'python bench/bench_compile.py --quick --agents gtrxl mlp --layouts scan unrolled'
 step compile_cpu_preset cpu 1800 cold 'python bench/bench_compile.py --preset cpu_gtrxl --agents gtrxl --layouts scan unrolled --drones 16 --chunks 3 --eval-episodes 16'
 # Compilation cache
