@@ -20,24 +20,28 @@ with --set PATH=VALUE (values read as JSON: true, null, [1, 2]; a whole section 
 
 from __future__ import annotations
 
-import argparse
-import pathlib
-import sys
+import time
 
-import jax
-from tqdm import tqdm
+STARTED = time.perf_counter()  # before the imports: the start-up a user waits through includes them
 
-from jaxuav.evaluation import plots
-from jaxuav.fields import ConfigError
-from jaxuav.sim.scene import SceneError, config_name, scene_path
-from jaxuav.training import checkpoint as ckpt
-from jaxuav.training import compile_cache
-from jaxuav.training import config as C
-from jaxuav.training import logs
-from jaxuav.training import sharding as SH
-from jaxuav.training.checkpoint import CheckpointError, has_checkpoint
-from jaxuav.training.program import load_scene
-from jaxuav.training.runner import TrainingDiverged, WriteFailed, fit, fit_seeds, resume_config
+import argparse  # noqa: E402
+import pathlib  # noqa: E402
+import sys  # noqa: E402
+
+import jax  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from jaxuav.evaluation import plots  # noqa: E402
+from jaxuav.fields import ConfigError  # noqa: E402
+from jaxuav.sim.scene import SceneError, config_name, scene_path  # noqa: E402
+from jaxuav.training import checkpoint as ckpt  # noqa: E402
+from jaxuav.training import compile_cache  # noqa: E402
+from jaxuav.training import config as C  # noqa: E402
+from jaxuav.training import logs  # noqa: E402
+from jaxuav.training import sharding as SH  # noqa: E402
+from jaxuav.training.checkpoint import CheckpointError, has_checkpoint  # noqa: E402
+from jaxuav.training.program import load_scene  # noqa: E402
+from jaxuav.training.runner import TrainingDiverged, WriteFailed, fit, fit_seeds, resume_config  # noqa: E402
 
 FIELDS_HELP = f"""config fields (PATH  type  S: static, shapes the program / D: dynamic, a number it reads  = default  meaning):
 {C.help_text()}
@@ -160,7 +164,8 @@ def main(argv=None) -> int:
         # One progress display: the first seed's (the others train in the same chunks).
         progress = _Progress(cfg, args.no_progress if SH.is_writer() else None)
         common = dict(resume=args.resume, time_limit_s=limit, total_steps=args.steps if args.resume else None,
-                      scene=scene, say=lambda line: say(line, flush=True), wandb=args.wandb, devices=parallel.devices)
+                      scene=scene, say=lambda line: say(line, flush=True), wandb=args.wandb, devices=parallel.devices,
+                      started=STARTED)
         try:
             if len(runs) == 1:
                 results = [fit(cfg, out, progress=progress, **common)]
@@ -291,8 +296,13 @@ def _convergence_line(out: pathlib.Path, num_drones: int, rows: list[dict]) -> s
     else:
         trained = f"training return not settled on a plateau over {len(episodes):,} episodes (window {window})"
     e = plots.convergence(rows)
-    evaluated = (f"eval success >= 0.9 first at env step {e['env_steps']:,}, {e['wall_s']:.0f} s" if e is not None
-                 else "eval success never reached 0.9")
+    if e is None:
+        evaluated = "eval success never reached 0.9"
+    else:
+        # The start-ups of the calls that led there, which `wall_s` leaves out (runner.fit).
+        startup = sum(r.get("time/startup_s", 0.0) for r in rows if r["env_steps"] <= e["env_steps"])
+        evaluated = (f"eval success >= 0.9 first at env step {e['env_steps']:,}, {e['wall_s']:.0f} s of training "
+                     f"after {startup:.0f} s of start-up")
     return f"convergence: {trained}; {evaluated}"
 
 

@@ -177,8 +177,14 @@ def test_train_py_closes_with_both_convergences(tmp_path):
                                                        "episodes (window 100); eval success never reached 0.9")
     step = np.r_[np.zeros(300), np.full(700, 50.0)]
     logs.write_rows(tmp_path / logs.EPISODES, [{"episode": i, "chunk": 0, **r} for i, r in enumerate(_rows(step))])
-    rows = [{"chunk": 0, "env_steps": 4000, "wall_s": 10.0, "chunk/episodes": 500.0, "eval/success_rate": 0.5},
-            {"chunk": 1, "env_steps": 8000, "wall_s": 21.4, "chunk/episodes": 500.0, "eval/success_rate": 0.95}]
+    # Three calls (a start, two resumes) whose start-ups `wall_s` leaves out: the two before
+    # the 90% evaluation count, 30.2 + 12.6 s; the third's came after it.
+    rows = [{"chunk": 0, "env_steps": 4000, "wall_s": 10.0, "chunk/episodes": 500.0, "eval/success_rate": 0.5,
+             "time/startup_s": 30.2},
+            {"chunk": 1, "env_steps": 8000, "wall_s": 21.4, "chunk/episodes": 500.0, "eval/success_rate": 0.95,
+             "time/startup_s": 12.6},
+            {"chunk": 2, "env_steps": 12000, "wall_s": 30.0, "chunk/episodes": 0.0, "eval/success_rate": 1.0,
+             "time/startup_s": 7.0}]
     assert cli._convergence_line(tmp_path, 16, rows) == (
         "convergence: training return on its plateau (50.0 +- 5.0) from episode 390 of 1,000 (env step 3,900); "
-        "eval success >= 0.9 first at env step 8,000, 21 s")
+        "eval success >= 0.9 first at env step 8,000, 21 s of training after 43 s of start-up")

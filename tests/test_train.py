@@ -94,7 +94,10 @@ def test_resume_reproduces_uninterrupted_run(tmp_path, monkeypatch, case):
 @pytest.mark.slow
 def test_time_limit_stops_at_a_checkpoint_and_resume_finishes_the_same_run(tmp_path):
     cfg = probe_cfg()
-    _, full = runner.fit(cfg, tmp_path / "full", env=OneStep())
+    # A caller that started 100 s ago: its start-up counts from then, on the call's first row.
+    _, full = runner.fit(cfg, tmp_path / "full", env=OneStep(), started=time.perf_counter() - 100.0)
+    assert ["time/startup_s" in r for r in full] == ["time/init_s" in r for r in full] == [True, False, False, False]
+    assert full[0]["time/startup_s"] >= 100.0 + full[0]["time/init_s"] and full[0]["time/init_s"] > 0
     # Each row's rate covers the wall-clock since the row before (its evaluation and
     # checkpoint too), and the chunk's and the evaluation's own seconds fit inside it.
     walls = [0.0] + [r["wall_s"] for r in full]
@@ -109,6 +112,8 @@ def test_time_limit_stops_at_a_checkpoint_and_resume_finishes_the_same_run(tmp_p
     _, resumed = runner.fit(cfg, tmp_path / "cut", resume=True, env=OneStep())
     assert [r["chunk"] for r in resumed] == [0, 1, 2, 3]
     assert resumed[1]["wall_s"] >= resumed[0]["wall_s"]  # the run's time over both calls
+    assert ["time/startup_s" in r for r in resumed] == [True, True, False, False]  # each call's own
+    assert resumed[1]["time/startup_s"] < 100.0  # counted from the call's start by default
 
     def without(rows, extra):
         # "best" says whether a save beat the run's earlier ones, and the cut run saved once more

@@ -122,7 +122,8 @@ def demos_line(demos, demo_batch: int, batch: int) -> str:
 
 def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None = None, env: Env | None = None,
         time_limit_s: float | None = None, total_steps: int | None = None, scene=None,
-        say: Callable[[str], None] | None = None, wandb: str | None = None, devices: int = 0):
+        say: Callable[[str], None] | None = None, wandb: str | None = None, devices: int = 0,
+        started: float | None = None):
     """Train `cfg` into run directory `out` (config.json, metrics.jsonl, episodes.jsonl,
     checkpoints, curves.png).
 
@@ -135,7 +136,11 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
     invocations, up to the end of the row's evaluation; `env_steps_per_s` is the chunk's env steps
     over the wall-clock since the previous row (its evaluation, checkpoint and logging
     included; the first chunk's includes the compile). `time/chunk_s` and `time/eval_s` are
-    the training chunk's and the evaluation's own seconds, for where the time goes.
+    the training chunk's and the evaluation's own seconds, for where the time goes; the first
+    row of each call also has `time/startup_s`, the seconds from `started` (a
+    `time.perf_counter()` reading of the caller's start, by default this call's) to the first
+    chunk's dispatch, which `wall_s` leaves out, and `time/init_s`, `Trainer.init`'s share of
+    them (its compile, and the expert's episodes with `demos`).
 
     Training stops early, with an evaluation and a checkpoint at the chunk where it stops and
     `stopped` in that chunk's row, at the first chunk that ends `time_limit_s` seconds into
@@ -163,13 +168,13 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
     decisions to stop are process 0's. Their rows lack `best`, which only the writer knows.
     """
     return fit_seeds([cfg], [out], resume, None if progress is None else [progress], env, time_limit_s,
-                     total_steps, scene, say, wandb, devices)[0]
+                     total_steps, scene, say, wandb, devices, started)[0]
 
 
 def fit_seeds(cfgs: list[TrainConfig], outs: list, resume: bool = False, progress: list | None = None,
               env: Env | None = None, time_limit_s: float | None = None, total_steps: int | None = None,
               scene=None, say: Callable[[str], None] | None = None, wandb: str | None = None,
-              devices: int = 0) -> list[tuple]:
+              devices: int = 0, started: float | None = None) -> list[tuple]:
     """`fit` of runs that differ in their seed alone, every chunk of all of them one program
     (`Trainer.run_chunks`: the TrainStates stacked along a seed axis, on one device), so that
     a row of seeds costs about one run where the device has room. Each run keeps its own
@@ -177,6 +182,7 @@ def fit_seeds(cfgs: list[TrainConfig], outs: list, resume: bool = False, progres
     one compiled evaluation) and computes what its own `fit` would. The runs start, or resume,
     at the same chunk, and stop together (the time limit and an interrupt are shared).
     Returns `fit`'s (state, rows) for each, in order; `progress[i]` follows run i."""
+    started = time.perf_counter() if started is None else started
     outs = [pathlib.Path(o) for o in outs]
     if len(cfgs) != len(outs) or not outs:
         raise ValueError(f"fit_seeds: {len(cfgs)} configs for {len(outs)} run directories")
@@ -212,7 +218,7 @@ def fit_seeds(cfgs: list[TrainConfig], outs: list, resume: bool = False, progres
     progress = list(progress) if progress is not None else [None] * len(outs)
     runs = [_run(c, out, resume, start, scene_text, trainer, eval_scenes, evaluate_scenes, prog, say, wandb)
             for (c, start, _, _), out, prog in zip(plans, outs, progress)]
-    return _drive(runs, trainer, time_limit_s)
+    return _drive(runs, trainer, time_limit_s, started, say)
 
 
 def _check_seeds(plans: list, outs: list[pathlib.Path]) -> None:
@@ -238,10 +244,11 @@ def _check_seeds(plans: list, outs: list[pathlib.Path]) -> None:
             raise ValueError(f"{out}: its scene differs from {outs[0]}'s")
 
 
-def _drive(runs: list, trainer, time_limit_s: float | None) -> list[tuple]:
+def _drive(runs: list, trainer, time_limit_s: float | None, started: float, say) -> list[tuple]:
     """Each `_run` generator sets its run up and hands back its state before every chunk; the
     chunk runs for all of them at once (one state: `run_chunk`; several: stacked along a seed
-    axis through `run_chunks`), and each gets its own slice back with the stop decision."""
+    axis through `run_chunks`), and each gets its own slice back with the stop decision and
+    the start-up's seconds (`started` to the first chunk)."""
     done = {}
     try:
         states = []
@@ -255,6 +262,9 @@ def _drive(runs: list, trainer, time_limit_s: float | None) -> list[tuple]:
                 raise ValueError("seeds of one program have different chunks left")
             return [done[i] for i in range(len(runs))]
         t0 = time.perf_counter()
+        startup = t0 - started
+        if say is not None:
+            say(f"started in {startup:.1f} s; running the first chunk")
         with _interruptible() as interrupt:
             while True:
                 if len(runs) == 1:
@@ -270,7 +280,7 @@ def _drive(runs: list, trainer, time_limit_s: float | None) -> list[tuple]:
                 states = []
                 for i, (run, (ts, m)) in enumerate(zip(runs, outs)):
                     try:
-                        states.append(run.send((ts, m, stopped)))
+                        states.append(run.send((ts, m, stopped, startup)))
                     except StopIteration as e:
                         done[i] = e.value
                 if done:
@@ -283,8 +293,8 @@ def _drive(runs: list, trainer, time_limit_s: float | None) -> list[tuple]:
 def _run(cfg: TrainConfig, out: pathlib.Path, resume: bool, start_chunk: int, scene_text, trainer, eval_scenes,
          evaluate_scenes, progress, say, wandb):
     """One run's side of `fit` as a generator: it sets the run directory up, yields its state
-    before each chunk and is sent (state, metrics, stopped) after it; it returns
-    (state, rows). `_drive` runs the chunks."""
+    before each chunk and is sent (state, metrics, stopped, start-up seconds) after it; it
+    returns (state, rows). `_drive` runs the chunks."""
     writer = SH.is_writer()
     created = _missing(out / "checkpoints") if writer else None
     lock = None
@@ -303,7 +313,9 @@ def _run(cfg: TrainConfig, out: pathlib.Path, resume: bool, start_chunk: int, sc
     try:
         started = False
         key = jax.random.PRNGKey(cfg.seed)
-        ts = trainer.init(key)
+        t_init = time.perf_counter()
+        ts = jax.block_until_ready(trainer.init(key))
+        init_s = time.perf_counter() - t_init
         enc = getattr(trainer.eval_env, "encoder", None)
         if enc is not None and say is not None:
             say(f"encoder: {enc.source}, frozen; the agent reads its {enc.latent}-value latent of each "
@@ -381,7 +393,7 @@ def _run(cfg: TrainConfig, out: pathlib.Path, resume: bool, start_chunk: int, sc
         try:
             for c in range(start_chunk, n_chunks):
                 t_chunk = time.perf_counter()
-                ts, m, stopped = yield ts
+                ts, m, stopped, startup = yield ts
                 m = jax.device_get(m)
                 episode_log = m.pop(EPISODE_LOG)
                 ended, dropped = EL.host_rows(episode_log) if writer else ([], 0)  # only the writer keeps them
@@ -392,6 +404,8 @@ def _run(cfg: TrainConfig, out: pathlib.Path, resume: bool, start_chunk: int, sc
                 env_steps = int(ts.env_steps)
                 now = time.perf_counter()
                 row = {"chunk": c, "env_steps": env_steps, **m, "time/chunk_s": now - t_chunk}
+                if c == start_chunk:
+                    row.update({"time/startup_s": startup, "time/init_s": init_s})
                 if dropped:  # never with the log's derived capacity; said, not hidden
                     row["chunk/episodes_dropped"] = float(dropped)
                     print(f"warning: chunk {c}: {dropped} of its {dropped + len(ended)} episodes did not fit "
