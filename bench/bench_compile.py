@@ -10,9 +10,10 @@
 
 A cold `python train.py` waits for `init`, `run_chunk` and `evaluate` to compile before it
 learns anything; on the GPU that was most of the first chunk (157 s of a 273 s run to 90%
-success; docs/results.md, "Compile times"). For each agent this times, separately: tracing
-and lowering to StableHLO, XLA's compile, and then `--chunks` runs of the compiled chunk and
-one evaluation, so a compiler flag's saving can be weighed against what it costs at run time.
+success; docs/results.md, "Compile times"). For each agent this times, separately: `init`'s
+lowering, compile and run (with `demos`, the expert's flight), the chunk's and the
+evaluation's tracing and lowering to StableHLO and XLA's compile, and then `--chunks` runs of
+the compiled chunk and one evaluation, so a compiler flag's saving can be weighed against what it costs at run time.
 The MLP agent, same env and sizes, is the baseline in the same run (the difference is the
 GTrXL); the GTrXL is compiled with its layers unrolled (the default) and scanned unless
 `--layouts` names one. With `JAX_COMPILATION_CACHE_DIR` set and warm, "compile" is the
@@ -68,7 +69,11 @@ def measure(agent: str, layout: str | None, args) -> dict:
     if args.memory_only:  # abstract shapes: nothing is allocated or run
         ts = jax.eval_shape(tr.init, key)
     else:
-        ts, row["init_s"] = _timed(lambda: tr.init(key))  # compile included: init is run once
+        # init's own compile apart from its run (the reset, and with `demos` the expert's flight)
+        lowered_i, row["init_lower_s"] = _timed(lambda: tr.init.lower(key))
+        init, row["init_compile_s"] = _timed(lambda: lowered_i.compile())
+        ts, row["init_run_s"] = _timed(lambda: init(key))
+        row["init_s"] = round(row["init_lower_s"] + row["init_compile_s"] + row["init_run_s"], 2)
     # The compiled chunk holds the learning branch whether or not the timed chunks take it
     # (it waits for random_steps and a full window in the replay): compile times do not
     # depend on it, run times do (learning_fraction_last_chunk says which was timed).
