@@ -6,6 +6,7 @@ nesting is written down once, in `training.program`.
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import dataclasses
 import fcntl
@@ -265,6 +266,7 @@ def _drive(runs: list, trainer, time_limit_s: float | None, started: float, say)
         startup = t0 - started
         if say is not None:
             say(f"started in {startup:.1f} s; running the first chunk")
+        evaluation = _compile_ahead(trainer.evaluate, states[0].actor, _eval_key(trainer.config, 0))
         with _interruptible() as interrupt:
             while True:
                 if len(runs) == 1:
@@ -273,6 +275,9 @@ def _drive(runs: list, trainer, time_limit_s: float | None, started: float, say)
                     ts, m = trainer.run_chunks(jax.tree.map(lambda *x: jnp.stack(x), *states))
                     outs = [jax.tree.map(lambda x, i=i: x[i], (ts, m)) for i in range(len(runs))]
                 jax.block_until_ready([m for _, m in outs])  # the chunk's end, not its dispatch, meets the limit
+                if evaluation is not None:  # compiled before any run evaluates, so never twice
+                    evaluation.result()
+                    evaluation = None
                 now = time.perf_counter()
                 stopped = ("time_limit" if time_limit_s is not None and now - t0 >= time_limit_s
                            else "interrupt" if interrupt.requested else None)
@@ -288,6 +293,22 @@ def _drive(runs: list, trainer, time_limit_s: float | None, started: float, say)
     finally:
         for run in runs:
             run.close()
+
+
+def _compile_ahead(jitted, *args) -> concurrent.futures.Future | None:
+    """`jitted` lowered for `args` here and compiled on a thread of its own: XLA's compile runs
+    outside the GIL, so the evaluation's program compiles while the first chunk's compiles and
+    runs, where it used to wait for the first evaluation. A later call of `jitted` on
+    arguments of the same types and placement finds the executable in jit's cache. A function
+    that is not jitted (a wrapper of one) compiles at its first call: None."""
+    if not hasattr(jitted, "lower"):
+        return None
+    lowered = jitted.lower(*args)
+    pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="jaxuav-compile")
+    try:
+        return pool.submit(lowered.compile)
+    finally:
+        pool.shutdown(wait=False)
 
 
 def _run(cfg: TrainConfig, out: pathlib.Path, resume: bool, start_chunk: int, scene_text, trainer, eval_scenes,
