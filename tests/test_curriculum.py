@@ -92,12 +92,17 @@ def test_the_curriculum_needs_a_pool_and_sane_rates(pool_world):
         C.override(C.preset("cpu"), ["curriculum.min_episodes=0"])
 
 
+def _pool_scene(tmp_path):
+    """POOL_SCENE as a file, for the configs that name their scene by path."""
+    path = tmp_path / "pool.toml"
+    path.write_text(POOL_SCENE)
+    return path
+
+
 def _every_chunk_promotes(tmp_path, *sets):
     """The cpu preset on POOL_SCENE with 3-step episodes, 6-iteration chunks of 8 drones, no
     learning, and promote_at 0: every chunk that judges an episode promotes."""
-    path = tmp_path / "pool.toml"
-    path.write_text(POOL_SCENE)
-    return C.override(C.preset("cpu"), [f"scene={path}", "num_drones=8", "iters_per_chunk=6", "random_steps=48",
+    return C.override(C.preset("cpu"), [f"scene={_pool_scene(tmp_path)}", "num_drones=8", "iters_per_chunk=6", "random_steps=48",
                                         "env.max_steps=3", "env.spread_starts=0", "demos=0", "curriculum.on=true",
                                         "curriculum.promote_at=0", "curriculum.min_episodes=1", "sac.batch_size=8",
                                         "replay_size=512", "sac.grad_updates_per_step=0", *sets])
@@ -163,9 +168,7 @@ def test_a_resumed_run_goes_on_from_the_level_its_checkpoint_kept(tmp_path):
 
 def test_ppo_carries_and_reports_the_level_too(tmp_path):
     """PPO's program (traced, not compiled): the level in each drone's state and in the row."""
-    path = tmp_path / "pool.toml"
-    path.write_text(POOL_SCENE)
-    tr = T.make_train(C.override(C.preset("cpu_ppo"), [f"scene={path}", "curriculum.on=true"]))
+    tr = T.make_train(C.override(C.preset("cpu_ppo"), [f"scene={_pool_scene(tmp_path)}", "curriculum.on=true"]))
     ts = jax.eval_shape(tr.init, jax.random.PRNGKey(0))
     nxt, m = jax.eval_shape(tr.run_chunk, ts)
     assert ts.env.info["most_obstacles"].shape == (tr.config.num_drones,) == nxt.env.info["most_obstacles"].shape
