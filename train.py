@@ -22,7 +22,9 @@ from __future__ import annotations
 
 import time
 
-STARTED = time.perf_counter()  # before the imports: the start-up a user waits through includes them
+# Before the imports: the start-up a command waits through includes them. The first `main`
+# of the process takes it; a later one (a notebook's, a test's) counts from its own call.
+_IMPORTED = [time.perf_counter()]
 
 import argparse  # noqa: E402
 import pathlib  # noqa: E402
@@ -90,6 +92,7 @@ def parse(argv=None):
 
 
 def main(argv=None) -> int:
+    started = _IMPORTED.pop() if _IMPORTED else time.perf_counter()
     args = parse(argv)
     compile_cache.enable()
     out = None
@@ -165,7 +168,7 @@ def main(argv=None) -> int:
         progress = _Progress(cfg, args.no_progress if SH.is_writer() else None)
         common = dict(resume=args.resume, time_limit_s=limit, total_steps=args.steps if args.resume else None,
                       scene=scene, say=lambda line: say(line, flush=True), wandb=args.wandb, devices=parallel.devices,
-                      started=STARTED)
+                      started=started)
         try:
             if len(runs) == 1:
                 results = [fit(cfg, out, progress=progress, **common)]
@@ -299,10 +302,11 @@ def _convergence_line(out: pathlib.Path, num_drones: int, rows: list[dict]) -> s
     if e is None:
         evaluated = "eval success never reached 0.9"
     else:
-        # The start-ups of the calls that led there, which `wall_s` leaves out (runner.fit).
-        startup = sum(r.get("time/startup_s", 0.0) for r in rows if r["env_steps"] <= e["env_steps"])
-        evaluated = (f"eval success >= 0.9 first at env step {e['env_steps']:,}, {e['wall_s']:.0f} s of training "
-                     f"after {startup:.0f} s of start-up")
+        # The start-ups of the calls that led there, which `wall_s` leaves out (runner.fit);
+        # rows recorded before they were kept have none.
+        startups = [r["time/startup_s"] for r in rows if r["env_steps"] <= e["env_steps"] and "time/startup_s" in r]
+        evaluated = (f"eval success >= 0.9 first at env step {e['env_steps']:,}, {e['wall_s']:.0f} s"
+                     + (f" of training after {sum(startups):.0f} s of start-up" if startups else ""))
     return f"convergence: {trained}; {evaluated}"
 
 

@@ -188,3 +188,6 @@ def test_train_py_closes_with_both_convergences(tmp_path):
     assert cli._convergence_line(tmp_path, 16, rows) == (
         "convergence: training return on its plateau (50.0 +- 5.0) from episode 390 of 1,000 (env step 3,900); "
         "eval success >= 0.9 first at env step 8,000, 21 s of training after 43 s of start-up")
+    # Rows recorded before start-ups were: the time to 90% alone.
+    old = [{k: v for k, v in r.items() if k != "time/startup_s"} for r in rows]
+    assert cli._convergence_line(tmp_path, 16, old).endswith("eval success >= 0.9 first at env step 8,000, 21 s")

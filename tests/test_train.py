@@ -100,7 +100,7 @@ def test_the_evaluation_compiles_once_beside_the_first_chunk(tmp_path, caplog):
         _, rows = runner.fit(probe_cfg(), tmp_path / "run", env=OneStep())
     assert ["eval/return" in r for r in rows] == [False, True, False, True]
     compiles = [r.threadName for r in caplog.records if "Finished XLA compilation of jit(evaluate)" in r.getMessage()]
-    assert compiles == ["jaxuav-compile_0"]  # once, and on the compile thread, not at the first evaluation
+    assert compiles == ["jaxuav-compile"]  # once, and on the compile thread, not at the first evaluation
 
 
 @pytest.mark.slow

@@ -249,7 +249,7 @@ def _drive(runs: list, trainer, time_limit_s: float | None, started: float, say)
     """Each `_run` generator sets its run up and hands back its state before every chunk; the
     chunk runs for all of them at once (one state: `run_chunk`; several: stacked along a seed
     axis through `run_chunks`), and each gets its own slice back with the stop decision and
-    the start-up's seconds (`started` to the first chunk)."""
+    the runs' shared `_First`."""
     done = {}
     try:
         states = []
@@ -262,11 +262,11 @@ def _drive(runs: list, trainer, time_limit_s: float | None, started: float, say)
             if len(done) < len(runs):
                 raise ValueError("seeds of one program have different chunks left")
             return [done[i] for i in range(len(runs))]
-        t0 = time.perf_counter()
-        startup = t0 - started
-        if say is not None:
-            say(f"started in {startup:.1f} s; running the first chunk")
         evaluation = _compile_ahead(trainer.evaluate, states[0].actor, _eval_key(trainer.config, 0))
+        t0 = time.perf_counter()
+        first = _First(t0, t0 - started, evaluation)
+        if say is not None:
+            say(f"started in {first.startup:.1f} s; running the first chunk")
         with _interruptible() as interrupt:
             while True:
                 if len(runs) == 1:
@@ -275,9 +275,6 @@ def _drive(runs: list, trainer, time_limit_s: float | None, started: float, say)
                     ts, m = trainer.run_chunks(jax.tree.map(lambda *x: jnp.stack(x), *states))
                     outs = [jax.tree.map(lambda x, i=i: x[i], (ts, m)) for i in range(len(runs))]
                 jax.block_until_ready([m for _, m in outs])  # the chunk's end, not its dispatch, meets the limit
-                if evaluation is not None:  # compiled before any run evaluates, so never twice
-                    evaluation.result()
-                    evaluation = None
                 now = time.perf_counter()
                 stopped = ("time_limit" if time_limit_s is not None and now - t0 >= time_limit_s
                            else "interrupt" if interrupt.requested else None)
@@ -285,7 +282,7 @@ def _drive(runs: list, trainer, time_limit_s: float | None, started: float, say)
                 states = []
                 for i, (run, (ts, m)) in enumerate(zip(runs, outs)):
                     try:
-                        states.append(run.send((ts, m, stopped, startup)))
+                        states.append(run.send((ts, m, stopped, first)))
                     except StopIteration as e:
                         done[i] = e.value
                 if done:
@@ -295,27 +292,57 @@ def _drive(runs: list, trainer, time_limit_s: float | None, started: float, say)
             run.close()
 
 
+@dataclasses.dataclass(frozen=True)
+class _First:
+    """What every run of one `_drive` learns with its first chunk: when the chunk was
+    dispatched (`time.perf_counter()`, where each run's `wall_s` starts), the start-up's
+    seconds before it, and the evaluation's compile (`_compile_ahead`)."""
+
+    t: float
+    startup: float
+    evaluation: concurrent.futures.Future | None
+
+
 def _compile_ahead(jitted, *args) -> concurrent.futures.Future | None:
     """`jitted` lowered for `args` here and compiled on a thread of its own: XLA's compile runs
     outside the GIL, so the evaluation's program compiles while the first chunk's compiles and
     runs, where it used to wait for the first evaluation. A later call of `jitted` on
     arguments of the same types and placement finds the executable in jit's cache. A function
-    that is not jitted (a wrapper of one) compiles at its first call: None."""
+    that is not jitted (a wrapper of one) compiles at its first call: None. The thread is a
+    daemon, so a run that fails before its first evaluation exits without waiting for it."""
     if not hasattr(jitted, "lower"):
         return None
     lowered = jitted.lower(*args)
-    pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="jaxuav-compile")
+    future = concurrent.futures.Future()
+
+    def compile_():
+        try:
+            future.set_result(lowered.compile())
+        except BaseException as e:  # handed to the first evaluation, which then compiles itself
+            future.set_exception(e)
+
+    threading.Thread(target=compile_, name="jaxuav-compile", daemon=True).start()
+    return future
+
+
+def _await_compile(future: concurrent.futures.Future | None) -> None:
+    """Wait for `_compile_ahead`'s compile before the first evaluation, so jit's cache holds
+    it; where it failed (a card short of memory while the chunk ran), the evaluation compiles
+    at its call as it would have without it."""
+    if future is None:
+        return
     try:
-        return pool.submit(lowered.compile)
-    finally:
-        pool.shutdown(wait=False)
+        future.result()
+    except Exception as e:
+        print(f"warning: compiling the evaluation beside the first chunk failed ({type(e).__name__}: "
+              f"{str(e)[:200]}); it compiles now", file=sys.stderr)
 
 
 def _run(cfg: TrainConfig, out: pathlib.Path, resume: bool, start_chunk: int, scene_text, trainer, eval_scenes,
          evaluate_scenes, progress, say, wandb):
     """One run's side of `fit` as a generator: it sets the run directory up, yields its state
-    before each chunk and is sent (state, metrics, stopped, start-up seconds) after it; it
-    returns (state, rows). `_drive` runs the chunks."""
+    before each chunk and is sent (state, metrics, stopped, `_First`) after it; it returns
+    (state, rows). `_drive` runs the chunks."""
     writer = SH.is_writer()
     created = _missing(out / "checkpoints") if writer else None
     lock = None
@@ -410,11 +437,16 @@ def _run(cfg: TrainConfig, out: pathlib.Path, resume: bool, start_chunk: int, sc
             print(f"warning: {episodes_path} holds {len(episodes)} episodes of the {next_episode} that "
                   f"{metrics_path.name} counts before chunk {start_chunk}; its rows go on from episode "
                   f"{next_episode}", file=sys.stderr)
-        t0 = t_prev = time.perf_counter()
+        ahead = None  # the evaluation's compile, until the first evaluation has waited for it
         try:
             for c in range(start_chunk, n_chunks):
                 t_chunk = time.perf_counter()
-                ts, m, stopped, startup = yield ts
+                ts, m, stopped, first = yield ts
+                if c == start_chunk:
+                    # From the first chunk's dispatch: the seeds' set-ups, one after another, are
+                    # the start-up's, not the first seed's training time.
+                    t0 = t_prev = t_chunk = first.t
+                    ahead = first.evaluation
                 m = jax.device_get(m)
                 episode_log = m.pop(EPISODE_LOG)
                 ended, dropped = EL.host_rows(episode_log) if writer else ([], 0)  # only the writer keeps them
@@ -426,7 +458,7 @@ def _run(cfg: TrainConfig, out: pathlib.Path, resume: bool, start_chunk: int, sc
                 now = time.perf_counter()
                 row = {"chunk": c, "env_steps": env_steps, **m, "time/chunk_s": now - t_chunk}
                 if c == start_chunk:
-                    row.update({"time/startup_s": startup, "time/init_s": init_s})
+                    row.update({"time/startup_s": first.startup, "time/init_s": init_s})
                 if dropped:  # never with the log's derived capacity; said, not hidden
                     row["chunk/episodes_dropped"] = float(dropped)
                     print(f"warning: chunk {c}: {dropped} of its {dropped + len(ended)} episodes did not fit "
@@ -434,6 +466,8 @@ def _run(cfg: TrainConfig, out: pathlib.Path, resume: bool, start_chunk: int, sc
                           "them", file=sys.stderr)
                 meta = frame = None
                 if (c + 1) % cfg.eval_every == 0 or c == n_chunks - 1 or stopped:
+                    _await_compile(ahead)
+                    ahead = None
                     e = dict(jax.device_get(trainer.evaluate(ts.actor, _eval_key(cfg, c))))
                     frame = e.pop(EVAL_FRAME, None)
                     e = {k: float(v) for k, v in e.items()}
