@@ -10,10 +10,11 @@
 
 A cold `python train.py` waits for `init`, `run_chunk` and `evaluate` to compile before it
 learns anything; on the GPU that was most of the first chunk (157 s of a 273 s run to 90%
-success; docs/results.md, "Compile times"). For each agent this times, separately: `init`'s
-lowering, compile and run (with `demos`, the expert's flight), the chunk's and the
-evaluation's tracing and lowering to StableHLO and XLA's compile, and then `--chunks` runs of
-the compiled chunk and one evaluation, so a compiler flag's saving can be weighed against what it costs at run time.
+success; docs/results.md, "Compile times"). For each agent this times, separately:
+`init`'s lowering, compile and run (with `demos`, the expert's flight), the chunk's and
+the evaluation's tracing and lowering to StableHLO and XLA's compile, and then `--chunks`
+runs of the compiled chunk and one evaluation, so a compiler flag's saving can be weighed
+against what it costs at run time.
 The MLP agent, same env and sizes, is the baseline in the same run (the difference is the
 GTrXL); the GTrXL is compiled with its layers unrolled (the default) and scanned unless
 `--layouts` names one. With `JAX_COMPILATION_CACHE_DIR` set and warm, "compile" is the

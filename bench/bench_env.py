@@ -86,20 +86,26 @@ def env_program(env, n, steps):
     return reset, run
 
 
-def env_call(env, n, steps):
-    """(call, decision steps): one blocking call of jit(scan(vmap(AutoReset(env).step))) for
-    n drones, compiled by a first call here, and the decision steps it takes."""
+def _env_started(env, n, steps):
+    """jit(scan(vmap(AutoReset(env).step))) for n drones, and its first state."""
     reset, run = env_program(env, n, steps)
-    s = reset(jax.random.split(jax.random.PRNGKey(0), n))
+    return run, reset(jax.random.split(jax.random.PRNGKey(0), n))
+
+
+def env_call(env, n, steps):
+    """(call, decision steps): one blocking call of `_env_started`'s program, compiled by a
+    first call here, and the decision steps it takes."""
+    run, s = _env_started(env, n, steps)
     call = lambda: jax.block_until_ready(run(s))  # noqa: E731
     call()
     return call, n * steps
 
 
 def env_rate(env, n, steps, reps):
-    """Decision steps/s of jit(scan(vmap(AutoReset(env).step))) for n drones."""
-    call, work = env_call(env, n, steps)
-    return work / timeit(lambda _: call(), None, reps)
+    """Decision steps/s of jit(scan(vmap(AutoReset(env).step))) for n drones, over `reps`
+    calls dispatched back to back."""
+    run, s = _env_started(env, n, steps)
+    return n * steps / timeit(run, s, reps)
 
 
 def interleaved(a, b, reps):
