@@ -102,10 +102,10 @@ def _pool_scene(tmp_path):
 def _every_chunk_promotes(tmp_path, *sets):
     """The cpu preset on POOL_SCENE with 3-step episodes, 6-iteration chunks of 8 drones, no
     learning, and promote_at 0: every chunk that judges an episode promotes."""
-    return C.override(C.preset("cpu"), [f"scene={_pool_scene(tmp_path)}", "num_drones=8", "iters_per_chunk=6", "random_steps=48",
-                                        "env.max_steps=3", "env.spread_starts=0", "demos=0", "curriculum.on=true",
-                                        "curriculum.promote_at=0", "curriculum.min_episodes=1", "sac.batch_size=8",
-                                        "replay_size=512", "sac.grad_updates_per_step=0", *sets])
+    return C.override(C.preset("cpu"), [f"scene={_pool_scene(tmp_path)}", "num_drones=8", "iters_per_chunk=6",
+                                        "random_steps=48", "env.max_steps=3", "env.spread_starts=0", "demos=0",
+                                        "curriculum.on=true", "curriculum.promote_at=0", "curriculum.min_episodes=1",
+                                        "sac.batch_size=8", "replay_size=512", "sac.grad_updates_per_step=0", *sets])
 
 
 # (chunk/episodes, curriculum/judged, curriculum/most_obstacles) of `_every_chunk_promotes`'
