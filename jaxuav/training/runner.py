@@ -140,8 +140,9 @@ def fit(cfg: TrainConfig, out, resume: bool = False, progress: Callable | None =
     the training chunk's and the evaluation's own seconds, for where the time goes; the first
     row of each call also has `time/startup_s`, the seconds from `started` (a
     `time.perf_counter()` reading of the caller's start, by default this call's) to the first
-    chunk's dispatch, which `wall_s` leaves out, and `time/init_s`, `Trainer.init`'s share of
-    them (its compile, and the expert's episodes with `demos`).
+    chunk's dispatch (the evaluation's lowering included), which `wall_s` leaves out, and
+    `time/init_s`, `Trainer.init`'s share of them (its compile, and the expert's episodes
+    with `demos`).
 
     Training stops early, with an evaluation and a checkpoint at the chunk where it stops and
     `stopped` in that chunk's row, at the first chunk that ends `time_limit_s` seconds into
