@@ -108,8 +108,9 @@ def _every_chunk_promotes(tmp_path, *sets):
                                         "sac.batch_size=8", "replay_size=512", "sac.grad_updates_per_step=0", *sets])
 
 
-# (chunk/episodes, curriculum/judged, curriculum/most_obstacles) of `_every_chunk_promotes`'
-# first four chunks (test_a_training_program_raises_its_level_chunk_by_chunk derives them).
+# The ROW_KEYS of `_every_chunk_promotes`' first four chunks
+# (test_a_training_program_raises_its_level_chunk_by_chunk derives them).
+ROW_KEYS = ("chunk/episodes", "curriculum/judged", "curriculum/most_obstacles")
 ROWS = [(8, 8, 2), (16, 8, 3), (8, 0, 3), (16, 16, 4)]
 
 
@@ -138,7 +139,7 @@ def test_a_training_program_raises_its_level_chunk_by_chunk(tmp_path, pool_world
         assert counts(ts).max() <= before  # AutoReset drew under the chunk's own level
         if chunk == 0:  # its resets drew at level 1: the cap reached the resets after the first
             assert np.all(counts(ts) == 1)
-        rows.append(tuple(float(m[k]) for k in ("chunk/episodes", "curriculum/judged", "curriculum/most_obstacles")))
+        rows.append(tuple(float(m[k]) for k in ROW_KEYS))
     assert rows == ROWS
     assert counts(ts).max() >= 2
 
@@ -153,8 +154,7 @@ def test_a_resumed_run_goes_on_from_the_level_its_checkpoint_kept(tmp_path):
 
     cfg = _every_chunk_promotes(tmp_path, "total_steps=192", "eval_every=2", "eval_episodes=2")
 
-    rows = lambda got: [tuple(r[k] for k in ("chunk/episodes", "curriculum/judged", "curriculum/most_obstacles"))
-                        for r in got]
+    rows = lambda got: [tuple(r[k] for k in ROW_KEYS) for r in got]
 
     def stop_after_checkpoint(row, n):
         if row["chunk"] == 1:
