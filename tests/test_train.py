@@ -4,7 +4,6 @@ import dataclasses
 import gc
 import json
 import logging
-import os
 import pathlib
 import shutil
 import signal
@@ -138,27 +137,6 @@ def test_the_programs_compile_once_beside_one_another_and_nothing_compiles_while
         assert threads == {"init": ["MainThread"], "run_chunk": ["MainThread"], "evaluate": ["jaxuav-compile"]}
         assert len(futures) == 1 and runs == [[True]] * 4
         assert "time/compile_s" not in rows[0]
-
-
-def test_the_programs_compile_with_the_gpu_compile_split_unless_xla_flags_name_it(monkeypatch):
-    # Every program of a trainer is jitted with XLA's parallel GPU compile on
-    # (`program.compiler_options`), and a user's XLA_FLAGS that name the option keep theirs.
-    option = "xla_gpu_enable_llvm_module_compilation_parallelism"
-    flags = os.environ.get("XLA_FLAGS", "")
-    seen = []
-
-    def jit(fun, *a, original=jax.jit, **k):
-        seen.append(k.get("compiler_options"))
-        return original(fun, *a, **k)
-
-    monkeypatch.setattr(jax, "jit", jit)
-    T.make_train(probe_cfg(), env=OneStep())
-    assert seen == [{option: True}] * 4  # init, the chunk, the evaluation, the seeds' chunk
-    monkeypatch.setenv("XLA_FLAGS", f"{flags} --{option}=false")
-    assert T.compiler_options() == {}
-    seen.clear()
-    T.make_train(probe_cfg(), env=OneStep())
-    assert seen == [{}] * 4
 
 
 @pytest.mark.slow

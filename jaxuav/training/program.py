@@ -470,20 +470,6 @@ def make_train(config: TrainConfig, env: Env | None = None, devices: int = 0) ->
     return jitted_trainer(cfg, sizes, train_env, eval_env, nets, v_max, init, run_chunk, act, mesh, shardings)
 
 
-# XLA's GPU compile splits each program's LLVM module and compiles the parts on the host's
-# cores, where it would compile one module on one: the cold start of the camera default is
-# mostly these compiles (docs/results.md, "Compile times"). No effect on a CPU backend.
-# XLA_FLAGS that name the option win (`=false` turns it off).
-_PARALLEL_GPU_COMPILE = "xla_gpu_enable_llvm_module_compilation_parallelism"
-
-
-def compiler_options() -> dict:
-    """XLA's options for the training and evaluation programs (`jitted_trainer`)."""
-    if _PARALLEL_GPU_COMPILE in os.environ.get("XLA_FLAGS", ""):
-        return {}
-    return {_PARALLEL_GPU_COMPILE: True}
-
-
 def jitted_trainer(cfg: TrainConfig, sizes: Derived, env: Env, eval_env: Env, nets, v_max: float, init: Callable,
                    run_chunk: Callable, act: Callable, mesh, shardings) -> Trainer:
     """The Trainer of a learner's pure `init` and `run_chunk` (SAC's here, PPO's in
@@ -491,18 +477,16 @@ def jitted_trainer(cfg: TrainConfig, sizes: Derived, env: Env, eval_env: Env, ne
     chunk, the chunk's metrics replicated, and the evaluation's rollouts; and on one device
     `run_chunks`, run_chunk vmapped over seeds (its `lax.cond`s then compute both branches
     and select, so each seed's values are its own run's)."""
-    options = compiler_options()
     return Trainer(
         config=cfg, sizes=sizes, env=env, eval_env=eval_env, nets=nets, v_max=v_max,
-        init=jax.jit(init, out_shardings=shardings, compiler_options=options),
+        init=jax.jit(init, out_shardings=shardings),
         run_chunk=jax.jit(run_chunk, donate_argnums=0, in_shardings=(shardings,),
-                          out_shardings=(shardings, SH.replicated(mesh)), compiler_options=options),
-        evaluate=jax.jit(make_evaluate(cfg, nets, v_max, eval_env), compiler_options=options),
+                          out_shardings=(shardings, SH.replicated(mesh))),
+        evaluate=jax.jit(make_evaluate(cfg, nets, v_max, eval_env)),
         act=act,
         mesh=mesh,
         shardings=shardings,
-        run_chunks=(jax.jit(jax.vmap(run_chunk), donate_argnums=0, compiler_options=options)
-                    if mesh.size == 1 else None),
+        run_chunks=jax.jit(jax.vmap(run_chunk), donate_argnums=0) if mesh.size == 1 else None,
     )
 
 
@@ -560,8 +544,7 @@ def scene_evaluations(trainer: Trainer, scenes: dict[str, tuple]) -> Callable:
         if shapes != jax.tree.map(lambda x: x.shape, want):
             raise ValueError(f"eval_scenes: {name} gives observations {shapes}, the policy reads "
                              f"{jax.tree.map(lambda x: x.shape, want)}")
-        flights[name] = (jax.jit(make_evaluate(cfg, trainer.nets, trainer.v_max, env),
-                                 compiler_options=compiler_options()), len(parsed.obstacles))
+        flights[name] = (jax.jit(make_evaluate(cfg, trainer.nets, trainer.v_max, env)), len(parsed.obstacles))
     compiled = {}
 
     def evaluate(actor, key) -> dict:
