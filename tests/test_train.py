@@ -139,6 +139,32 @@ def test_the_programs_compile_once_beside_one_another_and_nothing_compiles_while
         assert "time/compile_s" not in rows[0]
 
 
+def test_each_program_traces_its_env_step_and_its_update_once(monkeypatch):
+    # Tracing is most of a warm start (the compiles come from the cache): the chunk's skipped
+    # update needs the update's metric shapes, a rollout's buffers its records' shapes, and
+    # each is read from the one trace, not from a second one.
+    steps, samples = [], []
+
+    class Counted(OneStep):
+        def step(self, state, action):
+            steps.append(1)
+            return super().step(state, action)
+
+    def sample(*a, original=T.R.sample_mixed, **k):
+        samples.append(1)
+        return original(*a, **k)
+
+    monkeypatch.setattr(T.R, "sample_mixed", sample)
+    tr = T.make_train(probe_cfg(), env=Counted())
+    state = jax.eval_shape(tr.init, jax.random.PRNGKey(0))
+    steps.clear()
+    tr.run_chunk.trace(state)
+    assert (len(steps), len(samples)) == (1, 1)
+    steps.clear()
+    tr.evaluate.trace(state.sac.actor, jax.random.PRNGKey(1))
+    assert len(steps) == 1
+
+
 @pytest.mark.slow
 def test_time_limit_stops_at_a_checkpoint_and_resume_finishes_the_same_run(tmp_path):
     cfg = probe_cfg()

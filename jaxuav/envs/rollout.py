@@ -56,7 +56,8 @@ def rollout(env, policy, key, episodes: int, max_steps: int, record: Callable | 
         held = jax.tree.map(lambda x, y: jnp.where(alive & (s2.done == 0), x, y), s2, s)
         return held, carry, s2, rec
 
-    step = jax.vmap(one)
+    # Jitted, the step is traced once for the records' shapes and the loop's body both.
+    step = jax.jit(jax.vmap(one))
     rec_shapes = jax.eval_shape(lambda: step(s0, carry0, jnp.ones(episodes, bool), jnp.ones(episodes, bool))[3])
     buffers0 = jax.tree.map(lambda x: jnp.zeros((max_steps,) + x.shape, x.dtype), rec_shapes)
 

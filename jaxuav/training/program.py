@@ -418,9 +418,12 @@ def make_train(config: TrainConfig, env: Env | None = None, devices: int = 0) ->
         filled = buf.size * n >= min(cfg.random_steps, sizes.replay_capacity * n)
         ready = (~exploring) & filled & R.can_sample(buf, length) & (cfg.sac.grad_updates_per_step > 0)
         if cfg.sac.grad_updates_per_step > 0:
-            shapes = jax.eval_shape(learn, ts.sac, buf, ts.demos, k_learn, bc_weight)[1]
+            # The skipped branch's zeros need the metrics' shapes: jitted, `learn` is traced
+            # once for both, where tracing it again costs seconds of every start-up.
+            learn_once = jax.jit(learn)
+            shapes = jax.eval_shape(learn_once, ts.sac, buf, ts.demos, k_learn, bc_weight)[1]
             skip = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
-            sac_state, losses = jax.lax.cond(ready, lambda: learn(ts.sac, buf, ts.demos, k_learn, bc_weight),
+            sac_state, losses = jax.lax.cond(ready, lambda: learn_once(ts.sac, buf, ts.demos, k_learn, bc_weight),
                                              lambda: (ts.sac, skip))
         else:
             sac_state, losses = ts.sac, {}
