@@ -293,3 +293,27 @@ def test_unrolled_layers_match_scanned(params):
     for a, b in zip(unrolled_out, scanned_out):
         np.testing.assert_allclose(a, b, atol=1e-6)
     assert float(np.abs(scanned_out[2] - memory.tokens).max()) > 1e-3  # the memory did move
+
+
+def test_unrolled_layers_are_traced_once_for_all_of_them(params, monkeypatch):
+    """The unrolled stack runs its layers through one jitted body: each path traces the layer
+    once, not num_layers times (tracing is most of a warm start), with the same numbers as
+    the layer applied by hand in a Python loop."""
+    calls = []
+
+    def counted(self, *a, original=gtrxl.GTrXLLayer.__call__):
+        calls.append(1)
+        return original(self, *a)
+
+    num_steps = 6
+    x, first = _tokens(jax.random.key(30), num_steps), _first(num_steps, resets=(3,))
+    monkeypatch.setattr(gtrxl.GTrXLLayer, "__call__", counted)
+    window = MODEL.apply(params, x, first)
+    assert CFG.num_layers == 4 and len(calls) == 1
+    layer = gtrxl.GTrXLLayer(CFG, MEM_LEN, FF_DIM)
+    allowed, dist = gtrxl.window_mask(first, MEM_LEN)
+    e = x.astype(jnp.float32)
+    for index in range(CFG.num_layers):
+        e = layer.apply({"params": jax.tree.map(lambda leaf: leaf[index], params["params"]["layers"])},
+                        e, e, allowed, dist)
+    np.testing.assert_allclose(window, e, atol=1e-6)

@@ -314,7 +314,14 @@ class GTrXL(nn.Module):
             init_one = lambda key: self._layer.init(key, e, e, allowed, dist)["params"]
             return jax.vmap(init_one)(jax.random.split(rng, cfg.num_layers))
 
-        self.layers = self.param("layers", init_stack)
+        if self.is_initializing():
+            self.layers = self.param("layers", init_stack)
+        else:
+            # Read, not `self.param`: flax would check the stack's shapes by tracing
+            # `init_stack` (a forward pass of the layer) at every apply.
+            self.layers = self.get_variable("params", "layers")
+            if self.layers is None:
+                raise ValueError(f"GTrXL at {'/'.join(self.scope.path) or 'the root'}: the parameters hold no 'layers'")
 
     def _run(self, params, e, kv, allowed, dist):
         return self._layer.apply({"params": params}, e, kv, allowed, dist)
@@ -323,6 +330,10 @@ class GTrXL(nn.Module):
         """``lax.scan(body, e, per_layer)`` over the layer axis, or the same loop unrolled."""
         if self.config.scan_layers:
             return jax.lax.scan(body, e, per_layer)
+        # Jitted, the layer is traced once for all of them (they share their shapes), not
+        # once each: tracing is most of a warm start. XLA inlines the calls, so the
+        # compiled program is the unrolled one.
+        body = jax.jit(body)
         outs = []
         for index in range(self.config.num_layers):
             e, out = body(e, _layer_slice(per_layer, index))
