@@ -24,6 +24,10 @@ Every row carries XLA's memory plan of the chunk (`chunk_argument_gib`: replay a
 and stops there, so a size that would not fit the card can be weighed on any machine:
     python bench/bench_compile.py --memory-only --agents gtrxl --layouts unrolled --obs multimodal \
         --preset gpu_images --drones 256 --set net.cnn_chunk=0
+`--lower-only` times what comes before any compile (the tracing and lowering; a warm
+start's most), with no card needed:
+    python bench/bench_compile.py --lower-only --agents gtrxl --layouts unrolled --obs multimodal \
+        --preset gpu_encoder --set encoder=DIR
 Writes $OUT/bench_compile.json when $OUT is set.
 """
 
@@ -67,6 +71,8 @@ def measure(agent: str, layout: str | None, args) -> dict:
     row = {"agent": cfg.net.arch, "layers": layout, "obs": cfg.env.obs, "drones": cfg.num_drones,
            "batch": cfg.sac.batch_size,
            "grad_updates_per_step": cfg.sac.grad_updates_per_step, "iters_per_chunk": cfg.iters_per_chunk}
+    if args.lower_only:
+        return row | _lowerings(cfg, key, args.reps)
     if args.memory_only:  # abstract shapes: nothing is allocated or run
         ts = jax.eval_shape(tr.init, key)
     else:
@@ -105,6 +111,25 @@ def measure(agent: str, layout: str | None, args) -> dict:
     return row
 
 
+def _lowerings(cfg, key, reps: int) -> dict:
+    """What a run does before its first compile starts, as `training.runner` does it: the
+    state `init` will return (`jax.eval_shape`, the tracing of `init`), then `init`, the chunk
+    and the evaluation traced and lowered to StableHLO. With a warm compilation cache this is
+    most of the start-up. Each the best of `reps`, every rep from empty caches."""
+    best = {}
+    for _ in range(reps):
+        jax.clear_caches()
+        tr = T.make_train(cfg)
+        ts, took = _timed(lambda: jax.eval_shape(tr.init, key))
+        row = {"init_state_s": took}
+        for name, program, args in (("init", tr.init, (key,)), ("chunk", tr.run_chunk, (ts,)),
+                                    ("eval", tr.evaluate, (ts.sac.actor, key))):
+            row[f"{name}_lower_s"] = _timed(lambda: program.lower(*args))[1]
+        row["lower_total_s"] = sum(row.values())
+        best = {k: round(min(v, best.get(k, v)), 2) for k, v in row.items()}
+    return best
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="tiny sizes (CPU smoke run)")
@@ -120,6 +145,10 @@ def main(argv=None):
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="config overrides")
     ap.add_argument("--memory-only", action="store_true",
                     help="compile the chunk against abstract shapes and report its memory plan; run nothing")
+    ap.add_argument("--lower-only", action="store_true",
+                    help="time the tracing and lowering of init, the chunk and the evaluation (best of --reps); "
+                         "compile and run nothing")
+    ap.add_argument("--reps", type=int, default=3, help="repetitions of --lower-only")
     ap.add_argument("--no-eval", action="store_true",
                     help="time the training chunk only (compile_total_s then leaves out the evaluation)")
     args = ap.parse_args(argv)
