@@ -331,8 +331,8 @@ class GTrXL(nn.Module):
         if self.config.scan_layers:
             return jax.lax.scan(body, e, per_layer)
         # Jitted, the layer is traced once for all of them (they share their shapes), not
-        # once each: tracing is most of a warm start. XLA inlines the calls, so the
-        # compiled program is the unrolled one.
+        # once each: tracing is most of a warm start. XLA inlines the calls: the same
+        # computation as the loop unrolled.
         body = jax.jit(body)
         outs = []
         for index in range(self.config.num_layers):
