@@ -66,13 +66,13 @@ def measure(agent: str, layout: str | None, args) -> dict:
                                "env.max_steps=20"])
     layers = [f"net.gtrxl.scan_layers={str(layout == 'scan').lower()}"] if layout else []
     cfg = encoder_cache.resolve(C.override(cfg, list(args.set) + layers))  # encoder=auto: the cache's
-    tr = T.make_train(cfg)
     key = jax.random.PRNGKey(0)
     row = {"agent": cfg.net.arch, "layers": layout, "obs": cfg.env.obs, "drones": cfg.num_drones,
            "batch": cfg.sac.batch_size,
            "grad_updates_per_step": cfg.sac.grad_updates_per_step, "iters_per_chunk": cfg.iters_per_chunk}
-    if args.lower_only:
+    if args.lower_only:  # builds a trainer of its own for each rep
         return row | _lowerings(cfg, key, args.reps)
+    tr = T.make_train(cfg)
     if args.memory_only:  # abstract shapes: nothing is allocated or run
         ts = jax.eval_shape(tr.init, key)
     else:
