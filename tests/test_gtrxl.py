@@ -317,3 +317,14 @@ def test_unrolled_layers_are_traced_once_for_all_of_them(params, monkeypatch):
         e = layer.apply({"params": jax.tree.map(lambda leaf: leaf[index], params["params"]["layers"])},
                         e, e, allowed, dist)
     np.testing.assert_allclose(window, e, atol=1e-6)
+
+
+@pytest.mark.parametrize("depth", [3, 5])
+def test_a_stack_of_another_depth_is_refused_at_apply(params, depth):
+    """Applying reads the layer stack without flax's initialiser check, so the stack's depth
+    is checked itself: a stack of another depth than num_layers is refused by name."""
+    layers = params["params"]["layers"]
+    other = jax.tree.map(lambda leaf: jnp.concatenate([leaf] * 2)[:depth], layers)
+    x, first = _tokens(jax.random.key(31), 4), _first(4)
+    with pytest.raises(ValueError, match=f"stack \\[{depth}\\] layers, num_layers is 4"):
+        MODEL.apply({"params": {**params["params"], "layers": other}}, x, first)

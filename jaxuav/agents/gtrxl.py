@@ -318,10 +318,15 @@ class GTrXL(nn.Module):
             self.layers = self.param("layers", init_stack)
         else:
             # Read, not `self.param`: flax would check the stack's shapes by tracing
-            # `init_stack` (a forward pass of the layer) at every apply.
+            # `init_stack` (a forward pass of the layer) at every apply. The layers' own
+            # parameters are checked by their modules; the stack's depth is checked here.
             self.layers = self.get_variable("params", "layers")
+            where = f"GTrXL at {'/'.join(self.scope.path) or 'the root'}"
             if self.layers is None:
-                raise ValueError(f"GTrXL at {'/'.join(self.scope.path) or 'the root'}: the parameters hold no 'layers'")
+                raise ValueError(f"{where}: the parameters hold no 'layers'")
+            depths = sorted({leaf.shape[0] for leaf in jax.tree.leaves(self.layers)})
+            if depths != [cfg.num_layers]:
+                raise ValueError(f"{where}: the parameters stack {depths} layers, num_layers is {cfg.num_layers}")
 
     def _run(self, params, e, kv, allowed, dist):
         return self._layer.apply({"params": params}, e, kv, allowed, dist)
