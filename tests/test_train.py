@@ -165,6 +165,31 @@ def test_each_program_traces_its_env_step_and_its_update_once(monkeypatch):
     assert len(steps) == 1
 
 
+def test_cublas_gemms_reach_every_program_and_leave_the_cpus_numbers_as_they_were(monkeypatch):
+    # XLA's GPU compiler reads the option; the CPU's accepts and ignores it, so a chunk there
+    # computes the same bits either way.
+    given = []
+
+    def jit(fun, *a, original=jax.jit, **k):
+        given.append(k.get("compiler_options"))
+        return original(fun, *a, **k)
+
+    monkeypatch.setattr(jax, "jit", jit)
+    trainers = {g: T.make_train(probe_cfg(gemm=g), env=OneStep()) for g in ("triton", "cublas")}
+    monkeypatch.undo()
+    off = {"xla_gpu_enable_triton_gemm": False}
+    assert given.count(off) == 4  # init, the chunk, the evaluation and the seeds' stacked chunk
+    assert given.count(None) >= 4 and {str(g) for g in given} == {str(off), "None"}
+    chunks = []
+    for g, tr in trainers.items():
+        ts, m = tr.run_chunk(tr.init(jax.random.PRNGKey(3)))
+        chunks.append(jax.tree.leaves((ts.sac, m)))
+    for a, b in zip(*chunks):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(C.ConfigError, match=r"gemm = 'cutlass': expected 'triton' or 'cublas'"):
+        probe_cfg(gemm="cutlass")
+
+
 @pytest.mark.slow
 def test_time_limit_stops_at_a_checkpoint_and_resume_finishes_the_same_run(tmp_path):
     cfg = probe_cfg()

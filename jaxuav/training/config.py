@@ -64,6 +64,7 @@ from jaxuav.training.dagger import DaggerConfig
 
 SCHEMA = 2
 ALGOS = ("sac", "ppo")
+GEMMS = ("triton", "cublas")
 END_TO_END = "end_to_end"  # `encoder`: the paper's CNN on the images, no pretrained encoder
 
 
@@ -101,6 +102,12 @@ class TrainConfig:
                                        "train), or 'auto' (the encoder cache's for this camera, trained into it "
                                        "first if it has none); the agent learns on its latent and the state. null "
                                        "(or 'end_to_end'): the paper's end-to-end CNN")
+    # XLA's GPU compiler fuses matrix products into Triton kernels and autotunes each: a third
+    # of the camera default's chunk compile, and its chunks 1.36x faster than with cuBLAS
+    # (docs/results.md, "The camera default's cold start, split by program").
+    gemm: str = static("triton", "training's matrix products on a GPU: 'triton' (XLA's Triton GEMM fusions) or "
+                                 "'cublas' (library calls: a shorter cold compile, slower chunks); the CPU "
+                                 "ignores it")
     env: EnvConfig = section(EnvConfig, "the environment")
     net: NetworkConfig = section(NetworkConfig, "the actor and critic networks")
     sac: SACConfig = section(SACConfig, "soft actor-critic (algo = 'sac')")
@@ -130,6 +137,8 @@ class TrainConfig:
             out.append(f"seed = {self.seed}: expected an integer in [0, 2**31)")
         if self.algo not in ALGOS:
             out.append(f"algo = {self.algo!r}: expected 'sac' or 'ppo'")
+        if self.gemm not in GEMMS:
+            out.append(f"gemm = {self.gemm!r}: expected 'triton' or 'cublas'")
         if out:
             return out
         multimodal = self.env.obs == "multimodal"

@@ -70,6 +70,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import functools
 import os
 import pathlib
 from typing import Any, Callable, ClassVar
@@ -483,17 +484,25 @@ def jitted_trainer(cfg: TrainConfig, sizes: Derived, env: Env, eval_env: Env, ne
     chunk, the chunk's metrics replicated, and the evaluation's rollouts; and on one device
     `run_chunks`, run_chunk vmapped over seeds (its `lax.cond`s then compute both branches
     and select, so each seed's values are its own run's)."""
+    jit = functools.partial(jax.jit, compiler_options=compiler_options(cfg))
     return Trainer(
         config=cfg, sizes=sizes, env=env, eval_env=eval_env, nets=nets, v_max=v_max,
-        init=jax.jit(init, out_shardings=shardings),
-        run_chunk=jax.jit(run_chunk, donate_argnums=0, in_shardings=(shardings,),
-                          out_shardings=(shardings, SH.replicated(mesh))),
-        evaluate=jax.jit(make_evaluate(cfg, nets, v_max, eval_env)),
+        init=jit(init, out_shardings=shardings),
+        run_chunk=jit(run_chunk, donate_argnums=0, in_shardings=(shardings,),
+                      out_shardings=(shardings, SH.replicated(mesh))),
+        evaluate=jit(make_evaluate(cfg, nets, v_max, eval_env)),
         act=act,
         mesh=mesh,
         shardings=shardings,
-        run_chunks=jax.jit(jax.vmap(run_chunk), donate_argnums=0) if mesh.size == 1 else None,
+        run_chunks=jit(jax.vmap(run_chunk), donate_argnums=0) if mesh.size == 1 else None,
     )
+
+
+def compiler_options(cfg: TrainConfig) -> dict | None:
+    """XLA's options for the run's programs (jax.jit's `compiler_options`), from `cfg.gemm`:
+    'cublas' turns the GPU compiler's Triton GEMM fusions off, which the CPU's compiler
+    accepts and ignores. None: XLA's defaults."""
+    return {"xla_gpu_enable_triton_gemm": False} if cfg.gemm == "cublas" else None
 
 
 def make_evaluate(cfg: TrainConfig, nets, v_max: float, eval_env: Env) -> Callable:
@@ -550,7 +559,8 @@ def scene_evaluations(trainer: Trainer, scenes: dict[str, tuple]) -> Callable:
         if shapes != jax.tree.map(lambda x: x.shape, want):
             raise ValueError(f"eval_scenes: {name} gives observations {shapes}, the policy reads "
                              f"{jax.tree.map(lambda x: x.shape, want)}")
-        flights[name] = (jax.jit(make_evaluate(cfg, trainer.nets, trainer.v_max, env)), len(parsed.obstacles))
+        flights[name] = (jax.jit(make_evaluate(cfg, trainer.nets, trainer.v_max, env),
+                                 compiler_options=compiler_options(cfg)), len(parsed.obstacles))
     compiled = {}
 
     def evaluate(actor, key) -> dict:
