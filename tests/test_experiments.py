@@ -160,6 +160,17 @@ class FakeTrain:
         run_dir = pathlib.Path(args[args.index("--out") + 1])
         self.calls.append((run_dir.name, args))
         self.env = env
+        if "--seeds" in args:  # a row's seeds in one program: each into run_dir/s<seed>, one exit status
+            at = args.index("--seeds") + 1
+            seeds = args[at:next((i for i in range(at, len(args)) if args[i].startswith("--")), len(args))]
+            for seed in seeds:
+                (run_dir / f"s{seed}").mkdir(parents=True, exist_ok=True)
+                self.chunk(run_dir / f"s{seed}", run_dir.name)
+            return self.rc.get(run_dir.name, 0)
+        self.chunk(run_dir, run_dir.name)
+        return self.rc.get(run_dir.name, 0)
+
+    def chunk(self, run_dir: pathlib.Path, name: str) -> None:
         rows = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()] \
             if (run_dir / "metrics.jsonl").exists() else []
         n = len(rows)
@@ -171,11 +182,10 @@ class FakeTrain:
         for part in ("meta", "state"):
             (step / part).mkdir(parents=True, exist_ok=True)
         (step / "meta" / "metadata").write_text(json.dumps({"env_steps": row["env_steps"], "chunk": n}))
-        if self.lost.get(run_dir.name):  # a chunk past the checkpoint, whose row a crash left
+        if self.lost.get(name):  # a chunk past the checkpoint, whose row a crash left
             with open(run_dir / "metrics.jsonl", "a") as f:
                 f.write(json.dumps({**row, "chunk": n + 1, "env_steps": row["env_steps"] + 100,
-                                    "wall_s": row["wall_s"] + self.lost[run_dir.name]}) + "\n")
-        return self.rc.get(run_dir.name, 0)
+                                    "wall_s": row["wall_s"] + self.lost[name]}) + "\n")
 
 
 def test_a_stopped_experiment_goes_on_where_it_stopped(tmp_path):
@@ -222,6 +232,57 @@ def test_a_stopped_experiment_goes_on_where_it_stopped(tmp_path):
     train = FakeTrain()
     assert R.run(spec, tmp_path, launch=train, say=lambda s: None)["gtrxl_sac-env1-sensor-s0"] == "done"
     assert train.calls == []
+
+
+def test_seeds_in_one_program_train_each_row_in_one_command_and_resume_it_together(tmp_path, capsys):
+    spec = S.parse({**GRID, "seeds_in_one_program": True}, "grid.toml")
+    row = spec.rows()[1]
+    home = tmp_path / "ppo-env1-sensor"
+    assert [c.name for c in row] == ["ppo-env1-sensor-s0", "ppo-env1-sensor-s1"]
+    assert spec.run_dir(row[1], tmp_path) == home / "s1"
+    assert spec.row_args(row, home) == [
+        "--scene", "env1", "--obs", "sensor", "--agent", "mlp", "--seeds", "0", "1", "--minutes", "2",
+        "--set", "algo=ppo", "--set", "eval_every=5", "--out", str(home), "--no-progress"]
+    # train.py takes the row's arguments: a config for each seed.
+    assert script("train").main([*spec.row_args(row, home), "--print-config"]) == 0
+    text, configs, at = capsys.readouterr().out, [], 0
+    while text[at:].strip():
+        config, at = json.JSONDecoder().raw_decode(text, len(text) - len(text[at:].lstrip()))
+        configs.append(config)
+    assert [(c["seed"], c["algo"], c["net"]["arch"]) for c in configs] == [(0, "ppo", "mlp"), (1, "ppo", "mlp")]
+    train = FakeTrain(rc={"ppo-env1-sensor": 2}, lost={"ppo-env1-sensor": 45.0})
+    statuses = R.run(spec, tmp_path, launch=train, say=lambda s: None)
+    assert statuses == {"gtrxl_sac-env1-sensor-s0": "done", "gtrxl_sac-env1-sensor-s1": "done",
+                        "ppo-env1-sensor-s0": "failed", "ppo-env1-sensor-s1": "failed"}
+    # One launch a row, its log the row's; each seed's run and cell.json in its own folder.
+    assert [c for c, _ in train.calls] == ["gtrxl_sac-env1-sensor", "ppo-env1-sensor"]
+    assert train.calls[1][1] == spec.row_args(row, home)
+    for seed in (0, 1):
+        record = R.read_status(home / f"s{seed}")
+        assert record["status"] == "failed" and record["seeds_in_one_program"] == [0, 1]
+        assert record["command"] == "python train.py " + " ".join(spec.row_args(row, home))
+    # Again: the failed row resumes its seeds together, with what is left of their minutes
+    # by the clock at their checkpoint (30 s); the done row is left alone.
+    train = FakeTrain()
+    assert set(R.run(spec, tmp_path, launch=train, say=lambda s: None).values()) == {"done"}
+    assert train.calls == [("ppo-env1-sensor", ["--seeds", "0", "1", "--out", str(home), "--resume", "--no-progress",
+                                                "--minutes", "1.5"])]
+    summary = table.summarize(spec, tmp_path)
+    assert [r["command"] for r in summary["rows"]] == [R.command(spec, r[0], tmp_path) for r in spec.rows()]
+    assert summary["rows"][1]["seeds"][1]["env_steps"] == 300  # read from the seed's own folder
+    # Seeds whose checkpoints part (one resumed alone since) cannot resume as one program:
+    # the row fails naming them, and nothing is launched or deleted.
+    import shutil
+    shutil.rmtree(home / "s1" / "checkpoints" / "last" / "300")
+    for seed in (0, 1):
+        (home / f"s{seed}" / R.STATUS).unlink()
+    said, train = [], FakeTrain()
+    assert R.run(spec, tmp_path, launch=train, say=said.append)["ppo-env1-sensor-s1"] == "failed"
+    assert train.calls == [] and (home / "s0" / "checkpoints" / "last" / "300").is_dir()
+    assert any("its seeds' last checkpoints differ (s0: 300 env steps, s1: 100 env steps)" in x for x in said)
+    # A spec's field is a boolean.
+    with pytest.raises(S.ExperimentError, match=r"grid.toml: seeds_in_one_program = 'yes': expected true or false"):
+        S.parse({**GRID, "seeds_in_one_program": "yes"}, "grid.toml")
 
 
 def test_runs_at_once_share_the_device_and_keep_the_order_of_their_results(tmp_path, monkeypatch):

@@ -75,7 +75,7 @@ def main(argv=None, launch=None) -> int:
                                     f"checkout (pip install -e .)")
         if args.dry_run:
             for cell in spec.cells():
-                record = R.read_status(out / cell.name)
+                record = R.read_status(spec.run_dir(cell, out))
                 status = record.get("status", "not run")
                 if status == "done" and spec.test_episodes and (record.get("test"), record.get("test_episodes")) != (
                         "done", spec.test_episodes):

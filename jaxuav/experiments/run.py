@@ -16,6 +16,12 @@ A run with a checkpoint is resumed (`train.py --out DIR --resume`), with what is
 `minutes` (metrics.jsonl's `wall_s` counts across resumes); a run directory without one holds
 nothing to keep, and starts again. A process per run keeps each run's memory and compile apart,
 and one that crashes the interpreter fails alone.
+
+With `seeds_in_one_program` the unit is a table row: one `train.py --seeds ...` (one jitted
+program over the seeds, `runner.fit_seeds`) into `<row>/`, its log `<row>/train.log`, each
+seed's run and cell.json in `<row>/s<seed>/`. The seeds start, stop and resume together, so
+a row resumes when all of its seeds' last checkpoints are at the same env step, starts again
+when none has one, and is refused otherwise (a seed resumed alone since, say).
 """
 
 from __future__ import annotations
@@ -46,13 +52,16 @@ STOPPED = (INTERRUPTED, -signal.SIGINT)
 
 
 def command(spec: Spec, cell: Cell, out: pathlib.Path) -> str:
-    """The shell command that trains `cell` from scratch, as the tables list it."""
-    return shlex.join(["python", "train.py", *spec.train_args(cell, out / cell.name)])
+    """The shell command that trains `cell` from scratch (with seeds_in_one_program, its row's
+    seeds with it), as the tables list it."""
+    if spec.seeds_in_one_program:
+        return shlex.join(["python", "train.py", *spec.row_args(spec.row_of(cell), out / cell.row_name)])
+    return shlex.join(["python", "train.py", *spec.train_args(cell, spec.run_dir(cell, out))])
 
 
 def test_command(spec: Spec, cell: Cell, out: pathlib.Path) -> str:
     """The shell command that flies `cell`'s test flights."""
-    return shlex.join(["python", "eval.py", *spec.test_args(out / cell.name)])
+    return shlex.join(["python", "eval.py", *spec.test_args(spec.run_dir(cell, out))])
 
 
 def read_status(run_dir: pathlib.Path) -> dict:
@@ -70,17 +79,39 @@ def attempt_args(spec: Spec, cell: Cell, run_dir: pathlib.Path) -> list[str] | N
     last checkpoint with what is left of its minutes, or None when its minutes are used."""
     if not has_checkpoint(run_dir):
         return spec.train_args(cell, run_dir)
-    args = ["--out", str(run_dir), "--resume", "--no-progress"]
-    if spec.minutes is not None:
-        # The clock stands where the resume starts again: at its checkpoint's row, not at a
-        # later row whose chunk a crash lost and the resume flies again.
-        at = int(read_meta(run_dir, "last")["env_steps"])
-        rows = [r for r in read_metrics(run_dir / "metrics.jsonl") if r["env_steps"] <= at]
-        left = spec.minutes - (rows[-1]["wall_s"] / 60.0 if rows else 0.0)
-        if left <= 0.0:
-            return None
-        args += ["--minutes", f"{left:.4g}"]
-    return args
+    return _resumed(spec, ["--out", str(run_dir), "--resume", "--no-progress"], run_dir)
+
+
+def row_attempt_args(spec: Spec, cells: list[Cell], out: pathlib.Path) -> list[str] | None:
+    """`attempt_args` for a row of seeds in one program (seeds_in_one_program), trained into
+    `out`/<row name>: from scratch when no seed has a checkpoint, a resume of them all when
+    each has one at the same env step; ValueError, naming them, when they differ."""
+    home, dirs = out / cells[0].row_name, [spec.run_dir(c, out) for c in cells]
+    steps = [int(read_meta(d, "last")["env_steps"]) if has_checkpoint(d) else None for d in dirs]
+    if all(s is None for s in steps):
+        return spec.row_args(cells, home)
+    if None in steps or len(set(steps)) > 1:
+        at = ", ".join(f"{d.name}: {'none' if s is None else f'{s:,} env steps'}" for d, s in zip(dirs, steps))
+        raise ValueError(f"{home}: its seeds' last checkpoints differ ({at}), so they cannot resume as one program; "
+                         f"resume each alone (python train.py --out {dirs[0]} --resume ...) or delete {home} to "
+                         "train the row again")
+    seeds = [str(c.seed) for c in cells]
+    return _resumed(spec, ["--seeds", *seeds, "--out", str(home), "--resume", "--no-progress"], dirs[0])
+
+
+def _resumed(spec: Spec, args: list[str], run_dir: pathlib.Path) -> list[str] | None:
+    """A resume's `args` with what is left of the spec's minutes, by `run_dir`'s clock (a row's
+    seeds share one); None when they are used."""
+    if spec.minutes is None:
+        return args
+    # The clock stands where the resume starts again: at its checkpoint's row, not at a
+    # later row whose chunk a crash lost and the resume flies again.
+    at = int(read_meta(run_dir, "last")["env_steps"])
+    rows = [r for r in read_metrics(run_dir / "metrics.jsonl") if r["env_steps"] <= at]
+    left = spec.minutes - (rows[-1]["wall_s"] / 60.0 if rows else 0.0)
+    if left <= 0.0:
+        return None
+    return args + ["--minutes", f"{left:.4g}"]
 
 
 def _launch(args: list[str], log: pathlib.Path, env: dict[str, str], script: pathlib.Path = TRAIN) -> int:
@@ -119,54 +150,64 @@ def run(spec: Spec, out, launch: Callable[..., int] = _launch,
     stop = threading.Event()
     env = child_env(at_once)
 
-    def one(i: int, cell: Cell) -> None:
-        try:
-            attempt(i, cell)
-        except Exception as e:  # this run's files: it fails alone, the grid goes on
-            statuses[cell.name] = "failed"
-            say(f"  {cell.name}: failed: {e}")
+    together = spec.seeds_in_one_program
+    units = spec.rows() if together else [[c] for c in cells]
 
-    def attempt(i: int, cell: Cell) -> None:
-        d = out / cell.name
-        status = read_status(d)
-        if status.get("status") == "done":
-            statuses[cell.name] = test(cell, d, status)
+    def one(i: int, unit: list[Cell]) -> None:
+        try:
+            attempt(i, unit)
+        except Exception as e:  # this run's files: it fails alone, the grid goes on
+            for cell in unit:
+                statuses[cell.name] = "failed"
+            say(f"  {unit[0].row_name if together else unit[0].name}: failed: {e}")
+
+    def attempt(i: int, unit: list[Cell]) -> None:
+        dirs = [spec.run_dir(c, out) for c in unit]
+        records = [read_status(d) for d in dirs]
+        if all(r.get("status") == "done" for r in records):
+            for cell, d, r in zip(unit, dirs, records):
+                statuses[cell.name] = test(cell, d, r)
             return
         if stop.is_set():
             return
-        if d.exists() and not has_checkpoint(d):
+        home = out / unit[0].row_name if together else dirs[0]  # train.py's --out, and its train.log
+        name = f"{unit[0].row_name} (seeds {', '.join(str(c.seed) for c in unit)})" if together else unit[0].name
+        if not any(has_checkpoint(d) for d in dirs) and any(d.exists() for d in dirs):
             # Started but never checkpointed: nothing in it to resume. Its log says why it
             # stopped, so it is kept beside the new one.
-            old = (d / "train.log").read_text() if (d / "train.log").exists() else ""
-            shutil.rmtree(d)
-            d.mkdir(parents=True)
+            old = (home / "train.log").read_text() if (home / "train.log").exists() else ""
+            for d in dirs:
+                shutil.rmtree(d, ignore_errors=True)
+            home.mkdir(parents=True, exist_ok=True)
             if old:
-                (d / "train.log.1").write_text(old)
-        d.mkdir(parents=True, exist_ok=True)
-        args = attempt_args(spec, cell, d)
-        attempts = status.get("attempts", 0)
+                (home / "train.log.1").write_text(old)
+                (home / "train.log").unlink(missing_ok=True)
+        for d in dirs:
+            d.mkdir(parents=True, exist_ok=True)
+        args = row_attempt_args(spec, unit, out) if together else attempt_args(spec, unit[0], home)
+        attempts = max(r.get("attempts", 0) for r in records)
         if args is None:
-            rc, wall = 0, status.get("last_attempt_s", 0.0)
-            say(f"[{i + 1}/{len(cells)}] {cell.name}: its {spec.minutes:g} minutes are used")
+            rc, wall = 0, records[0].get("last_attempt_s", 0.0)
+            say(f"[{i + 1}/{len(units)}] {name}: its {spec.minutes:g} minutes are used")
         else:
-            say(f"[{i + 1}/{len(cells)}] {cell.name}: " + ("resuming" if "--resume" in args else "training"))
+            say(f"[{i + 1}/{len(units)}] {name}: " + ("resuming" if "--resume" in args else "training"))
             t0 = time.perf_counter()
-            rc = launch(args, d / "train.log", env)
+            rc = launch(args, home / "train.log", env)
             wall = time.perf_counter() - t0
             attempts += 1
         state = "done" if rc == 0 else "interrupted" if rc in STOPPED else "failed"
-        record = {"cell": {"algorithm": cell.algorithm, **({"variant": cell.variant} if cell.variant else {}),
-                           "scene": cell.scene, "obs": cell.obs, "seed": cell.seed},
-                  "command": command(spec, cell, out), "status": state, "exit_status": rc, "attempts": attempts,
-                  "last_attempt_s": round(wall, 1), "runs_at_once": at_once}
-        (d / STATUS).write_text(json.dumps(record, indent=1) + "\n")
-        statuses[cell.name] = state
         if state != "done":
-            say(f"  {cell.name}: {state} (exit status {rc}); its output is in {d / 'train.log'}")
+            say(f"  {name}: {state} (exit status {rc}); its output is in {home / 'train.log'}")
         if state == "interrupted":
             stop.set()
-        if state == "done":
-            statuses[cell.name] = test(cell, d, record)
+        for cell, d in zip(unit, dirs):
+            record = {"cell": {"algorithm": cell.algorithm, **({"variant": cell.variant} if cell.variant else {}),
+                               "scene": cell.scene, "obs": cell.obs, "seed": cell.seed},
+                      "command": command(spec, cell, out), "status": state, "exit_status": rc, "attempts": attempts,
+                      "last_attempt_s": round(wall, 1), "runs_at_once": at_once,
+                      **({"seeds_in_one_program": [c.seed for c in unit]} if together else {})}
+            (d / STATUS).write_text(json.dumps(record, indent=1) + "\n")
+            statuses[cell.name] = test(cell, d, record) if state == "done" else state
 
     def test(cell: Cell, d: pathlib.Path, record: dict) -> str:
         """Fly the trained run's test flights unless the spec has none or they are flown (as
@@ -189,7 +230,7 @@ def run(spec: Spec, out, launch: Callable[..., int] = _launch,
         return state
 
     with concurrent.futures.ThreadPoolExecutor(max_workers=at_once) as pool:
-        futures = [pool.submit(one, i, c) for i, c in enumerate(cells)]
+        futures = [pool.submit(one, i, unit) for i, unit in enumerate(units)]
         try:
             for f in futures:
                 f.result()

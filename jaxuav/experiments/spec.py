@@ -12,6 +12,8 @@ file and checked whole before anything runs (`python -m jaxuav.experiments SPEC.
     set = ["demos=64"]                               # optional: --set for every run
     test_episodes = 64                               # optional: each trained run's test flights
                                                      #   (eval.py, its best checkpoint)
+    seeds_in_one_program = true                      # optional: a row's seeds trained together,
+                                                     #   one `train.py --seeds` each (one device)
 
     [algorithm.ppo]                                  # optional, one table per algorithm:
     preset = "gpu_ppo"                               #   its preset, and --set after the above
@@ -22,8 +24,9 @@ file and checked whole before anything runs (`python -m jaxuav.experiments SPEC.
     [variant.reward_scale]                           #   once per variant, its --set last
     set = ["sac.reward_scale=10"]                    #   (an ablation: experiments/paper_ablation.toml)
 
-Every run is one `python train.py` command (`Cell.train_args`), so each cell of the tables
-names the command that reproduces it. Bad input is refused in one line naming the file, the
+Every run is one `python train.py` command (`Spec.train_args`), or with
+`seeds_in_one_program` every row of seeds is (`Spec.row_args`: `--seeds`, their runs in
+`<row>/s<seed>`), so each cell of the tables names the command that reproduces it. Bad input is refused in one line naming the file, the
 field and the value; every run's whole config is built here, so a bad `--set` fails before
 the first run starts, not hours later.
 """
@@ -45,7 +48,7 @@ ALGORITHMS = {"gtrxl_sac": ("sac", "gtrxl"), "sac": ("sac", "mlp"), "gtrxl_ppo":
 LABELS = {"gtrxl_sac": "GTrXL-SAC", "sac": "SAC", "gtrxl_ppo": "GTrXL-PPO", "ppo": "PPO"}
 OBS = ("sensor", "multimodal")
 _KEYS = ("name", "algorithms", "scenes", "obs", "seeds", "steps", "minutes", "preset", "set", "test_episodes",
-         "algorithm", "variant")
+         "seeds_in_one_program", "algorithm", "variant")
 # The config paths the grid sets itself (and its own fields for them): a `set` may not.
 _OWNED = {"algo": "algorithms", "net.arch": "algorithms", "env.obs": "obs", "seed": "seeds", "scene": "scenes",
           "total_steps": "steps", "net": "algorithms (set net.* fields one by one)",
@@ -81,10 +84,15 @@ class Cell:
         return pathlib.Path(self.scene).stem
 
     @property
-    def name(self) -> str:
-        """Its run directory's name under the experiment's folder."""
+    def row_name(self) -> str:
+        """Its table row's name: the algorithm, variant, corridor and mode."""
         variant = f"-{self.variant}" if self.variant else ""
-        return f"{self.algorithm}{variant}-{self.scene_name}-{self.obs}-s{self.seed}"
+        return f"{self.algorithm}{variant}-{self.scene_name}-{self.obs}"
+
+    @property
+    def name(self) -> str:
+        """The run's name (its run directory's, one seed to a process: `Spec.run_dir`)."""
+        return f"{self.row_name}-s{self.seed}"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -101,6 +109,7 @@ class Spec:
     test_episodes: int | None = None
     per_algorithm: tuple = ()  # ((algorithm, preset or None, set), ...)
     variants: tuple = ()  # ((name, set), ...) in the file's order; () runs each cell once, as it is
+    seeds_in_one_program: bool = False
     source: str = "<spec>"
 
     def cells(self) -> list[Cell]:
@@ -109,6 +118,23 @@ class Spec:
         variants = [v for v, _ in self.variants] or [""]
         return [Cell(a, s, o, k, v) for a, v, s, o, k in
                 itertools.product(self.algorithms, variants, self.scenes, self.obs, self.seeds)]
+
+    def rows(self) -> list[list[Cell]]:
+        """The cells of each table row (its seeds), in the grid's order."""
+        groups: dict = {}
+        for cell in self.cells():
+            groups.setdefault(cell.group, []).append(cell)
+        return list(groups.values())
+
+    def row_of(self, cell: Cell) -> list[Cell]:
+        """The cells of `cell`'s row, itself among them."""
+        return next(row for row in self.rows() if row[0].group == cell.group)
+
+    def run_dir(self, cell: Cell, out) -> pathlib.Path:
+        """Where `cell` trains under the experiment's folder `out`: `<cell name>/`, or with
+        seeds_in_one_program `<row name>/s<seed>/`, where `train.py --seeds` writes each seed."""
+        out = pathlib.Path(out)
+        return out / cell.row_name / f"s{cell.seed}" if self.seeds_in_one_program else out / cell.name
 
     def _variant(self, cell: Cell) -> tuple[str, ...]:
         return next((sets for v, sets in self.variants if v == cell.variant), ())
@@ -131,6 +157,14 @@ class Spec:
         for s in (f"algo={algo}", *self.set, *own_set, *self._variant(cell)):
             args += ["--set", s]
         return args + ["--out", str(out), "--no-progress"]
+
+    def row_args(self, cells: list[Cell], out: pathlib.Path) -> list[str]:
+        """`train.py`'s arguments for the seeds of one row (`cells`) in one program (`--seeds`),
+        their runs in `out`/s<seed>."""
+        args = self.train_args(cells[0], out)
+        at = args.index("--seed")
+        args[at:at + 2] = ["--seeds", *(str(c.seed) for c in cells)]
+        return args
 
     def test_args(self, out: pathlib.Path) -> list[str]:
         """`eval.py`'s arguments for the test flights of the run trained into `out`: the
@@ -221,6 +255,9 @@ def parse(d: dict, source: str = "<spec>", backend: str = "cpu") -> Spec:
     tests = d.get("test_episodes")
     if tests is not None and (not isinstance(tests, int) or isinstance(tests, bool) or tests < 1):
         _fail(source, "test_episodes", tests, "expected a whole number of episodes >= 1")
+    together = d.get("seeds_in_one_program", False)
+    if not isinstance(together, bool):
+        _fail(source, "seeds_in_one_program", together, "expected true or false")
     per = []
     for a, t in _tables(d, source, "algorithm").items():
         where = f"algorithm.{a}"
@@ -242,7 +279,7 @@ def parse(d: dict, source: str = "<spec>", backend: str = "cpu") -> Spec:
         variants.append((v, _sets(t["set"], source, where + ".set")))
     spec = Spec(name=name, algorithms=algorithms, scenes=scenes, obs=obs, seeds=seeds, steps=steps,
                 minutes=None if minutes is None else float(minutes), preset=preset, set=sets, test_episodes=tests,
-                per_algorithm=tuple(per), variants=tuple(variants), source=source)
+                per_algorithm=tuple(per), variants=tuple(variants), seeds_in_one_program=together, source=source)
     for cell in spec.cells():
         try:
             C.check_chunks(spec.config(cell, backend))

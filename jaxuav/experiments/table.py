@@ -115,17 +115,17 @@ def summarize(spec: Spec, out) -> dict:
     """{'name', 'rows': [{'algorithm', 'variant', 'label', 'scene', 'obs', 'command', 'seeds': {seed: result},
     'final_success_mean', 'reached_90'}]} for every row of the grid, in the spec's order."""
     out = pathlib.Path(out)
-    groups: dict = {}
-    for cell in spec.cells():
-        groups.setdefault(cell.group, []).append(cell)
     rows = []
-    for (algorithm, variant, scene, obs), cells in groups.items():
-        seeds = {c.seed: seed_result(out / c.name) for c in cells}
+    for cells in spec.rows():
+        algorithm, variant, scene, obs = cells[0].group
+        seeds = {c.seed: seed_result(spec.run_dir(c, out)) for c in cells}
+        # The row's command: with S for the seed, in its --seed and its run directory, or its
+        # seeds' one program.
+        each = cells[0] if spec.seeds_in_one_program else dataclasses.replace(cells[0], seed="S")
         done = [r for r in seeds.values() if "final_success" in r]
         rows.append({
             "algorithm": algorithm, "variant": variant, "label": cells[0].label, "scene": scene, "obs": obs,
-            # The row's command with S for the seed, in its --seed and in its run directory.
-            "command": command(spec, dataclasses.replace(cells[0], seed="S"), out),
+            "command": command(spec, each, out),
             **({"test_command": test_command(spec, dataclasses.replace(cells[0], seed="S"), out)}
                if spec.test_episodes else {}),
             "seeds": seeds,
@@ -244,12 +244,13 @@ def figures(spec: Spec, out) -> list[pathlib.Path]:
     for scene in dict.fromkeys(c.scene_name for c in spec.cells()):
         for obs in spec.obs:
             cells = [c for c in spec.cells() if c.scene_name == scene and c.obs == obs]
-            runs = [(read_metrics(out / c.name / "metrics.jsonl"), c.label) for c in cells]
+            runs = [(read_metrics(spec.run_dir(c, out) / "metrics.jsonl"), c.label) for c in cells]
             runs = [(r, g) for r, g in runs if r]
             if not runs:
                 continue
             path = out / f"curves-{scene}-{obs}.png"
-            obstacles = next((plots.run_obstacles(out / c.name) for c in cells if (out / c.name).is_dir()), None)
+            obstacles = next((plots.run_obstacles(spec.run_dir(c, out)) for c in cells if spec.run_dir(c, out).is_dir()),
+                             None)
             plots.training_curves([r for r, _ in runs], path, labels=[g for _, g in runs], groups=[g for _, g in runs],
                                   obstacles=obstacles)
             paths.append(path)
