@@ -7,6 +7,7 @@ checkpoint), so these tests compile nothing; the runs it launches are train.py's
 import dataclasses
 import json
 import pathlib
+import shutil
 
 import pytest
 
@@ -272,7 +273,6 @@ def test_seeds_in_one_program_train_each_row_in_one_command_and_resume_it_togeth
     assert summary["rows"][1]["seeds"][1]["env_steps"] == 300  # read from the seed's own folder
     # Seeds whose checkpoints part (one resumed alone since) cannot resume as one program:
     # the row fails naming them, and nothing is launched or deleted.
-    import shutil
     shutil.rmtree(home / "s1" / "checkpoints" / "last" / "300")
     for seed in (0, 1):
         (home / f"s{seed}" / R.STATUS).unlink()
@@ -280,6 +280,28 @@ def test_seeds_in_one_program_train_each_row_in_one_command_and_resume_it_togeth
     assert R.run(spec, tmp_path, launch=train, say=said.append)["ppo-env1-sensor-s1"] == "failed"
     assert train.calls == [] and (home / "s0" / "checkpoints" / "last" / "300").is_dir()
     assert any("its seeds' last checkpoints differ (s0: 300 env steps, s1: 100 env steps)" in x for x in said)
+    shutil.rmtree(home / "s1" / "checkpoints")
+    said = []
+    assert R.run(spec, tmp_path, launch=FakeTrain(), say=said.append)["ppo-env1-sensor-s0"] == "failed"
+    assert any("(s0: 300 env steps, s1: none)" in x and f"delete {home} to train the row again" in x for x in said)
+    # A row stopped before its first checkpoint starts again: its seeds' folders cleared, the
+    # row's log kept beside the new one; then each seed flies its own test flights.
+    shutil.rmtree(home)
+    (home / "s0").mkdir(parents=True)
+    (home / "s0" / "metrics.jsonl").write_text("")
+    (home / "train.log").write_text("killed while compiling\n")
+    tested = S.parse({**GRID, "seeds_in_one_program": True, "test_episodes": 8}, "grid.toml")
+    train = FakeTrain()
+    assert set(R.run(tested, tmp_path, launch=train, say=lambda s: None).values()) == {"done"}
+    assert [c for c, _ in train.calls] == ["s0 test", "s1 test", "ppo-env1-sensor", "s0 test", "s1 test"]
+    assert train.calls[2][1] == tested.row_args(row, home)
+    assert (home / "train.log.1").read_text() == "killed while compiling\n" and not (home / "train.log").exists()
+    assert [r["env_steps"] for r in table.summarize(tested, tmp_path)["rows"][1]["seeds"].values()] == [100, 100]
+    assert all(R.read_status(home / f"s{k}")["test"] == "done" for k in (0, 1))
+    # The other layout in the same folder is refused before anything runs.
+    with pytest.raises(ValueError, match=r"gtrxl_sac-env1-sensor/s0: a run of this grid trained with "
+                                         r"seeds_in_one_program = true"):
+        R.run(S.parse(GRID, "grid.toml"), tmp_path, launch=FakeTrain(), say=lambda s: None)
     # A spec's field is a boolean.
     with pytest.raises(S.ExperimentError, match=r"grid.toml: seeds_in_one_program = 'yes': expected true or false"):
         S.parse({**GRID, "seeds_in_one_program": "yes"}, "grid.toml")

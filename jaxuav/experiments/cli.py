@@ -84,7 +84,8 @@ def main(argv=None, launch=None) -> int:
             return 0
         statuses = {}
         if not args.table_only:
-            print(f"{spec.name}: {len(spec.cells())} runs into {out}", flush=True)
+            programs = f", a program for each of its {len(spec.rows())} rows" if spec.seeds_in_one_program else ""
+            print(f"{spec.name}: {len(spec.cells())} runs{programs} into {out}", flush=True)
             statuses = R.run(spec, out, **({"launch": launch} if launch else {}), say=lambda s: print(s, flush=True),
                              at_once=args.at_once)
         out.mkdir(parents=True, exist_ok=True)

@@ -93,8 +93,8 @@ def row_attempt_args(spec: Spec, cells: list[Cell], out: pathlib.Path) -> list[s
     if None in steps or len(set(steps)) > 1:
         at = ", ".join(f"{d.name}: {'none' if s is None else f'{s:,} env steps'}" for d, s in zip(dirs, steps))
         raise ValueError(f"{home}: its seeds' last checkpoints differ ({at}), so they cannot resume as one program; "
-                         f"resume each alone (python train.py --out {dirs[0]} --resume ...) or delete {home} to "
-                         "train the row again")
+                         f"delete {home} to train the row again (a seed with a checkpoint trains on alone with "
+                         "python train.py --out DIR --resume)")
     seeds = [str(c.seed) for c in cells]
     return _resumed(spec, ["--seeds", *seeds, "--out", str(home), "--resume", "--no-progress"], dirs[0])
 
@@ -146,6 +146,12 @@ def run(spec: Spec, out, launch: Callable[..., int] = _launch,
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     cells = spec.cells()
+    other = next((d for c in cells for d in (out / c.name, out / c.row_name / f"s{c.seed}")
+                  if d != spec.run_dir(c, out) and d.is_dir()), None)
+    if other is not None:
+        raise ValueError(f"{other}: a run of this grid trained with seeds_in_one_program = "
+                         f"{str(not spec.seeds_in_one_program).lower()}, so its runs are laid out otherwise; "
+                         f"give another --out (or set it back)")
     statuses: dict[str, str] = {}
     stop = threading.Event()
     env = child_env(at_once)
@@ -177,7 +183,8 @@ def run(spec: Spec, out, launch: Callable[..., int] = _launch,
             # stopped, so it is kept beside the new one.
             old = (home / "train.log").read_text() if (home / "train.log").exists() else ""
             for d in dirs:
-                shutil.rmtree(d, ignore_errors=True)
+                if d.exists():
+                    shutil.rmtree(d)
             home.mkdir(parents=True, exist_ok=True)
             if old:
                 (home / "train.log.1").write_text(old)
@@ -200,14 +207,19 @@ def run(spec: Spec, out, launch: Callable[..., int] = _launch,
             say(f"  {name}: {state} (exit status {rc}); its output is in {home / 'train.log'}")
         if state == "interrupted":
             stop.set()
-        for cell, d in zip(unit, dirs):
+        records = []
+        for cell, d in zip(unit, dirs):  # every seed's status before any test flight
             record = {"cell": {"algorithm": cell.algorithm, **({"variant": cell.variant} if cell.variant else {}),
                                "scene": cell.scene, "obs": cell.obs, "seed": cell.seed},
                       "command": command(spec, cell, out), "status": state, "exit_status": rc, "attempts": attempts,
                       "last_attempt_s": round(wall, 1), "runs_at_once": at_once,
                       **({"seeds_in_one_program": [c.seed for c in unit]} if together else {})}
             (d / STATUS).write_text(json.dumps(record, indent=1) + "\n")
-            statuses[cell.name] = test(cell, d, record) if state == "done" else state
+            statuses[cell.name] = state
+            records.append(record)
+        if state == "done":
+            for cell, d, record in zip(unit, dirs, records):
+                statuses[cell.name] = test(cell, d, record)
 
     def test(cell: Cell, d: pathlib.Path, record: dict) -> str:
         """Fly the trained run's test flights unless the spec has none or they are flown (as

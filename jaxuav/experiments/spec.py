@@ -26,9 +26,9 @@ file and checked whole before anything runs (`python -m jaxuav.experiments SPEC.
 
 Every run is one `python train.py` command (`Spec.train_args`), or with
 `seeds_in_one_program` every row of seeds is (`Spec.row_args`: `--seeds`, their runs in
-`<row>/s<seed>`), so each cell of the tables names the command that reproduces it. Bad input is refused in one line naming the file, the
-field and the value; every run's whole config is built here, so a bad `--set` fails before
-the first run starts, not hours later.
+`<row>/s<seed>`), so each cell of the tables names the command that reproduces it. Bad
+input is refused in one line naming the file, the field and the value; every run's whole
+config is built here, so a bad `--set` fails before the first run starts, not hours later.
 """
 
 from __future__ import annotations

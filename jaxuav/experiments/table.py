@@ -249,8 +249,8 @@ def figures(spec: Spec, out) -> list[pathlib.Path]:
             if not runs:
                 continue
             path = out / f"curves-{scene}-{obs}.png"
-            obstacles = next((plots.run_obstacles(spec.run_dir(c, out)) for c in cells if spec.run_dir(c, out).is_dir()),
-                             None)
+            dirs = [spec.run_dir(c, out) for c in cells]
+            obstacles = next((plots.run_obstacles(d) for d in dirs if d.is_dir()), None)
             plots.training_curves([r for r, _ in runs], path, labels=[g for _, g in runs], groups=[g for _, g in runs],
                                   obstacles=obstacles)
             paths.append(path)
