@@ -168,18 +168,26 @@ def test_each_program_traces_its_env_step_and_its_update_once(monkeypatch):
 def test_cublas_gemms_reach_every_program_and_leave_the_cpus_numbers_as_they_were(monkeypatch):
     # XLA's GPU compiler reads the option; the CPU's accepts and ignores it, so a chunk there
     # computes the same bits either way.
-    given = []
+    given = {}  # id of each jitted function -> the compiler options it was jitted with
 
     def jit(fun, *a, original=jax.jit, **k):
-        given.append(k.get("compiler_options"))
-        return original(fun, *a, **k)
+        jitted = original(fun, *a, **k)
+        given[id(jitted)] = k.get("compiler_options")
+        return jitted
 
     monkeypatch.setattr(jax, "jit", jit)
     trainers = {g: T.make_train(probe_cfg(gemm=g), env=OneStep()) for g in ("triton", "cublas")}
+    cfg = C.preset("cpu", gemm="cublas", eval_scenes=("env2", "env3"), eval_episodes=2)
+    before = set(given)
+    T.scene_evaluations(T.make_train(cfg), T.load_eval_scenes(cfg))
+    flights = [given[k] for k in set(given) - before]
     monkeypatch.undo()
     off = {"xla_gpu_enable_triton_gemm": False}
-    assert given.count(off) == 4  # init, the chunk, the evaluation and the seeds' stacked chunk
-    assert given.count(None) >= 4 and {str(g) for g in given} == {str(off), "None"}
+    for g, tr in trainers.items():
+        programs = (tr.init, tr.run_chunk, tr.evaluate, tr.run_chunks)
+        assert [given[id(p)] for p in programs] == [off if g == "cublas" else None] * 4, g
+    # The trainer's four programs and one flight a corridor (each world its own program).
+    assert flights.count(off) == 4 + 2 and len(flights) == 6
     chunks = []
     for g, tr in trainers.items():
         ts, m = tr.run_chunk(tr.init(jax.random.PRNGKey(3)))
