@@ -102,8 +102,8 @@ class TrainConfig:
                                        "train), or 'auto' (the encoder cache's for this camera, trained into it "
                                        "first if it has none); the agent learns on its latent and the state. null "
                                        "(or 'end_to_end'): the paper's end-to-end CNN")
-    # XLA's GPU compiler fuses matrix products into Triton kernels and autotunes each: a third
-    # of the camera default's chunk compile, and its chunks 1.36x faster than with cuBLAS
+    # XLA's GPU compiler fuses matrix products into Triton kernels and autotunes each: 29 s of
+    # the camera default's 99 s chunk compile, and its chunks 1.36x faster than with cuBLAS
     # (docs/results.md, "The camera default's cold start, split by program").
     gemm: str = static("triton", "training's matrix products on a GPU: 'triton' (XLA's Triton GEMM fusions) or "
                                  "'cublas' (library calls: a shorter cold compile, slower chunks); the CPU "
