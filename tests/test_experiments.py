@@ -468,6 +468,16 @@ def test_the_command_runs_the_grid_and_writes_the_tables(tmp_path, capsys):
     assert [r["seeds"]["3"]["final_success"] for r in results["rows"]] == [0.5, 1.0]
     assert "| 2 | PPO | env1 | sensor | 1.00 | 1.00 | 1 of 1 | 200 | 60 | 8 | - | 4.00 | 200 |" in (out / "results.md").read_text()
     assert (out / "curves-env1-sensor.png").stat().st_size > 10_000
+    # The same grid with each row's seeds in one program: refused into the folder of its
+    # one-seed runs, and laid out by row into a folder of its own.
+    assert cli.main([str(path), "--out", str(out), "--seeds-in-one-program"], launch=FakeTrain()) == 2
+    assert "a run of this grid trained with seeds_in_one_program = false" in capsys.readouterr().err
+    rows = tmp_path / "rows"
+    train = FakeTrain()
+    assert cli.main([str(path), "--out", str(rows), "--seeds-in-one-program"], launch=train) == 0
+    assert "grid: 2 runs, a program for each of its 2 rows into" in capsys.readouterr().out
+    assert [c for c, _ in train.calls] == ["sac-env1-sensor", "ppo-env1-sensor"] and "--seeds" in train.calls[0][1]
+    assert R.read_status(rows / "ppo-env1-sensor" / "s3")["status"] == "done"
     path.write_text('name = "grid"\nalgorithms = ["sac"]\nscenes = ["env1"]\nobs = ["sensor"]\nseeds = 3\n')
     assert cli.main([str(path)]) == 2
     assert capsys.readouterr().err == f"error: {path}: seeds = 3: expected a non-empty list of ints\n"

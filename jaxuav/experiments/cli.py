@@ -1,7 +1,8 @@
-"""`python -m jaxuav.experiments SPEC.toml [--out DIR] [--at-once N] [--dry-run | --table-only]`:
-train every run of an experiment's grid (`spec`) not yet done, one train.py process after
-another (or N at a time), then write results.md, results.json and curves-<corridor>-<obs>.png
-into DIR (default runs/<name>). Stopped (Ctrl-C, a lost machine), the same command goes on where it stopped.
+"""`python -m jaxuav.experiments SPEC.toml [--out DIR] [--at-once N] [--seeds-in-one-program]
+[--dry-run | --table-only]`: train every run of an experiment's grid (`spec`) not yet done, one
+train.py process after another (or N at a time; or a process for each row's seeds), then
+write results.md, results.json and curves-<corridor>-<obs>.png into DIR (default
+runs/<name>). Stopped (Ctrl-C, a lost machine), the same command goes on where it stopped.
 
 Exit status: 0 when every run is done, 1 when one failed (the others still ran; the command
 tries it again), 2 for a bad spec (one `error:` line naming the file, the field and the
@@ -11,6 +12,7 @@ value; nothing runs), 130 when interrupted.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import pathlib
 import subprocess
@@ -57,6 +59,9 @@ def parse(argv=None):
     ap.add_argument("--at-once", type=_positive, default=1, metavar="N",
                     help="train up to N runs at a time on the one device, each with 1/N of its memory (default 1); "
                          "their wall-clock figures are then a shared device's")
+    ap.add_argument("--seeds-in-one-program", action="store_true",
+                    help="train each row's seeds as one program (train.py --seeds), as the spec's "
+                         "seeds_in_one_program = true does; its runs go to <row>/s<seed>, so give it a folder of its own")
     what = ap.add_mutually_exclusive_group()
     what.add_argument("--dry-run", action="store_true", help="print every run's command and status; run nothing")
     what.add_argument("--table-only", action="store_true", help="write the tables and figures from the runs so far")
@@ -67,6 +72,8 @@ def main(argv=None, launch=None) -> int:
     args = parse(argv)
     try:
         spec = S.load(args.spec, _backend())
+        if args.seeds_in_one_program:
+            spec = dataclasses.replace(spec, seeds_in_one_program=True)
         out = pathlib.Path(args.out or f"runs/{spec.name}")
         if out.exists() and not out.is_dir():
             raise S.ExperimentError(f"--out {out}: is a file, not a directory")
