@@ -56,6 +56,8 @@ Jit nesting (the one place it is written down):
     Seeds (`runner.fit_seeds`, one device): run_chunks = jit(vmap over a leading seed axis
     of the TrainState of the same scan; lax.cond becomes a select of both branches); init
     and evaluate stay per seed, called once a seed.
+    Every top-level jit here (and each `eval_scenes` corridor's) takes the run's
+    `compiler_options` (`gemm = 'cublas'`: XLA's Triton GEMM fusions off).
     Inner jits, for tracing only (XLA inlines them: the same computation, traced once):
     learn (its metrics' shapes and its branch share one trace), each rollout's vmapped step
     (its records' shapes and the loop's body) and the GTrXL's layer (`agents.gtrxl`).
