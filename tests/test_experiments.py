@@ -298,6 +298,15 @@ def test_seeds_in_one_program_train_each_row_in_one_command_and_resume_it_togeth
     assert (home / "train.log.1").read_text() == "killed while compiling\n" and not (home / "train.log").exists()
     assert [r["env_steps"] for r in table.summarize(tested, tmp_path)["rows"][1]["seeds"].values()] == [100, 100]
     assert all(R.read_status(home / f"s{k}")["test"] == "done" for k in (0, 1))
+    # --dry-run: a line a row, its seeds' statuses in seed order.
+    status = R.read_status(home / "s1")
+    (home / "s1" / R.STATUS).write_text(json.dumps({**status, "status": "failed"}))
+    spec_file = tmp_path / "grid.toml"
+    spec_file.write_text('name = "grid"\nalgorithms = ["gtrxl_sac", "ppo"]\nscenes = ["env1"]\nobs = ["sensor"]\n'
+                         'seeds = [0, 1]\nminutes = 2\nset = ["eval_every=5"]\nseeds_in_one_program = true\n')
+    assert cli.main([str(spec_file), "--out", str(tmp_path), "--dry-run"]) == 0
+    assert [line.split("  python")[0].strip() for line in capsys.readouterr().out.splitlines()] == [
+        "done / done", "done / failed"]
     # The other layout in the same folder is refused before anything runs.
     with pytest.raises(ValueError, match=r"gtrxl_sac-env1-sensor/s0: a run of this grid trained with "
                                          r"seeds_in_one_program = true"):
@@ -478,6 +487,10 @@ def test_the_command_runs_the_grid_and_writes_the_tables(tmp_path, capsys):
     assert "grid: 2 runs, a program for each of its 2 rows into" in capsys.readouterr().out
     assert [c for c, _ in train.calls] == ["sac-env1-sensor", "ppo-env1-sensor"] and "--seeds" in train.calls[0][1]
     assert R.read_status(rows / "ppo-env1-sensor" / "s3")["status"] == "done"
+    assert cli.main([str(path), "--out", str(rows), "--seeds-in-one-program", "--dry-run"]) == 0
+    grouped = dataclasses.replace(S.load(path), seeds_in_one_program=True)
+    assert capsys.readouterr().out.splitlines() == [f"       done  {R.command(grouped, row[0], rows)}"
+                                                   for row in grouped.rows()]
     path.write_text('name = "grid"\nalgorithms = ["sac"]\nscenes = ["env1"]\nobs = ["sensor"]\nseeds = 3\n')
     assert cli.main([str(path)]) == 2
     assert capsys.readouterr().err == f"error: {path}: seeds = 3: expected a non-empty list of ints\n"

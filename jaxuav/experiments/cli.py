@@ -68,6 +68,17 @@ def parse(argv=None):
     return ap.parse_args(argv)
 
 
+def _status(spec: S.Spec, cell: S.Cell, out: pathlib.Path) -> str:
+    """A run's status for --dry-run: cell.json's, or 'untested' when it is trained and its test
+    flights are not yet flown."""
+    record = R.read_status(spec.run_dir(cell, out))
+    status = record.get("status", "not run")
+    if status == "done" and spec.test_episodes and (record.get("test"), record.get("test_episodes")) != (
+            "done", spec.test_episodes):
+        return "untested"
+    return status
+
+
 def main(argv=None, launch=None) -> int:
     args = parse(argv)
     try:
@@ -81,13 +92,9 @@ def main(argv=None, launch=None) -> int:
             raise S.ExperimentError(f"{R.TRAIN}: no such file; the runner starts train.py from a source "
                                     f"checkout (pip install -e .)")
         if args.dry_run:
-            for cell in spec.cells():
-                record = R.read_status(spec.run_dir(cell, out))
-                status = record.get("status", "not run")
-                if status == "done" and spec.test_episodes and (record.get("test"), record.get("test_episodes")) != (
-                        "done", spec.test_episodes):
-                    status = "untested"  # trained; its test flights not yet flown
-                print(f"{status:>11}  {R.command(spec, cell, out)}")
+            # A line a run, or with seeds in one program a line a row: its seeds' statuses.
+            for unit in spec.rows() if spec.seeds_in_one_program else [[c] for c in spec.cells()]:
+                print(f"{' / '.join(_status(spec, c, out) for c in unit):>11}  {R.command(spec, unit[0], out)}")
             return 0
         statuses = {}
         if not args.table_only:
