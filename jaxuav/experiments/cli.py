@@ -73,8 +73,7 @@ def _status(spec: S.Spec, cell: S.Cell, out: pathlib.Path) -> str:
     flights are not yet flown."""
     record = R.read_status(spec.run_dir(cell, out))
     status = record.get("status", "not run")
-    if status == "done" and spec.test_episodes and (record.get("test"), record.get("test_episodes")) != (
-            "done", spec.test_episodes):
+    if status == "done" and not R.flown(spec, record):
         return "untested"
     return status
 

@@ -74,6 +74,12 @@ def read_status(run_dir: pathlib.Path) -> dict:
         raise ValueError(f"{run_dir / STATUS}: unreadable ({e}); delete it to run the cell again") from None
 
 
+def flown(spec: Spec, record: dict) -> bool:
+    """Whether a trained run's cell.json `record` has its test flights flown as `spec` asks
+    (as many episodes: a changed `test_episodes` flies them again); True for a spec without."""
+    return not spec.test_episodes or (record.get("test") == "done" and record.get("test_episodes") == spec.test_episodes)
+
+
 def attempt_args(spec: Spec, cell: Cell, run_dir: pathlib.Path) -> list[str] | None:
     """train.py's arguments for the next attempt at `cell`: from scratch, a resume from its
     last checkpoint with what is left of its minutes, or None when its minutes are used."""
@@ -207,7 +213,7 @@ def run(spec: Spec, out, launch: Callable[..., int] = _launch,
             say(f"  {name}: {state} (exit status {rc}); its output is in {home / 'train.log'}")
         if state == "interrupted":
             stop.set()
-        records = []
+        written = []
         for cell, d in zip(unit, dirs):  # every seed's status before any test flight
             record = {"cell": {"algorithm": cell.algorithm, **({"variant": cell.variant} if cell.variant else {}),
                                "scene": cell.scene, "obs": cell.obs, "seed": cell.seed},
@@ -216,16 +222,16 @@ def run(spec: Spec, out, launch: Callable[..., int] = _launch,
                       **({"seeds_in_one_program": [c.seed for c in unit]} if together else {})}
             (d / STATUS).write_text(json.dumps(record, indent=1) + "\n")
             statuses[cell.name] = state
-            records.append(record)
+            written.append(record)
         if state == "done":
-            for cell, d, record in zip(unit, dirs, records):
+            for cell, d, record in zip(unit, dirs, written):
                 statuses[cell.name] = test(cell, d, record)
 
     def test(cell: Cell, d: pathlib.Path, record: dict) -> str:
         """Fly the trained run's test flights unless the spec has none or they are flown (as
         many episodes as the spec asks: a changed `test_episodes` flies them again); the
         cell's status: done once they are."""
-        if not spec.test_episodes or (record.get("test") == "done" and record.get("test_episodes") == spec.test_episodes):
+        if flown(spec, record):
             return "done"
         if stop.is_set():
             return "interrupted"
